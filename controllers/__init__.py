@@ -1,0 +1,1 @@
+"""Planners (MPPI, CEM), the CasADi MPC baseline and the closed-loop runner."""

@@ -1,0 +1,1 @@
+"""Tasks, analytic dynamics and the TorchRL model-based env."""

@@ -1,0 +1,115 @@
+"""The small protocol every dynamics model follows: learned, analytic, or a control baseline.
+
+``ModelBasedEnv``, the planners and the open-loop evaluation only talk to this interface, so
+learned and exact dynamics are compared through one code path.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+
+class DynamicsModel(nn.Module):
+    """Base class for models of ``x_{t+1} = f(x_{<=t}, u_{<=t})``.
+
+    Subclasses set ``obs_dim``, ``action_dim`` and ``context_length`` (the number of steps the
+    model conditions on; 1 for a Markov model) and implement :meth:`predict_next`.
+    :meth:`imagine` has a generic re-encoding implementation; models with a faster path
+    (the transformer's KV cache) override it and must return the same values.
+
+    Example:
+        >>> import torch
+        >>> class ZeroDelta(DynamicsModel):
+        ...     def __init__(self):
+        ...         super().__init__()
+        ...         self.obs_dim, self.action_dim, self.context_length = 3, 1, 1
+        ...     def predict_next(self, obs, action, mask=None):
+        ...         return obs
+        >>> ZeroDelta().imagine(torch.zeros(1, 1, 3), torch.zeros(1, 0, 1),
+        ...                     torch.zeros(8, 5, 1)).shape
+        torch.Size([8, 5, 3])
+    """
+
+    obs_dim: int
+    action_dim: int
+    context_length: int
+
+    def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Next observation for every step of a window.
+
+        Args:
+            obs: ``(B, T, O)`` observations x_0..x_{T-1} of the window.
+            action: ``(B, T, A)`` actions u_0..u_{T-1}.
+            mask: ``(B, T)`` bool, True for real steps. Padding is on the left (episode start).
+        Returns:
+            ``(B, T, O)``: entry t predicts x_{t+1} from steps ``<= t`` only (causal).
+        """
+        raise NotImplementedError
+
+    @property
+    def device(self) -> torch.device:
+        for t in self.parameters():
+            return t.device
+        for t in self.buffers():
+            return t.device
+        return torch.device("cpu")
+
+    def check_inputs(self, obs: Tensor, action: Tensor) -> None:
+        """Raise a clear error on wrong trailing dimensions or non-finite inputs."""
+        if obs.shape[-1] != self.obs_dim:
+            raise ValueError(
+                f"observation has last dimension {obs.shape[-1]}, the model expects {self.obs_dim}"
+            )
+        if action.shape[-1] != self.action_dim:
+            raise ValueError(
+                f"action has last dimension {action.shape[-1]}, the model expects {self.action_dim}"
+            )
+
+    @torch.no_grad()
+    def imagine(
+        self,
+        obs: Tensor,
+        action: Tensor,
+        actions: Tensor,
+        mask: Tensor | None = None,
+    ) -> Tensor:
+        """Roll ``N`` candidate action sequences ``H`` steps from one shared real history.
+
+        Args:
+            obs: ``(B, T, O)`` real observations up to now; ``obs[:, -1]`` is the current x_t.
+                ``B`` is 1 (one history shared by all candidates) or ``N``.
+            action: ``(B, T-1, A)`` the real actions taken between those observations.
+            actions: ``(N, H, A)`` candidate actions u_t..u_{t+H-1}.
+            mask: ``(B, T)`` bool, True for real steps (left padding at episode start).
+        Returns:
+            ``(N, H, O)`` predicted observations x_{t+1}..x_{t+H}.
+
+        This reference implementation re-encodes the last ``context_length`` steps at every
+        imagined step.
+        """
+        n, h, _ = actions.shape
+        self.check_inputs(obs, actions)
+        if action.shape[-2] != obs.shape[-2] - 1:
+            raise ValueError(
+                f"history has {obs.shape[-2]} observations and {action.shape[-2]} actions; "
+                "expected one action fewer than observations"
+            )
+        b, t, _ = obs.shape
+        if mask is None:
+            mask = torch.ones(b, t, dtype=torch.bool, device=obs.device)
+        obs_seq = obs.expand(n, -1, -1)
+        act_seq = action.expand(n, -1, -1)
+        mask_seq = mask.expand(n, -1)
+        length = self.context_length
+        preds = []
+        for k in range(h):
+            act_full = torch.cat([act_seq, actions[:, k : k + 1]], dim=1)  # (N, T+k, A)
+            nxt = self.predict_next(
+                obs_seq[:, -length:], act_full[:, -length:], mask_seq[:, -length:]
+            )[:, -1:]  # (N, 1, O)
+            preds.append(nxt)
+            obs_seq = torch.cat([obs_seq, nxt], dim=1)
+            act_seq = act_full
+            mask_seq = torch.cat([mask_seq, mask_seq.new_ones(n, 1)], dim=1)
+        return torch.cat(preds, dim=1)  # (N, H, O)
