@@ -1,0 +1,369 @@
+"""Open-loop evaluation of dynamics models on held-out trajectories.
+
+Every rollout feeds the TRUE recorded actions and goes through ``model.imagine`` (so the
+transformer uses its KV cache). Two protocols:
+
+* :func:`paper_protocol`, the TransDynaMo paper's metric: from x_0 of each test trajectory,
+  roll the whole episode out open loop (200 steps on Pendulum-v1) and take the MSE over the
+  predicted x_1..x_T in raw observation units, averaged over time and observation dims. It
+  barely separates a good model from a constant one (the dataset mean scores about 4.45 on
+  Pendulum), so it is reported for comparison only.
+* :func:`horizon_errors`: from many start points inside the episodes, with the real history of
+  the last ``model.context_length`` steps, the MSE at 1, 10, 30... steps ahead, and the
+  horizon at which the normalized error crosses a threshold ("valid horizon").
+
+Steps with ``mask == False`` in the dataset (padding after a termination) never count.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from tdm_mbrl.dynamics import DynamicsModel
+
+#: Scalar metrics reported per model by :func:`evaluate_models`.
+METRIC_KEYS = (
+    "paper_median",
+    "paper_mean",
+    "paper_p90",
+    "paper_frac_below_5",
+    "mse_1",
+    "mse_10",
+    "mse_30",
+    "valid_horizon",
+)
+
+
+def _dataset_tensors(
+    td: TensorDictBase, device: torch.device
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``obs (N,T,O)``, ``action (N,T,A)``, ``next_obs (N,T,O)``, ``mask (N,T)`` on ``device``."""
+    if td.batch_dims != 2:
+        raise ValueError(f"expected a dataset TensorDict [N, T], got batch_size {td.batch_size}")
+    obs = td["observation"].to(device=device, dtype=torch.float32)
+    act = td["action"].to(device=device, dtype=torch.float32)
+    nxt = td["next", "observation"].to(device=device, dtype=torch.float32)
+    mask = td.get("mask", None)
+    if mask is None:
+        mask = torch.ones(obs.shape[:2], dtype=torch.bool, device=device)
+    else:
+        mask = mask.to(device).bool()
+        if mask.ndim == 3:
+            mask = mask.squeeze(-1)
+        if mask.shape != obs.shape[:2]:
+            raise ValueError(f"mask has shape {tuple(mask.shape)}, expected {tuple(obs.shape[:2])}")
+    for name, x in (("observation", obs), ("action", act), ("next observation", nxt)):
+        if not torch.isfinite(x[mask]).all():
+            raise ValueError(f"test data: {name} contains NaN or inf on real (unmasked) steps")
+    return obs, act, nxt, mask
+
+
+class _EvalMode:
+    """Put a model in eval mode for the duration of a block, then restore its mode."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        self.model, self.was_training = model, model.training
+
+    def __enter__(self) -> None:
+        self.model.eval()
+
+    def __exit__(self, *exc: object) -> None:
+        self.model.train(self.was_training)
+
+
+def _masked_mean(x: Tensor, mask: Tensor, dim: int) -> Tensor:
+    """Mean of ``x`` over ``dim`` counting only entries where ``mask`` (NaN when none)."""
+    m = mask.to(x.dtype)
+    while m.ndim < x.ndim:
+        m = m.unsqueeze(-1)
+    total = torch.where(m.bool(), x, torch.zeros_like(x)).sum(dim)
+    count = m.expand_as(x).sum(dim)
+    return total / count  # 0/0 -> NaN marks "no real step"
+
+
+@torch.no_grad()
+def paper_protocol(
+    model: DynamicsModel,
+    test_td: TensorDictBase,
+    horizon: int | None = None,
+    batch_size: int = 128,
+    device: torch.device | str | None = None,
+) -> dict[str, Any]:
+    """The paper's per-trajectory open-loop MSE from x_0 with the true actions.
+
+    Args:
+        model: any :class:`DynamicsModel`.
+        test_td: dataset ``[N, T]`` (keys ``observation``, ``action``, ``("next",
+            "observation")`` and optionally ``mask``).
+        horizon: number of steps to roll out (default: the whole episode, T).
+        batch_size: trajectories per ``imagine`` call.
+        device: where to run (default: the model's device).
+    Returns:
+        ``per_traj`` ``(N,)`` MSE of each trajectory over its real predicted steps x_1..x_H
+        (x_0 is given, so it is not counted), ``median``, ``mean``, ``p90``, ``frac_below_5``
+        (fraction of trajectories with MSE < 5, the paper's reading of its Fig. 4b), and for the
+        plots ``pred``/``true`` ``(N, H, O)``, ``mask`` ``(N, H)`` and ``step_mse`` ``(N, H)``
+        (MSE over dims at each step) as numpy arrays. Trajectories without a single real
+        step are NaN in ``per_traj`` and left out of the summaries.
+    """
+    device = torch.device(device) if device is not None else model.device
+    obs, act, nxt, mask = _dataset_tensors(test_td, device)
+    n, t, _ = obs.shape
+    h = t if horizon is None else int(horizon)
+    if not 1 <= h <= t:
+        raise ValueError(f"horizon must be in [1, {t}] (the episode length), got {horizon}")
+    preds = []
+    with _EvalMode(model):
+        for lo in range(0, n, batch_size):
+            sl = slice(lo, lo + batch_size)
+            # History is x_0 alone: obs (B, 1, O), no past actions (B, 0, A).
+            preds.append(model.imagine(obs[sl, :1], act[sl, :0], act[sl, :h]))
+    pred = torch.cat(preds).float()  # (N, H, O)
+    true, m = nxt[:, :h], mask[:, :h]
+    step_mse = ((pred - true) ** 2).mean(-1)  # (N, H)
+    per_traj = _masked_mean(step_mse, m, dim=1).cpu().numpy()  # (N,)
+    ok = per_traj[np.isfinite(per_traj)]
+    if ok.size == 0:
+        raise ValueError("no test trajectory has a real step to evaluate")
+    return {
+        "per_traj": per_traj,
+        "median": float(np.median(ok)),
+        "mean": float(np.mean(ok)),
+        "p90": float(np.percentile(ok, 90)),
+        "frac_below_5": float(np.mean(ok < 5.0)),
+        "pred": pred.cpu().numpy(),
+        "true": true.cpu().numpy(),
+        "mask": m.cpu().numpy(),
+        "step_mse": step_mse.cpu().numpy(),
+    }
+
+
+def sample_starts(
+    test_td: TensorDictBase, num_starts: int, rollout_length: int, seed: int = 0
+) -> tuple[Tensor, Tensor]:
+    """Deterministic start points ``(traj_index (M,), start_step (M,))`` for k-step rollouts.
+
+    A start ``s`` of trajectory ``i`` is a candidate when ``s + rollout_length <= T`` (the data
+    holds every target x_{s+1}..x_{s+rollout_length}) and step ``s`` is real. ``num_starts``
+    candidates are drawn without replacement with ``seed`` (all of them if there are fewer),
+    sorted by (trajectory, step). The same arguments always give the same starts.
+    """
+    mask = test_td.get("mask", None)
+    n, t = test_td.batch_size
+    if rollout_length > t:
+        raise ValueError(f"rollout_length {rollout_length} is longer than the episodes ({t})")
+    m = torch.ones(n, t, dtype=torch.bool) if mask is None else mask.reshape(n, t).bool().cpu()
+    m = m[:, : t - rollout_length + 1]
+    traj, step = m.nonzero(as_tuple=True)
+    if traj.numel() == 0:
+        raise ValueError("no start point has a real step")
+    if num_starts < traj.numel():
+        g = torch.Generator().manual_seed(seed)
+        pick = torch.randperm(traj.numel(), generator=g)[:num_starts].sort().values
+        traj, step = traj[pick], step[pick]
+    return traj, step
+
+
+def _fitted_obs_var(model: DynamicsModel) -> Tensor | None:
+    """``obs_std**2`` of the model's normalizer, or None if it has none or an identity one."""
+    norm = getattr(model, "normalizer", None)
+    if norm is None or not hasattr(norm, "obs_std"):
+        return None
+    mean, std = norm.obs_mean.detach().float().cpu(), norm.obs_std.detach().float().cpu()
+    if bool((mean == 0).all()) and bool((std == 1).all()):
+        return None  # an unfitted (identity) normalizer says nothing about the data's scale
+    return std**2
+
+
+def data_obs_var(td: TensorDictBase) -> Tensor:
+    """Per-dimension variance ``(O,)`` of the observations over the real steps of ``td``."""
+    obs = td["observation"].reshape(-1, td["observation"].shape[-1]).double()
+    mask = td.get("mask", None)
+    if mask is not None:
+        obs = obs[mask.reshape(-1).bool()]
+    return obs.var(0, unbiased=False).float()
+
+
+@torch.no_grad()
+def horizon_errors(
+    model: DynamicsModel,
+    test_td: TensorDictBase,
+    horizons: Sequence[int] = (1, 10, 30),
+    max_horizon: int = 30,
+    num_starts: int = 512,
+    seed: int = 0,
+    threshold: float = 0.1,
+    valid_horizon_steps: int = 100,
+    batch_size: int = 256,
+    obs_var: Tensor | None = None,
+    starts: tuple[Tensor, Tensor] | None = None,
+    device: torch.device | str | None = None,
+) -> dict[str, Any]:
+    """k-step open-loop errors from many start points inside the test episodes.
+
+    From each start ``s`` the model gets the real history x_{s-L+1..s}, u_{s-L+1..s-1}
+    (``L = model.context_length``; left-padded and masked out where ``s < L-1``), then rolls
+    ``R = max(max_horizon, valid_horizon_steps)`` steps (at most the episode length) with the
+    true actions u_s..u_{s+R-1}. Every model is scored on the same starts for the same
+    arguments (see :func:`sample_starts`).
+
+    Args:
+        horizons: the k of the reported ``mse_k`` (NaN where k > R).
+        max_horizon: the rollout covers at least this many steps.
+        threshold: the normalized error that ends the valid horizon.
+        valid_horizon_steps: the rollout covers at least this many steps too, so the valid
+            horizon can be measured beyond ``max_horizon``.
+        obs_var: ``(O,)`` variances for the normalized error. Default: ``obs_std**2`` of the
+            model's fitted normalizer (the training data), else the test data's variance.
+            Pass the same one for all models you compare (:func:`evaluate_models` does).
+        starts: explicit ``(traj_index, start_step)``; default :func:`sample_starts`.
+    Returns:
+        ``mse_{k}`` for each k in ``horizons``; ``mse_by_horizon`` (R floats): raw-unit MSE at
+        step k = 1..R, averaged over obs dims and over the starts whose step k is real;
+        ``nmse_by_horizon``: the same with each dim's MSE divided by ``obs_var`` before the
+        average over dims (1.0 is the error of predicting the data mean with the true
+        per-dimension variance); ``valid_horizon``: the first k whose normalized error
+        exceeds ``threshold``, or R+1 if it never does; ``rollout_length`` R;
+        ``num_starts``; ``obs_var``; ``starts``.
+    """
+    device = torch.device(device) if device is not None else model.device
+    obs, act, nxt, mask = _dataset_tensors(test_td, device)
+    n, t, o = obs.shape
+    r = min(max(int(max_horizon), int(valid_horizon_steps)), t)
+    if starts is None:
+        starts = sample_starts(test_td, num_starts, r, seed)
+    traj, step = (s.to(device) for s in starts)
+    if int(step.max()) + r > t:
+        raise ValueError(f"a start leaves fewer than {r} steps before the episode end ({t})")
+    if obs_var is None:
+        obs_var = _fitted_obs_var(model)
+    if obs_var is None:
+        obs_var = data_obs_var(test_td)
+    obs_var = torch.as_tensor(obs_var, dtype=torch.float32, device=device).clamp_min(1e-8)
+    if obs_var.shape != (o,):
+        raise ValueError(f"obs_var has shape {tuple(obs_var.shape)}, expected ({o},)")
+
+    length = max(int(model.context_length), 1)
+    hist_idx = step[:, None] - length + 1 + torch.arange(length, device=device)  # (M, L)
+    fut_idx = step[:, None] + torch.arange(r, device=device)  # (M, R)
+    ti = traj[:, None]
+    hist_mask = (hist_idx >= 0) & mask[ti, hist_idx.clamp_min(0)]  # (M, L)
+    # Padded history entries are zeroed: their values must not matter behind the mask.
+    hist_obs = obs[ti, hist_idx.clamp_min(0)]  # (M, L, O)
+    hist_obs = torch.where(hist_mask[..., None], hist_obs, torch.zeros_like(hist_obs))
+    hist_act = act[ti, hist_idx[:, :-1].clamp_min(0)]  # (M, L-1, A)
+    hist_act = torch.where(hist_mask[:, :-1, None], hist_act, torch.zeros_like(hist_act))
+    fut_act = act[ti, fut_idx]  # (M, R, A)
+    true = nxt[ti, fut_idx]  # (M, R, O)
+    fut_mask = mask[ti, fut_idx]  # (M, R)
+
+    preds = []
+    with _EvalMode(model):
+        for lo in range(0, traj.numel(), batch_size):
+            sl = slice(lo, lo + batch_size)
+            preds.append(model.imagine(hist_obs[sl], hist_act[sl], fut_act[sl], hist_mask[sl]))
+    pred = torch.cat(preds).float()  # (M, R, O)
+    mse_dim = _masked_mean((pred - true) ** 2, fut_mask, dim=0)  # (R, O)
+    mse = mse_dim.mean(-1)  # (R,)
+    nmse = (mse_dim / obs_var).mean(-1)  # (R,)
+    out: dict[str, Any] = {}
+    for k in horizons:
+        out[f"mse_{k}"] = float(mse[k - 1]) if 1 <= k <= r else float("nan")
+    out["valid_horizon"] = valid_horizon(nmse.cpu().numpy(), threshold)
+    out.update(
+        mse_by_horizon=mse.cpu().tolist(),
+        nmse_by_horizon=nmse.cpu().tolist(),
+        rollout_length=r,
+        num_starts=int(traj.numel()),
+        obs_var=obs_var.cpu(),
+        starts=(starts[0].cpu(), starts[1].cpu()),
+    )
+    return out
+
+
+def valid_horizon(nmse_by_horizon: Sequence[float] | np.ndarray, threshold: float) -> int:
+    """First horizon k (1-based) with normalized error above ``threshold``; len+1 if none.
+
+    A NaN step (no start had a real target there) does not end the horizon.
+    """
+    err = np.asarray(nmse_by_horizon, dtype=np.float64)
+    above = np.flatnonzero(err > threshold)
+    return int(above[0]) + 1 if above.size else int(err.size) + 1
+
+
+def evaluate_models(
+    models: Mapping[str, DynamicsModel],
+    test_td: TensorDictBase,
+    horizons: Sequence[int] = (1, 10, 30),
+    max_horizon: int = 30,
+    valid_horizon_steps: int = 100,
+    num_starts: int = 512,
+    seed: int = 0,
+    threshold: float = 0.1,
+    paper_horizon: int | None = None,
+    batch_size: int = 256,
+    obs_var: Tensor | None = None,
+    details: bool = False,
+    progress: bool = False,
+) -> dict[str, dict[str, Any]]:
+    """Both protocols for several models on the same trajectories and the same starts.
+
+    The normalized error of every model uses one ``obs_var``: the given one, else that of the
+    first model with a fitted normalizer, else the test data's (so valid horizons compare).
+
+    Returns:
+        ``{name: {"paper_median", "paper_mean", "paper_p90", "paper_frac_below_5", "mse_1",
+        "mse_10", "mse_30", "valid_horizon", "eval_seconds"}}`` (one ``mse_k`` per k in
+        ``horizons``). With ``details`` each entry also has the lists ``per_traj``,
+        ``mse_by_horizon`` and ``nmse_by_horizon``.
+    """
+    if not models:
+        raise ValueError("evaluate_models needs at least one model")
+    t = test_td.batch_size[1]
+    r = min(max(int(max_horizon), int(valid_horizon_steps)), t)
+    starts = sample_starts(test_td, num_starts, r, seed)
+    if obs_var is None:
+        obs_var = next(
+            (v for v in map(_fitted_obs_var, models.values()) if v is not None),
+            None,
+        )
+    if obs_var is None:
+        obs_var = data_obs_var(test_td)
+    results: dict[str, dict[str, Any]] = {}
+    for name, model in tqdm(models.items(), desc="evaluate", disable=not progress):
+        t0 = time.perf_counter()
+        paper = paper_protocol(model, test_td, horizon=paper_horizon, batch_size=batch_size)
+        hor = horizon_errors(
+            model,
+            test_td,
+            horizons=horizons,
+            max_horizon=max_horizon,
+            valid_horizon_steps=valid_horizon_steps,
+            threshold=threshold,
+            batch_size=batch_size,
+            obs_var=obs_var,
+            starts=starts,
+        )
+        res: dict[str, Any] = {
+            "paper_median": paper["median"],
+            "paper_mean": paper["mean"],
+            "paper_p90": paper["p90"],
+            "paper_frac_below_5": paper["frac_below_5"],
+            **{f"mse_{k}": hor[f"mse_{k}"] for k in horizons},
+            "valid_horizon": hor["valid_horizon"],
+            "eval_seconds": time.perf_counter() - t0,
+        }
+        if details:
+            res["per_traj"] = paper["per_traj"].tolist()
+            res["mse_by_horizon"] = hor["mse_by_horizon"]
+            res["nmse_by_horizon"] = hor["nmse_by_horizon"]
+        results[name] = res
+    return results

@@ -1,0 +1,67 @@
+"""Per-dimension normalization of observations, actions and one-step deltas."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor, nn
+
+
+def _masked_stats(x: Tensor, mask: Tensor | None, eps: float) -> tuple[Tensor, Tensor]:
+    x = x.reshape(-1, x.shape[-1]).double()
+    if mask is not None:
+        x = x[mask.reshape(-1)]
+    if x.shape[0] == 0:
+        raise ValueError("cannot fit a Normalizer on an empty dataset")
+    mean = x.mean(0)
+    # A floor on std keeps constant dimensions (e.g. one-hot columns never used) finite.
+    std = x.std(0, unbiased=False).clamp_min(eps)
+    return mean.float(), std.float()
+
+
+class Normalizer(nn.Module):
+    """Mean/std normalizer for observations, actions and deltas ``x_{t+1} - x_t``.
+
+    Statistics live in buffers, so they travel with the model's ``state_dict`` and device.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"observation": torch.randn(4, 10, 3), "action": torch.randn(4, 10, 1),
+        ...                  ("next", "observation"): torch.randn(4, 10, 3)}, batch_size=[4, 10])
+        >>> norm = Normalizer.fit(td)
+        >>> norm.norm_obs(td["observation"]).shape
+        torch.Size([4, 10, 3])
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int) -> None:
+        super().__init__()
+        for name, dim in (("obs", obs_dim), ("act", action_dim), ("delta", obs_dim)):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_std", torch.ones(dim))
+
+    @classmethod
+    def fit(cls, td: TensorDictBase, eps: float = 1e-6) -> Normalizer:
+        """Fit on a dataset TensorDict ``[N, T]`` (use the training split only)."""
+        obs, act, nxt = td["observation"], td["action"], td["next", "observation"]
+        mask = td.get("mask", None)
+        norm = cls(obs.shape[-1], act.shape[-1])
+        for name, x in (("obs", obs), ("act", act), ("delta", nxt - obs)):
+            if not torch.isfinite(x).all():
+                raise ValueError(f"cannot fit a Normalizer: {name} data contains NaN or inf")
+            mean, std = _masked_stats(x, mask, eps)
+            getattr(norm, f"{name}_mean").copy_(mean)
+            getattr(norm, f"{name}_std").copy_(std)
+        return norm
+
+    def norm_obs(self, x: Tensor) -> Tensor:
+        return (x - self.obs_mean) / self.obs_std
+
+    def norm_act(self, u: Tensor) -> Tensor:
+        return (u - self.act_mean) / self.act_std
+
+    def norm_delta(self, d: Tensor) -> Tensor:
+        return (d - self.delta_mean) / self.delta_std
+
+    def denorm_delta(self, d: Tensor) -> Tensor:
+        return d * self.delta_std + self.delta_mean

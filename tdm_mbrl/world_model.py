@@ -1,0 +1,466 @@
+"""A causal transformer world model, x_{t+1} = f(x_{<=t}, u_{<=t}), in the style of nanoGPT.
+
+Two token layouts:
+
+- ``"step"``: one token per step, an embedding of the concatenated (x_t, u_t). The token of
+  step t predicts x_{t+1}.
+- ``"interleaved"`` (TransDynaMo's): a state token x_t and an action token u_t per step. The
+  output at the token of u_t predicts x_{t+1}, so the true action is always seen before the
+  next state is predicted.
+
+Every prediction is of the normalized delta ``x_{t+1} - x_t`` from normalized inputs, and
+conditions on at most the last ``context_length`` steps: that is the model's semantics, both in
+training (windows of ``context_length`` steps) and at inference.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor, nn
+
+from tdm_mbrl.dynamics import DynamicsModel
+from tdm_mbrl.normalizer import Normalizer
+
+CHECKPOINT_FORMAT = "tdm_mbrl.TransformerWorldModel/1"
+
+
+@dataclass
+class WorldModelConfig:
+    obs_dim: int
+    action_dim: int
+    context_length: int = 48  # steps of history each prediction may see (train = eval)
+    n_layer: int = 3  # the paper's size: 3 layers, 4 heads, 128-d embedding
+    n_head: int = 4
+    n_embd: int = 128
+    mlp_ratio: int = 4
+    dropout: float = 0.0
+    bias: bool = True
+    layout: str = "step"  # "step": one token per (x_t, u_t); "interleaved": x_t and u_t tokens
+    pos: str = "rope"  # "rope": rotary (relative); "learned": learned position in the window
+
+    def __post_init__(self) -> None:
+        if self.obs_dim < 1 or self.action_dim < 1:
+            raise ValueError(f"obs_dim and action_dim must be >= 1, got {self.obs_dim}, {self.action_dim}")
+        if self.context_length < 1:
+            raise ValueError(f"context_length must be >= 1, got {self.context_length}")
+        if self.n_embd % self.n_head != 0:
+            raise ValueError(f"n_embd={self.n_embd} is not divisible by n_head={self.n_head}")
+        if self.layout not in ("step", "interleaved"):
+            raise ValueError(f"layout must be 'step' or 'interleaved', got {self.layout!r}")
+        if self.pos not in ("rope", "learned"):
+            raise ValueError(f"pos must be 'rope' or 'learned', got {self.pos!r}")
+        if self.pos == "rope" and (self.n_embd // self.n_head) % 2:
+            raise ValueError("rotary embeddings need an even head dimension")
+
+    @property
+    def tokens_per_step(self) -> int:
+        return 1 if self.layout == "step" else 2
+
+    @property
+    def block_size(self) -> int:
+        """Window length in tokens."""
+        return self.context_length * self.tokens_per_step
+
+
+class Rotary(nn.Module):
+    """Rotary position embedding; relative, so cached keys stay valid as the sequence grows."""
+
+    def __init__(self, head_dim: int, max_positions: int, base: float = 10000.0) -> None:
+        super().__init__()
+        inv_freq = 1.0 / (base ** (torch.arange(0, head_dim, 2).float() / head_dim))
+        angles = torch.outer(torch.arange(max_positions).float(), inv_freq)  # (P, hd/2)
+        self.register_buffer("cos", angles.cos(), persistent=False)
+        self.register_buffer("sin", angles.sin(), persistent=False)
+
+    def forward(self, x: Tensor, pos: Tensor) -> Tensor:
+        # x: (B, h, T, hd); pos: (B, T) integer positions
+        cos = self.cos[pos].unsqueeze(1)  # (B, 1, T, hd/2)
+        sin = self.sin[pos].unsqueeze(1)
+        x1, x2 = x[..., 0::2], x[..., 1::2]
+        return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, config: WorldModelConfig) -> None:
+        super().__init__()
+        self.n_head = config.n_head
+        self.head_dim = config.n_embd // config.n_head
+        self.c_attn = nn.Linear(config.n_embd, 3 * config.n_embd, bias=config.bias)
+        self.c_proj = nn.Linear(config.n_embd, config.n_embd, bias=config.bias)
+        self.dropout = config.dropout
+        self.resid_dropout = nn.Dropout(config.dropout)
+        self.rotary = Rotary(self.head_dim, config.block_size) if config.pos == "rope" else None
+
+    def _qkv(self, x: Tensor, pos: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        b, t, c = x.shape
+        q, k, v = self.c_attn(x).split(c, dim=2)
+        q = q.view(b, t, self.n_head, self.head_dim).transpose(1, 2)  # (B, h, T, hd)
+        k = k.view(b, t, self.n_head, self.head_dim).transpose(1, 2)
+        v = v.view(b, t, self.n_head, self.head_dim).transpose(1, 2)
+        if self.rotary is not None:
+            q, k = self.rotary(q, pos), self.rotary(k, pos)
+        return q, k, v
+
+    def _out(self, y: Tensor) -> Tensor:
+        b, _, t, _ = y.shape
+        y = y.transpose(1, 2).reshape(b, t, self.n_head * self.head_dim)  # (B, T, D)
+        return self.resid_dropout(self.c_proj(y))
+
+    def forward(self, x: Tensor, pos: Tensor, attn_mask: Tensor) -> Tensor:
+        q, k, v = self._qkv(x, pos)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
+        )
+        return self._out(y)
+
+    def decode(self, x: Tensor, pos: Tensor, cache: tuple[Tensor, Tensor], n: int, key_mask: Tensor) -> Tensor:
+        """Attend from new tokens at cache slots ``[n, n+T)`` to slots ``[0, n+T)``.
+
+        ``cache`` holds preallocated (B, h, S, hd) key/value buffers, filled in place.
+        """
+        q, k, v = self._qkv(x, pos)
+        t = x.shape[1]
+        kc, vc = cache
+        kc[:, :, n : n + t] = k
+        vc[:, :, n : n + t] = v
+        y = F.scaled_dot_product_attention(q, kc[:, :, : n + t], vc[:, :, : n + t], attn_mask=key_mask)
+        return self._out(y)
+
+
+class MLP(nn.Module):
+    def __init__(self, config: WorldModelConfig) -> None:
+        super().__init__()
+        hidden = config.mlp_ratio * config.n_embd
+        self.c_fc = nn.Linear(config.n_embd, hidden, bias=config.bias)
+        self.c_proj = nn.Linear(hidden, config.n_embd, bias=config.bias)
+        self.dropout = nn.Dropout(config.dropout)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.dropout(self.c_proj(F.gelu(self.c_fc(x), approximate="tanh")))
+
+
+class Block(nn.Module):
+    def __init__(self, config: WorldModelConfig) -> None:
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(config.n_embd, bias=config.bias)
+        self.attn = CausalSelfAttention(config)
+        self.ln_2 = nn.LayerNorm(config.n_embd, bias=config.bias)
+        self.mlp = MLP(config)
+
+    def forward(self, x: Tensor, pos: Tensor, attn_mask: Tensor) -> Tensor:
+        x = x + self.attn(self.ln_1(x), pos, attn_mask)
+        return x + self.mlp(self.ln_2(x))
+
+    def decode(self, x: Tensor, pos: Tensor, cache: tuple[Tensor, Tensor], n: int, key_mask: Tensor) -> Tensor:
+        x = x + self.attn.decode(self.ln_1(x), pos, cache, n, key_mask)
+        return x + self.mlp(self.ln_2(x))
+
+
+class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
+    """Causal transformer dynamics model and TensorDict module.
+
+    Reads ``observation`` and ``action`` shaped ``[*B, T, D]`` and writes the predicted
+    ``("next", "observation")`` for every step, each conditioned on steps ``<= t`` only.
+    An optional boolean ``mask`` entry ``[*B, T]`` marks real steps (left padding at an
+    episode's start).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> model = TransformerWorldModel(WorldModelConfig(obs_dim=3, action_dim=1, n_layer=1))
+        >>> td = TensorDict({"observation": torch.randn(2, 8, 3), "action": torch.randn(2, 8, 1)},
+        ...                 batch_size=[2, 8])
+        >>> model(td)["next", "observation"].shape
+        torch.Size([2, 8, 3])
+        >>> model.imagine(torch.randn(1, 4, 3), torch.randn(1, 3, 1), torch.randn(16, 10, 1)).shape
+        torch.Size([16, 10, 3])
+    """
+
+    in_keys = ["observation", "action"]
+    out_keys = [("next", "observation")]
+
+    def __init__(self, config: WorldModelConfig, normalizer: Normalizer | None = None) -> None:
+        super().__init__()
+        self.config = config
+        self.obs_dim, self.action_dim = config.obs_dim, config.action_dim
+        self.context_length = config.context_length
+        self.normalizer = normalizer if normalizer is not None else Normalizer(config.obs_dim, config.action_dim)
+        d = config.n_embd
+        if config.layout == "step":
+            self.embed_step = nn.Linear(config.obs_dim + config.action_dim, d)
+        else:
+            self.embed_obs = nn.Linear(config.obs_dim, d)
+            self.embed_act = nn.Linear(config.action_dim, d)
+        # The learned position is that of the step inside the window, counted from its first
+        # real step, so left padding does not shift it.
+        self.wpe = nn.Embedding(config.context_length, d) if config.pos == "learned" else None
+        self.drop = nn.Dropout(config.dropout)
+        self.blocks = nn.ModuleList([Block(config) for _ in range(config.n_layer)])
+        self.ln_f = nn.LayerNorm(d, bias=config.bias)
+        self.head = nn.Linear(d, config.obs_dim)
+        self.apply(self._init_weights)
+        for name, p in self.named_parameters():
+            if name.endswith("c_proj.weight"):  # GPT-2's scaled init of residual projections
+                nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * config.n_layer))
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        if isinstance(module, nn.Linear):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+            if module.bias is not None:
+                nn.init.zeros_(module.bias)
+        elif isinstance(module, nn.Embedding):
+            nn.init.normal_(module.weight, mean=0.0, std=0.02)
+
+    def num_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    # ------------------------------------------------------------------ tokens
+    def _tokens(self, obs: Tensor, action: Tensor, step_pos: Tensor) -> Tensor:
+        """Token embeddings ``(B, T * tokens_per_step, D)`` from raw (obs, action)."""
+        xo = self.normalizer.norm_obs(obs)
+        xa = self.normalizer.norm_act(action)
+        if self.config.layout == "step":
+            tok = self.embed_step(torch.cat([xo, xa], dim=-1))  # (B, T, D)
+            if self.wpe is not None:
+                tok = tok + self.wpe(step_pos)
+            return tok
+        to, ta = self.embed_obs(xo), self.embed_act(xa)  # (B, T, D) each
+        if self.wpe is not None:
+            pe = self.wpe(step_pos)
+            to, ta = to + pe, ta + pe
+        return torch.stack([to, ta], dim=2).flatten(1, 2)  # (B, 2T, D): x_0, u_0, x_1, u_1, ...
+
+    def _token_pos(self, step_pos: Tensor) -> Tensor:
+        """Rotary positions per token from positions per step."""
+        if self.config.layout == "step":
+            return step_pos
+        return torch.stack([2 * step_pos, 2 * step_pos + 1], dim=2).flatten(1, 2)
+
+    @staticmethod
+    def _step_positions(mask: Tensor) -> Tensor:
+        return (mask.long().cumsum(-1) - 1).clamp_min(0)  # (B, T)
+
+    def _read_tokens(self, h: Tensor) -> Tensor:
+        """Select the tokens whose outputs predict x_{t+1}: the step token or the u_t token."""
+        return h if self.config.layout == "step" else h[:, 1::2]
+
+    # ------------------------------------------------------------------ forward
+    def predict_delta(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Normalized predicted delta ``(B, T, O)`` for a window of at most ``context_length`` steps."""
+        self.check_inputs(obs, action)
+        if obs.dim() != 3 or action.shape[:-1] != obs.shape[:-1]:
+            raise ValueError(
+                f"expected observation (B, T, {self.obs_dim}) and action (B, T, {self.action_dim}) "
+                f"with matching B, T; got {tuple(obs.shape)} and {tuple(action.shape)}"
+            )
+        b, t, _ = obs.shape
+        if t > self.context_length:
+            raise ValueError(
+                f"window of {t} steps is longer than context_length={self.context_length}"
+            )
+        if mask is None:
+            mask = torch.ones(b, t, dtype=torch.bool, device=obs.device)
+        step_pos = self._step_positions(mask)
+        x = self.drop(self._tokens(obs, action, step_pos))  # (B, S, D)
+        tok_mask = mask if self.config.layout == "step" else mask.repeat_interleave(2, dim=1)
+        s = x.shape[1]
+        causal = torch.ones(s, s, dtype=torch.bool, device=obs.device).tril()
+        # Padded keys are hidden; a padded query still sees itself so no row is all-masked.
+        attn_mask = causal & (tok_mask[:, None, :] | torch.eye(s, dtype=torch.bool, device=obs.device))
+        attn_mask = attn_mask[:, None]  # (B, 1, S, S)
+        pos = self._token_pos(step_pos)
+        for block in self.blocks:
+            x = block(x, pos, attn_mask)
+        return self.head(self._read_tokens(self.ln_f(x)))  # (B, T, O)
+
+    def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
+        return obs + self.normalizer.denorm_delta(self.predict_delta(obs, action, mask))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs, action = tensordict["observation"], tensordict["action"]
+        mask = tensordict.get("mask", None)
+        batch = obs.shape[:-2]
+        flat = lambda x: x.reshape(-1, *x.shape[len(batch) :])  # noqa: E731
+        nxt = self.predict_next(flat(obs), flat(action), None if mask is None else flat(mask))
+        tensordict.set(("next", "observation"), nxt.reshape(obs.shape))
+        return tensordict
+
+    # ------------------------------------------------------------------ imagination
+    @torch.no_grad()
+    def imagine(
+        self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor | None = None
+    ) -> Tensor:
+        """KV-cached rollout of ``N`` action sequences from a shared real history.
+
+        The history is encoded once; each imagined step then costs one (or, interleaved, two)
+        token decodes against the cache. While history plus imagined steps fit in
+        ``context_length`` this is exact. Beyond that, every further step re-encodes the last
+        ``context_length`` steps, which is what the model's semantics require, so the result
+        equals :meth:`DynamicsModel.imagine` in all cases.
+        """
+        self.check_inputs(obs, actions)
+        if action.shape[-2] != obs.shape[-2] - 1:
+            raise ValueError(
+                f"history has {obs.shape[-2]} observations and {action.shape[-2]} actions; "
+                "expected one action fewer than observations"
+            )
+        b, t, _ = obs.shape
+        n, h, _ = actions.shape
+        if b not in (1, n):
+            raise ValueError(f"history batch {b} must be 1 or match the {n} candidates")
+        length = self.context_length
+        if mask is None:
+            mask = torch.ones(b, t, dtype=torch.bool, device=obs.device)
+        if t > length:  # only the last context_length steps can matter
+            obs, action, mask, t = obs[:, -length:], action[:, -(length - 1) :], mask[:, -length:], length
+        cached = min(h, length - t + 1)  # imagined steps that fit in the window
+        preds = self._imagine_cached(obs, action, actions[:, :cached], mask)
+        if cached == h:
+            return preds
+        # The window slides from here on: continue with the exact re-encoding rollout.
+        hist_obs = torch.cat([obs.expand(n, -1, -1), preds], dim=1)
+        hist_act = torch.cat([action.expand(n, -1, -1), actions[:, :cached]], dim=1)
+        hist_mask = torch.cat([mask.expand(n, -1), mask.new_ones(n, cached)], dim=1)
+        rest = DynamicsModel.imagine(self, hist_obs, hist_act, actions[:, cached:], hist_mask)
+        return torch.cat([preds, rest], dim=1)
+
+    def _imagine_cached(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
+        b, t, _ = obs.shape
+        n, h, _ = actions.shape
+        cfg = self.config
+        tps = cfg.tokens_per_step
+        # Prefix: real pairs (x_k, u_k) of the history; interleaved adds the current x_t token.
+        prefix_steps = t - 1
+        prefix_tokens = prefix_steps * tps + (tps - 1)
+        total = prefix_tokens + h * tps
+        step_pos = self._step_positions(mask)  # (B, T)
+        tok_mask = torch.cat(
+            [mask[:, :-1].repeat_interleave(tps, dim=1), mask[:, -1:].expand(b, tps - 1),
+             mask.new_ones(b, h * tps)], dim=1,
+        )  # (B, total)
+        key_mask = tok_mask.expand(n, -1)[:, None, None, :]  # (N, 1, 1, total)
+        hd, dev, dt = cfg.n_embd // cfg.n_head, obs.device, obs.dtype
+        caches = [
+            (torch.empty(n, cfg.n_head, total, hd, device=dev, dtype=dt),
+             torch.empty(n, cfg.n_head, total, hd, device=dev, dtype=dt))
+            for _ in self.blocks
+        ]
+        last_pos = step_pos[:, -1:]  # position of x_t, (B, 1)
+        if prefix_tokens > 0:
+            pre_pos = step_pos[:, :-1]
+            tok = self._tokens(obs[:, :-1], action, pre_pos)  # (B, 2(T-1) or T-1, D)
+            pos = self._token_pos(pre_pos)
+            if tps == 2:  # the current state token x_t ends the shared prefix
+                tok = torch.cat([tok, self.embed_obs(self.normalizer.norm_obs(obs[:, -1:]))
+                                 + (self.wpe(last_pos) if self.wpe is not None else 0)], dim=1)
+                pos = torch.cat([pos, 2 * last_pos], dim=1)
+            x = tok
+            pre_mask = tok_mask[:, None, None, :prefix_tokens]
+            causal = torch.ones(prefix_tokens, prefix_tokens, dtype=torch.bool, device=dev).tril()
+            eye = torch.eye(prefix_tokens, dtype=torch.bool, device=dev)
+            attn = (causal & (pre_mask | eye))  # (B, 1, P, P)
+            for block, (kc, vc) in zip(self.blocks, caches, strict=True):
+                # Shared prefix: encode once at batch B, then broadcast into the N caches.
+                kb = torch.empty(b, cfg.n_head, prefix_tokens, hd, device=dev, dtype=dt)
+                vb = torch.empty_like(kb)
+                x = block.decode(x, pos, (kb, vb), 0, attn)
+                kc[:, :, :prefix_tokens] = kb
+                vc[:, :, :prefix_tokens] = vb
+        cur = obs[:, -1].expand(n, -1)  # (N, O)
+        pos0 = last_pos.expand(n, 1)  # (N, 1)
+        preds = []
+        slot = prefix_tokens
+        for k in range(h):
+            u = actions[:, k]
+            p = pos0 + k
+            if tps == 1:
+                tok = self._tokens(cur[:, None], u[:, None], p)  # (N, 1, D)
+                tpos = p
+            else:
+                tok = self.embed_act(self.normalizer.norm_act(u))[:, None]
+                if self.wpe is not None:
+                    tok = tok + self.wpe(p)
+                tpos = 2 * p + 1
+            y = self._decode(tok, tpos, caches, slot, key_mask[..., : slot + 1])
+            slot += 1
+            cur = cur + self.normalizer.denorm_delta(self.head(self.ln_f(y))[:, 0])  # (N, O)
+            preds.append(cur)
+            if tps == 2 and k + 1 < h:  # feed the predicted state token x_{t+k+1}
+                tok = self.embed_obs(self.normalizer.norm_obs(cur))[:, None]
+                if self.wpe is not None:
+                    tok = tok + self.wpe(p + 1)
+                self._decode(tok, 2 * (p + 1), caches, slot, key_mask[..., : slot + 1])
+                slot += 1
+        return torch.stack(preds, dim=1)  # (N, H, O)
+
+    def _decode(self, x: Tensor, pos: Tensor, caches: list, slot: int, key_mask: Tensor) -> Tensor:
+        for block, cache in zip(self.blocks, caches, strict=True):
+            x = block.decode(x, pos, cache, slot, key_mask)
+        return x
+
+    # ------------------------------------------------------------------ training helpers
+    def configure_optimizers(
+        self, weight_decay: float, learning_rate: float, betas: tuple[float, float], device_type: str
+    ) -> torch.optim.AdamW:
+        """AdamW with decay on matrices only (nanoGPT's split)."""
+        params = [p for p in self.parameters() if p.requires_grad]
+        decay = [p for p in params if p.dim() >= 2]
+        no_decay = [p for p in params if p.dim() < 2]
+        groups = [
+            {"params": decay, "weight_decay": weight_decay},
+            {"params": no_decay, "weight_decay": 0.0},
+        ]
+        fused = device_type == "cuda" and "fused" in inspect.signature(torch.optim.AdamW).parameters
+        return torch.optim.AdamW(groups, lr=learning_rate, betas=betas, **({"fused": True} if fused else {}))
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, path: str | Path, **extra: object) -> None:
+        """Save config, weights (normalizer included) and any extra provenance."""
+        torch.save(
+            {"format": CHECKPOINT_FORMAT, "config": asdict(self.config),
+             "state_dict": self.state_dict(), "extra": dict(extra)},
+            Path(path),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path, map_location: str | torch.device | None = None) -> TransformerWorldModel:
+        """Load a checkpoint written by :meth:`save`; never unpickles code."""
+        ckpt = load_checkpoint(path, map_location)
+        model = cls(config_from_dict(ckpt["config"]))
+        try:
+            model.load_state_dict(ckpt["state_dict"])
+        except RuntimeError as err:
+            raise ValueError(f"checkpoint {path} does not match its config: {err}") from err
+        model.checkpoint_extra = ckpt.get("extra", {})
+        return model
+
+
+def config_from_dict(d: dict) -> WorldModelConfig:
+    known = {f.name for f in fields(WorldModelConfig)}
+    unknown = set(d) - known
+    if unknown:
+        raise ValueError(f"checkpoint config has unknown fields {sorted(unknown)}")
+    return WorldModelConfig(**d)
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device | None = None) -> dict:
+    """Read a model checkpoint safely (``weights_only=True``) and check its format."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # torch raises several types for truncated or foreign files
+        raise ValueError(f"{path} is not a readable checkpoint (corrupt or not a torch file): {err}") from err
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")
+    return ckpt
