@@ -1,0 +1,175 @@
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
+
+from tdm_mbrl.loss import WorldModelLoss, world_model_loss
+from tdm_mbrl.train import TrainConfig, WindowSampler, lr_at, train_world_model
+from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+
+A = torch.tensor([[0.95, 0.2], [-0.2, 0.95]])
+B = torch.tensor([[0.0], [0.5]])
+
+
+def linear_system(n: int, t: int, seed: int) -> TensorDict:
+    """Trajectories of x_{t+1} = A x_t + B u_t under random actions."""
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, 2, generator=gen)
+    u = torch.rand(n, t, 1, generator=gen) * 2 - 1
+    xs = []
+    for k in range(t + 1):
+        xs.append(x)
+        if k < t:
+            x = x @ A.T + u[:, k] @ B.T
+    xs = torch.stack(xs, 1)  # (N, T+1, 2)
+    return TensorDict(
+        {
+            "observation": xs[:, :-1],
+            "action": u,
+            ("next", "observation"): xs[:, 1:],
+            "episode": torch.arange(n)[:, None].expand(n, t).clone(),
+        },
+        batch_size=[n, t],
+    )
+
+
+def tiny_model(context: int = 8) -> TransformerWorldModel:
+    torch.manual_seed(0)
+    return TransformerWorldModel(
+        WorldModelConfig(
+            obs_dim=2, action_dim=1, context_length=context, n_layer=2, n_embd=32, n_head=2
+        )
+    )
+
+
+def relative_one_step_error(predict, data: TensorDict) -> float:
+    """One-step MSE divided by the mean squared true change: 1.0 for copying the input."""
+    obs, act, nxt = data["observation"], data["action"], data["next", "observation"]
+    err = (predict(obs, act) - nxt).pow(2).mean()
+    return float(err / (nxt - obs).pow(2).mean())
+
+
+def test_target_alignment_on_a_linear_system():
+    train, test = linear_system(96, 32, seed=0), linear_system(16, 8, seed=1)
+    model = tiny_model()
+    cfg = TrainConfig(
+        steps=250, batch_size=32, lr=3e-3, warmup_steps=20, val_every=250, progress=False
+    )
+    train_world_model(model, train, cfg)
+    model.eval()
+    with torch.no_grad():
+        learned = relative_one_step_error(model.predict_next, test)
+    copy_input = relative_one_step_error(lambda obs, act: obs, test)
+    assert learned < 0.05, learned
+    assert copy_input >= 0.05, copy_input  # the paper's off-by-one target fails this check
+
+
+def test_loss_scores_step_t_against_next_state():
+    data = linear_system(4, 8, seed=2)
+    model = tiny_model()
+    with torch.no_grad():
+        model.head.weight.zero_()
+        model.head.bias.zero_()  # predicts the mean normalized delta: zero
+    out = world_model_loss(model, data)
+    target = model.normalizer.norm_delta(data["next", "observation"] - data["observation"])
+    torch.testing.assert_close(out["loss_world_model"], target.pow(2).mean())
+
+
+def test_loss_module_fed_by_torchrl_replay_buffer_with_slice_sampler():
+    data = linear_system(16, 40, seed=3)
+    model = tiny_model()
+    rb = ReplayBuffer(
+        storage=LazyTensorStorage(data.numel()),
+        sampler=SliceSampler(slice_len=8, traj_key="episode", strict_length=True),
+        batch_size=64,
+    )
+    rb.extend(data.reshape(-1))
+    loss_fn = WorldModelLoss(model, slice_len=8)
+    opt = torch.optim.AdamW(loss_fn.parameters(), lr=3e-3)
+    torch.manual_seed(0)
+    first = None
+    for _ in range(60):
+        batch = rb.sample()
+        assert batch.batch_size == (64,)
+        ep = batch["episode"].reshape(-1, 8)
+        assert (ep == ep[:, :1]).all()  # each window comes from one trajectory
+        loss = loss_fn(batch)["loss_world_model"]
+        first = loss.item() if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.5 * first
+    with pytest.raises(ValueError, match="multiple of slice_len"):
+        loss_fn(data.reshape(-1)[:10])
+
+
+def test_kstep_loss_is_reported():
+    data = linear_system(8, 8, seed=4)
+    out = WorldModelLoss(tiny_model(), kstep=3)(data)
+    assert set(out.keys()) == {"loss_world_model", "loss_kstep"}
+    assert math.isfinite(out["loss_kstep"].item())
+
+
+def test_nan_data_and_wrong_dimensions_raise():
+    data = linear_system(8, 16, seed=5)
+    bad = data.clone()
+    bad["observation"][2, 3, 0] = float("nan")
+    with pytest.raises(ValueError, match="observation.*NaN"):
+        train_world_model(tiny_model(), bad, TrainConfig(steps=1, progress=False))
+    wrong = TransformerWorldModel(
+        WorldModelConfig(obs_dim=3, action_dim=1, context_length=8, n_layer=1)
+    )
+    with pytest.raises(ValueError, match="dimension 2, the model expects 3"):
+        train_world_model(wrong, data, TrainConfig(steps=1, progress=False))
+    with pytest.raises(ValueError, match="shorter than the window"):
+        train_world_model(tiny_model(context=32), data, TrainConfig(steps=1, progress=False))
+
+
+def test_resume_continues_exactly(tmp_path, monkeypatch):
+    data = linear_system(24, 16, seed=6)
+    cfg = TrainConfig(
+        steps=20,
+        batch_size=8,
+        warmup_steps=5,
+        val_every=10,
+        progress=False,
+        checkpoint_dir=str(tmp_path / "a"),
+    )
+    straight = tiny_model()
+    train_world_model(straight, data, cfg)
+
+    interrupted = TrainConfig(**{**cfg.__dict__, "checkpoint_dir": str(tmp_path / "b")})
+    calls = {"n": 0}
+    original = WindowSampler.sample
+
+    def crash_after_ten(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > 10:
+            raise KeyboardInterrupt
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(WindowSampler, "sample", crash_after_ten)
+    with pytest.raises(KeyboardInterrupt):
+        train_world_model(tiny_model(), data, interrupted)
+    monkeypatch.setattr(WindowSampler, "sample", original)
+
+    resumed = tiny_model()  # a fresh process starts from fresh weights
+    hist = train_world_model(resumed, data, TrainConfig(**{**interrupted.__dict__, "resume": True}))
+    assert hist["steps"] == 20 and len(hist["train_loss"]) == 20
+    for a, b in zip(straight.parameters(), resumed.parameters(), strict=True):
+        torch.testing.assert_close(a, b)
+    best = TransformerWorldModel.load(tmp_path / "b" / "best.pt")
+    assert best.checkpoint_extra["step"] in (10, 20)
+
+
+def test_schedule_and_paper_preset():
+    cfg = TrainConfig(steps=100, warmup_steps=10, lr=1e-3, min_lr=1e-5)
+    assert lr_at(0, cfg) == pytest.approx(1e-4)
+    assert lr_at(10, cfg) == pytest.approx(1e-3)
+    assert lr_at(100, cfg) == pytest.approx(1e-5)
+    paper = TrainConfig.paper()
+    assert (paper.lr, paper.steps, paper.batch_size, paper.weight_decay) == (0.1, 600, 64, 1e-4)
