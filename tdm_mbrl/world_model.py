@@ -48,7 +48,9 @@ class WorldModelConfig:
 
     def __post_init__(self) -> None:
         if self.obs_dim < 1 or self.action_dim < 1:
-            raise ValueError(f"obs_dim and action_dim must be >= 1, got {self.obs_dim}, {self.action_dim}")
+            raise ValueError(
+                f"obs_dim and action_dim must be >= 1, got {self.obs_dim}, {self.action_dim}"
+            )
         if self.context_length < 1:
             raise ValueError(f"context_length must be >= 1, got {self.context_length}")
         if self.n_embd % self.n_head != 0:
@@ -121,7 +123,9 @@ class CausalSelfAttention(nn.Module):
         )
         return self._out(y)
 
-    def decode(self, x: Tensor, pos: Tensor, cache: tuple[Tensor, Tensor], n: int, key_mask: Tensor) -> Tensor:
+    def decode(
+        self, x: Tensor, pos: Tensor, cache: tuple[Tensor, Tensor], n: int, key_mask: Tensor
+    ) -> Tensor:
         """Attend from new tokens at cache slots ``[n, n+T)`` to slots ``[0, n+T)``.
 
         ``cache`` holds preallocated (B, h, S, hd) key/value buffers, filled in place.
@@ -131,7 +135,9 @@ class CausalSelfAttention(nn.Module):
         kc, vc = cache
         kc[:, :, n : n + t] = k
         vc[:, :, n : n + t] = v
-        y = F.scaled_dot_product_attention(q, kc[:, :, : n + t], vc[:, :, : n + t], attn_mask=key_mask)
+        y = F.scaled_dot_product_attention(
+            q, kc[:, :, : n + t], vc[:, :, : n + t], attn_mask=key_mask
+        )
         return self._out(y)
 
 
@@ -159,7 +165,9 @@ class Block(nn.Module):
         x = x + self.attn(self.ln_1(x), pos, attn_mask)
         return x + self.mlp(self.ln_2(x))
 
-    def decode(self, x: Tensor, pos: Tensor, cache: tuple[Tensor, Tensor], n: int, key_mask: Tensor) -> Tensor:
+    def decode(
+        self, x: Tensor, pos: Tensor, cache: tuple[Tensor, Tensor], n: int, key_mask: Tensor
+    ) -> Tensor:
         x = x + self.attn.decode(self.ln_1(x), pos, cache, n, key_mask)
         return x + self.mlp(self.ln_2(x))
 
@@ -192,7 +200,9 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         self.config = config
         self.obs_dim, self.action_dim = config.obs_dim, config.action_dim
         self.context_length = config.context_length
-        self.normalizer = normalizer if normalizer is not None else Normalizer(config.obs_dim, config.action_dim)
+        self.normalizer = (
+            normalizer if normalizer is not None else Normalizer(config.obs_dim, config.action_dim)
+        )
         d = config.n_embd
         if config.layout == "step":
             self.embed_step = nn.Linear(config.obs_dim + config.action_dim, d)
@@ -275,7 +285,9 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         s = x.shape[1]
         causal = torch.ones(s, s, dtype=torch.bool, device=obs.device).tril()
         # Padded keys are hidden; a padded query still sees itself so no row is all-masked.
-        attn_mask = causal & (tok_mask[:, None, :] | torch.eye(s, dtype=torch.bool, device=obs.device))
+        attn_mask = causal & (
+            tok_mask[:, None, :] | torch.eye(s, dtype=torch.bool, device=obs.device)
+        )
         attn_mask = attn_mask[:, None]  # (B, 1, S, S)
         pos = self._token_pos(step_pos)
         for block in self.blocks:
@@ -320,8 +332,14 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         length = self.context_length
         if mask is None:
             mask = torch.ones(b, t, dtype=torch.bool, device=obs.device)
-        if t > length:  # only the last context_length steps can matter
-            obs, action, mask, t = obs[:, -length:], action[:, -(length - 1) :], mask[:, -length:], length
+        # Leading steps that are padding for every history are dropped: they are masked anyway,
+        # and without them more imagined steps fit in the window.
+        first_real = int(mask.any(0).long().argmax()) if t > 1 else 0
+        keep = min(t - first_real, length)  # only the last context_length steps can matter
+        if keep < t:
+            obs, mask = obs[:, -keep:], mask[:, -keep:]
+            action = action[:, action.shape[1] - (keep - 1) :]
+            t = keep
         cached = min(h, length - t + 1)  # imagined steps that fit in the window
         preds = self._imagine_cached(obs, action, actions[:, :cached], mask)
         if cached == h:
@@ -344,14 +362,20 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         total = prefix_tokens + h * tps
         step_pos = self._step_positions(mask)  # (B, T)
         tok_mask = torch.cat(
-            [mask[:, :-1].repeat_interleave(tps, dim=1), mask[:, -1:].expand(b, tps - 1),
-             mask.new_ones(b, h * tps)], dim=1,
+            [
+                mask[:, :-1].repeat_interleave(tps, dim=1),
+                mask[:, -1:].expand(b, tps - 1),
+                mask.new_ones(b, h * tps),
+            ],
+            dim=1,
         )  # (B, total)
         key_mask = tok_mask.expand(n, -1)[:, None, None, :]  # (N, 1, 1, total)
         hd, dev, dt = cfg.n_embd // cfg.n_head, obs.device, obs.dtype
         caches = [
-            (torch.empty(n, cfg.n_head, total, hd, device=dev, dtype=dt),
-             torch.empty(n, cfg.n_head, total, hd, device=dev, dtype=dt))
+            (
+                torch.empty(n, cfg.n_head, total, hd, device=dev, dtype=dt),
+                torch.empty(n, cfg.n_head, total, hd, device=dev, dtype=dt),
+            )
             for _ in self.blocks
         ]
         last_pos = step_pos[:, -1:]  # position of x_t, (B, 1)
@@ -360,14 +384,20 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             tok = self._tokens(obs[:, :-1], action, pre_pos)  # (B, 2(T-1) or T-1, D)
             pos = self._token_pos(pre_pos)
             if tps == 2:  # the current state token x_t ends the shared prefix
-                tok = torch.cat([tok, self.embed_obs(self.normalizer.norm_obs(obs[:, -1:]))
-                                 + (self.wpe(last_pos) if self.wpe is not None else 0)], dim=1)
+                tok = torch.cat(
+                    [
+                        tok,
+                        self.embed_obs(self.normalizer.norm_obs(obs[:, -1:]))
+                        + (self.wpe(last_pos) if self.wpe is not None else 0),
+                    ],
+                    dim=1,
+                )
                 pos = torch.cat([pos, 2 * last_pos], dim=1)
             x = tok
             pre_mask = tok_mask[:, None, None, :prefix_tokens]
             causal = torch.ones(prefix_tokens, prefix_tokens, dtype=torch.bool, device=dev).tril()
             eye = torch.eye(prefix_tokens, dtype=torch.bool, device=dev)
-            attn = (causal & (pre_mask | eye))  # (B, 1, P, P)
+            attn = causal & (pre_mask | eye)  # (B, 1, P, P)
             for block, (kc, vc) in zip(self.blocks, caches, strict=True):
                 # Shared prefix: encode once at batch B, then broadcast into the N caches.
                 kb = torch.empty(b, cfg.n_head, prefix_tokens, hd, device=dev, dtype=dt)
@@ -409,7 +439,11 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
 
     # ------------------------------------------------------------------ training helpers
     def configure_optimizers(
-        self, weight_decay: float, learning_rate: float, betas: tuple[float, float], device_type: str
+        self,
+        weight_decay: float,
+        learning_rate: float,
+        betas: tuple[float, float],
+        device_type: str,
     ) -> torch.optim.AdamW:
         """AdamW with decay on matrices only (nanoGPT's split)."""
         params = [p for p in self.parameters() if p.requires_grad]
@@ -420,19 +454,27 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             {"params": no_decay, "weight_decay": 0.0},
         ]
         fused = device_type == "cuda" and "fused" in inspect.signature(torch.optim.AdamW).parameters
-        return torch.optim.AdamW(groups, lr=learning_rate, betas=betas, **({"fused": True} if fused else {}))
+        return torch.optim.AdamW(
+            groups, lr=learning_rate, betas=betas, **({"fused": True} if fused else {})
+        )
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: str | Path, **extra: object) -> None:
         """Save config, weights (normalizer included) and any extra provenance."""
         torch.save(
-            {"format": CHECKPOINT_FORMAT, "config": asdict(self.config),
-             "state_dict": self.state_dict(), "extra": dict(extra)},
+            {
+                "format": CHECKPOINT_FORMAT,
+                "config": asdict(self.config),
+                "state_dict": self.state_dict(),
+                "extra": dict(extra),
+            },
             Path(path),
         )
 
     @classmethod
-    def load(cls, path: str | Path, map_location: str | torch.device | None = None) -> TransformerWorldModel:
+    def load(
+        cls, path: str | Path, map_location: str | torch.device | None = None
+    ) -> TransformerWorldModel:
         """Load a checkpoint written by :meth:`save`; never unpickles code."""
         ckpt = load_checkpoint(path, map_location)
         model = cls(config_from_dict(ckpt["config"]))
@@ -460,7 +502,9 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device | None = 
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # torch raises several types for truncated or foreign files
-        raise ValueError(f"{path} is not a readable checkpoint (corrupt or not a torch file): {err}") from err
+        raise ValueError(
+            f"{path} is not a readable checkpoint (corrupt or not a torch file): {err}"
+        ) from err
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")
     return ckpt

@@ -1,0 +1,96 @@
+"""KV-cached imagination against re-encoding the window at every imagined step.
+
+Both paths roll the same N candidate action sequences H steps from the same L-step real
+history, in the same run, and must agree to float tolerance. Last stdout line: JSON
+``{"cache_ms": .., "recompute_ms": .., "speedup": .., ...}``.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from dataclasses import asdict, dataclass
+
+import torch
+
+from tdm_mbrl.args import parse_args
+from tdm_mbrl.dynamics import DynamicsModel
+from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+
+
+@dataclass
+class Args:
+    history: int = 32
+    """real steps of context L (the current observation included)"""
+    horizon: int = 30
+    """imagined steps H"""
+    num_samples: int = 256
+    """candidate action sequences N"""
+    n_layer: int = 3
+    n_embd: int = 128
+    n_head: int = 4
+    layout: str = "step"
+    repeats: int = 5
+    threads: int = 2
+    device: str = "cpu"
+    seed: int = 0
+
+
+def timed(fn, repeats: int, device: torch.device) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def main(args: Args) -> dict:
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    device = torch.device(args.device)
+    # The window holds the history and every imagined step, so the cache never has to slide.
+    cfg = WorldModelConfig(
+        obs_dim=3,
+        action_dim=1,
+        context_length=args.history + args.horizon - 1,
+        n_layer=args.n_layer,
+        n_embd=args.n_embd,
+        n_head=args.n_head,
+        layout=args.layout,
+    )
+    model = TransformerWorldModel(cfg).to(device).eval()
+    obs = torch.randn(1, args.history, 3, device=device)
+    act = torch.randn(1, args.history - 1, 1, device=device)
+    actions = torch.randn(args.num_samples, args.horizon, 1, device=device)
+    with torch.no_grad():
+        fast = model.imagine(obs, act, actions)
+        slow = DynamicsModel.imagine(model, obs, act, actions)
+    max_diff = (fast - slow).abs().max().item()
+    if max_diff > 1e-3:
+        raise AssertionError(f"cached and re-encoded rollouts differ by {max_diff}")
+    cache_ms = timed(lambda: model.imagine(obs, act, actions), args.repeats, device)
+    recompute_ms = timed(
+        lambda: DynamicsModel.imagine(model, obs, act, actions), args.repeats, device
+    )
+    result = {
+        "cache_ms": cache_ms,
+        "recompute_ms": recompute_ms,
+        "speedup": recompute_ms / cache_ms,
+        "max_abs_diff": max_diff,
+        "threads": args.threads,
+        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        "params": model.num_params(),
+        "args": asdict(args),
+    }
+    return result
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(parse_args(Args))))

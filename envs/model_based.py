@@ -1,0 +1,347 @@
+"""A TorchRL env whose dynamics are any :class:`~tdm_mbrl.dynamics.DynamicsModel`.
+
+The env state is the current observation plus a fixed-size window of the real (or imagined)
+past, stored as ordinary TensorDict entries. TorchRL's planners expand a state to ``N``
+candidates and roll it out with :meth:`~torchrl.envs.EnvBase.rollout`; fixed shapes make that
+work unchanged. Controllers that own their optimizer use the fast batched :meth:`imagine`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+from tdm_mbrl.dynamics import DynamicsModel
+from tdm_mbrl.envs.tasks import Task, get_task
+
+#: Entries of a ``ModelBasedEnv`` state, per batch element.
+OBSERVATION_KEY = "observation"
+HISTORY_KEYS = ("history_observation", "history_action", "history_mask")
+STATE_KEYS = (OBSERVATION_KEY, *HISTORY_KEYS)
+
+
+class ModelBasedEnv(ModelBasedEnvBase):
+    """TorchRL env that steps a dynamics model and scores steps with the task reward.
+
+    The state (per batch element) holds the context window of ``L = context_length`` steps:
+
+    - ``"observation"`` ``(O,)``: the current x_t;
+    - ``"history_observation"`` ``(L-1, O)``: x_{t-L+1..t-1}, left padded at episode start;
+    - ``"history_action"`` ``(L-1, A)``: the actions taken after each of those observations;
+    - ``"history_mask"`` ``(L-1,)`` bool: True for real entries, False for padding.
+
+    A step feeds the model the window ``history + (x_t, u_t)`` (its last
+    ``model.context_length`` steps) and keeps the last prediction as x_{t+1}. The reward is
+    ``task.reward_fn(x_t, u_t, x_{t+1})``; a prediction that is not finite scores ``-inf``,
+    so ranking planners drop that candidate instead of crashing. The env does not track
+    gradients.
+
+    Args:
+        model: any :class:`DynamicsModel`, learned or analytic. It is moved to ``device``.
+        task: a :class:`Task` or a gym id for :func:`get_task`.
+        context_length: ``L``, steps kept in the state; defaults to ``model.context_length``.
+            At least 2, so the history entries are never empty.
+        device: where the env and the model live; defaults to the model's device.
+        real_context: how many real steps (the current one included) :meth:`observe` keeps
+            valid; older entries are masked out. Keeping fewer real steps than the model's
+            window leaves room for imagined steps, so a plan of ``H`` steps with
+            ``real_context + H - 1 <= model.context_length`` never slides the window and runs
+            entirely on the model's KV cache. Defaults to ``context_length``.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tdm_mbrl.envs.pendulum import PendulumDynamics
+        >>> env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1")
+        >>> state = env.reset(TensorDict({"observation": torch.tensor([1.0, 0.0, 0.0])}, []))
+        >>> env.rollout(5, auto_reset=False, tensordict=state)["next", "reward"].shape
+        torch.Size([5, 1])
+        >>> env.imagine(state, torch.zeros(8, 5, 1))["next", "reward"].shape
+        torch.Size([8, 5, 1])
+    """
+
+    def __init__(
+        self,
+        model: DynamicsModel,
+        task: Task | str,
+        context_length: int | None = None,
+        device: torch.device | str | None = None,
+        real_context: int | None = None,
+    ) -> None:
+        task = get_task(task) if isinstance(task, str) else task
+        if (model.obs_dim, model.action_dim) != (task.obs_dim, task.action_dim):
+            raise ValueError(
+                f"model has obs_dim={model.obs_dim}, action_dim={model.action_dim}; "
+                f"task {task.env_id} has obs_dim={task.obs_dim}, action_dim={task.action_dim}"
+            )
+        if context_length is not None and context_length < 1:
+            raise ValueError(f"context_length must be >= 1, got {context_length}")
+        device = torch.device(device) if device is not None else model.device
+        super().__init__(model, device=device)
+        self.task = task
+        self.context_length = max(2, context_length or model.context_length)
+        # The model never sees more steps than it was built for; the state may keep more.
+        self.model_window = max(1, min(self.context_length, model.context_length))
+        if real_context is not None and not 1 <= real_context <= self.context_length:
+            raise ValueError(
+                f"real_context must be in [1, context_length={self.context_length}], got {real_context}"
+            )
+        self.real_context = real_context or self.context_length
+        obs_dim, act_dim, k = task.obs_dim, task.action_dim, self.context_length - 1
+        self.observation_spec = Composite(
+            observation=Unbounded((obs_dim,), device=device),
+            history_observation=Unbounded((k, obs_dim), device=device),
+            history_action=Unbounded((k, act_dim), device=device),
+            history_mask=Binary(n=k, shape=(k,), device=device, dtype=torch.bool),
+            shape=(),
+        )
+        self.action_spec = Bounded(
+            task.action_low.to(device), task.action_high.to(device), (act_dim,), device=device
+        )
+        self.reward_spec = Unbounded((1,), device=device)
+        self.done_spec = Categorical(2, (1,), device=device, dtype=torch.bool)
+        self._gym_env: Any = None
+        self._next_seed: int | None = 0
+
+    @property
+    def model(self) -> DynamicsModel:
+        return self.world_model
+
+    # ----------------------------------------------------------------- state handling
+    def _context(self, state: TensorDictBase) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``obs (*B, O)``, ``hist_obs (*B, L-1, O)``, ``hist_act (*B, L-1, A)``, ``mask``.
+
+        Missing history entries mean a fresh episode (all padding).
+        """
+        batch = state.batch_size
+        obs = state.get(OBSERVATION_KEY, None)
+        if obs is None:
+            raise ValueError(f"state has no {OBSERVATION_KEY!r} entry: {list(state.keys())}")
+        obs = self._check(obs, (*batch, self.task.obs_dim), OBSERVATION_KEY)
+        present = [key in state.keys() for key in HISTORY_KEYS]
+        if not any(present):
+            return (obs, *self._fresh_history(batch))
+        if not all(present):
+            raise ValueError(f"state must hold all of {HISTORY_KEYS} or none of them")
+        k = self.context_length - 1
+        hist_obs = self._check(
+            state.get("history_observation"), (*batch, k, self.task.obs_dim), "history_observation"
+        )
+        hist_act = self._check(
+            state.get("history_action"), (*batch, k, self.task.action_dim), "history_action"
+        )
+        mask = self._check(state.get("history_mask"), (*batch, k), "history_mask", torch.bool)
+        return obs, hist_obs, hist_act, mask
+
+    def _check(
+        self, x: Any, shape: tuple[int, ...], name: str, dtype: torch.dtype = torch.float32
+    ) -> Tensor:
+        x = torch.as_tensor(x, device=self.device)
+        if x.shape != torch.Size(shape):
+            raise ValueError(
+                f"{name} has shape {tuple(x.shape)}, expected {tuple(shape)} "
+                f"(batch dims first; context_length={self.context_length})"
+            )
+        return x.to(dtype)
+
+    def _fresh_history(self, batch: torch.Size) -> tuple[Tensor, Tensor, Tensor]:
+        k, dev = self.context_length - 1, self.device
+        return (
+            torch.zeros(*batch, k, self.task.obs_dim, device=dev),
+            torch.zeros(*batch, k, self.task.action_dim, device=dev),
+            torch.zeros(*batch, k, dtype=torch.bool, device=dev),
+        )
+
+    @staticmethod
+    def _window(
+        obs: Tensor, action: Tensor | None, hist_obs: Tensor, hist_act: Tensor, mask: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The ``L``-step window ``history + (x_t, u_t)``: ``(*B, L, O)``, ``(*B, L, A)``, mask.
+
+        Without ``action`` the actions stay the ``L-1`` real ones (``DynamicsModel.imagine``'s
+        history convention).
+        """
+        if action is not None:
+            hist_act = torch.cat([hist_act, action.unsqueeze(-2)], dim=-2)
+        return (
+            torch.cat([hist_obs, obs.unsqueeze(-2)], dim=-2),
+            hist_act,
+            torch.cat([mask, mask.new_ones(*mask.shape[:-1], 1)], dim=-1),
+        )
+
+    @staticmethod
+    def _drop_oldest(window: tuple[Tensor, Tensor, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """From an ``L``-step window to the ``L-1``-step history of the next state."""
+        return window[0][..., 1:, :], window[1][..., 1:, :], window[2][..., 1:]
+
+    def _push(
+        self, obs: Tensor, action: Tensor, hist_obs: Tensor, hist_act: Tensor, mask: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Shift the context by one step: (x_t, u_t) becomes the newest history entry."""
+        return self._drop_oldest(self._window(obs, action, hist_obs, hist_act, mask))
+
+    def _state(
+        self, obs: Tensor, hist: tuple[Tensor, Tensor, Tensor], batch: torch.Size
+    ) -> TensorDict:
+        return TensorDict(
+            dict(zip(STATE_KEYS, (obs, *hist), strict=True)), batch_size=batch, device=self.device
+        )
+
+    def _score(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> tuple[Tensor, Tensor]:
+        """Task reward and termination ``(...,)``; non-finite predictions score ``-inf``."""
+        reward = self.task.reward_fn(obs, action, next_obs)
+        bad = ~torch.isfinite(next_obs).all(-1) | torch.isnan(reward)
+        reward = reward.masked_fill(bad, -math.inf)
+        return reward, self.task.termination_fn(obs, action, next_obs)
+
+    # ------------------------------------------------------------------ TorchRL API
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        if tensordict is not None and OBSERVATION_KEY in tensordict.keys():
+            batch = tensordict.batch_size
+            obs, *hist = self._context(tensordict)
+        else:
+            batch = tensordict.batch_size if tensordict is not None else self.batch_size
+            reset = tensordict.get("_reset", None) if tensordict is not None else None
+            obs = self._sample_starts(batch, reset)
+            hist = self._fresh_history(batch)
+        out = self._state(obs, tuple(hist), batch)
+        done = torch.zeros(*batch, 1, dtype=torch.bool, device=self.device)
+        out.set("done", done)
+        out.set("terminated", done.clone())
+        return out
+
+    @torch.no_grad()
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        obs, hist_obs, hist_act, mask = self._context(tensordict)
+        action = self._check(tensordict.get("action"), (*batch, self.task.action_dim), "action")
+        window = self._window(obs, action, hist_obs, hist_act, mask)  # (*B, L, ...)
+        w = self.model_window
+        window_obs, window_act = (x[..., -w:, :].reshape(-1, w, x.shape[-1]) for x in window[:2])
+        next_obs = self.model.predict_next(
+            window_obs, window_act, window[2][..., -w:].reshape(-1, w)
+        )[:, -1].reshape(obs.shape)  # (*B, O)
+        hist = self._drop_oldest(window)
+        reward, terminated = self._score(obs, action, next_obs)
+        out = self._state(next_obs, hist, batch)
+        out.set("reward", reward.unsqueeze(-1))
+        out.set("terminated", terminated.unsqueeze(-1))
+        out.set("done", terminated.unsqueeze(-1).clone())
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        # Seeds the next gym reset that draws a start state; later draws continue its RNG.
+        self._next_seed = seed
+
+    def _sample_starts(self, batch: torch.Size, reset: Tensor | None) -> Tensor:
+        """Start observations from the task's gym env, ``(*batch, O)``.
+
+        With a partial ``"_reset"`` mask only those entries are drawn (the rest are zeros and
+        are discarded by TorchRL).
+        """
+        n = math.prod(batch)
+        needed = (
+            torch.ones(n, dtype=torch.bool) if reset is None else reset.reshape(n, -1).any(-1).cpu()
+        )
+        obs = torch.zeros(n, self.task.obs_dim)
+        if self._gym_env is None:
+            self._gym_env = self.task.make_env()
+        for i in needed.nonzero().flatten().tolist():
+            start, _ = self._gym_env.reset(seed=self._next_seed)
+            self._next_seed = None
+            obs[i] = torch.as_tensor(start, dtype=torch.float32)
+        return obs.reshape(*batch, self.task.obs_dim).to(self.device)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Close the gym env used to draw start states (if one was made)."""
+        if self._gym_env is not None:
+            self._gym_env.close()
+            self._gym_env = None
+        super().close(raise_if_closed=raise_if_closed)
+
+    # ------------------------------------------------------------- controller API
+    def observe(self, state: TensorDictBase, action: Any, next_observation: Any) -> TensorDict:
+        """Push a real transition into the context: the state after ``action`` was taken.
+
+        Args:
+            state: batch ``[]`` or ``[N]`` state with ``"observation"`` (history optional).
+            action: ``(*B, A)`` the model-space action applied to the real env.
+            next_observation: ``(*B, O)`` what the real env returned.
+        Returns:
+            a new state whose ``"observation"`` is ``next_observation``.
+        """
+        batch = state.batch_size
+        obs, *hist = self._context(state)
+        action = self._check(action, (*batch, self.task.action_dim), "action")
+        next_obs = self._check(next_observation, (*batch, self.task.obs_dim), "next_observation")
+        if not (torch.isfinite(action).all() and torch.isfinite(next_obs).all()):
+            raise ValueError("observe() got a non-finite action or observation")
+        hist_obs, hist_act, mask = self._push(obs, action, *hist)
+        keep = self.real_context - 1
+        if keep < mask.shape[-1]:
+            mask = mask.clone()
+            mask[..., : mask.shape[-1] - keep] = False
+        return self._state(next_obs, (hist_obs, hist_act, mask), batch)
+
+    @torch.no_grad()
+    def imagine(self, state: TensorDictBase, actions: Tensor) -> TensorDict:
+        """Roll ``N`` candidate action sequences ``H`` steps from ``state`` with ``model.imagine``.
+
+        Args:
+            state: batch ``[]`` or ``[1]`` (one context shared by all candidates) or ``[N]``.
+            actions: ``(N, H, A)`` candidate actions u_t..u_{t+H-1}.
+        Returns:
+            TensorDict ``[N, H]`` with ``"observation"``, ``"action"``, and ``("next", ...)``
+            ``"observation"`` ``(N, H, O)``, ``"reward"``, ``"terminated"``, ``"done"``
+            ``(N, H, 1)``. Termination is absorbing: from the first terminated step on,
+            ``terminated`` stays True and every later step earns ``task.terminal_reward``
+            (0 for Acrobot, as in TorchRL's planners which zero rewards after ``done``).
+        """
+        actions = torch.as_tensor(actions, device=self.device, dtype=torch.float32)
+        if actions.ndim != 3 or actions.shape[-1] != self.task.action_dim:
+            raise ValueError(
+                f"actions has shape {tuple(actions.shape)}, expected (N, H, {self.task.action_dim})"
+            )
+        n, h, _ = actions.shape
+        if state.batch_dims == 0:
+            state = state.unsqueeze(0)
+        if state.batch_dims != 1 or state.batch_size[0] not in (1, n):
+            raise ValueError(
+                f"state has batch size {tuple(state.batch_size)}; expected [], [1] or [{n}]"
+            )
+        obs, hist_obs, hist_act, mask = self._context(state)  # (B, O), (B, L-1, ...)
+        w = self.model_window
+        window_obs, window_act, window_mask = self._window(obs, None, hist_obs, hist_act, mask)
+        obs_hist, mask_hist = window_obs[:, -w:], window_mask[:, -w:]  # (B, w, O), (B, w)
+        act_hist = window_act[:, self.context_length - w :]  # (B, w-1, A)
+        next_obs = self.model.imagine(obs_hist, act_hist, actions, mask_hist)  # (N, H, O)
+        prev_obs = torch.cat([obs.unsqueeze(1).expand(n, 1, -1), next_obs[:, :-1]], dim=1)
+        reward, terminated = self._score(prev_obs, actions, next_obs)  # (N, H)
+        steps_done = terminated.to(torch.int64).cumsum(dim=1)
+        reward = torch.where(
+            steps_done > terminated.to(torch.int64), self.task.terminal_reward, reward
+        )
+        terminated = (steps_done > 0).unsqueeze(-1)
+        return TensorDict(
+            {
+                "observation": prev_obs,
+                "action": actions,
+                "next": {
+                    "observation": next_obs,
+                    "reward": reward.unsqueeze(-1),
+                    "terminated": terminated,
+                    "done": terminated.clone(),
+                },
+            },
+            batch_size=[n, h],
+            device=self.device,
+        )
+
+
+__all__ = ["HISTORY_KEYS", "STATE_KEYS", "ModelBasedEnv"]
