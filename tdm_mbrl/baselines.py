@@ -183,12 +183,15 @@ class MLPDynamics(DynamicsModel):
             "layers": self.layers,
         }
 
-    def save(self, path: str | Path) -> None:
-        """Save config and weights (normalizer buffers included) to one file."""
+    def save(self, path: str | Path, **extra: object) -> None:
+        """Save config, weights (normalizer buffers included) and extra provenance to one file."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
-        torch.save({"kind": "MLPDynamics", "config": self.config(), "state_dict": state}, path)
+        torch.save(
+            {"kind": "MLPDynamics", "config": self.config(), "state_dict": state, "extra": extra},
+            path,
+        )
 
     @classmethod
     def load(cls, path: str | Path, map_location: Any = None) -> MLPDynamics:
@@ -197,6 +200,7 @@ class MLPDynamics(DynamicsModel):
             raise ValueError(f"{path} is not an MLPDynamics checkpoint (kind={ckpt.get('kind')!r})")
         model = cls(**ckpt["config"])
         model.load_state_dict(ckpt["state_dict"])
+        model.checkpoint_extra = ckpt.get("extra", {})
         return model
 
 

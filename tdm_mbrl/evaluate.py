@@ -365,5 +365,6 @@ def evaluate_models(
             res["per_traj"] = paper["per_traj"].tolist()
             res["mse_by_horizon"] = hor["mse_by_horizon"]
             res["nmse_by_horizon"] = hor["nmse_by_horizon"]
+            res["paper"] = paper
         results[name] = res
     return results

@@ -21,7 +21,8 @@ _KEYS = ("observation", "action", ("next", "observation"))
 @dataclass
 class TrainConfig:
     steps: int = 3000  # optimizer steps
-    batch_size: int = 64  # windows per step; each window has model.context_length steps
+    batch_size: int = 64  # windows per step
+    window: int | None = None  # steps per window; None: the model's context_length
     lr: float = 1e-3  # peak learning rate
     min_lr: float = 1e-5  # floor of the cosine decay
     warmup_steps: int = 100
@@ -45,8 +46,16 @@ class TrainConfig:
     @classmethod
     def paper(cls, **overrides: object) -> TrainConfig:
         """TransDynaMo's published setting: AdamW lr 0.1, weight decay 1e-4, 600 steps of 64."""
-        base = cls(steps=600, batch_size=64, lr=0.1, min_lr=0.1, warmup_steps=0, weight_decay=1e-4,
-                   betas=(0.9, 0.999), grad_clip=0.0)
+        base = cls(
+            steps=600,
+            batch_size=64,
+            lr=0.1,
+            min_lr=0.1,
+            warmup_steps=0,
+            weight_decay=1e-4,
+            betas=(0.9, 0.999),
+            grad_clip=0.0,
+        )
         return replace(base, **overrides)
 
 
@@ -83,7 +92,9 @@ def check_finite(data: TensorDictBase, name: str = "dataset") -> None:
             raise ValueError(f"{name} entry {key!r} contains NaN or inf")
 
 
-def _split(data: TensorDictBase, fraction: float, seed: int) -> tuple[TensorDictBase, TensorDictBase]:
+def _split(
+    data: TensorDictBase, fraction: float, seed: int
+) -> tuple[TensorDictBase, TensorDictBase]:
     n = data.batch_size[0]
     n_val = max(1, int(round(n * fraction)))
     if n_val >= n:
@@ -109,16 +120,22 @@ def train_world_model(
 
     ``model`` is any :class:`DynamicsModel` with ``predict_delta``, ``normalizer`` and
     ``configure_optimizers`` (the transformer, the MLP baseline). Training windows have the
-    model's own ``context_length``, so training and evaluation see the same context.
+    model's own ``context_length`` unless ``cfg.window`` says otherwise, so training and
+    evaluation see the same context. A Markov model (``context_length == 1``) may take longer
+    windows: it predicts each step on its own, so a window only batches transitions.
     """
     cfg = cfg or TrainConfig()
     device = torch.device(cfg.device)
     if dataset.batch_dims != 2:
-        raise ValueError(f"dataset must be trajectories [N, T], got batch_size {dataset.batch_size}")
+        raise ValueError(
+            f"dataset must be trajectories [N, T], got batch_size {dataset.batch_size}"
+        )
     check_finite(dataset)
     for key, dim in (("observation", model.obs_dim), ("action", model.action_dim)):
         if dataset[key].shape[-1] != dim:
-            raise ValueError(f"dataset {key!r} has dimension {dataset[key].shape[-1]}, the model expects {dim}")
+            raise ValueError(
+                f"dataset {key!r} has dimension {dataset[key].shape[-1]}, the model expects {dim}"
+            )
     if val_dataset is None:
         dataset, val_dataset = _split(dataset, cfg.val_fraction, cfg.seed)
     else:
@@ -132,7 +149,11 @@ def train_world_model(
     resuming = bool(cfg.resume and last_path is not None and last_path.exists())
     if cfg.fit_normalizer and not resuming:
         model.normalizer.load_state_dict(Normalizer.fit(dataset).state_dict())
-    length = model.context_length
+    length = cfg.window or model.context_length
+    if length > model.context_length and model.context_length != 1:
+        raise ValueError(
+            f"window={length} is longer than the model's context_length={model.context_length}"
+        )
     train_sampler = WindowSampler(dataset, length, device)
     val_windows = WindowSampler(val_dataset, length, device).sample(
         cfg.val_windows, torch.Generator().manual_seed(cfg.seed + 1)
@@ -161,14 +182,19 @@ def train_world_model(
     def evaluate() -> float:
         model.eval()
         with torch.no_grad(), autocast:
-            losses = [world_model_loss(model, w)["loss_world_model"].item() for w in val_windows.split(256)]
+            losses = [
+                world_model_loss(model, w)["loss_world_model"].item()
+                for w in val_windows.split(256)
+            ]
         model.train()
         return float(sum(losses) / len(losses))
 
     t0 = time.perf_counter()
     tokens = 0
     model.train()
-    bar = tqdm(total=cfg.steps, initial=step, disable=not cfg.progress, desc="train", dynamic_ncols=True)
+    bar = tqdm(
+        total=cfg.steps, initial=step, disable=not cfg.progress, desc="train", dynamic_ncols=True
+    )
     while step < cfg.steps:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, cfg)
@@ -204,8 +230,13 @@ def train_world_model(
                     _save_model(model, ckpt_dir / "best.pt", step=step, val_loss=val)
             if ckpt_dir:
                 torch.save(
-                    {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                     "generator": gen.get_state(), "step": step, "history": history},
+                    {
+                        "model": model.state_dict(),
+                        "optimizer": optimizer.state_dict(),
+                        "generator": gen.get_state(),
+                        "step": step,
+                        "history": history,
+                    },
                     last_path,
                 )
     bar.close()

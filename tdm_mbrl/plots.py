@@ -1,0 +1,290 @@
+"""Figures for open-loop evaluation and training (matplotlib, Agg backend: no display needed).
+
+The paper's figures: predicted vs true trajectory (Fig. 1), their difference (6a), the loss
+accumulated over the rollout (6b), the histogram of per-trajectory MSE (4b), plus error vs
+horizon for several models and training/validation loss curves. Every function saves a PNG and
+returns its path.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+ArrayLike = Any  # numpy array, torch tensor or nested list
+
+#: Observation names of the known tasks, for axis labels.
+OBS_NAMES = {
+    "Pendulum-v1": ["cos θ", "sin θ", "θ̇"],
+    "Acrobot-v1": ["cos θ1", "sin θ1", "cos θ2", "sin θ2", "θ̇1", "θ̇2"],
+}
+
+
+def _np(x: ArrayLike) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+def _as_dict(preds: ArrayLike | Mapping[str, ArrayLike], name: str = "predicted") -> dict:
+    if isinstance(preds, Mapping):
+        return {k: _np(v) for k, v in preds.items()}
+    return {name: _np(preds)}
+
+
+def _save(fig: plt.Figure, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _time_axis(n: int, dt: float | None, start: int = 1) -> tuple[np.ndarray, str]:
+    steps = np.arange(start, start + n)
+    return (steps * dt, "time [s]") if dt else (steps, "step")
+
+
+def _check_traj(true: np.ndarray, preds: dict) -> None:
+    if true.ndim != 2:
+        raise ValueError(f"true trajectory must be (T, O), got shape {true.shape}")
+    for k, v in preds.items():
+        if v.shape != true.shape:
+            raise ValueError(f"prediction {k!r} has shape {v.shape}, true is {true.shape}")
+
+
+def plot_trajectory(
+    true: ArrayLike,
+    preds: ArrayLike | Mapping[str, ArrayLike],
+    path: str | Path,
+    obs_names: Sequence[str] | None = None,
+    dt: float | None = None,
+    title: str | None = None,
+) -> Path:
+    """Predicted vs true open-loop trajectory, one panel per observation dim (paper Fig. 1).
+
+    Args:
+        true: ``(T, O)`` true x_1..x_T.
+        preds: ``(T, O)`` prediction, or ``{model name: (T, O)}`` to overlay several models.
+    """
+    true, preds = _np(true), _as_dict(preds)
+    _check_traj(true, preds)
+    t, o = true.shape
+    names = list(obs_names) if obs_names is not None else [f"x[{i}]" for i in range(o)]
+    time, xlabel = _time_axis(t, dt)
+    fig, axes = plt.subplots(o, 1, figsize=(8, 1.9 * o + 0.6), sharex=True, squeeze=False)
+    for i, ax in enumerate(axes[:, 0]):
+        ax.plot(time, true[:, i], color="black", lw=2, label="true")
+        for name, p in preds.items():
+            ax.plot(time, p[:, i], lw=1.3, ls="--", label=name)
+        ax.set_ylabel(names[i])
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="upper right", fontsize=8, ncol=len(preds) + 1)
+    axes[-1, 0].set_xlabel(xlabel)
+    axes[0, 0].set_title(title or "open-loop prediction vs truth")
+    return _save(fig, path)
+
+
+def plot_trajectory_difference(
+    true: ArrayLike,
+    preds: ArrayLike | Mapping[str, ArrayLike],
+    path: str | Path,
+    obs_names: Sequence[str] | None = None,
+    dt: float | None = None,
+    title: str | None = None,
+) -> Path:
+    """Prediction minus truth per observation dim over the rollout (paper Fig. 6a)."""
+    true, preds = _np(true), _as_dict(preds)
+    _check_traj(true, preds)
+    t, o = true.shape
+    names = list(obs_names) if obs_names is not None else [f"x[{i}]" for i in range(o)]
+    time, xlabel = _time_axis(t, dt)
+    fig, axes = plt.subplots(o, 1, figsize=(8, 1.9 * o + 0.6), sharex=True, squeeze=False)
+    for i, ax in enumerate(axes[:, 0]):
+        ax.axhline(0.0, color="black", lw=0.8)
+        for name, p in preds.items():
+            ax.plot(time, p[:, i] - true[:, i], lw=1.3, label=name)
+        ax.set_ylabel(f"Δ {names[i]}")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="upper right", fontsize=8, ncol=len(preds))
+    axes[-1, 0].set_xlabel(xlabel)
+    axes[0, 0].set_title(title or "prediction − truth")
+    return _save(fig, path)
+
+
+def plot_accumulated_loss(
+    step_mse: ArrayLike | Mapping[str, ArrayLike],
+    path: str | Path,
+    dt: float | None = None,
+    title: str | None = None,
+) -> Path:
+    """Squared error summed over the rollout so far (paper Fig. 6b).
+
+    Args:
+        step_mse: per-step MSE (over obs dims) ``(T,)`` for one trajectory, or ``(N, T)`` for
+            many (the mean curve is drawn with a 10-90 % band); a dict overlays models.
+            NaN (masked) steps add nothing.
+    """
+    curves = _as_dict(step_mse, "model")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, e in curves.items():
+        acc = np.cumsum(np.nan_to_num(np.atleast_2d(e), nan=0.0), axis=-1)  # (N, T)
+        time, xlabel = _time_axis(acc.shape[-1], dt)
+        (line,) = ax.plot(time, acc.mean(0), lw=1.6, label=name)
+        if acc.shape[0] > 1:
+            lo, hi = np.percentile(acc, [10, 90], axis=0)
+            ax.fill_between(time, lo, hi, color=line.get_color(), alpha=0.15)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("accumulated MSE")
+    ax.set_title(title or "accumulated open-loop loss")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_mse_histogram(
+    per_traj: ArrayLike | Mapping[str, ArrayLike],
+    path: str | Path,
+    bins: int = 30,
+    log_bins: bool | None = None,
+    threshold: float | None = 5.0,
+    title: str | None = None,
+) -> Path:
+    """Histogram of per-trajectory open-loop MSE, models overlaid on shared bins (Fig. 4b).
+
+    Args:
+        log_bins: log-spaced bins and x axis; by default when the values span over two decades
+            (a diverging model next to a good one).
+        threshold: draw the paper's "loss < 5" line (None: no line).
+    """
+    data = {k: v[np.isfinite(v)] for k, v in _as_dict(per_traj, "model").items()}
+    values = np.concatenate([v for v in data.values() if v.size] or [np.zeros(1)])
+    lo, hi = float(values.min()), float(values.max())
+    if log_bins is None:
+        log_bins = lo > 0 and hi / lo > 100
+    if log_bins:
+        lo = max(lo, 1e-12)
+        edges = np.geomspace(lo, max(hi, lo * 1.01), bins + 1)
+    else:
+        edges = np.linspace(lo, hi if hi > lo else lo + 1.0, bins + 1)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, v in data.items():
+        med = np.median(v) if v.size else float("nan")
+        ax.hist(
+            v,
+            bins=edges,
+            histtype="stepfilled",
+            alpha=0.35,
+            lw=1.5,
+            label=f"{name} (median {med:.3g})",
+        )
+    if threshold is not None and edges[0] < threshold < edges[-1]:
+        ax.axvline(threshold, color="black", ls=":", lw=1, label=f"MSE = {threshold:g}")
+    if log_bins:
+        ax.set_xscale("log")
+    ax.set_xlabel("per-trajectory open-loop MSE")
+    ax.set_ylabel("trajectories")
+    ax.set_title(title or "per-trajectory MSE over the full open-loop rollout")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_error_vs_horizon(
+    curves: Mapping[str, ArrayLike],
+    path: str | Path,
+    ylabel: str = "MSE (raw units)",
+    threshold: float | None = None,
+    dt: float | None = None,
+    title: str | None = None,
+) -> Path:
+    """Open-loop error at step k = 1..R for several models, log y (e.g. ``mse_by_horizon``).
+
+    Args:
+        threshold: a horizontal line, e.g. the valid-horizon threshold on normalized errors.
+    """
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, c in curves.items():
+        c = _np(c)
+        time, xlabel = _time_axis(c.shape[0], dt)
+        # Zero error (the exact model) has no place on a log axis; clip it to a floor.
+        ax.plot(time, np.clip(c, 1e-12, None), lw=1.6, label=name)
+    if threshold is not None:
+        ax.axhline(threshold, color="black", ls=":", lw=1, label=f"threshold {threshold:g}")
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel if curves else "step")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title or "open-loop error vs horizon")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def _loss_series(history: Mapping[str, Any], kind: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(steps, losses) of the ``kind`` ("train" or "val") curve of a training history.
+
+    Reads ``history[f"{kind}_loss"]`` as ``train_world_model`` writes it, a list of
+    ``(step, loss)`` pairs, or a plain list of losses (steps then count from 1, or come from
+    ``history[f"{kind}_step"]``).
+    """
+    values = history.get(f"{kind}_loss")
+    if values is None or len(values) == 0:
+        return None
+    arr = _np(values)
+    if arr.ndim == 2 and arr.shape[1] == 2:
+        return arr[:, 0], arr[:, 1]
+    if arr.ndim != 1:
+        raise ValueError(f"{kind}_loss must be losses or (step, loss) pairs, got shape {arr.shape}")
+    steps = history.get(f"{kind}_step")
+    if steps is not None and len(steps) == len(arr):
+        return _np(steps), arr
+    return np.arange(1, len(arr) + 1, dtype=np.float64), arr
+
+
+def plot_training_curves(
+    histories: Mapping[str, Any],
+    path: str | Path,
+    title: str | None = None,
+    smooth: int = 1,
+) -> Path:
+    """Training (solid) and validation (markers) loss vs step, log y (paper Fig. 4a).
+
+    Args:
+        histories: one ``train_world_model`` history, or ``{model name: history}``.
+        smooth: moving-average window for the training curve.
+    """
+    single = "train_loss" in histories or "val_loss" in histories
+    hists = {"model": histories} if single else dict(histories)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    drawn = False
+    for name, h in hists.items():
+        tr = _loss_series(h, "train")
+        color = None
+        if tr is not None:
+            s, y = tr
+            if smooth > 1 and y.size >= smooth:
+                y = np.convolve(y, np.ones(smooth) / smooth, mode="valid")
+                s = s[smooth - 1 :]
+            (line,) = ax.plot(s, y, lw=1.2, label=f"{name} train")
+            color, drawn = line.get_color(), True
+        va = _loss_series(h, "val")
+        if va is not None:
+            ax.plot(*va, marker="o", ms=3, ls="--", color=color, label=f"{name} val")
+            drawn = True
+    if not drawn:
+        raise ValueError("no train or val loss series found in the given histories")
+    ax.set_yscale("log")
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("loss (normalized delta MSE)")
+    ax.set_title(title or "training curves")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    return _save(fig, path)

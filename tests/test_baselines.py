@@ -1,0 +1,124 @@
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from tdm_mbrl.baselines import ConstantModel, MLPDynamics, MLPEnsemble, ZeroDeltaModel
+from tdm_mbrl.normalizer import Normalizer
+from tdm_mbrl.train import TrainConfig, train_world_model
+
+
+def linear_system(n: int = 24, t: int = 20, seed: int = 0) -> TensorDict:
+    """x_{t+1} = A x_t + B u_t, a lightly damped rotation driven by random inputs."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.tensor([[0.98, 0.1], [-0.1, 0.98]])
+    b = torch.tensor([[0.0], [0.2]])
+    x = torch.randn(n, 2, generator=g)
+    u = torch.rand(n, t, 1, generator=g) * 2 - 1
+    xs = [x]
+    for k in range(t):
+        x = x @ a.T + u[:, k] @ b.T
+        xs.append(x)
+    xs = torch.stack(xs, dim=1)  # (N, T+1, 2)
+    return TensorDict(
+        {"observation": xs[:, :-1], "action": u, ("next", "observation"): xs[:, 1:]},
+        batch_size=[n, t],
+    )
+
+
+def one_step_mse(model, td: TensorDict) -> float:
+    with torch.no_grad():
+        pred = model.predict_next(td["observation"], td["action"])
+    return float(((pred - td["next", "observation"]) ** 2).mean())
+
+
+def test_constant_model_fit_ignores_padding():
+    td = linear_system(n=4, t=6)
+    td["mask"] = torch.ones(4, 6, dtype=torch.bool)
+    td["mask"][:, 4:] = False
+    td["observation"][:, 4:] = 1e3
+    model = ConstantModel.fit(td)
+    expected = td["observation"][:, :4].reshape(-1, 2).mean(0)
+    torch.testing.assert_close(model.obs_mean, expected)
+    out = model.imagine(td["observation"][:1, :1], td["action"][:1, :0], torch.zeros(5, 7, 1))
+    assert out.shape == (5, 7, 2) and torch.equal(out[3, 2], expected)
+
+
+def test_zero_delta_persists_current_observation():
+    model = ZeroDeltaModel(2, 1)
+    obs = torch.randn(3, 4, 2)
+    out = model.imagine(obs, torch.randn(3, 3, 1), torch.randn(3, 6, 1))
+    assert torch.equal(out, obs[:, -1:].expand(3, 6, 2))
+    with pytest.raises(ValueError, match="last dimension"):
+        model.predict_next(torch.zeros(1, 1, 3), torch.zeros(1, 1, 1))
+
+
+def test_mlp_trains_on_linear_system():
+    torch.manual_seed(0)
+    train, val = linear_system(seed=0), linear_system(n=8, seed=1)
+    model = MLPDynamics(2, 1, hidden=64, layers=2)
+    before = one_step_mse(model, val)
+    cfg = TrainConfig(
+        steps=150, batch_size=128, lr=3e-3, warmup_steps=20, val_every=50, progress=False
+    )
+    hist = train_world_model(model, train, cfg, val_dataset=val)
+    after = one_step_mse(model, val)
+    assert hist["val_loss"][-1][1] < 0.2 * hist["val_loss"][0][1]
+    assert after < 0.05 * before
+    # Better than persistence at one step, and the KV-free imagine matches predict_next.
+    assert after < 0.2 * one_step_mse(ZeroDeltaModel(2, 1), val)
+    x0, acts = val["observation"][:, :1], val["action"]
+    rolled = model.imagine(x0, acts[:, :0], acts[:, :5])
+    manual = x0
+    for k in range(5):
+        manual = torch.cat([manual, model.predict_next(manual[:, -1:], acts[:, k : k + 1])], 1)
+    torch.testing.assert_close(rolled, manual[:, 1:])
+
+
+def test_mlp_uses_normalizer_and_optimizer_groups():
+    td = linear_system(n=4)
+    norm = Normalizer.fit(td)
+    model = MLPDynamics(2, 1, hidden=16, layers=1, normalizer=norm)
+    delta = model.predict_delta(td["observation"], td["action"])
+    expected = td["observation"] + norm.denorm_delta(delta)
+    torch.testing.assert_close(model.predict_next(td["observation"], td["action"]), expected)
+    opt = model.configure_optimizers(0.1, 1e-3, (0.9, 0.95), "cpu")
+    decay, no_decay = opt.param_groups
+    assert decay["weight_decay"] == 0.1 and all(p.dim() == 2 for p in decay["params"])
+    assert no_decay["weight_decay"] == 0.0 and all(p.dim() == 1 for p in no_decay["params"])
+    n_params = sum(p.numel() for p in model.parameters())
+    assert sum(p.numel() for g in opt.param_groups for p in g["params"]) == n_params
+
+
+def test_mlp_save_load_roundtrip(tmp_path):
+    td = linear_system(n=4)
+    model = MLPDynamics(2, 1, hidden=16, layers=2, normalizer=Normalizer.fit(td))
+    model.save(tmp_path / "mlp.pt", step=3)
+    loaded = MLPDynamics.load(tmp_path / "mlp.pt")
+    torch.testing.assert_close(
+        loaded.predict_next(td["observation"], td["action"]),
+        model.predict_next(td["observation"], td["action"]),
+    )
+    assert loaded.checkpoint_extra == {"step": 3}
+    torch.save({"kind": "other"}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="not an MLPDynamics"):
+        MLPDynamics.load(tmp_path / "bad.pt")
+
+
+def test_ensemble_mean_and_fit(tmp_path):
+    torch.manual_seed(0)
+    td = linear_system(n=12)
+    ens = MLPEnsemble(members=2, obs_dim=2, action_dim=1, hidden=16, layers=1)
+    obs, act = td["observation"][:2], td["action"][:2]
+    mean = (ens.members[0].predict_next(obs, act) + ens.members[1].predict_next(obs, act)) / 2
+    torch.testing.assert_close(ens.predict_next(obs, act), mean)
+    cfg = TrainConfig(
+        steps=20, batch_size=32, val_every=20, progress=False, checkpoint_dir=str(tmp_path)
+    )
+    hists = ens.fit(td, cfg)
+    assert len(hists) == 2 and (tmp_path / "member1" / "best.pt").exists()
+    # Bootstrap resamples and seeds differ, so the members differ.
+    p0, p1 = (m.predict_next(obs, act) for m in ens.members)
+    assert not torch.allclose(p0, p1)
+    assert ens.imagine(obs[:1, :1], act[:1, :0], act[:, :4]).shape == (2, 4, 2)
