@@ -82,12 +82,26 @@ class Rotary(nn.Module):
         self.register_buffer("cos", angles.cos(), persistent=False)
         self.register_buffer("sin", angles.sin(), persistent=False)
 
-    def forward(self, x: Tensor, pos: Tensor) -> Tensor:
-        # x: (B, h, T, hd); pos: (B, T) integer positions
-        cos = self.cos[pos].unsqueeze(1)  # (B, 1, T, hd/2)
-        sin = self.sin[pos].unsqueeze(1)
-        x1, x2 = x[..., 0::2], x[..., 1::2]
-        return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+    def forward(self, pos: Tensor) -> tuple[Tensor, Tensor]:
+        # pos: (B, T) -> cos, sin broadcastable to (B, T, 2, h, hd/2); computed once per
+        # forward and shared by every layer
+        b, t = pos.shape
+        return self.cos[pos].view(b, t, 1, 1, -1), self.sin[pos].view(b, t, 1, 1, -1)
+
+
+def apply_rotary(x: Tensor, rope: tuple[Tensor, Tensor]) -> Tensor:
+    """Rotate pairs of channels of x (B, T, ..., hd) by the angles of its positions."""
+    cos, sin = rope
+    x1, x2 = x[..., 0::2], x[..., 1::2]
+    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+
+
+Rope = tuple[Tensor, Tensor] | None
+
+
+def _step_rope(rope: Rope, k: int) -> Rope:
+    """The rotary angles of imagined step k out of those precomputed for all steps."""
+    return None if rope is None else (rope[0][:, k : k + 1], rope[1][:, k : k + 1])
 
 
 class CausalSelfAttention(nn.Module):
@@ -99,46 +113,47 @@ class CausalSelfAttention(nn.Module):
         self.c_proj = nn.Linear(config.n_embd, config.n_embd, bias=config.bias)
         self.dropout = config.dropout
         self.resid_dropout = nn.Dropout(config.dropout)
-        self.rotary = Rotary(self.head_dim, config.block_size) if config.pos == "rope" else None
 
-    def _qkv(self, x: Tensor, pos: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        b, t, c = x.shape
-        q, k, v = self.c_attn(x).split(c, dim=2)
-        q = q.view(b, t, self.n_head, self.head_dim).transpose(1, 2)  # (B, h, T, hd)
-        k = k.view(b, t, self.n_head, self.head_dim).transpose(1, 2)
-        v = v.view(b, t, self.n_head, self.head_dim).transpose(1, 2)
-        if self.rotary is not None:
-            q, k = self.rotary(q, pos), self.rotary(k, pos)
-        return q, k, v
+    def _qkv(self, x: Tensor, rope: Rope) -> tuple[Tensor, Tensor, Tensor]:
+        b, t, _ = x.shape
+        qkv = self.c_attn(x).view(b, t, 3, self.n_head, self.head_dim)
+        if rope is not None:  # q and k rotated in one go
+            q, k = apply_rotary(qkv[:, :, :2], rope).unbind(2)  # (B, T, h, hd) each
+        else:
+            q, k = qkv[:, :, 0], qkv[:, :, 1]
+        v = qkv[:, :, 2]
+        return q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)  # (B, h, T, hd)
 
     def _out(self, y: Tensor) -> Tensor:
         b, _, t, _ = y.shape
         y = y.transpose(1, 2).reshape(b, t, self.n_head * self.head_dim)  # (B, T, D)
         return self.resid_dropout(self.c_proj(y))
 
-    def forward(self, x: Tensor, pos: Tensor, attn_mask: Tensor) -> Tensor:
-        q, k, v = self._qkv(x, pos)
+    def forward(self, x: Tensor, rope: Rope, attn_mask: Tensor) -> Tensor:
+        q, k, v = self._qkv(x, rope)
         y = F.scaled_dot_product_attention(
             q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
         )
         return self._out(y)
 
     def decode(
-        self, x: Tensor, pos: Tensor, cache: tuple[Tensor, Tensor], n: int, key_mask: Tensor
+        self, x: Tensor, rope: Rope, cache: tuple[Tensor, Tensor], n: int, bias: Tensor
     ) -> Tensor:
-        """Attend from new tokens at cache slots ``[n, n+T)`` to slots ``[0, n+T)``.
+        """Attend from new tokens at cache slots ``[n, n+T)`` to every slot of the cache.
 
-        ``cache`` holds preallocated (B, h, S, hd) key/value buffers, filled in place.
+        ``cache`` holds preallocated, zero-initialised buffers, keys transposed
+        ``(B, h, hd, S)`` and values ``(B, h, S, hd)``, filled in place. ``bias`` ``(B, 1, T, S)``
+        is 0 where a query may look and -inf elsewhere (the future, unfilled slots, padding).
+        Attending over the whole fixed-size cache keeps every matmul contiguous, which on CPU
+        is several times faster than the fused kernel or slicing the filled part.
         """
-        q, k, v = self._qkv(x, pos)
+        q, k, v = self._qkv(x, rope)
         t = x.shape[1]
-        kc, vc = cache
-        kc[:, :, n : n + t] = k
+        kt, vc = cache
+        kt[..., n : n + t] = k.transpose(-1, -2)
         vc[:, :, n : n + t] = v
-        y = F.scaled_dot_product_attention(
-            q, kc[:, :, : n + t], vc[:, :, : n + t], attn_mask=key_mask
-        )
-        return self._out(y)
+        att = (q @ kt) * (self.head_dim**-0.5) + bias  # (B, h, T, S)
+        return self._out(torch.softmax(att, dim=-1) @ vc)  # (B, T, D)
 
 
 class MLP(nn.Module):
@@ -150,7 +165,7 @@ class MLP(nn.Module):
         self.dropout = nn.Dropout(config.dropout)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.dropout(self.c_proj(F.gelu(self.c_fc(x), approximate="tanh")))
+        return self.dropout(self.c_proj(F.gelu(self.c_fc(x))))
 
 
 class Block(nn.Module):
@@ -161,14 +176,14 @@ class Block(nn.Module):
         self.ln_2 = nn.LayerNorm(config.n_embd, bias=config.bias)
         self.mlp = MLP(config)
 
-    def forward(self, x: Tensor, pos: Tensor, attn_mask: Tensor) -> Tensor:
-        x = x + self.attn(self.ln_1(x), pos, attn_mask)
+    def forward(self, x: Tensor, rope: Rope, attn_mask: Tensor) -> Tensor:
+        x = x + self.attn(self.ln_1(x), rope, attn_mask)
         return x + self.mlp(self.ln_2(x))
 
     def decode(
-        self, x: Tensor, pos: Tensor, cache: tuple[Tensor, Tensor], n: int, key_mask: Tensor
+        self, x: Tensor, rope: Rope, cache: tuple[Tensor, Tensor], n: int, bias: Tensor
     ) -> Tensor:
-        x = x + self.attn.decode(self.ln_1(x), pos, cache, n, key_mask)
+        x = x + self.attn.decode(self.ln_1(x), rope, cache, n, bias)
         return x + self.mlp(self.ln_2(x))
 
 
@@ -212,6 +227,8 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         # The learned position is that of the step inside the window, counted from its first
         # real step, so left padding does not shift it.
         self.wpe = nn.Embedding(config.context_length, d) if config.pos == "learned" else None
+        head_dim = d // config.n_head
+        self.rotary = Rotary(head_dim, config.block_size) if config.pos == "rope" else None
         self.drop = nn.Dropout(config.dropout)
         self.blocks = nn.ModuleList([Block(config) for _ in range(config.n_layer)])
         self.ln_f = nn.LayerNorm(d, bias=config.bias)
@@ -255,6 +272,9 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             return step_pos
         return torch.stack([2 * step_pos, 2 * step_pos + 1], dim=2).flatten(1, 2)
 
+    def _rope(self, tok_pos: Tensor) -> Rope:
+        return self.rotary(tok_pos) if self.rotary is not None else None
+
     @staticmethod
     def _step_positions(mask: Tensor) -> Tensor:
         return (mask.long().cumsum(-1) - 1).clamp_min(0)  # (B, T)
@@ -289,9 +309,9 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             tok_mask[:, None, :] | torch.eye(s, dtype=torch.bool, device=obs.device)
         )
         attn_mask = attn_mask[:, None]  # (B, 1, S, S)
-        pos = self._token_pos(step_pos)
+        rope = self._rope(self._token_pos(step_pos))
         for block in self.blocks:
-            x = block(x, pos, attn_mask)
+            x = block(x, rope, attn_mask)
         return self.head(self._read_tokens(self.ln_f(x)))  # (B, T, O)
 
     def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
@@ -357,8 +377,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         cfg = self.config
         tps = cfg.tokens_per_step
         # Prefix: real pairs (x_k, u_k) of the history; interleaved adds the current x_t token.
-        prefix_steps = t - 1
-        prefix_tokens = prefix_steps * tps + (tps - 1)
+        prefix_tokens = (t - 1) * tps + (tps - 1)
         total = prefix_tokens + h * tps
         step_pos = self._step_positions(mask)  # (B, T)
         tok_mask = torch.cat(
@@ -369,72 +388,78 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             ],
             dim=1,
         )  # (B, total)
-        key_mask = tok_mask.expand(n, -1)[:, None, None, :]  # (N, 1, 1, total)
         hd, dev, dt = cfg.n_embd // cfg.n_head, obs.device, obs.dtype
+        # bias[:, :, j] is the additive mask of the query in slot j: it sees real slots <= j.
+        causal = torch.ones(total, total, dtype=torch.bool, device=dev).tril()
+        eye = torch.eye(total, dtype=torch.bool, device=dev)  # a padded query sees itself
+        visible = causal & (tok_mask[:, None, None, :] | eye)  # (B, 1, S, S)
+        bias = torch.zeros(visible.shape, device=dev, dtype=dt).masked_fill(~visible, float("-inf"))
         caches = [
             (
-                torch.empty(n, cfg.n_head, total, hd, device=dev, dtype=dt),
-                torch.empty(n, cfg.n_head, total, hd, device=dev, dtype=dt),
+                torch.zeros(n, cfg.n_head, hd, total, device=dev, dtype=dt),
+                torch.zeros(n, cfg.n_head, total, hd, device=dev, dtype=dt),
             )
             for _ in self.blocks
         ]
         last_pos = step_pos[:, -1:]  # position of x_t, (B, 1)
         if prefix_tokens > 0:
             pre_pos = step_pos[:, :-1]
-            tok = self._tokens(obs[:, :-1], action, pre_pos)  # (B, 2(T-1) or T-1, D)
-            pos = self._token_pos(pre_pos)
+            x = self._tokens(obs[:, :-1], action, pre_pos)  # (B, 2(T-1) or T-1, D)
+            tok_pos = self._token_pos(pre_pos)
             if tps == 2:  # the current state token x_t ends the shared prefix
-                tok = torch.cat(
-                    [
-                        tok,
-                        self.embed_obs(self.normalizer.norm_obs(obs[:, -1:]))
-                        + (self.wpe(last_pos) if self.wpe is not None else 0),
-                    ],
-                    dim=1,
-                )
-                pos = torch.cat([pos, 2 * last_pos], dim=1)
-            x = tok
-            pre_mask = tok_mask[:, None, None, :prefix_tokens]
-            causal = torch.ones(prefix_tokens, prefix_tokens, dtype=torch.bool, device=dev).tril()
-            eye = torch.eye(prefix_tokens, dtype=torch.bool, device=dev)
-            attn = causal & (pre_mask | eye)  # (B, 1, P, P)
-            for block, (kc, vc) in zip(self.blocks, caches, strict=True):
+                x_t = self.embed_obs(self.normalizer.norm_obs(obs[:, -1:]))
+                if self.wpe is not None:
+                    x_t = x_t + self.wpe(last_pos)
+                x = torch.cat([x, x_t], dim=1)
+                tok_pos = torch.cat([tok_pos, 2 * last_pos], dim=1)
+            rope = self._rope(tok_pos)
+            pre_bias = bias[:, :, :prefix_tokens, :prefix_tokens]
+            for block, (kt, vc) in zip(self.blocks, caches, strict=True):
                 # Shared prefix: encode once at batch B, then broadcast into the N caches.
-                kb = torch.empty(b, cfg.n_head, prefix_tokens, hd, device=dev, dtype=dt)
-                vb = torch.empty_like(kb)
-                x = block.decode(x, pos, (kb, vb), 0, attn)
-                kc[:, :, :prefix_tokens] = kb
+                kb = torch.zeros(b, cfg.n_head, hd, prefix_tokens, device=dev, dtype=dt)
+                vb = torch.zeros(b, cfg.n_head, prefix_tokens, hd, device=dev, dtype=dt)
+                x = block.decode(x, rope, (kb, vb), 0, pre_bias)
+                kt[..., :prefix_tokens] = kb
                 vc[:, :, :prefix_tokens] = vb
+        # Positions of all imagined steps at once; B = 1 broadcasts over the N candidates.
+        step_p = last_pos + torch.arange(h, device=dev)  # (B, H)
+        if tps == 1:
+            rope_u = self._rope(step_p)
+        else:
+            rope_u, rope_x = self._rope(2 * step_p + 1), self._rope(2 * step_p)
+        wpe = self.wpe(step_p) if self.wpe is not None else None  # (B, H, D)
         cur = obs[:, -1].expand(n, -1)  # (N, O)
-        pos0 = last_pos.expand(n, 1)  # (N, 1)
         preds = []
         slot = prefix_tokens
         for k in range(h):
-            u = actions[:, k]
-            p = pos0 + k
+            u = actions[:, k : k + 1]  # (N, 1, A)
             if tps == 1:
-                tok = self._tokens(cur[:, None], u[:, None], p)  # (N, 1, D)
-                tpos = p
+                tok = self.embed_step(
+                    torch.cat(
+                        [self.normalizer.norm_obs(cur[:, None]), self.normalizer.norm_act(u)], -1
+                    )
+                )  # (N, 1, D)
             else:
-                tok = self.embed_act(self.normalizer.norm_act(u))[:, None]
-                if self.wpe is not None:
-                    tok = tok + self.wpe(p)
-                tpos = 2 * p + 1
-            y = self._decode(tok, tpos, caches, slot, key_mask[..., : slot + 1])
+                tok = self.embed_act(self.normalizer.norm_act(u))
+            if wpe is not None:
+                tok = tok + wpe[:, k : k + 1]
+            y = self._decode(tok, _step_rope(rope_u, k), caches, slot, bias[:, :, slot : slot + 1])
             slot += 1
             cur = cur + self.normalizer.denorm_delta(self.head(self.ln_f(y))[:, 0])  # (N, O)
             preds.append(cur)
             if tps == 2 and k + 1 < h:  # feed the predicted state token x_{t+k+1}
                 tok = self.embed_obs(self.normalizer.norm_obs(cur))[:, None]
-                if self.wpe is not None:
-                    tok = tok + self.wpe(p + 1)
-                self._decode(tok, 2 * (p + 1), caches, slot, key_mask[..., : slot + 1])
+                if wpe is not None:
+                    tok = tok + wpe[:, k + 1 : k + 2]
+                self._decode(
+                    tok, _step_rope(rope_x, k + 1), caches, slot, bias[:, :, slot : slot + 1]
+                )
                 slot += 1
         return torch.stack(preds, dim=1)  # (N, H, O)
 
-    def _decode(self, x: Tensor, pos: Tensor, caches: list, slot: int, key_mask: Tensor) -> Tensor:
+    def _decode(self, x: Tensor, rope: Rope, caches: list, slot: int, bias: Tensor) -> Tensor:
         for block, cache in zip(self.blocks, caches, strict=True):
-            x = block.decode(x, pos, cache, slot, key_mask)
+            x = block.decode(x, rope, cache, slot, bias)
         return x
 
     # ------------------------------------------------------------------ training helpers

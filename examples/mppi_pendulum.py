@@ -1,0 +1,252 @@
+"""Swing up the real Gymnasium pendulum with MPPI through a learned transformer world model.
+
+1. collects random-action Pendulum-v1 trajectories (cached),
+2. trains a TransformerWorldModel on them (cached checkpoint, reused while the settings match),
+3. runs closed-loop episodes on the real env from identical seeded starts with MPPI through
+   the learned model, MPPI through the exact dynamics (same planner settings), the CasADi
+   NMPC on the analytic dynamics, and random actions,
+4. prints a table, writes results.json, plots and a GIF of one learned-model swing-up.
+
+    python examples/mppi_pendulum.py            # defaults: about 15 minutes on 2 CPU cores
+    python examples/mppi_pendulum.py --quick    # smoke run, well under a minute
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
+
+from tdm_mbrl.args import parse_args, parse_seeds  # noqa: E402
+from tdm_mbrl.controllers import MPPI, CasadiPendulumMPC, RandomPolicy, run_closed_loop  # noqa: E402
+from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics  # noqa: E402
+from tdm_mbrl.pipeline import train_or_load_world_model  # noqa: E402
+from tdm_mbrl.train import TrainConfig  # noqa: E402
+from tdm_mbrl.world_model import WorldModelConfig  # noqa: E402
+
+ENV_ID = "Pendulum-v1"
+
+
+@dataclass
+class Args:
+    out_dir: str = "outputs/mppi_pendulum"
+    """where data, checkpoint, results.json and figures go"""
+    seeds: str = "0-19"
+    """closed-loop episodes: reset seeds, e.g. 0-19 or 0,4,7"""
+    num_trajectories: int = 1000
+    """random-action trajectories to train on (200 steps each)"""
+    train_steps: int = 3000
+    """optimizer steps"""
+    batch_size: int = 64
+    """training windows per step"""
+    lr: float = 1e-3
+    """peak learning rate"""
+    context_length: int = 40
+    """model window in steps; must hold real_context + horizon - 1"""
+    real_context: int = 8
+    """real steps of history the planner conditions on"""
+    n_layer: int = 2
+    """transformer layers"""
+    n_head: int = 4
+    """attention heads"""
+    n_embd: int = 64
+    """embedding width"""
+    horizon: int = 30
+    """MPPI planning horizon"""
+    num_samples: int = 128
+    """MPPI candidate sequences per iteration"""
+    temperature: float = 1.0
+    """MPPI softmax temperature on imagined returns"""
+    noise_sigma: float = 1.0
+    """MPPI sampling std of the torque"""
+    iterations: int = 1
+    """MPPI iterations per control step"""
+    casadi_horizon: int = 40
+    """CasADi NMPC horizon"""
+    max_steps: int | None = None
+    """steps per closed-loop episode (default: the env's 200)"""
+    gif: bool = True
+    """write a GIF of one learned-model swing-up"""
+    threads: int = 2
+    """torch.set_num_threads"""
+    device: str = "cpu"
+    """torch device for the model and the planner"""
+    seed: int = 0
+    """seed for data, training and planners"""
+    quick: bool = False
+    """smoke mode: tiny data, training and episodes"""
+
+
+QUICK = dict(
+    seeds="0-1",
+    num_trajectories=40,
+    train_steps=30,
+    horizon=10,
+    num_samples=32,
+    casadi_horizon=20,
+    max_steps=25,
+    context_length=20,
+    real_context=4,
+)
+
+
+def draw_swing_up(traj: dict, path: Path, dt: float) -> None:
+    """A GIF of the pendulum from the recorded observations (cos, sin, thdot)."""
+    obs, act = traj["observations"], traj["actions"][:, 0]
+    fig, ax = plt.subplots(figsize=(3, 3))
+    ax.set(xlim=(-1.2, 1.2), ylim=(-1.2, 1.2), aspect="equal", xticks=[], yticks=[])
+    (rod,) = ax.plot([], [], lw=6, color="tab:blue", solid_capstyle="round")
+    label = ax.text(-1.1, 1.05, "", fontsize=8)
+
+    def frame(i: int):
+        c, s = obs[i, 0], obs[i, 1]
+        rod.set_data([0, -s], [0, c])  # theta = 0 is upright; gym draws x = -sin, y = cos
+        u = act[min(i, len(act) - 1)]
+        label.set_text(f"t={i * dt:4.1f}s  u={u:+.2f}")
+        return rod, label
+
+    anim = FuncAnimation(fig, frame, frames=range(0, len(obs), 2), blit=True)
+    anim.save(path, writer=PillowWriter(fps=10))
+    plt.close(fig)
+
+
+def plot_episode(results: dict, path: Path, dt: float) -> None:
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    for name, res in results.items():
+        traj = res.trajectories[0]
+        obs, act = traj["observations"], traj["actions"][:, 0]
+        t = np.arange(len(obs)) * dt
+        axes[0].plot(t, np.arctan2(obs[:, 1], obs[:, 0]), label=name)
+        axes[1].plot(t[:-1], act, label=name)
+    axes[0].set_ylabel("angle θ (rad)")
+    axes[1].set_ylabel("torque u")
+    axes[1].set_xlabel("time (s)")
+    axes[0].legend()
+    axes[0].set_title(f"seed {int(next(iter(results.values())).seeds[0])}: same start")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_returns(summary: dict, seeds: list[int], path: Path) -> None:
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for name, s in summary.items():
+        ax.plot(seeds, s["returns"], "o-", ms=3, label=name)
+    ax.set(xlabel="seed", ylabel="episode return")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(args: Args) -> dict:
+    if args.quick:
+        args = dataclasses.replace(args, **QUICK, gif=args.gif)
+    torch.set_num_threads(args.threads)
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = parse_seeds(args.seeds)
+
+    model_cfg = WorldModelConfig(
+        obs_dim=3,
+        action_dim=1,
+        context_length=args.context_length,
+        n_layer=args.n_layer,
+        n_head=args.n_head,
+        n_embd=args.n_embd,
+    )
+    train_cfg = TrainConfig(
+        steps=args.train_steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        warmup_steps=min(100, args.train_steps // 10),
+        seed=args.seed,
+        device=args.device,
+        val_every=max(1, args.train_steps // 10),
+    )
+    t0 = time.perf_counter()
+    model, info = train_or_load_world_model(
+        ENV_ID,
+        model_cfg,
+        train_cfg,
+        args.num_trajectories,
+        out / "data",
+        out / ("model_quick.pt" if args.quick else "model.pt"),
+        seed=args.seed,
+    )
+    print(
+        f"world model: {'reused' if info['reused'] else 'trained'} "
+        f"({model.num_params():,} parameters, {time.perf_counter() - t0:.0f} s)"
+    )
+
+    planner = dict(
+        horizon=args.horizon,
+        num_samples=args.num_samples,
+        temperature=args.temperature,
+        noise_sigma=args.noise_sigma,
+        iterations=args.iterations,
+        seed=args.seed,
+    )
+    learned_env = ModelBasedEnv(model, ENV_ID, device=args.device, real_context=args.real_context)
+    controllers = {
+        "mppi_learned": MPPI(learned_env, **planner),
+        "mppi_exact": MPPI(
+            ModelBasedEnv(PendulumDynamics(), ENV_ID, device=args.device), **planner
+        ),
+        "casadi": CasadiPendulumMPC(horizon=args.casadi_horizon),
+        "random": RandomPolicy(ENV_ID, seed=args.seed),
+    }
+    results, summary = {}, {}
+    for name, controller in controllers.items():
+        res = run_closed_loop(ENV_ID, controller, seeds, max_steps=args.max_steps)
+        results[name] = res
+        summary[name] = res.summary()
+        summary[name].setdefault("failures", 0)
+
+    print(f"\nclosed-loop return on {ENV_ID}, seeds {args.seeds} ({len(seeds)} episodes)")
+    print(
+        f"{'controller':<14}{'mean ± std':>20}{'median':>10}{'worst':>10}{'ms/step':>10}{'failures':>10}"
+    )
+    for name, s in summary.items():
+        print(
+            f"{name:<14}{s['mean']:>11.1f} ± {s['std']:<6.1f}{s['median']:>10.1f}{s['min']:>10.1f}"
+            f"{s['ms_per_step']:>10.1f}{s['failures']:>10d}"
+        )
+    ratio = summary["mppi_learned"]["mean"] / summary["mppi_exact"]["mean"]
+    print(f"learned / exact MPPI mean return: {ratio:.3f} (returns are negative: <= 1 is better)")
+
+    figures = out / "figures"
+    figures.mkdir(exist_ok=True)
+    dt = learned_env.task.dt
+    plot_episode(
+        {k: results[k] for k in ("mppi_learned", "mppi_exact")}, figures / "episode.png", dt
+    )
+    plot_returns(summary, seeds, figures / "returns_per_seed.png")
+    if args.gif:
+        draw_swing_up(results["mppi_learned"].trajectories[0], figures / "swing_up_learned.gif", dt)
+    report = {
+        "env": ENV_ID,
+        "seeds": seeds,
+        "threads": args.threads,
+        "args": dataclasses.asdict(args),
+        "model": {"params": model.num_params(), "reused": info["reused"]},
+        "controllers": summary,
+    }
+    path = out / "results.json"
+    path.write_text(json.dumps(report, indent=1))
+    print(f"results: {path.resolve()}\nfigures: {figures.resolve()}")
+    return report
+
+
+if __name__ == "__main__":
+    main(parse_args(Args))
