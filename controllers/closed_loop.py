@@ -16,6 +16,7 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
+from tdm_mbrl.args import parse_seeds
 from tdm_mbrl.envs.tasks import get_task
 
 
@@ -63,27 +64,21 @@ class ClosedLoopResult:
         return out
 
 
-def parse_seeds(seeds: str | int | Iterable[int]) -> list[int]:
-    """``"0-99"`` (inclusive range), ``"1,5,9"``, a mix of both, an int or an iterable of ints.
+def seed_list(seeds: str | int | Iterable[int]) -> list[int]:
+    """Seeds as a list from ``"0-99"`` or ``"1,5,9"`` (:func:`tdm_mbrl.args.parse_seeds`), an
+    int, or an iterable of ints.
 
     Example:
-        >>> parse_seeds("0-2,7")
+        >>> seed_list("0-2,7")
         [0, 1, 2, 7]
     """
+    if isinstance(seeds, str):
+        return parse_seeds(seeds)
     if isinstance(seeds, int):
         return [seeds]
-    if not isinstance(seeds, str):
-        return [int(s) for s in seeds]
-    out: list[int] = []
-    for part in seeds.replace(" ", "").split(","):
-        if not part:
-            continue
-        lo, sep, hi = part.partition("-")
-        if not lo.isdigit() or (sep and not hi.isdigit()):
-            raise ValueError(f"cannot parse seeds {seeds!r}: use '0-99' or '1,2,3'")
-        out.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+    out = [int(s) for s in seeds]
     if not out:
-        raise ValueError(f"no seeds in {seeds!r}")
+        raise ValueError("no seeds given")
     return out
 
 
@@ -122,17 +117,17 @@ def run_closed_loop(
         ((2,), (6, 3))
     """
     task = get_task(env_id)
-    seed_list = parse_seeds(seeds)
+    episode_seeds = seed_list(seeds)
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1 or None, got {max_steps}")
     act = _action_fn(controller)
     has_failures = hasattr(controller, "failures")
     env = task.make_env()
-    returns = np.zeros(len(seed_list))
+    returns = np.zeros(len(episode_seeds))
     latencies: list[np.ndarray] = []
     trajectories: list[dict[str, np.ndarray]] = []
-    failures = np.zeros(len(seed_list), dtype=np.int64) if has_failures else None
-    bar = tqdm(seed_list, desc=f"{env_id} closed loop", disable=not progress)
+    failures = np.zeros(len(episode_seeds), dtype=np.int64) if has_failures else None
+    bar = tqdm(episode_seeds, desc=f"{env_id} closed loop", disable=not progress)
     try:
         for e, seed in enumerate(bar):
             obs, _ = env.reset(seed=int(seed))
@@ -168,7 +163,7 @@ def run_closed_loop(
         env.close()
     return ClosedLoopResult(
         env_id=env_id,
-        seeds=np.asarray(seed_list, dtype=np.int64),
+        seeds=np.asarray(episode_seeds, dtype=np.int64),
         returns=returns,
         latencies_ms=latencies,
         trajectories=trajectories,

@@ -19,14 +19,15 @@ class MPPI(PlanningPolicy):
 
     A TensorDict policy (reads ``"observation"``, writes ``"action"``) with warm start, action
     bounds from the env's task and a seeded generator. The defaults are tuned on Pendulum-v1
-    with exact dynamics.
+    with exact dynamics (the temperature is in units of the imagined return, so tasks with a
+    different reward scale need their own).
 
     Args:
         env: the model-based env that imagines candidate rollouts.
         horizon: planning horizon H.
         num_samples: candidate sequences per iteration.
         temperature: softmax temperature on imagined returns.
-        noise_sigma: sampling std, scalar or ``(A,)``.
+        noise_sigma: sampling std, scalar or ``(A,)``; default half the action range.
         iterations: MPPI iterations per control step.
         momentum: weight kept on the previous mean at each update.
         seed: generator seed; :meth:`reset` restarts it.
@@ -45,10 +46,10 @@ class MPPI(PlanningPolicy):
     def __init__(
         self,
         env: ModelBasedEnv,
-        horizon: int = 30,
-        num_samples: int = 256,
-        temperature: float = 1.0,
-        noise_sigma: float | Sequence[float] | Tensor = 1.0,
+        horizon: int = 20,
+        num_samples: int = 200,
+        temperature: float = 0.2,
+        noise_sigma: float | Sequence[float] | Tensor | None = None,
         iterations: int = 1,
         momentum: float = 0.0,
         seed: int = 0,

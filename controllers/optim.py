@@ -44,7 +44,7 @@ class _SamplingOptimizer:
         low: float | Sequence[float] | Tensor,
         high: float | Sequence[float] | Tensor,
         num_samples: int,
-        noise_sigma: float | Sequence[float] | Tensor,
+        noise_sigma: float | Sequence[float] | Tensor | None,
         iterations: int,
         momentum: float,
         seed: int,
@@ -66,6 +66,8 @@ class _SamplingOptimizer:
         self.high = _as_action_tensor(high, action_dim, "high", self.device)  # (A,)
         if not bool((self.low < self.high).all()):
             raise ValueError(f"low must be below high, got low={self.low}, high={self.high}")
+        if noise_sigma is None:
+            noise_sigma = self._default_sigma_fraction * (self.high - self.low)
         self.noise_sigma = _as_action_tensor(noise_sigma, action_dim, "noise_sigma", self.device)
         if not bool((self.noise_sigma > 0).all()):
             raise ValueError(f"noise_sigma must be positive, got {self.noise_sigma}")
@@ -87,6 +89,7 @@ class _SamplingOptimizer:
         self._generator.manual_seed(self.seed)
 
     _setting_names: tuple[str, ...] = ("horizon", "num_samples", "iterations", "momentum", "seed")
+    _default_sigma_fraction = 0.5  # noise_sigma=None: this fraction of the action range
 
     def settings(self) -> dict[str, Any]:
         """Constructor settings as plain Python values (for reports)."""
@@ -140,7 +143,8 @@ class MPPIOptimizer(_SamplingOptimizer):
         low, high: action bounds, scalars or ``(A,)``.
         num_samples: candidate sequences N per iteration.
         temperature: softmax temperature on the returns; smaller is greedier.
-        noise_sigma: standard deviation of the sampling noise, scalar or ``(A,)``.
+        noise_sigma: standard deviation of the sampling noise, scalar or ``(A,)``; default half
+            the action range.
         iterations: optimization iterations per call.
         momentum: weight kept on the previous mean at each update (0 = plain MPPI).
         seed: seed of the private ``torch.Generator``; :meth:`reset` restarts it.
@@ -165,7 +169,7 @@ class MPPIOptimizer(_SamplingOptimizer):
         high: float | Sequence[float] | Tensor,
         num_samples: int = 256,
         temperature: float = 1.0,
-        noise_sigma: float | Sequence[float] | Tensor = 1.0,
+        noise_sigma: float | Sequence[float] | Tensor | None = None,
         iterations: int = 1,
         momentum: float = 0.0,
         seed: int = 0,
@@ -175,9 +179,17 @@ class MPPIOptimizer(_SamplingOptimizer):
             raise ValueError(f"temperature must be positive, got {temperature}")
         self.temperature = float(temperature)
         super().__init__(
-            horizon, action_dim, low, high, num_samples, noise_sigma, iterations, momentum, seed,
-            device,
-        )  # fmt: skip
+            horizon=horizon,
+            action_dim=action_dim,
+            low=low,
+            high=high,
+            num_samples=num_samples,
+            noise_sigma=noise_sigma,
+            iterations=iterations,
+            momentum=momentum,
+            seed=seed,
+            device=device,
+        )
 
     @torch.no_grad()
     def optimize(self, objective: Objective) -> Tensor:
@@ -222,6 +234,7 @@ class CEMOptimizer(_SamplingOptimizer):
     """
 
     _setting_names = _SamplingOptimizer._setting_names + ("num_elites", "min_std", "return_best")
+    _default_sigma_fraction = 0.25
 
     def __init__(
         self,
@@ -243,15 +256,23 @@ class CEMOptimizer(_SamplingOptimizer):
             raise ValueError(f"num_elites must be in [1, num_samples], got {num_elites}")
         if min_std < 0:
             raise ValueError(f"min_std must be >= 0, got {min_std}")
-        if noise_sigma is None:
-            lo = torch.as_tensor(low, dtype=torch.float32)
-            hi = torch.as_tensor(high, dtype=torch.float32)
-            noise_sigma = ((hi - lo) / 4).expand(action_dim)
-        self.num_elites, self.min_std, self.return_best = int(num_elites), float(min_std), return_best
+        self.num_elites, self.min_std, self.return_best = (
+            int(num_elites),
+            float(min_std),
+            return_best,
+        )
         super().__init__(
-            horizon, action_dim, low, high, num_samples, noise_sigma, iterations, momentum, seed,
-            device,
-        )  # fmt: skip
+            horizon=horizon,
+            action_dim=action_dim,
+            low=low,
+            high=high,
+            num_samples=num_samples,
+            noise_sigma=noise_sigma,
+            iterations=iterations,
+            momentum=momentum,
+            seed=seed,
+            device=device,
+        )
         self._std = torch.empty_like(self._mean)  # (H, A)
         self._best = torch.empty_like(self._mean)  # (H, A)
         self._best_return = torch.empty((), device=self.device)

@@ -85,8 +85,11 @@ class PlanningPolicy(_ActionPolicy):
     At every call the policy updates its real context (``env.reset`` on the first call after
     :meth:`reset`, then ``env.observe(state, last_action, observation)``), maximizes the sum of
     imagined rewards ``env.imagine(state, actions)[("next", "reward")]`` over ``(N, H, A)``
-    candidate sequences (steps after an imagined termination earn ``task.terminal_reward``), and
-    returns the first action of the plan. Use :class:`MPPI` or :class:`CEM` rather than this class directly.
+    candidate sequences, and returns the first action of the plan. Use :class:`MPPI` or
+    :class:`CEM` rather than this class directly.
+
+    Call :meth:`reset` at every episode start (:func:`run_closed_loop` does), or put TorchRL's
+    ``InitTracker`` on the env: a true ``"is_init"`` entry resets the policy by itself.
 
     Args:
         env: the model-based env (learned or exact dynamics) that scores candidates.
@@ -115,7 +118,6 @@ class PlanningPolicy(_ActionPolicy):
         self.optimizer = optimizer
         self.horizon = optimizer.horizon
         self._postprocess = _one_hot_argmax if task.discrete else _identity
-        self._terminal_reward = float(getattr(task, "terminal_reward", 0.0))
         self._state: TensorDictBase | None = None
         self._last_action: Tensor | None = None
         self.last_plan: Tensor | None = None
@@ -133,13 +135,10 @@ class PlanningPolicy(_ActionPolicy):
 
     def objective(self, state: TensorDictBase, actions: Tensor) -> Tensor:
         """Imagined return of each ``(N, H, A)`` candidate from ``state``, shape ``(N,)``."""
-        out = self.env.imagine(state, actions)
-        reward = out.get(("next", "reward")).squeeze(-1)  # (N, H)
-        terminated = out.get(("next", "terminated")).reshape(reward.shape)  # (N, H)
-        # After the first imagined termination the episode is over: those steps earn the task's
-        # terminal reward, whatever the model predicts (where() also drops their NaNs).
-        ended_before = torch.cumsum(terminated, dim=1) - terminated.long()  # (N, H)
-        return torch.where(ended_before == 0, reward, self._terminal_reward).sum(dim=1)  # (N,)
+        # The env makes termination absorbing (later steps earn task.terminal_reward) and scores
+        # non-finite predictions -inf, so the plain sum is the imagined return.
+        reward = self.env.imagine(state, actions).get(("next", "reward"))  # (N, H, 1)
+        return reward.sum(dim=(1, 2))  # (N,)
 
     @torch.no_grad()
     def plan(self, state: TensorDictBase) -> Tensor:
@@ -202,4 +201,3 @@ class RandomPolicy(_ActionPolicy):
 
     def _act(self, obs: Tensor) -> Tensor:
         return self._draw()
-

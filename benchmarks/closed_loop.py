@@ -1,0 +1,191 @@
+"""Closed-loop return of MPPI and CEM with exact and learned dynamics, and a random baseline.
+
+Every controller runs the same seeded real Gymnasium episodes. The exact and the learned
+planners share all planner settings and differ only in the dynamics inside the
+``ModelBasedEnv``: ``PendulumDynamics`` or a ``TransformerWorldModel``. Without
+``--checkpoint`` a world model is trained first with the project's defaults (random-policy data).
+
+    python benchmarks/closed_loop.py --seeds 0-99                     # the full comparison
+    python benchmarks/closed_loop.py --checkpoint outputs/closed_loop/transformer.pt
+    python benchmarks/closed_loop.py --seeds 0-1 --max-steps 20 --train-trajectories 8 \\
+        --train-steps 5                                               # smoke run
+
+Last stdout line: JSON ``{"env", "seeds", "threads", "settings", "controllers": {name:
+{"mean", "median", "std", "min", "ms_per_step", "returns"}}}``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from tdm_mbrl import (
+    TrainConfig,
+    TransformerWorldModel,
+    WorldModelConfig,
+    collect,
+    train_world_model,
+)
+from tdm_mbrl.args import parse_args
+from tdm_mbrl.controllers.cem import CEM
+from tdm_mbrl.controllers.closed_loop import run_closed_loop, seed_list
+from tdm_mbrl.controllers.mppi import MPPI
+from tdm_mbrl.controllers.policy import RandomPolicy
+from tdm_mbrl.data import split_dataset
+from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, get_task
+
+CONTROLLERS = ("mppi_exact", "mppi_learned", "cem_exact", "cem_learned", "random")
+
+
+@dataclass
+class Args:
+    env: str = "Pendulum-v1"
+    """gymnasium id (exact dynamics exist for Pendulum-v1 only)"""
+    seeds: str = "0-99"
+    """reset seeds: a range "0-99" or a list "1,5,9"""
+    controllers: str = ",".join(CONTROLLERS)
+    """comma-separated subset of mppi_exact, mppi_learned, cem_exact, cem_learned, random"""
+    max_steps: int | None = None
+    """steps per episode (default: the env's time limit, 200 for Pendulum-v1)"""
+    horizon: int = 20
+    """planning horizon, MPPI and CEM"""
+    samples: int = 200
+    """MPPI candidate sequences per iteration"""
+    temperature: float = 0.2
+    """MPPI softmax temperature on imagined returns"""
+    noise_sigma: float = 2.0
+    """MPPI sampling std"""
+    iterations: int = 1
+    """MPPI iterations per control step"""
+    cem_samples: int = 100
+    """CEM candidate sequences per iteration"""
+    cem_elites: int = 10
+    """CEM elites per iteration"""
+    cem_iterations: int = 2
+    """CEM iterations per control step"""
+    cem_noise_sigma: float = 1.0
+    """CEM initial std"""
+    cem_momentum: float = 0.1
+    """weight CEM keeps on the previous mean and std"""
+    planner_seed: int = 0
+    """seed of the planners' random generators"""
+    checkpoint: str | None = None
+    """TransformerWorldModel checkpoint; default: train one and save it to <out_dir>"""
+    real_context: int | None = None
+    """real steps the learned model's context keeps (ModelBasedEnv real_context)"""
+    train_trajectories: int = 500
+    """random-policy episodes collected to train the default model"""
+    train_steps: int = 3000
+    """optimizer steps for the default model (TrainConfig.steps)"""
+    context_length: int = 16
+    """context length of the default model"""
+    data_seed: int = 0
+    """seed for collection, split and training of the default model"""
+    out_dir: str = "outputs/closed_loop"
+    """where the default model and its data are written"""
+    device: str = "cpu"
+    """torch device for the models and the planners"""
+    threads: int = 2
+    """torch.set_num_threads"""
+    progress: bool = True
+    """tqdm bars on stderr"""
+
+
+def train_default_model(args: Args) -> tuple[TransformerWorldModel, str]:
+    """Collect random-policy data and train a transformer with the default TrainConfig."""
+    task = get_task(args.env)
+    out = Path(args.out_dir)
+    data_path = out / "data" / f"{args.env}_n{args.train_trajectories}_s{args.data_seed}"
+    data = collect(
+        args.env,
+        args.train_trajectories,
+        policy="random",
+        seed=args.data_seed,
+        path=data_path,
+        progress=args.progress,
+    )
+    train, val = split_dataset(data, fractions=(0.95, 0.05), seed=args.data_seed)
+    config = WorldModelConfig(
+        obs_dim=task.obs_dim, action_dim=task.action_dim, context_length=args.context_length
+    )
+    model = TransformerWorldModel(config)
+    cfg = TrainConfig(
+        steps=args.train_steps, seed=args.data_seed, device=args.device, progress=args.progress
+    )
+    train_world_model(model, train, cfg, val_dataset=val)
+    path = out / f"transformer_{args.env}.pt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(path, data_path=str(data_path), train_steps=args.train_steps)
+    return model, str(path)
+
+
+def make_controller(name: str, args: Args, learned: TransformerWorldModel | None) -> Any:
+    if name == "random":
+        return RandomPolicy(args.env, seed=args.planner_seed, device=args.device)
+    planner, dynamics = name.split("_")
+    if dynamics == "exact":
+        if args.env != "Pendulum-v1":
+            raise ValueError(f"exact dynamics exist for Pendulum-v1 only, not {args.env}")
+        env = ModelBasedEnv(PendulumDynamics(), args.env, device=args.device)
+    else:
+        if learned is None:
+            raise ValueError(f"{name} needs a learned model")
+        env = ModelBasedEnv(learned, args.env, device=args.device, real_context=args.real_context)
+    if planner == "mppi":
+        return MPPI(
+            env,
+            horizon=args.horizon,
+            num_samples=args.samples,
+            temperature=args.temperature,
+            noise_sigma=args.noise_sigma,
+            iterations=args.iterations,
+            seed=args.planner_seed,
+        )
+    return CEM(
+        env,
+        horizon=args.horizon,
+        num_samples=args.cem_samples,
+        num_elites=args.cem_elites,
+        noise_sigma=args.cem_noise_sigma,
+        iterations=args.cem_iterations,
+        momentum=args.cem_momentum,
+        seed=args.planner_seed,
+    )
+
+
+def main(args: Args) -> dict[str, Any]:
+    torch.set_num_threads(args.threads)
+    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+    unknown = sorted(set(names) - set(CONTROLLERS))
+    if unknown:
+        raise ValueError(f"unknown controllers {unknown}; known: {', '.join(CONTROLLERS)}")
+    seeds = seed_list(args.seeds)
+    result: dict[str, Any] = {"env": args.env, "seeds": seeds, "threads": args.threads}
+    learned = None
+    if any(n.endswith("_learned") for n in names):
+        if args.checkpoint:
+            learned, checkpoint = TransformerWorldModel.load(args.checkpoint), args.checkpoint
+        else:
+            t0 = time.perf_counter()
+            learned, checkpoint = train_default_model(args)
+            result["train_s"] = time.perf_counter() - t0
+        learned = learned.to(args.device).eval()
+        result["checkpoint"] = checkpoint
+    result["settings"] = asdict(args)
+    result["controllers"] = {}
+    for name in names:
+        controller = make_controller(name, args, learned)
+        res = run_closed_loop(
+            args.env, controller, seeds, max_steps=args.max_steps, progress=args.progress
+        )
+        result["controllers"][name] = res.summary()
+    return result
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(parse_args(Args))))
