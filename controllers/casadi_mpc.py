@@ -14,9 +14,10 @@ from typing import Any, Literal
 import casadi as ca
 import numpy as np
 import torch
-from tdm_mbrl.envs.pendulum import PendulumParams, angle_normalize, pendulum_step
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+
+from tdm_mbrl.envs.pendulum import PendulumParams, angle_normalize, pendulum_step
 
 AngleCost = Literal["cos", "poly", "wrapped"]
 Restarts = Literal["never", "first", "stuck", "always"]
@@ -60,7 +61,11 @@ class CasadiPendulumMPC(TensorDictModuleBase):
     When no solve converges (an exception or a non-success IPOPT status), the controller plays
     the last good plan shifted by one step and counts the step in ``failures``; with no plan
     left it plays an energy-pumping torque. ``last_status`` is the IPOPT ``return_status`` of
-    the step and ``stats`` holds one dict per step.
+    the step and ``stats`` holds one dict per step (status, success, fallback, solves,
+    iterations, cost, solve_ms). After each step ``planned_actions`` ``(H,)`` and
+    ``predicted_states`` ``(H + 1, 2)`` (rows ``[th, thdot]``, row 0 the measured state) hold
+    the plan. ``solver`` is the CasADi ``nlpsol`` used for the warm-started solve; it may be
+    replaced by another with the same NLP (e.g. built with other IPOPT options).
 
     Args:
         horizon: number of predicted steps ``H`` (``dt = 0.05``).
@@ -75,8 +80,8 @@ class CasadiPendulumMPC(TensorDictModuleBase):
         warm_start_duals: also warm-start IPOPT's multipliers (``warm_start_init_point``).
         max_iter: IPOPT iteration limit; ``max_iter=0`` makes every solve fail (for tests).
         tol: IPOPT convergence tolerance.
-        speed_penalty: L1 weight on the speed-bound slack (see ``_build``).
-        params: the pendulum constants.
+        speed_penalty: L1 weight on the slack of the soft bound ``|thdot| <= 8``.
+        params: the pendulum constants (default: Pendulum-v1's).
         device: device of the action tensor written by ``forward`` (default: the
             observation's device).
 
@@ -92,17 +97,17 @@ class CasadiPendulumMPC(TensorDictModuleBase):
 
     def __init__(
         self,
-        horizon: int = 40,
+        horizon: int = 60,
         *,
         terminal_weight: float = 10.0,
         angle_cost: AngleCost = "poly",
         restarts: Restarts = "stuck",
         stuck_angle: float = 0.5,
-        warm_start_duals: bool = False,
+        warm_start_duals: bool = True,
         max_iter: int = 200,
         tol: float = 1e-6,
         speed_penalty: float = 100.0,
-        params: PendulumParams = PendulumParams(),
+        params: PendulumParams | None = None,
         device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
@@ -119,7 +124,7 @@ class CasadiPendulumMPC(TensorDictModuleBase):
         self.in_keys = ["observation"]
         self.out_keys = ["action"]
         self.horizon = horizon
-        self.params = params
+        self.params = PendulumParams() if params is None else params
         self.device = None if device is None else torch.device(device)
         self.restarts = restarts
         self._cos_stuck = math.cos(stuck_angle)
@@ -149,14 +154,17 @@ class CasadiPendulumMPC(TensorDictModuleBase):
         th = ca.horzcat(x0[0], th_next[:-1])  # (1, H): th_0..th_{H-1}
         w = ca.horzcat(x0[1], w_next[:-1])
 
-        # Pendulum-v1 clips u to +-2 and the new speed to +-8. Both clips are replaced by
-        # constraints with an identity clip: u has box bounds +-2, and |thdot_{k+1}| <= 8 is a
-        # state bound, so on the feasible set the clip is inactive and the identity equations
-        # are exactly Gymnasium's step (no smoothing error anywhere), while the NLP stays
-        # smooth. An optimal swing-up never needs the clip: starting upright at rest the
-        # pendulum reaches only sqrt(60) ~ 7.75 rad/s at the bottom. The speed bound is soft
-        # (an exact L1 penalty on a slack) so that a start that cannot avoid overspeed, e.g.
-        # thdot = 8 while gravity accelerates, still gives a feasible NLP instead of a failure.
+        # Pendulum-v1 clips u to +-2 and the new speed to +-8. Both clips become constraints
+        # and the equations use an identity clip: u has box bounds +-2 and |thdot_{k+1}| <= 8
+        # is a state bound, so on the feasible set neither clip is active and the identity
+        # equations are exactly Gymnasium's step (no smoothing error anywhere), while the NLP
+        # stays smooth. A plan may ride the bound (thdot = 8 exactly), where the clipped and
+        # unclipped steps agree; it only loses the option of letting the clip brake the
+        # pendulum, which a good swing-up does not need (from upright at rest the pendulum
+        # reaches sqrt(60) ~ 7.75 rad/s at the bottom). On 100 real episodes the first
+        # predicted state matched Gymnasium's to 3e-7 (benchmarks/casadi_mpc.py). The bound is
+        # soft, an exact L1 penalty on a slack, so that a start that cannot avoid overspeed
+        # (thdot = 8 while gravity accelerates) still gives a feasible NLP, not a failure.
         f_th, f_w = pendulum_step(th, w, u, sin=ca.sin, clip=lambda x, lo, hi: x, params=p)
         g = ca.vertcat(th_next - f_th, w_next - f_w, w_next - slack, w_next + slack)
         g = ca.reshape(g, -1, 1)  # per stage: 4 constraints, interleaved like z
