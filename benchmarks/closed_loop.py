@@ -24,20 +24,14 @@ from typing import Any
 
 import torch
 
-from tdm_mbrl import (
-    TrainConfig,
-    TransformerWorldModel,
-    WorldModelConfig,
-    collect,
-    train_world_model,
-)
+from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers.cem import CEM
 from tdm_mbrl.controllers.closed_loop import run_closed_loop, seed_list
 from tdm_mbrl.controllers.mppi import MPPI
 from tdm_mbrl.controllers.policy import RandomPolicy
-from tdm_mbrl.data import split_dataset
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, get_task
+from tdm_mbrl.pipeline import train_or_load_world_model
 
 CONTROLLERS = ("mppi_exact", "mppi_learned", "cem_exact", "cem_learned", "random")
 
@@ -76,14 +70,20 @@ class Args:
     """seed of the planners' random generators"""
     checkpoint: str | None = None
     """TransformerWorldModel checkpoint; default: train one and save it to <out_dir>"""
-    real_context: int | None = None
+    real_context: int | None = 8
     """real steps the learned model's context keeps (ModelBasedEnv real_context)"""
-    train_trajectories: int = 500
+    train_trajectories: int = 1000
     """random-policy episodes collected to train the default model"""
     train_steps: int = 3000
     """optimizer steps for the default model (TrainConfig.steps)"""
-    context_length: int = 16
-    """context length of the default model"""
+    context_length: int = 32
+    """context length of the default model (>= real_context + horizon - 1 stays on the cache)"""
+    n_layer: int = 2
+    """layers of the default model"""
+    n_head: int = 4
+    """attention heads of the default model"""
+    n_embd: int = 64
+    """embedding width of the default model"""
     data_seed: int = 0
     """seed for collection, split and training of the default model"""
     out_dir: str = "outputs/closed_loop"
@@ -97,30 +97,35 @@ class Args:
 
 
 def train_default_model(args: Args) -> tuple[TransformerWorldModel, str]:
-    """Collect random-policy data and train a transformer with the default TrainConfig."""
+    """The default world model: random-policy data, then training; both cached on disk."""
     task = get_task(args.env)
-    out = Path(args.out_dir)
-    data_path = out / "data" / f"{args.env}_n{args.train_trajectories}_s{args.data_seed}"
-    data = collect(
-        args.env,
-        args.train_trajectories,
-        policy="random",
+    config = WorldModelConfig(
+        obs_dim=task.obs_dim,
+        action_dim=task.action_dim,
+        context_length=args.context_length,
+        n_layer=args.n_layer,
+        n_head=args.n_head,
+        n_embd=args.n_embd,
+    )
+    cfg = TrainConfig(
+        steps=args.train_steps,
+        warmup_steps=min(100, args.train_steps // 10),
+        val_every=max(1, args.train_steps // 10),
         seed=args.data_seed,
-        path=data_path,
+        device=args.device,
         progress=args.progress,
     )
-    train, val = split_dataset(data, fractions=(0.95, 0.05), seed=args.data_seed)
-    config = WorldModelConfig(
-        obs_dim=task.obs_dim, action_dim=task.action_dim, context_length=args.context_length
+    path = Path(args.out_dir) / f"transformer_{args.env}.pt"
+    model, _ = train_or_load_world_model(
+        args.env,
+        config,
+        cfg,
+        args.train_trajectories,
+        Path(args.out_dir) / "data",
+        path,
+        seed=args.data_seed,
+        progress=args.progress,
     )
-    model = TransformerWorldModel(config)
-    cfg = TrainConfig(
-        steps=args.train_steps, seed=args.data_seed, device=args.device, progress=args.progress
-    )
-    train_world_model(model, train, cfg, val_dataset=val)
-    path = out / f"transformer_{args.env}.pt"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    model.save(path, data_path=str(data_path), train_steps=args.train_steps)
     return model, str(path)
 
 
@@ -169,7 +174,8 @@ def main(args: Args) -> dict[str, Any]:
     learned = None
     if any(n.endswith("_learned") for n in names):
         if args.checkpoint:
-            learned, checkpoint = TransformerWorldModel.load(args.checkpoint), args.checkpoint
+            learned = TransformerWorldModel.load(args.checkpoint, map_location=args.device)
+            checkpoint = args.checkpoint
         else:
             t0 = time.perf_counter()
             learned, checkpoint = train_default_model(args)

@@ -42,15 +42,15 @@ from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 class Args:
     env: str = "Pendulum-v1"
     """gymnasium id of the task"""
-    num_trajectories: int = 500
+    num_trajectories: int = 2000
     """random-policy episodes to collect (split by trajectory into train/val/test)"""
     episode_steps: int | None = None
     """steps per episode (default: the task's time limit, 200 for Pendulum-v1)"""
     val_fraction: float = 0.05
     """fraction of trajectories for validation during training"""
-    test_fraction: float = 0.2
+    test_fraction: float = 0.05
     """fraction of trajectories held out for the evaluation"""
-    steps: int = 2000
+    steps: int = 15000
     """optimizer steps, for the transformer and the MLP alike"""
     batch_size: int = 64
     """transformer windows per step; the MLP gets batch_size * context_length transitions"""

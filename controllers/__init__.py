@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from tdm_mbrl.controllers.cem import CEM
-from tdm_mbrl.controllers.closed_loop import ClosedLoopResult, run_closed_loop
+from tdm_mbrl.controllers.closed_loop import ClosedLoopResult, run_closed_loop, seed_list
 from tdm_mbrl.controllers.mppi import MPPI
 from tdm_mbrl.controllers.optim import CEMOptimizer, MPPIOptimizer
 from tdm_mbrl.controllers.policy import PlanningPolicy, RandomPolicy
@@ -24,6 +24,7 @@ __all__ = [
     "PlanningPolicy",
     "RandomPolicy",
     "run_closed_loop",
+    "seed_list",
 ]
 
 

@@ -51,8 +51,8 @@ class Args:
     """training windows per step"""
     lr: float = 1e-3
     """peak learning rate"""
-    context_length: int = 40
-    """model window in steps; must hold real_context + horizon - 1"""
+    context_length: int = 32
+    """model window in steps; at least real_context + horizon - 1 keeps plans on the KV cache"""
     real_context: int = 8
     """real steps of history the planner conditions on"""
     n_layer: int = 2
@@ -61,17 +61,17 @@ class Args:
     """attention heads"""
     n_embd: int = 64
     """embedding width"""
-    horizon: int = 30
+    horizon: int = 20
     """MPPI planning horizon"""
-    num_samples: int = 128
+    num_samples: int = 200
     """MPPI candidate sequences per iteration"""
-    temperature: float = 1.0
+    temperature: float = 0.2
     """MPPI softmax temperature on imagined returns"""
-    noise_sigma: float = 1.0
+    noise_sigma: float = 2.0
     """MPPI sampling std of the torque"""
     iterations: int = 1
     """MPPI iterations per control step"""
-    casadi_horizon: int = 40
+    casadi_horizon: int = 60
     """CasADi NMPC horizon"""
     max_steps: int | None = None
     """steps per closed-loop episode (default: the env's 200)"""

@@ -21,6 +21,16 @@ _EXPORTS = {
     "collect": "tdm_mbrl.data",
     "load_dataset": "tdm_mbrl.data",
     "split_dataset": "tdm_mbrl.data",
+    "dataset_meta": "tdm_mbrl.data",
+    "check_dataset": "tdm_mbrl.data",
+    "ConstantModel": "tdm_mbrl.baselines",
+    "ZeroDeltaModel": "tdm_mbrl.baselines",
+    "MLPDynamics": "tdm_mbrl.baselines",
+    "MLPEnsemble": "tdm_mbrl.baselines",
+    "evaluate_models": "tdm_mbrl.evaluate",
+    "paper_protocol": "tdm_mbrl.evaluate",
+    "horizon_errors": "tdm_mbrl.evaluate",
+    "train_or_load_world_model": "tdm_mbrl.pipeline",
 }
 
 __all__ = sorted(_EXPORTS)
