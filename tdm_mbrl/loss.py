@@ -71,7 +71,9 @@ class WorldModelLoss(LossModule):
         torch.Size([])
     """
 
-    def __init__(self, world_model: DynamicsModel, slice_len: int | None = None, kstep: int = 0) -> None:
+    def __init__(
+        self, world_model: DynamicsModel, slice_len: int | None = None, kstep: int = 0
+    ) -> None:
         super().__init__()
         self.world_model = world_model
         self.slice_len = slice_len
