@@ -7,7 +7,7 @@
    NMPC on the analytic dynamics, and random actions,
 4. prints a table, writes results.json, plots and a GIF of one learned-model swing-up.
 
-    python examples/mppi_pendulum.py            # defaults: about 15 minutes on 2 CPU cores
+    python examples/mppi_pendulum.py            # defaults: under 10 minutes on 2 CPU cores
     python examples/mppi_pendulum.py --quick    # smoke run, well under a minute
 """
 
@@ -41,7 +41,7 @@ ENV_ID = "Pendulum-v1"
 class Args:
     out_dir: str = "outputs/mppi_pendulum"
     """where data, checkpoint, results.json and figures go"""
-    seeds: str = "0-19"
+    seeds: str = "0-49"
     """closed-loop episodes: reset seeds, e.g. 0-19 or 0,4,7"""
     num_trajectories: int = 1000
     """random-action trajectories to train on (200 steps each)"""
@@ -139,11 +139,12 @@ def plot_episode(results: dict, path: Path, dt: float) -> None:
 
 
 def plot_returns(summary: dict, seeds: list[int], path: Path) -> None:
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    styles = {"mppi_learned": "o-", "mppi_exact": "x--", "casadi": "s:", "random": ".-"}
     for name, s in summary.items():
-        ax.plot(seeds, s["returns"], "o-", ms=3, label=name)
-    ax.set(xlabel="seed", ylabel="episode return")
-    ax.legend()
+        ax.plot(seeds, s["returns"], styles.get(name, "o-"), ms=4, lw=1, label=name)
+    ax.set(xlabel="seed (identical start for every controller)", ylabel="episode return")
+    ax.legend(ncols=len(summary), loc="upper center", bbox_to_anchor=(0.5, -0.15), fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
