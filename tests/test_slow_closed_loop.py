@@ -1,0 +1,42 @@
+"""End to end: data, training, and learned-model MPPI against exact-dynamics MPPI (slow)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tdm_mbrl.controllers import MPPI, RandomPolicy, run_closed_loop
+from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
+from tdm_mbrl.pipeline import train_or_load_world_model
+from tdm_mbrl.train import TrainConfig
+from tdm_mbrl.world_model import WorldModelConfig
+
+
+@pytest.mark.slow
+def test_learned_mppi_swings_up_like_exact_mppi(tmp_path):
+    cfg = WorldModelConfig(obs_dim=3, action_dim=1, context_length=32, n_layer=2, n_embd=64)
+    train = TrainConfig(steps=1500, warmup_steps=100, val_every=500, progress=False)
+    model, _ = train_or_load_world_model(
+        "Pendulum-v1", cfg, train, 500, tmp_path / "data", tmp_path / "model.pt", progress=False
+    )
+    planner = dict(horizon=20, num_samples=200, temperature=0.2, noise_sigma=2.0, seed=0)
+    seeds = "0-3"
+    learned = run_closed_loop(
+        "Pendulum-v1",
+        MPPI(ModelBasedEnv(model, "Pendulum-v1", real_context=8), **planner),
+        seeds,
+        progress=False,
+    )
+    exact = run_closed_loop(
+        "Pendulum-v1",
+        MPPI(ModelBasedEnv(PendulumDynamics(), "Pendulum-v1"), **planner),
+        seeds,
+        progress=False,
+    )
+    random = run_closed_loop("Pendulum-v1", RandomPolicy("Pendulum-v1"), seeds, progress=False)
+    assert learned.returns.mean() >= 1.1 * exact.returns.mean()  # within 10 % (returns < 0)
+    assert learned.returns.mean() > 0.3 * random.returns.mean()
+    final_angle = [
+        np.arctan2(t["observations"][-1, 1], t["observations"][-1, 0]) for t in learned.trajectories
+    ]
+    assert np.all(np.abs(final_angle) < 0.2)  # every episode ends upright
