@@ -9,7 +9,6 @@ has the same trainable interface as the transformer (``predict_delta``, ``normal
 from __future__ import annotations
 
 import dataclasses
-import inspect
 from pathlib import Path
 from typing import Any
 
@@ -144,37 +143,6 @@ class MLPDynamics(DynamicsModel):
     def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
         return obs + self.normalizer.denorm_delta(self.predict_delta(obs, action, mask))
 
-    @torch.no_grad()
-    def imagine(
-        self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor | None = None
-    ) -> Tensor:
-        # Markov: only the current observation matters, so skip the generic re-encoding.
-        self.check_inputs(obs, actions)
-        n, h, _ = actions.shape
-        x = obs[:, -1:].expand(n, 1, self.obs_dim)  # (N, 1, O)
-        preds = []
-        for k in range(h):
-            x = self.predict_next(x, actions[:, k : k + 1])
-            preds.append(x)
-        return torch.cat(preds, dim=1)  # (N, H, O)
-
-    def configure_optimizers(
-        self,
-        weight_decay: float,
-        learning_rate: float,
-        betas: tuple[float, float],
-        device_type: str,
-    ) -> torch.optim.AdamW:
-        """AdamW with weight decay on weight matrices only (not biases or norms), as nanoGPT."""
-        params = [p for p in self.parameters() if p.requires_grad]
-        groups = [
-            {"params": [p for p in params if p.dim() >= 2], "weight_decay": weight_decay},
-            {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0},
-        ]
-        fused = device_type == "cuda" and "fused" in inspect.signature(torch.optim.AdamW).parameters
-        extra = {"fused": True} if fused else {}
-        return torch.optim.AdamW(groups, lr=learning_rate, betas=betas, **extra)
-
     def config(self) -> dict[str, int]:
         return {
             "obs_dim": self.obs_dim,
@@ -247,21 +215,6 @@ class MLPEnsemble(DynamicsModel):
     def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
         self.check_inputs(obs, action)
         return torch.stack([m.predict_next(obs, action, mask) for m in self.members]).mean(0)
-
-    @torch.no_grad()
-    def imagine(
-        self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor | None = None
-    ) -> Tensor:
-        # The ensemble mean is fed back at every step (mean propagation, not per-member
-        # trajectory sampling), so the rollout is deterministic.
-        self.check_inputs(obs, actions)
-        n, h, _ = actions.shape
-        x = obs[:, -1:].expand(n, 1, self.obs_dim)  # (N, 1, O)
-        preds = []
-        for k in range(h):
-            x = self.predict_next(x, actions[:, k : k + 1])
-            preds.append(x)
-        return torch.cat(preds, dim=1)  # (N, H, O)
 
     def fit(
         self,

@@ -6,6 +6,8 @@ learned and exact dynamics are compared through one code path.
 
 from __future__ import annotations
 
+import inspect
+
 import torch
 from torch import Tensor, nn
 
@@ -66,6 +68,42 @@ class DynamicsModel(nn.Module):
                 f"action has last dimension {action.shape[-1]}, the model expects {self.action_dim}"
             )
 
+    def check_history(self, obs: Tensor, action: Tensor, actions: Tensor) -> None:
+        """Raise a clear error when a history ``(B, T, O)``, ``(B, T-1, A)`` and candidates
+        ``(N, H, A)`` do not fit together."""
+        self.check_inputs(obs, actions)
+        if obs.dim() != 3 or actions.dim() != 3:
+            raise ValueError(
+                f"expected obs (B, T, O) and actions (N, H, A), got {tuple(obs.shape)} and "
+                f"{tuple(actions.shape)}"
+            )
+        if action.shape[-2] != obs.shape[-2] - 1:
+            raise ValueError(
+                f"history has {obs.shape[-2]} observations and {action.shape[-2]} actions; "
+                "expected one action fewer than observations"
+            )
+        if obs.shape[0] not in (1, actions.shape[0]):
+            raise ValueError(
+                f"history batch {obs.shape[0]} must be 1 or match the {actions.shape[0]} candidates"
+            )
+
+    def configure_optimizers(
+        self,
+        weight_decay: float,
+        learning_rate: float,
+        betas: tuple[float, float],
+        device_type: str,
+    ) -> torch.optim.AdamW:
+        """AdamW with decay on weight matrices only, not on biases or norms (nanoGPT's split)."""
+        params = [p for p in self.parameters() if p.requires_grad]
+        groups = [
+            {"params": [p for p in params if p.dim() >= 2], "weight_decay": weight_decay},
+            {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0},
+        ]
+        fused = device_type == "cuda" and "fused" in inspect.signature(torch.optim.AdamW).parameters
+        extra = {"fused": True} if fused else {}
+        return torch.optim.AdamW(groups, lr=learning_rate, betas=betas, **extra)
+
     @torch.no_grad()
     def imagine(
         self,
@@ -88,13 +126,15 @@ class DynamicsModel(nn.Module):
         This reference implementation re-encodes the last ``context_length`` steps at every
         imagined step.
         """
+        self.check_history(obs, action, actions)
         n, h, _ = actions.shape
-        self.check_inputs(obs, actions)
-        if action.shape[-2] != obs.shape[-2] - 1:
-            raise ValueError(
-                f"history has {obs.shape[-2]} observations and {action.shape[-2]} actions; "
-                "expected one action fewer than observations"
-            )
+        if self.context_length == 1:  # Markov: only the current observation matters
+            x = obs[:, -1:].expand(n, 1, self.obs_dim)  # (N, 1, O)
+            steps = []
+            for k in range(h):
+                x = self.predict_next(x, actions[:, k : k + 1])
+                steps.append(x)
+            return torch.cat(steps, dim=1)  # (N, H, O)
         b, t, _ = obs.shape
         if mask is None:
             mask = torch.ones(b, t, dtype=torch.bool, device=obs.device)

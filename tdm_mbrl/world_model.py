@@ -15,7 +15,6 @@ training (windows of ``context_length`` steps) and at inference.
 
 from __future__ import annotations
 
-import inspect
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -339,16 +338,9 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         ``context_length`` steps, which is what the model's semantics require, so the result
         equals :meth:`DynamicsModel.imagine` in all cases.
         """
-        self.check_inputs(obs, actions)
-        if action.shape[-2] != obs.shape[-2] - 1:
-            raise ValueError(
-                f"history has {obs.shape[-2]} observations and {action.shape[-2]} actions; "
-                "expected one action fewer than observations"
-            )
+        self.check_history(obs, action, actions)
         b, t, _ = obs.shape
         n, h, _ = actions.shape
-        if b not in (1, n):
-            raise ValueError(f"history batch {b} must be 1 or match the {n} candidates")
         length = self.context_length
         if mask is None:
             mask = torch.ones(b, t, dtype=torch.bool, device=obs.device)
@@ -461,27 +453,6 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         for block, cache in zip(self.blocks, caches, strict=True):
             x = block.decode(x, rope, cache, slot, bias)
         return x
-
-    # ------------------------------------------------------------------ training helpers
-    def configure_optimizers(
-        self,
-        weight_decay: float,
-        learning_rate: float,
-        betas: tuple[float, float],
-        device_type: str,
-    ) -> torch.optim.AdamW:
-        """AdamW with decay on matrices only (nanoGPT's split)."""
-        params = [p for p in self.parameters() if p.requires_grad]
-        decay = [p for p in params if p.dim() >= 2]
-        no_decay = [p for p in params if p.dim() < 2]
-        groups = [
-            {"params": decay, "weight_decay": weight_decay},
-            {"params": no_decay, "weight_decay": 0.0},
-        ]
-        fused = device_type == "cuda" and "fused" in inspect.signature(torch.optim.AdamW).parameters
-        return torch.optim.AdamW(
-            groups, lr=learning_rate, betas=betas, **({"fused": True} if fused else {})
-        )
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: str | Path, **extra: object) -> None:
