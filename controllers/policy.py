@@ -85,7 +85,9 @@ class PlanningPolicy(_ActionPolicy):
     At every call the policy updates its real context (``env.reset`` on the first call after
     :meth:`reset`, then ``env.observe(state, last_action, observation)``), maximizes the sum of
     imagined rewards ``env.imagine(state, actions)[("next", "reward")]`` over ``(N, H, A)``
-    candidate sequences, and returns the first action of the plan. Use :class:`MPPI` or
+    candidate sequences, and returns the first action of the plan. On a discrete task the
+    optimizer searches the continuous relaxation ``[0, 1]^A`` and every candidate step is
+    scored as the one-hot of its argmax. Use :class:`MPPI` or
     :class:`CEM` rather than this class directly.
 
     Call :meth:`reset` at every episode start (:func:`run_closed_loop` does), or put TorchRL's
@@ -137,6 +139,10 @@ class PlanningPolicy(_ActionPolicy):
         """Imagined return of each ``(N, H, A)`` candidate from ``state``, shape ``(N,)``."""
         # The env makes termination absorbing (later steps earn task.terminal_reward) and scores
         # non-finite predictions -inf, so the plain sum is the imagined return.
+        if self.task.discrete:
+            # Relaxed candidates are scored by the one-hot action they stand for, so the model
+            # only ever sees the one-hots it was trained on.
+            actions = _one_hot_argmax(actions)
         reward = self.env.imagine(state, actions).get(("next", "reward"))  # (N, H, 1)
         return reward.sum(dim=(1, 2))  # (N,)
 

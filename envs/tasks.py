@@ -114,18 +114,39 @@ class AcrobotTask(Task):
 
     Reward -1 per step, 0 on the step that reaches the goal height
     ``-cos th1 - cos(th1 + th2) > 1``, which also terminates the episode.
+
+    Gymnasium's reward is flat until the goal is reached, so a planner whose horizon falls
+    short of the goal sees no difference between candidates. ``height_weight > 0`` adds
+    ``height_weight * tip_height(next_obs)`` to every step's reward: a shaped planning
+    objective. The closed-loop return is still scored by the real env with Gymnasium's reward.
+
+    Example:
+        >>> import dataclasses, torch
+        >>> task = dataclasses.replace(get_task("Acrobot-v1"), height_weight=0.5)
+        >>> hanging = torch.tensor([[1.0, 0.0, 1.0, 0.0, 0.0, 0.0]])
+        >>> task.reward_fn(hanging, torch.zeros(1, 3), hanging)  # -1 + 0.5 * (-2)
+        tensor([-2.])
     """
 
     goal_height: float = 1.0
+    height_weight: float = 0.0
+
+    @staticmethod
+    def tip_height(obs: Tensor) -> Tensor:
+        """Height of the free end, ``-cos th1 - cos(th1 + th2)`` in ``[-2, 2]``, ``(...,)``."""
+        c1, s1, c2, s2 = (obs[..., i] for i in range(4))
+        # cos(th1 + th2) expanded, so no angle has to be recovered from the observation.
+        return -c1 - (c1 * c2 - s1 * s2)
 
     def termination_fn(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
-        c1, s1, c2, s2 = (next_obs[..., i] for i in range(4))
-        # cos(th1 + th2) expanded, so no angle has to be recovered from the observation.
-        return -c1 - (c1 * c2 - s1 * s2) > self.goal_height
+        return self.tip_height(next_obs) > self.goal_height
 
     def reward_fn(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         done = self.termination_fn(obs, action, next_obs)
-        return torch.where(done, 0.0, -1.0).to(next_obs.dtype)
+        reward = torch.where(done, 0.0, -1.0).to(next_obs.dtype)
+        if self.height_weight:
+            reward = reward + self.height_weight * self.tip_height(next_obs)
+        return reward
 
 
 @dataclass(frozen=True, eq=False)

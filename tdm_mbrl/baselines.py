@@ -198,6 +198,7 @@ class MLPEnsemble(DynamicsModel):
         if members < 1:
             raise ValueError(f"an ensemble needs at least one member, got {members}")
         self.obs_dim, self.action_dim, self.context_length = obs_dim, action_dim, 1
+        self.hidden, self.layers = hidden, layers
         # Each member gets its own copy of the statistics, so it stays a standalone model.
         self.members = nn.ModuleList(
             [
@@ -215,6 +216,36 @@ class MLPEnsemble(DynamicsModel):
     def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
         self.check_inputs(obs, action)
         return torch.stack([m.predict_next(obs, action, mask) for m in self.members]).mean(0)
+
+    def config(self) -> dict[str, int]:
+        return {
+            "members": len(self.members),
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "hidden": self.hidden,
+            "layers": self.layers,
+        }
+
+    def save(self, path: str | Path, **extra: object) -> None:
+        """Save config, every member's weights and normalizer, and extra provenance to one file."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
+        torch.save(
+            {"kind": "MLPEnsemble", "config": self.config(), "state_dict": state, "extra": extra},
+            path,
+        )
+
+    @classmethod
+    def load(cls, path: str | Path, map_location: Any = None) -> MLPEnsemble:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        if not isinstance(ckpt, dict) or ckpt.get("kind") != "MLPEnsemble":
+            kind = ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__
+            raise ValueError(f"{path} is not an MLPEnsemble checkpoint (kind={kind!r})")
+        model = cls(**ckpt["config"])
+        model.load_state_dict(ckpt["state_dict"])
+        model.checkpoint_extra = ckpt.get("extra", {})
+        return model
 
     def fit(
         self,

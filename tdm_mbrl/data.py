@@ -83,6 +83,7 @@ __all__ = [
     "check_dataset",
     "collect",
     "dataset_meta",
+    "episodes_to_dataset",
     "gym_kwargs",
     "known_env_ids",
     "load_dataset",
@@ -847,6 +848,97 @@ def split_dataset(
         parts.append(td[idx])
         start += c
     return tuple(parts)
+
+
+def episodes_to_dataset(
+    episodes: Sequence[dict[str, np.ndarray]],
+    horizon: int,
+    terminated: Sequence[bool] | None = None,
+    first_episode: int = 0,
+) -> TensorDict:
+    """Closed-loop episodes as a dataset ``[N, horizon]`` with :func:`collect`'s keys.
+
+    Each episode (``"observations" (T+1, O)``, ``"actions" (T, A)``, ``"rewards" (T,)``, as in
+    :attr:`~tdm_mbrl.controllers.ClosedLoopResult.trajectories`) is cut into consecutive
+    pieces of ``horizon`` steps; the last piece is padded as :func:`collect` pads (the last
+    observation repeated, zero action, ``mask`` False). So data gathered by a controller can
+    be concatenated with random-policy data and trained on with the same loop.
+
+    Args:
+        episodes: the episodes, each at least one step long.
+        horizon: steps per row of the dataset.
+        terminated: per episode, whether its last step was a termination (default: none).
+        first_episode: ``"episode"`` index given to the first episode's rows.
+
+    Example:
+        >>> ep = {"observations": np.zeros((6, 3)), "actions": np.zeros((5, 1)),
+        ...       "rewards": np.zeros(5)}
+        >>> td = episodes_to_dataset([ep], horizon=4)
+        >>> td.batch_size, td["mask"].sum().item()
+        (torch.Size([2, 4]), 5)
+    """
+    import torch
+
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    if not episodes:
+        raise ValueError("episodes_to_dataset needs at least one episode")
+    terminated = [False] * len(episodes) if terminated is None else list(terminated)
+    if len(terminated) != len(episodes):
+        raise ValueError(f"{len(terminated)} terminated flags for {len(episodes)} episodes")
+    rows: list[dict[str, np.ndarray]] = []
+    for e, (ep, term) in enumerate(zip(episodes, terminated, strict=True)):
+        obs = np.asarray(ep["observations"], dtype=np.float32)
+        act = np.asarray(ep["actions"], dtype=np.float32)
+        rew = np.asarray(ep.get("rewards", np.zeros(len(act))), dtype=np.float32)
+        t = act.shape[0]
+        if t < 1 or obs.ndim != 2 or act.ndim != 2 or obs.shape[0] != t + 1 or rew.shape != (t,):
+            raise ValueError(
+                f"episode {e}: expected observations (T+1, O), actions (T, A) and rewards (T,) "
+                f"with T >= 1, got {obs.shape}, {act.shape} and {rew.shape}"
+            )
+        for name, x in (("observations", obs), ("actions", act), ("rewards", rew)):
+            if not np.isfinite(x).all():
+                raise ValueError(f"episode {e}: {name} contain NaN or inf")
+        for lo in range(0, t, horizon):
+            k = min(horizon, t - lo)
+            pad = horizon - k
+            last = obs[lo + k]
+            cur = np.concatenate([obs[lo : lo + k], np.repeat(last[None], pad, 0)])
+            nxt = np.concatenate([obs[lo + 1 : lo + k + 1], np.repeat(last[None], pad, 0)])
+            ended = np.zeros(horizon, dtype=bool)
+            ended[k - 1 :] = lo + k == t
+            term_flags = ended & bool(term)
+            rows.append(
+                {
+                    "observation": cur,
+                    "action": np.concatenate([act[lo : lo + k], np.zeros((pad, act.shape[1]))]),
+                    "next_observation": nxt,
+                    "reward": np.concatenate([rew[lo : lo + k], np.zeros(pad)])[:, None],
+                    "terminated": term_flags[:, None],
+                    "truncated": (ended & ~term_flags)[:, None],
+                    "mask": np.arange(horizon) < k,
+                    "episode": np.full(horizon, first_episode + e),
+                    "step": lo + np.arange(horizon),
+                }
+            )
+    out = _template(obs.shape[1], act.shape[1]).expand(len(rows), horizon).clone()
+    for key, name in [
+        ("observation", "observation"),
+        ("action", "action"),
+        (("next", "observation"), "next_observation"),
+        (("next", "reward"), "reward"),
+        (("next", "terminated"), "terminated"),
+        (("next", "truncated"), "truncated"),
+        ("mask", "mask"),
+        ("episode", "episode"),
+        ("step", "step"),
+    ]:
+        value = np.stack([r[name] for r in rows])
+        out.set(key, torch.from_numpy(value).to(out.get(key).dtype))
+    out.set(("next", "done"), out.get(("next", "terminated")) | out.get(("next", "truncated")))
+    out.set("reset_seed", torch.full((len(rows), horizon), -1, dtype=torch.int64))
+    return out
 
 
 def check_dataset(td: TensorDict) -> None:

@@ -18,11 +18,26 @@ def _masked_mean(err: Tensor, mask: Tensor | None) -> Tensor:
     return (err * mask).sum() / mask.sum().clamp_min(1.0)
 
 
-def world_model_loss(model: DynamicsModel, td: TensorDictBase, kstep: int = 0) -> TensorDict:
+#: Elementwise losses on normalized deltas: the paper compares MSE with smooth L1 (its Fig. 5).
+LOSS_FUNCTIONS = ("mse", "smooth_l1")
+
+
+def _elementwise(pred: Tensor, target: Tensor, loss: str) -> Tensor:
+    if loss == "mse":
+        return (pred - target) ** 2
+    if loss == "smooth_l1":
+        return torch.nn.functional.smooth_l1_loss(pred, target, reduction="none", beta=1.0)
+    raise ValueError(f"unknown loss {loss!r}; known: {', '.join(LOSS_FUNCTIONS)}")
+
+
+def world_model_loss(
+    model: DynamicsModel, td: TensorDictBase, kstep: int = 0, loss: str = "mse"
+) -> TensorDict:
     """Losses over windows ``td`` of shape ``[B, T]`` (``T <= model.context_length``).
 
-    ``loss_world_model`` is the MSE between the predicted and the true normalized delta
-    ``x_{t+1} - x_t`` at every step: the output at step t is scored against x_{t+1}, never x_t.
+    ``loss_world_model`` is the MSE (or, with ``loss="smooth_l1"``, the smooth L1 loss with
+    beta 1) between the predicted and the true normalized delta ``x_{t+1} - x_t`` at every
+    step: the output at step t is scored against x_{t+1}, never x_t.
     With ``kstep > 0``, ``loss_kstep`` is the normalized-state MSE of a ``kstep``-step
     open-loop rollout over the last ``kstep`` steps of each window, fed the true actions.
     """
@@ -33,7 +48,7 @@ def world_model_loss(model: DynamicsModel, td: TensorDictBase, kstep: int = 0) -
     norm = model.normalizer
     pred = model.predict_delta(obs, action, mask)  # (B, T, O)
     target = norm.norm_delta(nxt - obs)
-    out = {"loss_world_model": _masked_mean((pred - target) ** 2, mask)}
+    out = {"loss_world_model": _masked_mean(_elementwise(pred, target, loss), mask)}
     if kstep > 0:
         t = obs.shape[1]
         if kstep >= t:
@@ -72,9 +87,16 @@ class WorldModelLoss(LossModule):
     """
 
     def __init__(
-        self, world_model: DynamicsModel, slice_len: int | None = None, kstep: int = 0
+        self,
+        world_model: DynamicsModel,
+        slice_len: int | None = None,
+        kstep: int = 0,
+        loss: str = "mse",
     ) -> None:
         super().__init__()
+        if loss not in LOSS_FUNCTIONS:
+            raise ValueError(f"unknown loss {loss!r}; known: {', '.join(LOSS_FUNCTIONS)}")
+        self.loss = loss
         self.world_model = world_model
         self.slice_len = slice_len
         self.kstep = kstep
@@ -91,4 +113,4 @@ class WorldModelLoss(LossModule):
                     f"batch of {td.batch_size[0]} steps is not a multiple of slice_len={self.slice_len}"
                 )
             td = td.reshape(-1, self.slice_len)
-        return world_model_loss(self.world_model, td, self.kstep)
+        return world_model_loss(self.world_model, td, self.kstep, self.loss)

@@ -25,6 +25,27 @@ ArrayLike = Any  # numpy array, torch tensor or nested list
 OBS_NAMES = {
     "Pendulum-v1": ["cos θ", "sin θ", "θ̇"],
     "Acrobot-v1": ["cos θ1", "sin θ1", "cos θ2", "sin θ2", "θ̇1", "θ̇2"],
+    # HalfCheetah-v5 with the x position kept: qpos (9) then qvel (9).
+    "HalfCheetah-v5": [
+        "x",
+        "z",
+        "θ torso",
+        "θ bthigh",
+        "θ bshin",
+        "θ bfoot",
+        "θ fthigh",
+        "θ fshin",
+        "θ ffoot",
+        "ẋ",
+        "ż",
+        "θ̇ torso",
+        "θ̇ bthigh",
+        "θ̇ bshin",
+        "θ̇ bfoot",
+        "θ̇ fthigh",
+        "θ̇ fshin",
+        "θ̇ ffoot",
+    ],
 }
 
 
@@ -286,5 +307,57 @@ def plot_training_curves(
     ax.set_ylabel("loss (normalized delta MSE)")
     ax.set_title(title or "training curves")
     ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_returns(
+    returns: Mapping[str, ArrayLike],
+    path: str | Path,
+    title: str | None = None,
+) -> Path:
+    """Closed-loop return of every episode, one column of points per controller, with the mean."""
+    fig, ax = plt.subplots(figsize=(1.6 * max(len(returns), 2) + 2, 4))
+    for i, r in enumerate(returns.values()):
+        r = _np(r).ravel()
+        jitter = np.linspace(-0.15, 0.15, r.size) if r.size > 1 else np.zeros(1)
+        ax.plot(i + jitter, r, "o", ms=4, alpha=0.7)
+        ax.hlines(r.mean(), i - 0.3, i + 0.3, color="black", lw=2)
+        ax.annotate(f"{r.mean():.1f}", (i + 0.32, r.mean()), fontsize=8, va="center")
+    ax.set_xticks(range(len(returns)), list(returns))
+    ax.set_ylabel("episode return")
+    ax.set_title(title or "closed-loop return per episode (bar: mean)")
+    ax.grid(alpha=0.3, axis="y")
+    return _save(fig, path)
+
+
+def plot_signal(
+    signals: Mapping[str, Sequence[ArrayLike]],
+    path: str | Path,
+    ylabel: str,
+    dt: float | None = None,
+    goal: float | None = None,
+    title: str | None = None,
+) -> Path:
+    """A scalar of the closed-loop state over time (e.g. tip height), every episode of each
+    controller drawn thin in the controller's colour.
+
+    Args:
+        signals: ``{controller: [(T_e,) per episode]}``; episodes may differ in length.
+        goal: a horizontal line (e.g. Acrobot's goal height).
+    """
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for k, (name, episodes) in enumerate(signals.items()):
+        color = f"C{k}"
+        for j, y in enumerate(episodes):
+            y = _np(y).ravel()
+            time, xlabel = _time_axis(y.size, dt, start=0)
+            ax.plot(time, y, color=color, lw=1, alpha=0.7, label=name if j == 0 else None)
+    if goal is not None:
+        ax.axhline(goal, color="black", ls=":", lw=1, label=f"goal {goal:g}")
+    ax.set_xlabel(xlabel if signals else "step")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title or "closed-loop episodes")
+    ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)

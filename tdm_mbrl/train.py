@@ -12,7 +12,7 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from tdm_mbrl.dynamics import DynamicsModel
-from tdm_mbrl.loss import world_model_loss
+from tdm_mbrl.loss import LOSS_FUNCTIONS, world_model_loss
 from tdm_mbrl.normalizer import Normalizer
 
 _KEYS = ("observation", "action", ("next", "observation"))
@@ -31,6 +31,7 @@ class TrainConfig:
     grad_clip: float = 1.0  # max gradient norm; 0 disables clipping
     kstep: int = 0  # extra k-step open-loop loss over the end of each window; 0 disables
     kstep_weight: float = 1.0
+    loss: str = "mse"  # "mse" or "smooth_l1" on the normalized next-state delta
     val_fraction: float = 0.05  # held-out trajectories when no val_dataset is given
     val_every: int = 250
     val_windows: int = 512  # fixed validation windows, drawn once
@@ -131,6 +132,8 @@ def train_world_model(
             f"dataset must be trajectories [N, T], got batch_size {dataset.batch_size}"
         )
     check_finite(dataset)
+    if cfg.loss not in LOSS_FUNCTIONS:
+        raise ValueError(f"unknown loss {cfg.loss!r}; known: {', '.join(LOSS_FUNCTIONS)}")
     for key, dim in (("observation", model.obs_dim), ("action", model.action_dim)):
         if dataset[key].shape[-1] != dim:
             raise ValueError(
@@ -180,6 +183,7 @@ def train_world_model(
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
 
     def evaluate() -> float:
+        # Always MSE, so runs trained with different losses compare on one scale.
         model.eval()
         with torch.no_grad(), autocast:
             losses = [
@@ -200,7 +204,7 @@ def train_world_model(
             group["lr"] = lr_at(step, cfg)
         batch = train_sampler.sample(cfg.batch_size, gen)
         with autocast:
-            losses = world_model_loss(model, batch, cfg.kstep)
+            losses = world_model_loss(model, batch, cfg.kstep, cfg.loss)
             loss = losses["loss_world_model"]
             if cfg.kstep:
                 loss = loss + cfg.kstep_weight * losses["loss_kstep"]

@@ -122,3 +122,18 @@ def test_ensemble_mean_and_fit(tmp_path):
     p0, p1 = (m.predict_next(obs, act) for m in ens.members)
     assert not torch.allclose(p0, p1)
     assert ens.imagine(obs[:1, :1], act[:1, :0], act[:, :4]).shape == (2, 4, 2)
+
+
+def test_ensemble_save_load_roundtrip_and_wrong_kind(tmp_path):
+    torch.manual_seed(0)
+    td = linear_system(n=12)
+    ens = MLPEnsemble(members=3, obs_dim=2, action_dim=1, hidden=16, layers=1)
+    ens.fit(td, TrainConfig(steps=5, batch_size=16, val_every=5, progress=False))
+    ens.save(tmp_path / "ens.pt", note="x")
+    back = MLPEnsemble.load(tmp_path / "ens.pt")
+    obs, act = td["observation"][:2], td["action"][:2]
+    torch.testing.assert_close(back.predict_next(obs, act), ens.predict_next(obs, act))
+    assert len(back.members) == 3 and back.checkpoint_extra == {"note": "x"}
+    MLPDynamics(2, 1, hidden=8, layers=1).save(tmp_path / "mlp.pt")
+    with pytest.raises(ValueError, match="not an MLPEnsemble checkpoint"):
+        MLPEnsemble.load(tmp_path / "mlp.pt")

@@ -387,3 +387,34 @@ def test_progress_json_is_written_after_each_chunk(tmp_path, monkeypatch):
     monkeypatch.setattr(data, "_write_json", spy)
     small(n=10, horizon=3, path=path, chunk_size=4)
     assert seen == [0, 4, 8, 10]
+
+
+def test_episodes_to_dataset_chunks_pads_and_trains():
+    from tdm_mbrl.data import episodes_to_dataset
+
+    rng = np.random.default_rng(0)
+    eps = [
+        {
+            "observations": rng.normal(size=(t + 1, 3)),
+            "actions": rng.normal(size=(t, 1)),
+            "rewards": rng.normal(size=t),
+        }
+        for t in (10, 4)
+    ]
+    td = episodes_to_dataset(eps, horizon=4, terminated=[False, True], first_episode=7)
+    assert td.batch_size == (4, 4)  # 10 steps -> 3 rows (last one half padded), 4 -> 1
+    assert td["mask"].sum().item() == 14
+    assert td["episode"][:, 0].tolist() == [7, 7, 7, 8]
+    # Consecutive rows continue the episode: row 1 starts where row 0 ended.
+    np.testing.assert_allclose(td["observation"][1, 0].numpy(), eps[0]["observations"][4])
+    np.testing.assert_allclose(td["next", "observation"][0, -1].numpy(), eps[0]["observations"][4])
+    # The padded tail repeats the last observation, as collect pads.
+    np.testing.assert_allclose(td["observation"][2, 2:].numpy(), eps[0]["observations"][[10, 10]])
+    assert td["next", "truncated"][2, 1].item() and not td["next", "terminated"][2, 1].item()
+    assert td["next", "terminated"][3, -1].item() and td["next", "done"][3, -1].item()
+    check_dataset(td)
+    bad = dict(eps[0], actions=np.full((10, 1), np.nan))
+    with pytest.raises(ValueError, match="episode 0: actions contain NaN"):
+        episodes_to_dataset([bad], horizon=4)
+    with pytest.raises(ValueError, match="expected observations"):
+        episodes_to_dataset([dict(eps[0], rewards=np.zeros(3))], horizon=4)

@@ -310,3 +310,25 @@ def test_init_tracker_starts_a_fresh_context():
     assert bool(policy._state["history_mask"].all())
     env.rollout(1, policy=policy)  # is_init on the first step resets the policy
     assert not bool(policy._state["history_mask"].any())
+
+
+class _RecordActions(_ZeroDelta):
+    """Zero-delta dynamics that remember every action batch they were asked to imagine."""
+
+    def __init__(self, obs_dim: int, action_dim: int) -> None:
+        super().__init__(obs_dim, action_dim)
+        self.seen: list[torch.Tensor] = []
+
+    def predict_next(self, obs, action, mask=None):
+        self.seen.append(action.clone())
+        return obs
+
+
+def test_discrete_candidates_are_scored_as_one_hots():
+    model = _RecordActions(6, 3)
+    policy = CEM(ModelBasedEnv(model, "Acrobot-v1"), horizon=4, num_samples=16, num_elites=4)
+    policy.act(np.zeros(6, dtype=np.float32))
+    seen = torch.cat([a.reshape(-1, 3) for a in model.seen])
+    assert seen.shape[0] > 0
+    # Every action the model saw is an exact one-hot, never a relaxed vector.
+    assert bool(((seen == 0) | (seen == 1)).all()) and bool((seen.sum(-1) == 1).all())

@@ -152,3 +152,18 @@ def test_continuous_action_conversion_clips_and_checks_shape():
     assert task.from_env_action(np.array([0.3])).dtype == np.float32
     with pytest.raises(ValueError, match="expected"):
         task.to_env_action(np.zeros(2))
+
+
+def test_acrobot_height_shaping_adds_tip_height_and_keeps_termination():
+    import dataclasses
+
+    exact = get_task("Acrobot-v1")
+    shaped = dataclasses.replace(exact, height_weight=0.5)
+    hanging = torch.tensor([1.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    up = torch.tensor([-1.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # both links straight up: height 2
+    obs = torch.stack([hanging, up])
+    a = torch.zeros(2, 3)
+    torch.testing.assert_close(exact.tip_height(obs), torch.tensor([-2.0, 2.0]))
+    torch.testing.assert_close(exact.reward_fn(obs, a, obs), torch.tensor([-1.0, 0.0]))
+    torch.testing.assert_close(shaped.reward_fn(obs, a, obs), torch.tensor([-2.0, 1.0]))
+    assert shaped.termination_fn(obs, a, obs).tolist() == [False, True]

@@ -173,3 +173,24 @@ def test_schedule_and_paper_preset():
     assert lr_at(100, cfg) == pytest.approx(1e-5)
     paper = TrainConfig.paper()
     assert (paper.lr, paper.steps, paper.batch_size, paper.weight_decay) == (0.1, 600, 64, 1e-4)
+
+
+def test_smooth_l1_loss_option():
+    torch.manual_seed(0)
+    model = TransformerWorldModel(WorldModelConfig(obs_dim=3, action_dim=1, n_layer=1))
+    td = TensorDict(
+        {
+            "observation": torch.randn(4, 6, 3),
+            "action": torch.randn(4, 6, 1),
+            ("next", "observation"): torch.randn(4, 6, 3) * 5,
+        },
+        batch_size=[4, 6],
+    )
+    mse = world_model_loss(model, td)["loss_world_model"]
+    sl1 = world_model_loss(model, td, loss="smooth_l1")["loss_world_model"]
+    # Large errors: smooth L1 grows linearly, so it is far below the MSE.
+    assert 0 < float(sl1) < float(mse)
+    with pytest.raises(ValueError, match="unknown loss 'huber'"):
+        world_model_loss(model, td, loss="huber")
+    with pytest.raises(ValueError, match="unknown loss"):
+        train_world_model(model, td, TrainConfig(steps=1, loss="l2", progress=False))
