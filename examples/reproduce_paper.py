@@ -106,11 +106,11 @@ SYSTEMS = {
         context_length=32,
         planner="cem",
         horizon=25,
-        num_samples=200,
-        real_context=4,
+        num_samples=100,
+        real_context=1,
         seeds="0-9",
-        iterations=3,
-        num_elites=20,
+        iterations=2,
+        num_elites=10,
         height_weight=1.0,
     ),
     "HalfCheetah-v5": System(
@@ -126,7 +126,7 @@ SYSTEMS = {
         temperature=0.3,
         noise_sigma=0.3,
         max_steps=1000,
-        refit_rounds=3,
+        refit_rounds=6,
         refit_steps=1000,
     ),
 }
@@ -152,8 +152,9 @@ class Args:
     """HalfCheetah plan-collect-refit rounds (default: per system)"""
     closed_loop: bool = True
     """run the MPC experiments"""
-    batch_size: int = 64
-    """transformer windows per step (the MLPs get batch_size * context_length transitions)"""
+    batch_tokens: int = 1024
+    """transitions per optimizer step: batch_tokens / context_length transformer windows, or
+    batch_tokens single transitions for each MLP"""
     lr: float = 1e-3
     """peak learning rate (warmup + cosine decay)"""
     n_layer: int = 3
@@ -231,7 +232,8 @@ def cached(path: Path, provenance: dict, load: Any) -> tuple[Any, dict | None] |
 
 def save_trained(model: Any, path: Path, provenance: dict, history: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    model.save(path, provenance=provenance)
+    # Stored as JSON types (tuples become lists), so it compares equal when read back.
+    model.save(path, provenance=json.loads(json.dumps(provenance)))
     path.with_suffix(".history.json").write_text(json.dumps(history))
 
 
@@ -241,6 +243,7 @@ def train_transformer(
     prov = {**prov, "train": dataclasses.asdict(cfg) | {"progress": None, "device": None}}
     hit = cached(path, prov, lambda p: TransformerWorldModel.load(p, map_location=args.device))
     if hit is not None:
+        print(f"{path.stem}: reused {path}", flush=True)
         return hit[0], hit[1], 0.0
     wm_cfg = WorldModelConfig(
         obs_dim=train_td["observation"].shape[-1],
@@ -265,6 +268,7 @@ def train_ensemble(
     prov["ensemble"] = [args.ensemble_members, args.mlp_hidden, args.mlp_layers]
     hit = cached(path, prov, lambda p: MLPEnsemble.load(p, map_location=args.device))
     if hit is not None:
+        print(f"{path.stem}: reused {path}", flush=True)
         return hit[0], hit[1], 0.0
     ensemble = MLPEnsemble(
         members=args.ensemble_members,
@@ -417,6 +421,18 @@ def closed_loop(
                 )
             )
         )
+        if rounds:
+            per_round = {f"round {r['round']}": r["returns"] for r in rounds}
+            figures.append(
+                str(
+                    plots.plot_returns(
+                        per_round | {"evaluation": learned.returns},
+                        fig_dir / "refit_rounds.png",
+                        title=f"{env_id}: return of the episodes collected before each refit, "
+                        "then of the evaluation episodes",
+                    )
+                )
+            )
         signals, ylabel, goal = {}, "", None
         for name, res in (("learned MPC", learned), ("random", random)):
             signals[name] = []
@@ -505,6 +521,8 @@ def paper_figures(
 # ---------------------------------------------------------------------------------- main
 def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     s = budget(args, env_id)
+    # Seeded per system, so a system's result does not depend on which systems ran before it.
+    torch.manual_seed(args.seed)
     sys_dir = out / env_id
     fig_dir = sys_dir / "figures"
     seconds: dict[str, float] = {}
@@ -531,7 +549,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
 
     cfg = TrainConfig(
         steps=s.train_steps,
-        batch_size=args.batch_size,
+        batch_size=max(1, args.batch_tokens // s.context_length),
         lr=args.lr,
         seed=args.seed,
         device=args.device,
@@ -558,8 +576,8 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         )
         models["transformer_smooth_l1"] = sl1.eval()
     # Same steps and transitions per step as the transformer: a Markov model sees each window
-    # step as one transition, so it gets batch_size * context_length of them.
-    mlp_cfg = dataclasses.replace(cfg, batch_size=args.batch_size * s.context_length)
+    # step as one transition.
+    mlp_cfg = dataclasses.replace(cfg, batch_size=cfg.batch_size * s.context_length)
     ensemble, ens_hist, seconds["train_mlp_ensemble"] = train_ensemble(
         args, mlp_cfg, train_td, val_td, sys_dir / "mlp_ensemble.pt", prov
     )

@@ -93,3 +93,56 @@ def test_cli_collect_train_evaluate(tmp_path):
         tmp_path,
     )
     assert proc.returncode != 0 and "Pendulum-v1" in proc.stderr
+
+
+def test_reproduce_paper_tiny(tmp_path):
+    out = tmp_path / "out"
+    script = str(ROOT / "examples" / "reproduce_paper.py")
+    proc = run([script, "--tiny", "--no-progress", "--out-dir", str(out)], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads((out / "results.json").read_text())
+    assert set(report["systems"]) == {"Pendulum-v1", "Acrobot-v1", "HalfCheetah-v5"}
+    for env_id, system in report["systems"].items():
+        assert set(system["models"]) >= {"transformer", "mlp_ensemble", "constant", "zero_delta"}
+        for metrics in system["models"].values():
+            assert {"paper_median", "mse_1", "mse_10", "mse_30", "valid_horizon"} <= set(metrics)
+        for name in ("learned", "random"):
+            summary = system["closed_loop"][name]
+            assert {"mean", "returns", "ms_per_step", "success_rate"} <= set(summary)
+            assert len(summary["returns"]) == 1
+        figures = out / env_id / "figures"
+        for name in ("trajectory.png", "training.png", "per_traj_mse_hist.png", "difference.png"):
+            assert (figures / name).stat().st_size > 0
+    assert "transformer_smooth_l1" in report["systems"]["Pendulum-v1"]["models"]
+    assert (out / "Pendulum-v1" / "figures" / "mse_vs_smooth_l1.png").exists()
+    assert len(report["systems"]["HalfCheetah-v5"]["closed_loop"]["refit_rounds"]) == 1
+    assert f"results: {out / 'results.json'}" in proc.stdout
+    # A second run on one system reuses the checkpoints and keeps the other systems' entries.
+    again = run(
+        [
+            script,
+            "--tiny",
+            "--no-progress",
+            "--no-plots",
+            "--envs",
+            "Acrobot-v1",
+            "--out-dir",
+            str(out),
+        ],
+        tmp_path,
+    )
+    assert again.returncode == 0, again.stderr[-3000:]
+    report2 = json.loads((out / "results.json").read_text())
+    assert set(report2["systems"]) == set(report["systems"])
+    assert "transformer: reused" in again.stdout and "mlp_ensemble: reused" in again.stdout
+    acrobot = report2["systems"]["Acrobot-v1"]
+    assert acrobot["seconds"]["train_transformer"] == 0.0  # loaded, not retrained
+    assert acrobot["models"]["transformer"] == report["systems"]["Acrobot-v1"]["models"][
+        "transformer"
+    ] | {"train_seconds": 0.0}
+
+
+def test_reproduce_paper_rejects_an_unknown_env(tmp_path):
+    script = str(ROOT / "examples" / "reproduce_paper.py")
+    proc = run([script, "--tiny", "--envs", "CartPole-v1", "--out-dir", str(tmp_path)], tmp_path)
+    assert proc.returncode != 0 and "unknown ['CartPole-v1']" in proc.stderr

@@ -189,7 +189,7 @@ def test_smooth_l1_loss_option():
     mse = world_model_loss(model, td)["loss_world_model"]
     sl1 = world_model_loss(model, td, loss="smooth_l1")["loss_world_model"]
     # Large errors: smooth L1 grows linearly, so it is far below the MSE.
-    assert 0 < float(sl1) < float(mse)
+    assert 0 < sl1.item() < mse.item()
     with pytest.raises(ValueError, match="unknown loss 'huber'"):
         world_model_loss(model, td, loss="huber")
     with pytest.raises(ValueError, match="unknown loss"):
