@@ -153,23 +153,11 @@ class MLPDynamics(DynamicsModel):
 
     def save(self, path: str | Path, **extra: object) -> None:
         """Save config, weights (normalizer buffers included) and extra provenance to one file."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
-        torch.save(
-            {"kind": "MLPDynamics", "config": self.config(), "state_dict": state, "extra": extra},
-            path,
-        )
+        _save_checkpoint(self, path, extra)
 
     @classmethod
     def load(cls, path: str | Path, map_location: Any = None) -> MLPDynamics:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-        if ckpt.get("kind") != "MLPDynamics":
-            raise ValueError(f"{path} is not an MLPDynamics checkpoint (kind={ckpt.get('kind')!r})")
-        model = cls(**ckpt["config"])
-        model.load_state_dict(ckpt["state_dict"])
-        model.checkpoint_extra = ckpt.get("extra", {})
-        return model
+        return _load_checkpoint(cls, path, map_location)
 
 
 class MLPEnsemble(DynamicsModel):
@@ -228,24 +216,11 @@ class MLPEnsemble(DynamicsModel):
 
     def save(self, path: str | Path, **extra: object) -> None:
         """Save config, every member's weights and normalizer, and extra provenance to one file."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        state = {k: v.detach().cpu() for k, v in self.state_dict().items()}
-        torch.save(
-            {"kind": "MLPEnsemble", "config": self.config(), "state_dict": state, "extra": extra},
-            path,
-        )
+        _save_checkpoint(self, path, extra)
 
     @classmethod
     def load(cls, path: str | Path, map_location: Any = None) -> MLPEnsemble:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-        if not isinstance(ckpt, dict) or ckpt.get("kind") != "MLPEnsemble":
-            kind = ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__
-            raise ValueError(f"{path} is not an MLPEnsemble checkpoint (kind={kind!r})")
-        model = cls(**ckpt["config"])
-        model.load_state_dict(ckpt["state_dict"])
-        model.checkpoint_extra = ckpt.get("extra", {})
-        return model
+        return _load_checkpoint(cls, path, map_location)
 
     def fit(
         self,
@@ -278,6 +253,27 @@ class MLPEnsemble(DynamicsModel):
                 data = dataset[torch.randint(n, (n,), generator=g)]
             histories.append(train_world_model(member, data, member_cfg, val_dataset=val_dataset))
         return histories
+
+
+def _save_checkpoint(model: MLPDynamics | MLPEnsemble, path: str | Path, extra: dict) -> None:
+    """One file: the class name, the constructor config, the weights and extra provenance."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    kind = type(model).__name__
+    torch.save({"kind": kind, "config": model.config(), "state_dict": state, "extra": extra}, path)
+
+
+def _load_checkpoint(cls: type, path: str | Path, map_location: Any = None) -> Any:
+    """Rebuild ``cls`` from :func:`_save_checkpoint`'s file (no pickled code is run)."""
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    kind = ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__
+    if kind != cls.__name__:
+        raise ValueError(f"{path} is not an {cls.__name__} checkpoint (kind={kind!r})")
+    model = cls(**ckpt["config"])
+    model.load_state_dict(ckpt["state_dict"])
+    model.checkpoint_extra = ckpt.get("extra", {})
+    return model
 
 
 def _copy_normalizer(normalizer: Normalizer) -> Normalizer:
