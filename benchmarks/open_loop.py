@@ -172,33 +172,16 @@ def make_plots(
     one = {k: paper_protocol(models[k], test_td[:1]) for k in learned}
     true = next(iter(one.values()))["true"][0]
     preds = {k: v["pred"][0] for k, v in one.items()}
-    fig = out / "figures"
-    paths = [
-        plots.plot_trajectory(true, preds, fig / "trajectory.png", obs_names=names, dt=dt),
-        plots.plot_trajectory_difference(
-            true, preds, fig / "difference.png", obs_names=names, dt=dt
-        ),
-        plots.plot_accumulated_loss(
-            {k: r["paper"]["step_mse"] for k, r in results.items()},
-            fig / "accumulated_loss.png",
-            dt=dt,
-        ),
-        plots.plot_mse_histogram(
-            {k: r["per_traj"] for k, r in results.items()}, fig / "per_traj_mse_hist.png"
-        ),
-        plots.plot_error_vs_horizon(
-            {k: r["mse_by_horizon"] for k, r in results.items()}, fig / "mse_vs_horizon.png"
-        ),
-        plots.plot_error_vs_horizon(
-            {k: r["nmse_by_horizon"] for k, r in results.items()},
-            fig / "nmse_vs_horizon.png",
-            ylabel="MSE / data variance",
-            threshold=args.threshold,
-        ),
-    ]
-    trained = {k: h for k, h in histories.items() if h is not None}
-    if trained:
-        paths.append(plots.plot_training_curves(trained, fig / "training.png", smooth=10))
+    paths = plots.plot_open_loop_figures(
+        true,
+        preds,
+        results,
+        out / "figures",
+        obs_names=names,
+        dt=dt,
+        histories=histories,
+        threshold=args.threshold,
+    )
     return [str(p) for p in paths]
 
 

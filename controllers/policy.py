@@ -139,10 +139,9 @@ class PlanningPolicy(_ActionPolicy):
         """Imagined return of each ``(N, H, A)`` candidate from ``state``, shape ``(N,)``."""
         # The env makes termination absorbing (later steps earn task.terminal_reward) and scores
         # non-finite predictions -inf, so the plain sum is the imagined return.
-        if self.task.discrete:
-            # Relaxed candidates are scored by the one-hot action they stand for, so the model
-            # only ever sees the one-hots it was trained on.
-            actions = _one_hot_argmax(actions)
+        # Discrete tasks: relaxed candidates are scored by the one-hot action they stand for, so
+        # the model only ever sees the one-hots it was trained on.
+        actions = self._postprocess(actions)
         reward = self.env.imagine(state, actions).get(("next", "reward"))  # (N, H, 1)
         return reward.sum(dim=(1, 2))  # (N,)
 

@@ -313,8 +313,8 @@ def success(env_id: str, traj: dict[str, np.ndarray], ret: float) -> bool:
     if env_id == "Pendulum-v1":
         return bool((obs[-20:, 0] > 0.95).all())
     if env_id == "Acrobot-v1":
-        tip = get_task(env_id).tip_height(torch.as_tensor(obs[-1]))
-        return bool(tip > get_task(env_id).goal_height)
+        task = get_task(env_id)
+        return bool(task.tip_height(torch.as_tensor(obs[-1])) > task.goal_height)
     return ret > 0.0
 
 
@@ -337,7 +337,6 @@ def summarize(env_id: str, result: Any) -> dict[str, Any]:
 
 
 def refit(
-    args: Args,
     s: System,
     model: TransformerWorldModel,
     cfg: TrainConfig,
@@ -386,7 +385,7 @@ def closed_loop(
         res = run_closed_loop(env_id, policy, seeds, s.max_steps, progress=args.progress)
         new = episodes_to_dataset(res.trajectories, s.episode_steps, first_episode=10_000 * r)
         on_policy = new if on_policy is None else torch.cat([on_policy, new], dim=0)
-        history = refit(args, s, model, cfg, train_td, val_td, on_policy)
+        history = refit(s, model, cfg, train_td, val_td, on_policy)
         rounds.append(
             {
                 "round": r,
@@ -473,36 +472,18 @@ def paper_figures(
     rollouts = {k: paper_protocol(models[k], one) for k in learned}
     true = rollouts["transformer"]["true"][0]
     preds = {k: v["pred"][0] for k, v in rollouts.items()}
-    paths = [
-        plots.plot_trajectory(
-            true,
-            preds,
-            fig_dir / "trajectory.png",
-            obs_names=names,
-            dt=dt,
-            title=f"{env_id}: open-loop prediction from x_0 vs truth (test trajectory {pick})",
-        ),
-        plots.plot_trajectory_difference(
-            true, preds, fig_dir / "difference.png", obs_names=names, dt=dt
-        ),
-        plots.plot_accumulated_loss(
-            {k: r["paper"]["step_mse"] for k, r in results.items()},
-            fig_dir / "accumulated_loss.png",
-            dt=dt,
-        ),
-        plots.plot_mse_histogram(
-            {k: r["per_traj"] for k, r in results.items()}, fig_dir / "per_traj_mse_hist.png"
-        ),
-        plots.plot_error_vs_horizon(
-            {k: r["nmse_by_horizon"] for k, r in results.items()},
-            fig_dir / "nmse_vs_horizon.png",
-            ylabel="MSE / data variance",
-            threshold=0.1,
-        ),
-    ]
-    trained = {k: h for k, h in histories.items() if h is not None}
-    if trained:
-        paths.append(plots.plot_training_curves(trained, fig_dir / "training.png", smooth=20))
+    paths = plots.plot_open_loop_figures(
+        true,
+        preds,
+        results,
+        fig_dir,
+        obs_names=names,
+        dt=dt,
+        histories=histories,
+        raw_mse=False,
+        smooth=20,
+        trajectory_title=f"{env_id}: open-loop prediction from x_0 vs truth (test trajectory {pick})",
+    )
     if "transformer_smooth_l1" in models:
         sl1 = paper_protocol(models["transformer_smooth_l1"], one)["pred"][0]
         paths.append(

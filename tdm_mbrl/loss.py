@@ -22,12 +22,17 @@ def _masked_mean(err: Tensor, mask: Tensor | None) -> Tensor:
 LOSS_FUNCTIONS = ("mse", "smooth_l1")
 
 
+def check_loss(loss: str) -> None:
+    """Raise ValueError naming the known losses unless ``loss`` is one of them."""
+    if loss not in LOSS_FUNCTIONS:
+        raise ValueError(f"unknown loss {loss!r}; known: {', '.join(LOSS_FUNCTIONS)}")
+
+
 def _elementwise(pred: Tensor, target: Tensor, loss: str) -> Tensor:
-    if loss == "mse":
-        return (pred - target) ** 2
+    check_loss(loss)
     if loss == "smooth_l1":
         return torch.nn.functional.smooth_l1_loss(pred, target, reduction="none", beta=1.0)
-    raise ValueError(f"unknown loss {loss!r}; known: {', '.join(LOSS_FUNCTIONS)}")
+    return (pred - target) ** 2
 
 
 def world_model_loss(
@@ -94,8 +99,7 @@ class WorldModelLoss(LossModule):
         loss: str = "mse",
     ) -> None:
         super().__init__()
-        if loss not in LOSS_FUNCTIONS:
-            raise ValueError(f"unknown loss {loss!r}; known: {', '.join(LOSS_FUNCTIONS)}")
+        check_loss(loss)
         self.loss = loss
         self.world_model = world_model
         self.slice_len = slice_len

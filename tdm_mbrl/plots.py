@@ -361,3 +361,63 @@ def plot_signal(
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)
+
+
+def plot_open_loop_figures(
+    true: ArrayLike,
+    preds: Mapping[str, ArrayLike],
+    results: Mapping[str, Mapping[str, Any]],
+    fig_dir: str | Path,
+    obs_names: Sequence[str] | None = None,
+    dt: float | None = None,
+    histories: Mapping[str, Any] | None = None,
+    threshold: float = 0.1,
+    raw_mse: bool = True,
+    smooth: int = 10,
+    trajectory_title: str | None = None,
+) -> list[Path]:
+    """The paper's open-loop figures for several models, in ``fig_dir``.
+
+    Writes ``trajectory.png`` (Fig. 1), ``difference.png`` (6a), ``accumulated_loss.png`` (6b),
+    ``per_traj_mse_hist.png`` (4b), ``nmse_vs_horizon.png`` (plus ``mse_vs_horizon.png`` in raw
+    units with ``raw_mse``) and, for the histories that are not None, ``training.png`` (4a).
+
+    Args:
+        true, preds: one test trajectory ``(T, O)`` and each model's open-loop prediction of it.
+        results: :func:`~tdm_mbrl.evaluate.evaluate_models` output with ``details=True``.
+        threshold: the valid-horizon threshold drawn on the normalized error.
+    """
+    fig_dir = Path(fig_dir)
+    paths = [
+        plot_trajectory(
+            true, preds, fig_dir / "trajectory.png", obs_names, dt, title=trajectory_title
+        ),
+        plot_trajectory_difference(true, preds, fig_dir / "difference.png", obs_names, dt),
+        plot_accumulated_loss(
+            {k: r["paper"]["step_mse"] for k, r in results.items()},
+            fig_dir / "accumulated_loss.png",
+            dt=dt,
+        ),
+        plot_mse_histogram(
+            {k: r["per_traj"] for k, r in results.items()}, fig_dir / "per_traj_mse_hist.png"
+        ),
+    ]
+    if raw_mse:
+        paths.append(
+            plot_error_vs_horizon(
+                {k: r["mse_by_horizon"] for k, r in results.items()},
+                fig_dir / "mse_vs_horizon.png",
+            )
+        )
+    paths.append(
+        plot_error_vs_horizon(
+            {k: r["nmse_by_horizon"] for k, r in results.items()},
+            fig_dir / "nmse_vs_horizon.png",
+            ylabel="MSE / data variance",
+            threshold=threshold,
+        )
+    )
+    trained = {k: h for k, h in (histories or {}).items() if h is not None}
+    if trained:
+        paths.append(plot_training_curves(trained, fig_dir / "training.png", smooth=smooth))
+    return paths

@@ -12,7 +12,7 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from tdm_mbrl.dynamics import DynamicsModel
-from tdm_mbrl.loss import LOSS_FUNCTIONS, world_model_loss
+from tdm_mbrl.loss import check_loss, world_model_loss
 from tdm_mbrl.normalizer import Normalizer
 
 _KEYS = ("observation", "action", ("next", "observation"))
@@ -132,8 +132,7 @@ def train_world_model(
             f"dataset must be trajectories [N, T], got batch_size {dataset.batch_size}"
         )
     check_finite(dataset)
-    if cfg.loss not in LOSS_FUNCTIONS:
-        raise ValueError(f"unknown loss {cfg.loss!r}; known: {', '.join(LOSS_FUNCTIONS)}")
+    check_loss(cfg.loss)
     for key, dim in (("observation", model.obs_dim), ("action", model.action_dim)):
         if dataset[key].shape[-1] != dim:
             raise ValueError(
