@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import TYPE_CHECKING
-
-from torch import Tensor
+from typing import TYPE_CHECKING, Any
 
 from tdm_mbrl.controllers.optim import MPPIOptimizer
 from tdm_mbrl.controllers.policy import PlanningPolicy
@@ -24,13 +21,11 @@ class MPPI(PlanningPolicy):
 
     Args:
         env: the model-based env that imagines candidate rollouts.
-        horizon: planning horizon H.
-        num_samples: candidate sequences per iteration.
-        temperature: softmax temperature on imagined returns.
-        noise_sigma: sampling std, scalar or ``(A,)``; default half the action range.
-        iterations: MPPI iterations per control step.
-        momentum: weight kept on the previous mean at each update.
-        seed: generator seed; :meth:`reset` restarts it.
+        settings: keyword arguments of :class:`~tdm_mbrl.controllers.optim.MPPISettings`,
+            where they and their defaults are declared: ``horizon`` (H), ``num_samples``,
+            ``temperature`` (of the softmax on imagined returns), ``noise_sigma`` (scalar or
+            ``(A,)``; default half the action range), ``iterations`` (per control step),
+            ``momentum`` and ``seed`` (:meth:`reset` restarts it).
 
     Example:
         >>> import numpy as np
@@ -43,29 +38,5 @@ class MPPI(PlanningPolicy):
         (1,)
     """
 
-    def __init__(
-        self,
-        env: ModelBasedEnv,
-        horizon: int = 20,
-        num_samples: int = 200,
-        temperature: float = 0.2,
-        noise_sigma: float | Sequence[float] | Tensor | None = None,
-        iterations: int = 1,
-        momentum: float = 0.0,
-        seed: int = 0,
-    ) -> None:
-        task = env.task
-        optimizer = MPPIOptimizer(
-            horizon=horizon,
-            action_dim=task.action_dim,
-            low=task.action_low,
-            high=task.action_high,
-            num_samples=num_samples,
-            temperature=temperature,
-            noise_sigma=noise_sigma,
-            iterations=iterations,
-            momentum=momentum,
-            seed=seed,
-            device=env.device,
-        )
-        super().__init__(env, optimizer)
+    def __init__(self, env: ModelBasedEnv, **settings: Any) -> None:
+        super().__init__(env, MPPIOptimizer.for_task(env.task, device=env.device, **settings))

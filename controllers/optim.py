@@ -13,10 +13,14 @@ no Python loop over samples and no host synchronisation.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, Any, Self
 
 import torch
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from tdm_mbrl.envs.tasks import Task
 
 Objective = Callable[[Tensor], Tensor]
 
@@ -34,38 +38,110 @@ def _as_action_tensor(
     return t.clone()
 
 
+@dataclass
+class SamplingSettings:
+    """Settings shared by the sampling optimizers, declared once; defaults tuned on Pendulum-v1.
+
+    The planners (:class:`~tdm_mbrl.controllers.MPPI`, :class:`~tdm_mbrl.controllers.CEM`)
+    and the optimizers take these as keyword arguments. Values are checked and converted to
+    plain Python types on construction.
+    """
+
+    horizon: int = 20  # planning horizon H
+    num_samples: int = 200  # candidate sequences N per iteration
+    # std of the sampling noise, scalar or (A,); None: a fraction of the action range
+    noise_sigma: float | Sequence[float] | Tensor | None = None
+    iterations: int = 1  # optimization iterations per call
+    momentum: float = 0.0  # weight kept on the previous mean at each update
+    seed: int = 0  # seed of the private torch.Generator; reset() restarts it
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if self.num_samples < 2:
+            raise ValueError(f"num_samples must be >= 2, got {self.num_samples}")
+        if self.iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
+        if not 0.0 <= self.momentum < 1.0:
+            raise ValueError(f"momentum must be in [0, 1), got {self.momentum}")
+        self.horizon, self.num_samples = int(self.horizon), int(self.num_samples)
+        self.iterations, self.momentum, self.seed = (
+            int(self.iterations),
+            float(self.momentum),
+            int(self.seed),
+        )
+
+
+@dataclass
+class MPPISettings(SamplingSettings):
+    """:class:`MPPIOptimizer`'s settings: the shared ones plus the softmax temperature."""
+
+    temperature: float = 0.2  # softmax temperature on the returns; smaller is greedier
+
+    def __post_init__(self) -> None:
+        if self.temperature <= 0:
+            raise ValueError(f"temperature must be positive, got {self.temperature}")
+        super().__post_init__()
+        self.temperature = float(self.temperature)
+
+
+@dataclass
+class CEMSettings(SamplingSettings):
+    """:class:`CEMOptimizer`'s settings: the shared ones (other defaults) plus elites."""
+
+    num_samples: int = 100
+    iterations: int = 2
+    momentum: float = 0.1  # also kept on the previous std (mbrl-lib's alpha)
+    num_elites: int = 10  # best samples that define the next distribution
+    min_std: float = 0.05  # floor of the std, so the search never collapses completely
+    return_best: bool = False  # return the best sequence seen instead of the final mean
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 1 <= self.num_elites <= self.num_samples:
+            raise ValueError(f"num_elites must be in [1, num_samples], got {self.num_elites}")
+        if self.min_std < 0:
+            raise ValueError(f"min_std must be >= 0, got {self.min_std}")
+        self.num_elites, self.min_std = int(self.num_elites), float(self.min_std)
+
+
 class _SamplingOptimizer:
-    """Shared state of the sampling optimizers: bounds, mean plan, buffers, generator."""
+    """Shared state of the sampling optimizers: bounds, mean plan, buffers, generator.
+
+    Subclasses name their settings dataclass in ``Settings``; every field becomes an attribute
+    of the optimizer (``noise_sigma`` as an ``(A,)`` tensor).
+    """
+
+    Settings: type[SamplingSettings] = SamplingSettings
+    _default_sigma_fraction = 0.5  # noise_sigma=None: this fraction of the action range
+    horizon: int
+    num_samples: int
+    iterations: int
+    momentum: float
+    seed: int
+    noise_sigma: Tensor  # (A,)
 
     def __init__(
         self,
-        horizon: int,
         action_dim: int,
         low: float | Sequence[float] | Tensor,
         high: float | Sequence[float] | Tensor,
-        num_samples: int,
-        noise_sigma: float | Sequence[float] | Tensor | None,
-        iterations: int,
-        momentum: float,
-        seed: int,
-        device: torch.device | str | None,
+        *,
+        device: torch.device | str | None = None,
+        **settings: Any,
     ) -> None:
-        if horizon < 1 or action_dim < 1:
-            raise ValueError(f"horizon and action_dim must be >= 1, got {horizon}, {action_dim}")
-        if num_samples < 2:
-            raise ValueError(f"num_samples must be >= 2, got {num_samples}")
-        if iterations < 1:
-            raise ValueError(f"iterations must be >= 1, got {iterations}")
-        if not 0.0 <= momentum < 1.0:
-            raise ValueError(f"momentum must be in [0, 1), got {momentum}")
+        config = self.Settings(**settings)
+        if action_dim < 1:
+            raise ValueError(f"action_dim must be >= 1, got {action_dim}")
+        for f in fields(config):
+            setattr(self, f.name, getattr(config, f.name))
         self.device = torch.device(device) if device is not None else torch.device("cpu")
-        self.horizon, self.action_dim = int(horizon), int(action_dim)
-        self.num_samples, self.iterations = int(num_samples), int(iterations)
-        self.momentum, self.seed = float(momentum), int(seed)
+        self.action_dim = int(action_dim)
         self.low = _as_action_tensor(low, action_dim, "low", self.device)  # (A,)
         self.high = _as_action_tensor(high, action_dim, "high", self.device)  # (A,)
         if not bool((self.low < self.high).all()):
             raise ValueError(f"low must be below high, got low={self.low}, high={self.high}")
+        noise_sigma = config.noise_sigma
         if noise_sigma is None:
             noise_sigma = self._default_sigma_fraction * (self.high - self.low)
         self.noise_sigma = _as_action_tensor(noise_sigma, action_dim, "noise_sigma", self.device)
@@ -81,20 +157,29 @@ class _SamplingOptimizer:
         self._mean = torch.empty(self.horizon, self.action_dim, device=self.device)  # (H, A)
         self._worst = torch.finfo(torch.float32).min
         self._generator = torch.Generator(device=self.device)
+        self._allocate()
         self.reset()
+
+    def _allocate(self) -> None:
+        """Subclass buffers beyond the shared ones; called once by ``__init__``."""
+
+    @classmethod
+    def for_task(
+        cls, task: Task, device: torch.device | str | None = None, **settings: Any
+    ) -> Self:
+        """An optimizer over ``task``'s actions and bounds."""
+        return cls(task.action_dim, task.action_low, task.action_high, device=device, **settings)
 
     def reset(self) -> None:
         """Forget the warm start and restart the random stream from ``seed``."""
         self._mean.copy_(self.initial_action.expand_as(self._mean))
         self._generator.manual_seed(self.seed)
 
-    _setting_names: tuple[str, ...] = ("horizon", "num_samples", "iterations", "momentum", "seed")
-    _default_sigma_fraction = 0.5  # noise_sigma=None: this fraction of the action range
-
     def settings(self) -> dict[str, Any]:
         """Constructor settings as plain Python values (for reports)."""
-        out: dict[str, Any] = {k: getattr(self, k) for k in self._setting_names}
-        out["noise_sigma"] = self.noise_sigma.tolist()
+        names = [f.name for f in fields(self.Settings) if f.name != "noise_sigma"]
+        out: dict[str, Any] = {k: getattr(self, k) for k in names}
+        out["noise_sigma"] = self.noise_sigma.tolist()  # as resolved from the bounds
         return out
 
     @property
@@ -138,17 +223,12 @@ class MPPIOptimizer(_SamplingOptimizer):
     within the bounds, since it is a convex combination of clamped samples.
 
     Args:
-        horizon: planning horizon H.
         action_dim: action dimension A.
         low, high: action bounds, scalars or ``(A,)``.
-        num_samples: candidate sequences N per iteration.
-        temperature: softmax temperature on the returns; smaller is greedier.
-        noise_sigma: standard deviation of the sampling noise, scalar or ``(A,)``; default half
-            the action range.
-        iterations: optimization iterations per call.
-        momentum: weight kept on the previous mean at each update (0 = plain MPPI).
-        seed: seed of the private ``torch.Generator``; :meth:`reset` restarts it.
         device: where the buffers and samples live.
+        settings: keyword arguments of :class:`MPPISettings` (``horizon``, ``num_samples``,
+            ``temperature``, ``noise_sigma`` (default half the action range), ``iterations``,
+            ``momentum``, ``seed``).
 
     Example:
         >>> import torch
@@ -159,37 +239,8 @@ class MPPIOptimizer(_SamplingOptimizer):
         torch.Size([5, 1])
     """
 
-    _setting_names = _SamplingOptimizer._setting_names + ("temperature",)
-
-    def __init__(
-        self,
-        horizon: int,
-        action_dim: int,
-        low: float | Sequence[float] | Tensor,
-        high: float | Sequence[float] | Tensor,
-        num_samples: int = 256,
-        temperature: float = 1.0,
-        noise_sigma: float | Sequence[float] | Tensor | None = None,
-        iterations: int = 1,
-        momentum: float = 0.0,
-        seed: int = 0,
-        device: torch.device | str | None = None,
-    ) -> None:
-        if temperature <= 0:
-            raise ValueError(f"temperature must be positive, got {temperature}")
-        self.temperature = float(temperature)
-        super().__init__(
-            horizon=horizon,
-            action_dim=action_dim,
-            low=low,
-            high=high,
-            num_samples=num_samples,
-            noise_sigma=noise_sigma,
-            iterations=iterations,
-            momentum=momentum,
-            seed=seed,
-            device=device,
-        )
+    Settings = MPPISettings
+    temperature: float
 
     @torch.no_grad()
     def optimize(self, objective: Objective) -> Tensor:
@@ -216,13 +267,10 @@ class CEMOptimizer(_SamplingOptimizer):
     shifted previous plan.
 
     Args:
-        horizon, action_dim, low, high, num_samples, iterations, seed, device: as in
-            :class:`MPPIOptimizer`.
-        num_elites: number of best samples that define the new distribution.
-        noise_sigma: initial std, scalar or ``(A,)``; default a quarter of the action range.
-        momentum: weight kept on the previous mean and std (mbrl-lib's ``alpha``).
-        min_std: floor of the std, so the search never collapses completely.
-        return_best: return the best sequence seen in this call instead of the final mean.
+        action_dim, low, high, device: as in :class:`MPPIOptimizer`.
+        settings: keyword arguments of :class:`CEMSettings` (``horizon``, ``num_samples``,
+            ``num_elites``, ``noise_sigma`` (initial std, default a quarter of the action
+            range), ``iterations``, ``momentum``, ``min_std``, ``return_best``, ``seed``).
 
     Example:
         >>> import torch
@@ -233,46 +281,13 @@ class CEMOptimizer(_SamplingOptimizer):
         True
     """
 
-    _setting_names = _SamplingOptimizer._setting_names + ("num_elites", "min_std", "return_best")
+    Settings = CEMSettings
     _default_sigma_fraction = 0.25
+    num_elites: int
+    min_std: float
+    return_best: bool
 
-    def __init__(
-        self,
-        horizon: int,
-        action_dim: int,
-        low: float | Sequence[float] | Tensor,
-        high: float | Sequence[float] | Tensor,
-        num_samples: int = 256,
-        num_elites: int = 32,
-        noise_sigma: float | Sequence[float] | Tensor | None = None,
-        iterations: int = 4,
-        momentum: float = 0.1,
-        min_std: float = 0.05,
-        return_best: bool = False,
-        seed: int = 0,
-        device: torch.device | str | None = None,
-    ) -> None:
-        if not 1 <= num_elites <= num_samples:
-            raise ValueError(f"num_elites must be in [1, num_samples], got {num_elites}")
-        if min_std < 0:
-            raise ValueError(f"min_std must be >= 0, got {min_std}")
-        self.num_elites, self.min_std, self.return_best = (
-            int(num_elites),
-            float(min_std),
-            return_best,
-        )
-        super().__init__(
-            horizon=horizon,
-            action_dim=action_dim,
-            low=low,
-            high=high,
-            num_samples=num_samples,
-            noise_sigma=noise_sigma,
-            iterations=iterations,
-            momentum=momentum,
-            seed=seed,
-            device=device,
-        )
+    def _allocate(self) -> None:
         self._std = torch.empty_like(self._mean)  # (H, A)
         self._best = torch.empty_like(self._mean)  # (H, A)
         self._best_return = torch.empty((), device=self.device)

@@ -206,3 +206,27 @@ class RandomPolicy(_ActionPolicy):
 
     def _act(self, obs: Tensor) -> Tensor:
         return self._draw()
+
+
+def make_planner(kind: str, env: ModelBasedEnv, **settings: Any) -> PlanningPolicy:
+    """The planning policy named ``kind`` on ``env``: ``"mppi"`` or ``"cem"``.
+
+    ``settings`` are the planner's keyword arguments (see
+    :class:`~tdm_mbrl.controllers.optim.MPPISettings` and
+    :class:`~tdm_mbrl.controllers.optim.CEMSettings`), for scripts that pick a planner by name.
+
+    Example:
+        >>> from tdm_mbrl.envs.model_based import ModelBasedEnv
+        >>> from tdm_mbrl.envs.pendulum import PendulumDynamics
+        >>> env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1")
+        >>> type(make_planner("cem", env, horizon=10, num_samples=32, num_elites=4)).__name__
+        'CEM'
+    """
+    # Imported here: the planner modules import this one.
+    from tdm_mbrl.controllers.cem import CEM
+    from tdm_mbrl.controllers.mppi import MPPI
+
+    planners: dict[str, type[PlanningPolicy]] = {"mppi": MPPI, "cem": CEM}
+    if kind not in planners:
+        raise ValueError(f"unknown planner {kind!r}; use one of {sorted(planners)}")
+    return planners[kind](env, **settings)

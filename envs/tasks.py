@@ -1,7 +1,12 @@
-"""Task descriptions: dimensions, bounds and the exact reward and termination of each gym env.
+"""Task descriptions: the one registry of the gym envs this project knows.
 
-A :class:`Task` is everything a planner needs to know about an environment besides its
-dynamics. The reward and termination functions are pure batched torch functions of
+A :class:`Task` is everything the project knows about an environment besides its dynamics:
+the gym id and keyword arguments, dimensions, action bounds, whether actions are discrete,
+the trajectory length of random datasets, observation names for plots, the exact reward and
+termination, and the rule that says whether a closed-loop episode succeeded. There is no
+second table of envs anywhere: data collection, planners, plots and reports all read it here.
+
+The reward and termination functions are pure batched torch functions of
 ``(obs, action, next_obs)``, equal to Gymnasium's on recorded transitions, so imagined
 trajectories are scored exactly as the real env would score them.
 """
@@ -9,7 +14,7 @@ trajectories are scored exactly as the real env would score them.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -18,15 +23,22 @@ from torch import Tensor
 
 from tdm_mbrl.envs.pendulum import PendulumParams, pendulum_cost
 
+if TYPE_CHECKING:
+    from tensordict import TensorDict
+
 
 @dataclass(frozen=True, eq=False)
 class Task:
-    """One environment: its gym id, dimensions, action bounds, reward and termination.
+    """One environment: gym id and kwargs, dimensions, bounds, reward, termination, success.
 
     Batched functions take tensors with any leading dimensions, ``(..., O)`` and ``(..., A)``,
     and return ``(...,)``. Discrete tasks (Acrobot) are seen by models and planners as a
     continuous action vector in ``[0, 1]^n`` (one-hot for real actions);
     :meth:`to_env_action` maps it to the gym action with an argmax.
+
+    :meth:`success` judges one real episode, a TensorDict of steps in TorchRL's keys
+    (``observation``, ``action``, ``("next", "observation")``, ``("next", "reward")``,
+    ``("next", "terminated")``); :attr:`success_rule` says the rule in words.
 
     Example:
         >>> import torch
@@ -34,6 +46,12 @@ class Task:
         >>> obs = torch.tensor([[1.0, 0.0, 0.0]])  # upright, at rest
         >>> task.reward_fn(obs, torch.zeros(1, 1), obs).abs()
         tensor([0.])
+        >>> task.horizon, task.max_episode_steps, task.obs_names
+        (200, 200, ('cos θ', 'sin θ', 'θ̇'))
+        >>> env = task.make_unwrapped_env()  # no TimeLimit: the caller stops at task.horizon
+        >>> env.observation_space.shape == (task.obs_dim,)
+        True
+        >>> env.close()
     """
 
     env_id: str
@@ -42,12 +60,22 @@ class Task:
     action_low: Tensor  # (A,)
     action_high: Tensor  # (A,)
     dt: float
-    max_episode_steps: int
-    discrete: bool = False
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    max_episode_steps: int  # gym's TimeLimit of a real episode
+    horizon: int  # steps per trajectory of the random datasets (data collection's default)
+    obs_names: tuple[str, ...]  # (O,) axis labels for plots
+    discrete: bool = False  # gym's action space is Discrete(action_dim), seen one-hot here
+    env_kwargs: dict[str, Any] = field(default_factory=dict)  # passed to gym.make
     # Reward of every step after a termination inside an imagined horizon (an ended
     # episode earns nothing more).
     terminal_reward: float = 0.0
+
+    def __post_init__(self) -> None:
+        if len(self.obs_names) != self.obs_dim:
+            raise ValueError(
+                f"{self.env_id}: {len(self.obs_names)} obs_names for obs_dim {self.obs_dim}"
+            )
+        if self.horizon < 1:
+            raise ValueError(f"{self.env_id}: horizon must be >= 1, got {self.horizon}")
 
     def reward_fn(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         """Gymnasium's reward of the transition ``obs --action--> next_obs``, shape ``(...,)``."""
@@ -57,9 +85,27 @@ class Task:
         """Whether ``next_obs`` ends the episode, bool ``(...,)``. Default: never."""
         return torch.zeros(next_obs.shape[:-1], dtype=torch.bool, device=next_obs.device)
 
+    def success(self, episode: TensorDict) -> bool:
+        """Whether one real episode ``[T]`` (TorchRL keys, see the class doc) succeeded."""
+        raise NotImplementedError
+
+    @property
+    def success_rule(self) -> str:
+        """The rule :meth:`success` applies, in words (for reports)."""
+        raise NotImplementedError
+
     def make_env(self, **overrides: Any) -> gym.Env:
         """``gym.make`` with this task's keyword arguments (``overrides`` win)."""
         return gym.make(self.env_id, **{**self.env_kwargs, **overrides})
+
+    def make_unwrapped_env(self, **overrides: Any) -> gym.Env:
+        """:meth:`make_env` without gym's wrappers (time limit, order and passive checks).
+
+        The wrappers cost more than a Pendulum step, so data collection steps the bare env.
+        It never truncates: the caller enforces the horizon (:attr:`horizon` for datasets,
+        :attr:`max_episode_steps` for real episodes).
+        """
+        return self.make_env(**overrides).unwrapped
 
     def to_env_action(self, action: Any) -> Any:
         """Model-space action ``(..., A)`` to the gym action: argmax (discrete) or clip."""
@@ -88,6 +134,14 @@ class Task:
         return action
 
 
+def _visited(episode: TensorDict) -> Tensor:
+    """Every observation of an episode, x_0..x_T, ``(T + 1, O)``; ``(0, O)`` when it has no steps."""
+    obs, next_obs = episode["observation"], episode["next", "observation"]
+    if obs.ndim != 2:
+        raise ValueError(f"expected one episode, observation (T, O); got shape {tuple(obs.shape)}")
+    return torch.cat([obs[:1], next_obs], dim=0)
+
+
 def _bounds(low: list[float], high: list[float]) -> dict[str, Tensor]:
     return {
         "action_low": torch.tensor(low, dtype=torch.float32),
@@ -97,9 +151,40 @@ def _bounds(low: list[float], high: list[float]) -> dict[str, Tensor]:
 
 @dataclass(frozen=True, eq=False)
 class PendulumTask(Task):
-    """Pendulum-v1: obs ``[cos th, sin th, thdot]``, torque in ``[-2, 2]``, never terminates."""
+    """Pendulum-v1: obs ``[cos th, sin th, thdot]``, torque in ``[-2, 2]``, never terminates.
+
+    Success: upright at the end, ``cos th > upright_cos`` on each of the last ``upright_steps``
+    observations the episode visited.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> task = get_task("Pendulum-v1")
+        >>> up = torch.tensor([1.0, 0.0, 0.0]).expand(30, 3)  # 30 steps held upright
+        >>> episode = TensorDict(
+        ...     {"observation": up, "action": torch.zeros(30, 1), ("next", "observation"): up},
+        ...     batch_size=[30],
+        ... )
+        >>> task.success(episode)
+        True
+    """
 
     params: PendulumParams = PendulumParams()
+    upright_cos: float = 0.95
+    upright_steps: int = 20
+
+    @property
+    def success_rule(self) -> str:
+        return (
+            f"cos(theta) > {self.upright_cos:g} on each of the last {self.upright_steps} steps"
+            " (upright at the end)"
+        )
+
+    def success(self, episode: TensorDict) -> bool:
+        visited = _visited(episode)
+        if visited.shape[0] == 0:
+            return False
+        return bool((visited[-self.upright_steps :, 0] > self.upright_cos).all())
 
     def reward_fn(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         # Gymnasium scores the state *before* the step and the clipped torque.
@@ -131,6 +216,17 @@ class AcrobotTask(Task):
     goal_height: float = 1.0
     height_weight: float = 0.0
 
+    @property
+    def success_rule(self) -> str:
+        return "the tip reached the goal height (the episode terminated)"
+
+    def success(self, episode: TensorDict) -> bool:
+        """Whether the last observation is above the goal height (the terminating step)."""
+        visited = _visited(episode)
+        if visited.shape[0] == 0:
+            return False
+        return bool(self.tip_height(visited[-1]) > self.goal_height)
+
     @staticmethod
     def tip_height(obs: Tensor) -> Tensor:
         """Height of the free end, ``-cos th1 - cos(th1 + th2)`` in ``[-2, 2]``, ``(...,)``."""
@@ -161,6 +257,19 @@ class HalfCheetahTask(Task):
 
     forward_reward_weight: float = 1.0
     ctrl_cost_weight: float = 0.1
+    success_return: float = 0.0
+
+    @property
+    def success_rule(self) -> str:
+        return (
+            f"episode return > {self.success_return:g}"
+            " (net forward progress after the control cost)"
+        )
+
+    def success(self, episode: TensorDict) -> bool:
+        """Whether the episode's return (sum of ``("next", "reward")``) is above ``success_return``."""
+        _visited(episode)  # checks that it is one episode
+        return bool(episode["next", "reward"].double().sum() > self.success_return)
 
     def reward_fn(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         x_velocity = (next_obs[..., 0] - obs[..., 0]) / self.dt
@@ -177,6 +286,8 @@ def _pendulum() -> Task:
         **_bounds([-p.max_torque], [p.max_torque]),
         dt=p.dt,
         max_episode_steps=200,
+        horizon=200,
+        obs_names=("cos θ", "sin θ", "θ̇"),
         params=p,
     )
 
@@ -189,6 +300,8 @@ def _acrobot() -> Task:
         **_bounds([0.0] * 3, [1.0] * 3),
         dt=0.2,
         max_episode_steps=500,
+        horizon=500,
+        obs_names=("cos θ1", "sin θ1", "cos θ2", "sin θ2", "θ̇1", "θ̇2"),
         discrete=True,
     )
 
@@ -201,6 +314,28 @@ def _half_cheetah() -> Task:
         **_bounds([-1.0] * 6, [1.0] * 6),
         dt=0.05,  # frame_skip 5 x timestep 0.01
         max_episode_steps=1000,
+        horizon=200,
+        # qpos (9) then qvel (9); the x position is kept.
+        obs_names=(
+            "x",
+            "z",
+            "θ torso",
+            "θ bthigh",
+            "θ bshin",
+            "θ bfoot",
+            "θ fthigh",
+            "θ fshin",
+            "θ ffoot",
+            "ẋ",
+            "ż",
+            "θ̇ torso",
+            "θ̇ bthigh",
+            "θ̇ bshin",
+            "θ̇ bfoot",
+            "θ̇ fthigh",
+            "θ̇ fshin",
+            "θ̇ ffoot",
+        ),
         env_kwargs={"exclude_current_positions_from_observation": False},
     )
 

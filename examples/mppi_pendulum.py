@@ -19,20 +19,16 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from matplotlib.animation import FuncAnimation, PillowWriter
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
-
-from tdm_mbrl.args import parse_args, parse_seeds  # noqa: E402
-from tdm_mbrl.controllers import MPPI, CasadiPendulumMPC, RandomPolicy, run_closed_loop  # noqa: E402
-from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics  # noqa: E402
-from tdm_mbrl.pipeline import train_or_load_world_model  # noqa: E402
-from tdm_mbrl.train import TrainConfig  # noqa: E402
-from tdm_mbrl.world_model import WorldModelConfig  # noqa: E402
+from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, collect, train_or_load
+from tdm_mbrl.args import config_from, parse_args, parse_seeds
+from tdm_mbrl.controllers import MPPI, CasadiPendulumMPC, RandomPolicy, run_closed_loop
+from tdm_mbrl.controllers.optim import MPPISettings
+from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
 
 ENV_ID = "Pendulum-v1"
 
@@ -100,9 +96,14 @@ QUICK = dict(
 )
 
 
-def draw_swing_up(traj: dict, path: Path, dt: float) -> None:
+def visited(episode) -> np.ndarray:
+    """The observations an episode visited, x_0..x_T, ``(T+1, O)``."""
+    return torch.cat([episode["observation"][:1], episode["next", "observation"]]).numpy()
+
+
+def draw_swing_up(episode, path: Path, dt: float) -> None:
     """A GIF of the pendulum from the recorded observations (cos, sin, thdot)."""
-    obs, act = traj["observations"], traj["actions"][:, 0]
+    obs, act = visited(episode), episode["action"][:, 0].numpy()
     fig, ax = plt.subplots(figsize=(3, 3))
     ax.set(xlim=(-1.2, 1.2), ylim=(-1.2, 1.2), aspect="equal", xticks=[], yticks=[])
     (rod,) = ax.plot([], [], lw=6, color="tab:blue", solid_capstyle="round")
@@ -123,8 +124,8 @@ def draw_swing_up(traj: dict, path: Path, dt: float) -> None:
 def plot_episode(results: dict, path: Path, dt: float) -> None:
     fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     for name, res in results.items():
-        traj = res.trajectories[0]
-        obs, act = traj["observations"], traj["actions"][:, 0]
+        episode = res.episode(0)
+        obs, act = visited(episode), episode["action"][:, 0].numpy()
         t = np.arange(len(obs)) * dt
         axes[0].plot(t, np.arctan2(obs[:, 1], obs[:, 0]), label=name)
         axes[1].plot(t[:-1], act, label=name)
@@ -158,46 +159,30 @@ def main(args: Args) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     seeds = parse_seeds(args.seeds)
 
-    model_cfg = WorldModelConfig(
-        obs_dim=3,
-        action_dim=1,
-        context_length=args.context_length,
-        n_layer=args.n_layer,
-        n_head=args.n_head,
-        n_embd=args.n_embd,
-    )
-    train_cfg = TrainConfig(
-        steps=args.train_steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        warmup_steps=min(100, args.train_steps // 10),
+    t0 = time.perf_counter()
+    store = collect(
+        ENV_ID,
+        args.num_trajectories,
         seed=args.seed,
-        device=args.device,
+        path=out / "data" / f"{ENV_ID}_random_n{args.num_trajectories}_s{args.seed}",
+    )
+    train, val = store.split((0.95, 0.05), seed=args.seed)
+    train_cfg = config_from(
+        TrainConfig,
+        args,
+        steps=args.train_steps,
+        warmup_steps=min(100, args.train_steps // 10),
         val_every=max(1, args.train_steps // 10),
     )
-    t0 = time.perf_counter()
-    model, info = train_or_load_world_model(
-        ENV_ID,
-        model_cfg,
-        train_cfg,
-        args.num_trajectories,
-        out / "data",
-        out / ("model_quick.pt" if args.quick else "model.pt"),
-        seed=args.seed,
-    )
+    torch.manual_seed(args.seed)
+    model = TransformerWorldModel(config_from(WorldModelConfig, args, obs_dim=3, action_dim=1))
+    model, info = train_or_load(model.to(args.device), train, train_cfg, out / "models", val)
     print(
         f"world model: {'reused' if info['reused'] else 'trained'} "
         f"({model.num_params():,} parameters, {time.perf_counter() - t0:.0f} s)"
     )
 
-    planner = dict(
-        horizon=args.horizon,
-        num_samples=args.num_samples,
-        temperature=args.temperature,
-        noise_sigma=args.noise_sigma,
-        iterations=args.iterations,
-        seed=args.seed,
-    )
+    planner = dataclasses.asdict(config_from(MPPISettings, args))
     learned_env = ModelBasedEnv(model, ENV_ID, device=args.device, real_context=args.real_context)
     controllers = {
         "mppi_learned": MPPI(learned_env, **planner),
@@ -234,7 +219,7 @@ def main(args: Args) -> dict:
     )
     plot_returns(summary, seeds, figures / "returns_per_seed.png")
     if args.gif:
-        draw_swing_up(results["mppi_learned"].trajectories[0], figures / "swing_up_learned.gif", dt)
+        draw_swing_up(results["mppi_learned"].episode(0), figures / "swing_up_learned.gif", dt)
     report = {
         "env": ENV_ID,
         "seeds": seeds,

@@ -3,34 +3,35 @@
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 
-# Public names resolve lazily, so `import tdm_mbrl` stays cheap and the core never imports
-# envs or controllers at module level.
+if TYPE_CHECKING:  # so IDEs and type checkers see the lazy exports
+    from tdm_mbrl.cache import train_or_load
+    from tdm_mbrl.data import EpisodeStore, fit_normalizer, load_dataset
+    from tdm_mbrl.dynamics import DynamicsModel
+    from tdm_mbrl.envs.rollout import collect
+    from tdm_mbrl.evaluate import evaluate_models
+    from tdm_mbrl.loss import WorldModelLoss
+    from tdm_mbrl.train import TrainConfig, train_world_model
+    from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+
+# Public names resolve lazily, so `import tdm_mbrl` stays cheap. `collect` lives with the
+# real-env loop in tdm_mbrl.envs; it is re-exported here because users start with it.
 _EXPORTS = {
     "DynamicsModel": "tdm_mbrl.dynamics",
+    "EpisodeStore": "tdm_mbrl.data",
+    "TrainConfig": "tdm_mbrl.train",
     "TransformerWorldModel": "tdm_mbrl.world_model",
     "WorldModelConfig": "tdm_mbrl.world_model",
-    "Normalizer": "tdm_mbrl.normalizer",
     "WorldModelLoss": "tdm_mbrl.loss",
-    "world_model_loss": "tdm_mbrl.loss",
-    "TrainConfig": "tdm_mbrl.train",
-    "train_world_model": "tdm_mbrl.train",
-    "collect": "tdm_mbrl.data",
-    "load_dataset": "tdm_mbrl.data",
-    "split_dataset": "tdm_mbrl.data",
-    "dataset_meta": "tdm_mbrl.data",
-    "check_dataset": "tdm_mbrl.data",
-    "ConstantModel": "tdm_mbrl.baselines",
-    "ZeroDeltaModel": "tdm_mbrl.baselines",
-    "MLPDynamics": "tdm_mbrl.baselines",
-    "MLPEnsemble": "tdm_mbrl.baselines",
+    "collect": "tdm_mbrl.envs.rollout",
     "evaluate_models": "tdm_mbrl.evaluate",
-    "paper_protocol": "tdm_mbrl.evaluate",
-    "horizon_errors": "tdm_mbrl.evaluate",
-    "train_or_load_world_model": "tdm_mbrl.pipeline",
+    "fit_normalizer": "tdm_mbrl.data",
+    "load_dataset": "tdm_mbrl.data",
+    "train_or_load": "tdm_mbrl.cache",
+    "train_world_model": "tdm_mbrl.train",
 }
 
 __all__ = sorted(_EXPORTS)

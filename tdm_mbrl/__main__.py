@@ -1,8 +1,13 @@
-"""``python -m tdm_mbrl collect|train|evaluate``: data, training and open-loop evaluation."""
+"""``python -m tdm_mbrl collect|train|evaluate``: data, training and open-loop evaluation.
+
+Every user error (an unknown env id, a missing or corrupt dataset, a bad checkpoint) ends the
+command with one line on stderr and exit code 2, never a traceback.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -10,9 +15,9 @@ from pathlib import Path
 
 
 def _collect(args: argparse.Namespace) -> None:
-    from tdm_mbrl.data import collect
+    from tdm_mbrl.envs.rollout import collect
 
-    td = collect(
+    store = collect(
         args.env,
         args.num_trajectories,
         horizon=args.horizon,
@@ -21,64 +26,49 @@ def _collect(args: argparse.Namespace) -> None:
         path=args.out,
         num_workers=args.workers,
     )
-    print(json.dumps({"path": str(args.out), "batch_size": list(td.batch_size)}))
-
-
-def _model_config(args: argparse.Namespace, obs_dim: int, action_dim: int):
-    from tdm_mbrl.world_model import WorldModelConfig
-
-    return WorldModelConfig(
-        obs_dim=obs_dim,
-        action_dim=action_dim,
-        context_length=args.context_length,
-        n_layer=args.n_layer,
-        n_head=args.n_head,
-        n_embd=args.n_embd,
-        layout=args.layout,
-        pos=args.pos,
-    )
+    print(json.dumps({"path": str(args.out), "episodes": store.num_episodes, "steps": store.num_steps}))
 
 
 def _train(args: argparse.Namespace) -> None:
-    from tdm_mbrl.data import dataset_meta, load_dataset, split_dataset
-    from tdm_mbrl.train import TrainConfig, train_world_model
-    from tdm_mbrl.world_model import TransformerWorldModel
+    import torch
 
-    data = load_dataset(args.data)
-    meta = dataset_meta(args.data)
-    train, val, _ = split_dataset(data, seed=args.split_seed)
-    model = TransformerWorldModel(_model_config(args, meta["obs_dim"], meta["action_dim"]))
-    overrides = dict(
-        checkpoint_dir=str(args.out),
-        resume=args.resume,
-        seed=args.seed,
-        device=args.device,
-        bf16=args.bf16,
-        kstep=args.kstep,
-        log_dir=str(args.out),
+    from tdm_mbrl.args import config_from
+    from tdm_mbrl.cache import train_or_load
+    from tdm_mbrl.data import load_dataset
+    from tdm_mbrl.train import TrainConfig
+    from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+
+    store = load_dataset(args.data)
+    train, val, _ = store.split(seed=args.split_seed)
+    base = TrainConfig.paper() if args.preset == "paper" else TrainConfig()
+    given = {
+        f.name: getattr(args, f.name)
+        for f in dataclasses.fields(TrainConfig)
+        if getattr(args, f.name, None) is not None
+    }
+    cfg = dataclasses.replace(base, **given, checkpoint_dir=str(args.out), log_dir=str(args.out))
+
+    torch.manual_seed(args.seed)
+    model_cfg = config_from(
+        WorldModelConfig, args, obs_dim=store.obs_dim, action_dim=store.action_dim
     )
-    for name in ("steps", "batch_size", "lr"):
-        if getattr(args, name) is not None:
-            overrides[name] = getattr(args, name)
-    cfg = TrainConfig.paper(**overrides) if args.preset == "paper" else TrainConfig(**overrides)
-    history = train_world_model(model, train, cfg, val_dataset=val)
-    best = Path(args.out) / "best.pt"
-    # Provenance travels with the best checkpoint.
-    best_model = TransformerWorldModel.load(best)
-    best_model.save(
-        best,
-        env_id=meta["env_id"],
-        data=str(args.data),
+    model, info = train_or_load(
+        TransformerWorldModel(model_cfg),
+        train,
+        cfg,
+        args.out,
+        val_data=val,
         split_seed=args.split_seed,
-        **best_model.checkpoint_extra,
+        env_id=store.meta["identity"].get("env_id"),
     )
+    history = info["history"] or {}
     print(
         json.dumps(
             {
-                "checkpoint": str(best),
-                "best_val": history["best_val"],
-                "best_step": history["best_step"],
-                "seconds": history["seconds"],
+                "checkpoint": info["path"],
+                "reused": info["reused"],
+                "best_val": history.get("best_val"),
+                "seconds": history.get("seconds"),
             }
         )
     )
@@ -88,20 +78,21 @@ def _evaluate(args: argparse.Namespace) -> None:
     import torch
 
     from tdm_mbrl.baselines import ConstantModel, ZeroDeltaModel
-    from tdm_mbrl.data import load_dataset, split_dataset
+    from tdm_mbrl.data import load_dataset
     from tdm_mbrl.evaluate import evaluate_models
     from tdm_mbrl.world_model import TransformerWorldModel
 
     model = TransformerWorldModel.load(args.checkpoint, map_location=args.device).eval()
-    split_seed = model.checkpoint_extra.get("split_seed", args.split_seed)
-    train, _, test = split_dataset(load_dataset(args.data), seed=split_seed)
+    key = model.checkpoint_extra.get("cache_key", {})
+    split_seed = key.get("extra", {}).get("split_seed", args.split_seed)
+    train, _, test = load_dataset(args.data).split(seed=split_seed)
     models = {
         "transformer": model,
         "constant": ConstantModel.fit(train).to(args.device),
         "zero_delta": ZeroDeltaModel(model.obs_dim, model.action_dim).to(args.device),
     }
     with torch.no_grad():
-        results = evaluate_models(models, test.to(args.device), progress=True)
+        results = evaluate_models(models, test.episodes().to(args.device), progress=True)
     print(json.dumps({"checkpoint": str(args.checkpoint), "models": results}))
 
 
@@ -121,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train a TransformerWorldModel on a collected dataset")
     p.add_argument("--data", type=Path, required=True, help="dataset folder from `collect`")
-    p.add_argument("--out", type=Path, required=True, help="checkpoint folder (best.pt, last.pt)")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint folder (cache, last.pt)")
     p.add_argument(
         "--preset",
         choices=["default", "paper"],
@@ -140,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pos", choices=["rope", "learned"], default="rope")
     p.add_argument("--split-seed", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default=None)
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
     p.add_argument("--resume", action="store_true", help="continue from --out/last.pt")
     p.set_defaults(func=_train)
@@ -154,9 +145,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> None:
+def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    args.func(args)
+    try:
+        args.func(args)
+    except (ValueError, FileNotFoundError, NotADirectoryError) as err:
+        # User errors: one line, no traceback.
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
 
 
 if __name__ == "__main__":

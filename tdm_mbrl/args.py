@@ -83,3 +83,22 @@ def parse_seeds(spec: str) -> list[int]:
     if not seeds:
         raise ValueError(f"no seeds in {spec!r}")
     return seeds
+
+
+def config_from(cls: type[T], source: Any, **overrides: Any) -> T:
+    """An instance of the dataclass ``cls`` from the same-named attributes of ``source`` (an
+    argument dataclass or namespace), then ``overrides``; ``None`` attributes keep defaults.
+
+    Example:
+        >>> from tdm_mbrl.world_model import WorldModelConfig
+        >>> args = argparse.Namespace(n_layer=2, n_embd=64, context_length=None, seed=3)
+        >>> cfg = config_from(WorldModelConfig, args, obs_dim=3, action_dim=1)
+        >>> cfg.n_layer, cfg.n_embd, cfg.context_length == WorldModelConfig(3, 1).context_length
+        (2, 64, True)
+    """
+    values = {
+        f.name: getattr(source, f.name)
+        for f in dataclasses.fields(cls)
+        if getattr(source, f.name, None) is not None
+    }
+    return cls(**{**values, **overrides})

@@ -1,7 +1,8 @@
 """Control models for open-loop evaluation: constant, zero-delta, and Markov MLP dynamics.
 
 Every class follows the :class:`~tdm_mbrl.dynamics.DynamicsModel` protocol, so the evaluation,
-``ModelBasedEnv`` and the planners treat them exactly like the transformer. :class:`MLPDynamics`
+``ModelBasedEnv`` and the planners treat them exactly like the transformer, and saves and loads
+through its one checkpoint format (``model.save(path)``, ``DynamicsModel.load(path)``). :class:`MLPDynamics`
 has the same trainable interface as the transformer (``predict_delta``, ``normalizer``,
 ``configure_optimizers``) and is trained by the same ``train_world_model`` loop.
 """
@@ -58,6 +59,14 @@ class ConstantModel(DynamicsModel):
             raise ValueError("cannot fit a ConstantModel on an empty dataset")
         return cls(obs.double().mean(0).float(), action_dim=train_td["action"].shape[-1])
 
+    def config_dict(self) -> dict[str, int]:
+        return {"obs_dim": self.obs_dim, "action_dim": self.action_dim}
+
+    @classmethod
+    def from_config_dict(cls, config: dict[str, int]) -> ConstantModel:
+        # The mean itself is a buffer, restored from the state_dict.
+        return cls(torch.zeros(config["obs_dim"]), action_dim=config["action_dim"])
+
     def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
         self.check_inputs(obs, action)
         return self.obs_mean.to(obs.dtype).expand(obs.shape).clone()
@@ -85,6 +94,9 @@ class ZeroDeltaModel(DynamicsModel):
     def __init__(self, obs_dim: int, action_dim: int) -> None:
         super().__init__()
         self.obs_dim, self.action_dim, self.context_length = obs_dim, action_dim, 1
+
+    def config_dict(self) -> dict[str, int]:
+        return {"obs_dim": self.obs_dim, "action_dim": self.action_dim}
 
     def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
         self.check_inputs(obs, action)
@@ -143,21 +155,13 @@ class MLPDynamics(DynamicsModel):
     def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
         return obs + self.normalizer.denorm_delta(self.predict_delta(obs, action, mask))
 
-    def config(self) -> dict[str, int]:
+    def config_dict(self) -> dict[str, int]:
         return {
             "obs_dim": self.obs_dim,
             "action_dim": self.action_dim,
             "hidden": self.hidden,
             "layers": self.layers,
         }
-
-    def save(self, path: str | Path, **extra: object) -> None:
-        """Save config, weights (normalizer buffers included) and extra provenance to one file."""
-        _save_checkpoint(self, path, extra)
-
-    @classmethod
-    def load(cls, path: str | Path, map_location: Any = None) -> MLPDynamics:
-        return _load_checkpoint(cls, path, map_location)
 
 
 class MLPEnsemble(DynamicsModel):
@@ -182,11 +186,9 @@ class MLPEnsemble(DynamicsModel):
         layers: int = 3,
         normalizer: Normalizer | None = None,
     ) -> None:
-        super().__init__()
         if members < 1:
             raise ValueError(f"an ensemble needs at least one member, got {members}")
-        self.obs_dim, self.action_dim, self.context_length = obs_dim, action_dim, 1
-        self.hidden, self.layers = hidden, layers
+        super().__init__()
         # Each member gets its own copy of the statistics, so it stays a standalone model.
         self.members = nn.ModuleList(
             [
@@ -200,45 +202,38 @@ class MLPEnsemble(DynamicsModel):
                 for _ in range(members)
             ]
         )
+        self.obs_dim, self.action_dim, self.context_length = obs_dim, action_dim, 1
 
     def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
         self.check_inputs(obs, action)
         return torch.stack([m.predict_next(obs, action, mask) for m in self.members]).mean(0)
 
-    def config(self) -> dict[str, int]:
-        return {
-            "members": len(self.members),
-            "obs_dim": self.obs_dim,
-            "action_dim": self.action_dim,
-            "hidden": self.hidden,
-            "layers": self.layers,
-        }
-
-    def save(self, path: str | Path, **extra: object) -> None:
-        """Save config, every member's weights and normalizer, and extra provenance to one file."""
-        _save_checkpoint(self, path, extra)
-
-    @classmethod
-    def load(cls, path: str | Path, map_location: Any = None) -> MLPEnsemble:
-        return _load_checkpoint(cls, path, map_location)
+    def config_dict(self) -> dict[str, int]:
+        return {"members": len(self.members), **self.members[0].config_dict()}
 
     def fit(
         self,
-        dataset: TensorDictBase,
+        data: Any,
         cfg: Any,
-        val_dataset: TensorDictBase | None = None,
+        val_data: Any | None = None,
         bootstrap: bool = True,
     ) -> list[dict]:
         """Train every member with ``train_world_model``; returns the members' histories.
 
-        Member ``i`` uses seed ``cfg.seed + i`` and, with ``bootstrap``, trains on trajectories
-        drawn with replacement (seeded the same way). Checkpoint/log folders, if set, get a
-        ``member{i}`` subfolder so members never overwrite each other.
+        ``data`` and ``val_data`` are what ``train_world_model`` takes (an ``EpisodeStore``,
+        a view of one, or a replay buffer). Member ``i`` uses seed ``cfg.seed + i`` and, with
+        ``bootstrap`` (an ``EpisodeStore`` only), trains on episodes drawn with replacement
+        (seeded the same way). Checkpoint/log folders, if set, get a ``member{i}`` subfolder
+        so members never overwrite each other.
         """
+        from tdm_mbrl.data import EpisodeStore
         from tdm_mbrl.train import train_world_model
 
+        if bootstrap and not isinstance(data, EpisodeStore):
+            raise ValueError(
+                "bootstrap resamples episodes: pass an EpisodeStore or bootstrap=False"
+            )
         histories = []
-        n = dataset.batch_size[0]
         for i, member in enumerate(self.members):
             seed = int(getattr(cfg, "seed", 0)) + i
             updates: dict[str, Any] = {"seed": seed}
@@ -247,33 +242,13 @@ class MLPEnsemble(DynamicsModel):
                 if value is not None:
                     updates[field] = str(Path(value) / f"member{i}")
             member_cfg = dataclasses.replace(cfg, **updates)
-            data = dataset
+            member_data = data
             if bootstrap:
+                n = data.num_episodes
                 g = torch.Generator().manual_seed(seed)
-                data = dataset[torch.randint(n, (n,), generator=g)]
-            histories.append(train_world_model(member, data, member_cfg, val_dataset=val_dataset))
+                member_data = data.subset(torch.randint(n, (n,), generator=g).numpy())
+            histories.append(train_world_model(member, member_data, member_cfg, val_data=val_data))
         return histories
-
-
-def _save_checkpoint(model: MLPDynamics | MLPEnsemble, path: str | Path, extra: dict) -> None:
-    """One file: the class name, the constructor config, the weights and extra provenance."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    kind = type(model).__name__
-    torch.save({"kind": kind, "config": model.config(), "state_dict": state, "extra": extra}, path)
-
-
-def _load_checkpoint(cls: type, path: str | Path, map_location: Any = None) -> Any:
-    """Rebuild ``cls`` from :func:`_save_checkpoint`'s file (no pickled code is run)."""
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    kind = ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__
-    if kind != cls.__name__:
-        raise ValueError(f"{path} is not an {cls.__name__} checkpoint (kind={kind!r})")
-    model = cls(**ckpt["config"])
-    model.load_state_dict(ckpt["state_dict"])
-    model.checkpoint_extra = ckpt.get("extra", {})
-    return model
 
 
 def _copy_normalizer(normalizer: Normalizer) -> Normalizer:

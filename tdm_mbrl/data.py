@@ -1,452 +1,94 @@
-"""Trajectory datasets from the real Gymnasium envs, stored as memory-mapped TensorDicts.
+"""The episode store: every trajectory of the project, flat on disk, in TorchRL's keys.
 
-:func:`collect` rolls out fixed-horizon trajectories and returns a TensorDict with batch
-``[N, T]`` and TorchRL keys:
+An :class:`EpisodeStore` holds whole episodes of any length as one flat TensorDict of steps
+(batch ``[S]``), the keys of a TorchRL rollout:
 
-============================  ===========  =======  ==========================================
-key                           shape        dtype    meaning
-============================  ===========  =======  ==========================================
-``"observation"``             (N, T, O)    float32  x_t
-``"action"``                  (N, T, A)    float32  u_t (Acrobot: one-hot of the 3 actions)
-``("next", "observation")``   (N, T, O)    float32  x_{t+1}
-``("next", "reward")``        (N, T, 1)    float32  r_t
-``("next", "terminated")``    (N, T, 1)    bool     the env reached a terminal state
-``("next", "truncated")``     (N, T, 1)    bool     True at the last step (the horizon)
-``("next", "done")``          (N, T, 1)    bool     terminated | truncated
-``"mask"``                    (N, T)       bool     True for real steps, False for padding
-``"episode"``                 (N, T)       int64    trajectory index (a SliceSampler traj_key)
-``"reset_seed"``              (N, T)       int64    the trajectory's reset seed, ``seed + i``
-``"step"``                    (N, T)       int64    time step t
-============================  ===========  =======  ==========================================
+============================  ========  =======  ==========================================
+key                           shape     dtype    meaning
+============================  ========  =======  ==========================================
+``"observation"``             (S, O)    float32  x_t
+``"action"``                  (S, A)    float32  u_t (discrete envs: one-hot)
+``("next", "observation")``   (S, O)    float32  x_{t+1}
+``("next", "reward")``        (S, 1)    float32  r_t
+``("next", "terminated")``    (S, 1)    bool     the env reached a terminal state
+``("next", "truncated")``     (S, 1)    bool     the episode was cut (time limit)
+``("next", "done")``          (S, 1)    bool     terminated | truncated
+``"episode"``                 (S,)      int64    episode id in this store (a SliceSampler traj_key)
+``"step"``                    (S,)      int64    t, the index in its episode
+``"reset_seed"``              (S,)      int64    the seed the episode was reset with (-1: none)
+============================  ========  =======  ==========================================
 
-Every trajectory has exactly ``T`` steps so the dataset stays a dense ``[N, T]`` array. An
-episode that terminates before the horizon (Acrobot swinging up) is not reset and continued,
-which would splice two episodes into one trajectory. Its remaining steps are padding instead:
-the terminal observation repeated as both ``observation`` and ``("next", "observation")``, a
-zero action, zero reward, ``terminated``/``done`` kept True and ``mask`` False. Training code
-drops padded steps with ``mask``.
+Episodes are stored whole, one after the other, so a window never needs padding except
+where an episode is shorter than the window, and never crosses an episode boundary. Random
+data and on-policy data live in the same store; every episode carries a ``tag`` (``0`` for
+the first source, e.g. random actions), and training mixes sources with a sampling weight
+per tag instead of duplicating rows.
 
-Trajectory ``i`` depends only on ``(seed, i)``: its reset seed is ``seed + i`` and its action
-noise comes from ``numpy.random.default_rng([seed, i])``. The data is therefore identical for
-any ``num_workers``, ``chunk_size`` and across an interrupted and resumed collection.
+On disk (``path``)::
 
-With ``path``, the dataset is written to disk while it is collected, so memory stays bounded
-at any scale (the paper uses 100k trajectories per system)::
+    path/meta.json      obs/action dims and the identity of what was stored (env, policy...)
+    path/progress.json  {"steps": S, "episodes": E}: what is committed
+    path/steps/*.npy    one preallocated array per key, rows 0..S-1 valid
+    path/episodes/*.npy start, length and tag of each episode, rows 0..E-1 valid
 
-    path/meta.json       env id, sizes, policy, seed, package versions, creation time
-    path/progress.json   {"completed": k}: trajectories 0..k-1 are on disk
-    path/data/           the memory-mapped TensorDict, preallocated at [N, T]
-
-``progress.json`` is replaced atomically after the data files of a chunk are synced, so after
-any interruption re-running :func:`collect` with the same arguments resumes at trajectory
-``k`` and produces the same data as an uninterrupted run.
-
-Parallelism: ``num_workers`` counts the calling process. It runs trajectories itself while
-``num_workers - 1`` worker processes start and then take work from the same shared counter,
-so a worker's startup never delays the collection and whoever is free does the next task.
-Workers step numpy/MuJoCo envs and return numpy arrays; they never call torch. On Linux they
-are forked (ready in milliseconds); elsewhere they are spawned, re-importing the caller's
-``__main__``, so scripts need the usual ``if __name__ == "__main__":`` guard. Each process
-steps the unwrapped Gymnasium env (the wrappers only check the API and count steps, which
-the rollout loop does) with action sequences sampled up front: one process alone is several
-times faster than the usual ``env.step(env.action_space.sample())`` loop on cheap envs such
-as Pendulum. Callable and TensorDict policies run in the calling process only.
+``progress.json`` is replaced atomically after the arrays it covers are synced, so a killed
+writer leaves the store exactly as it was after its last commit, and the next
+:meth:`EpisodeStore.open` sees no half-written episode. Stores are opened read-only by
+default: the arrays are mapped copy-on-write, so an in-place edit of a loaded tensor changes
+memory only, never the files.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
+import hashlib
 import importlib.metadata
 import json
-import math
-import multiprocessing as mp
 import os
-import queue
 import shutil
-import sys
 import tempfile
-import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-import gymnasium as gym
 import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
 
-if TYPE_CHECKING:
-    from tensordict import TensorDict
+__all__ = ["MASK_KEY", "EpisodeStore", "fit_normalizer", "load_dataset", "split_episodes"]
 
-__all__ = [
-    "OU_SIGMA",
-    "OU_THETA",
-    "check_dataset",
-    "collect",
-    "dataset_meta",
-    "episodes_to_dataset",
-    "gym_kwargs",
-    "known_env_ids",
-    "load_dataset",
-    "split_dataset",
-]
+#: TorchRL's mask key: True on real steps of a window or a padded episode.
+MASK_KEY = ("collector", "mask")
 
-#: Mean reversion per step of the ``"ou"`` policy's noise, in actions scaled to [-1, 1].
-#: 0.15 (the DDPG value) gives a correlation time of about 1 / 0.15 ~ 7 steps.
-OU_THETA = 0.15
-#: Per-step noise scale of the ``"ou"`` policy. The stationary standard deviation is
-#: ``OU_SIGMA / sqrt(1 - (1 - OU_THETA) ** 2)`` ~ 0.57 of the half action range, so the
-#: actions cover most of the range while staying correlated.
-OU_SIGMA = 0.3
-
-_FORMAT_VERSION = 1
-# Most trajectories per task handed to a process: small enough to balance the processes to
-# the end, large enough that sending results back is cheap (128 HalfCheetah ones: ~5 MB).
-_MAX_TASK = 128
-# Most envs a callable policy is called on at once.
-_POLICY_BATCH = 64
-_BUILTIN_POLICIES = ("random", "ou")
-# The arguments that determine a dataset's content: resuming needs all of them to match.
-_IDENTITY_FIELDS = ("env_id", "num_trajectories", "horizon", "policy", "seed", "env_kwargs")
+_FORMAT = "tdm_mbrl.episodes/1"
+#: Step keys of the store: (key, file stem, trailing shape name, dtype).
+_STEP_KEYS: tuple[tuple[Any, str, str, np.dtype], ...] = (
+    ("observation", "observation", "obs", np.float32),
+    ("action", "action", "act", np.float32),
+    (("next", "observation"), "next_observation", "obs", np.float32),
+    (("next", "reward"), "next_reward", "one", np.float32),
+    (("next", "terminated"), "next_terminated", "one", np.bool_),
+    (("next", "truncated"), "next_truncated", "one", np.bool_),
+    (("next", "done"), "next_done", "one", np.bool_),
+    ("episode", "episode", "scalar", np.int64),
+    ("step", "step", "scalar", np.int64),
+    ("reset_seed", "reset_seed", "scalar", np.int64),
+)
+_EPISODE_KEYS = ("start", "length", "tag")
 _FLOAT_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"))
-
-
-@dataclasses.dataclass(frozen=True)
-class _EnvEntry:
-    horizon: int  # default trajectory length
-    kwargs: dict[str, Any]  # passed to gym.make
-    discrete: bool  # Discrete action space, stored one-hot
-
-
-# The core does not import tdm_mbrl.envs, so it keeps its own small table. HalfCheetah keeps
-# the x position in the observation (obs[0]) so that its forward reward is a function of
-# (obs, next_obs), as in tdm_mbrl.envs.
-_ENVS: dict[str, _EnvEntry] = {
-    "Pendulum-v1": _EnvEntry(200, {}, False),
-    "Acrobot-v1": _EnvEntry(500, {}, True),
-    "HalfCheetah-v5": _EnvEntry(200, {"exclude_current_positions_from_observation": False}, False),
-}
-
-
-def known_env_ids() -> list[str]:
-    """The env ids :func:`collect` supports."""
-    return list(_ENVS)
-
-
-def gym_kwargs(env_id: str) -> dict[str, Any]:
-    """The keyword arguments :func:`collect` passes to ``gymnasium.make(env_id, ...)``."""
-    return dict(_env_entry(env_id).kwargs)
-
-
-def _env_entry(env_id: str) -> _EnvEntry:
-    if env_id not in _ENVS:
-        raise ValueError(f"unknown env id {env_id!r}; known ids: {', '.join(_ENVS)}")
-    return _ENVS[env_id]
-
-
-def _make_env(env_id: str) -> gym.Env:
-    # The wrappers gym.make adds (step counting, API checks) cost more than a Pendulum step;
-    # the horizon is enforced by the rollout loop instead.
-    return gym.make(env_id, **_env_entry(env_id).kwargs).unwrapped
-
-
-@dataclasses.dataclass(frozen=True)
-class _Actions:
-    """What the rollout needs to know about an env's action space."""
-
-    discrete: bool
-    dim: int  # stored action dimension (number of actions when discrete)
-    low: np.ndarray  # (dim,) float32; [0, 1] per entry when discrete
-    high: np.ndarray
-
-    @staticmethod
-    def of(env: gym.Env) -> _Actions:
-        space = env.action_space
-        if isinstance(space, gym.spaces.Discrete):
-            n = int(space.n)
-            return _Actions(True, n, np.zeros(n, np.float32), np.ones(n, np.float32))
-        low = np.asarray(space.low, np.float32).reshape(-1)
-        return _Actions(False, low.size, low, np.asarray(space.high, np.float32).reshape(-1))
-
-
-def _builtin_actions(policy: str, actions: _Actions, seed: int, index: int, horizon: int):
-    """The ``(T, A)`` float32 action sequence of trajectory ``index`` under a built-in policy."""
-    rng = np.random.default_rng([seed, index])
-    if policy == "random":
-        if actions.discrete:
-            return np.eye(actions.dim, dtype=np.float32)[rng.integers(actions.dim, size=horizon)]
-        return rng.uniform(actions.low, actions.high, size=(horizon, actions.dim)).astype(
-            np.float32
-        )
-    # Ornstein-Uhlenbeck noise in [-1, 1] units, started from its stationary distribution so
-    # the first action is not always the centre of the range.
-    decay = 1.0 - OU_THETA
-    eps = rng.standard_normal((horizon, actions.dim))
-    x = np.empty((horizon, actions.dim))
-    x[0] = eps[0] * OU_SIGMA / math.sqrt(1.0 - decay**2)
-    for t in range(1, horizon):
-        x[t] = decay * x[t - 1] + OU_SIGMA * eps[t]
-    if actions.discrete:
-        # Correlated noise over the action logits: the argmax changes every few steps.
-        return np.eye(actions.dim, dtype=np.float32)[x.argmax(-1)]
-    centre, half = (actions.high + actions.low) / 2, (actions.high - actions.low) / 2
-    return (centre + half * np.clip(x, -1.0, 1.0)).astype(np.float32)
-
-
-def _rollout(
-    envs: Sequence[gym.Env],
-    reset_seeds: Sequence[int],
-    horizon: int,
-    actions: _Actions,
-    act: Callable[[int, np.ndarray], np.ndarray],
-) -> dict[str, np.ndarray]:
-    """Step ``len(envs)`` envs in lockstep for ``horizon`` steps; ``act(t, obs (K, O)) -> (K, A)``.
-
-    ``act`` returns the actions to store (one-hot when discrete, within bounds otherwise).
-    Returns numpy arrays with the dataset's keys (flattened names), batch ``(K, T)``.
-    """
-    k = len(envs)
-    first = [
-        np.asarray(env.reset(seed=int(s))[0], np.float32)
-        for env, s in zip(envs, reset_seeds, strict=True)
-    ]
-    obs = np.empty((k, horizon + 1, first[0].shape[0]), np.float32)  # x_0..x_T
-    obs[:, 0] = np.stack(first)
-    action = np.zeros((k, horizon, actions.dim), np.float32)
-    reward = np.zeros((k, horizon), np.float32)
-    terminated = np.zeros((k, horizon), bool)
-    truncated = np.zeros((k, horizon), bool)
-    end = np.full(k, horizon)  # first padded step of each trajectory
-    running, finished = list(range(k)), []
-    for t in range(horizon):
-        for j in finished:
-            obs[j, t + 1] = obs[j, t]  # padding: the terminal observation, repeated
-        a = act(t, obs[:, t])  # (K, A)
-        still = []
-        for j in running:
-            env_action = int(a[j].argmax()) if actions.discrete else a[j]
-            o, r, term, trunc, _ = envs[j].step(env_action)
-            obs[j, t + 1] = o
-            action[j, t] = a[j]
-            reward[j, t] = r
-            if term or trunc:
-                terminated[j, t:] = term
-                truncated[j, t:] = trunc and not term
-                end[j] = t + 1
-                finished.append(j)
-            else:
-                still.append(j)
-        running = still
-    truncated[running, horizon - 1] = True
-    mask = np.arange(horizon)[None, :] < end[:, None]
-    return {
-        "observation": obs[:, :-1],
-        "action": action,
-        "next_observation": obs[:, 1:],
-        "reward": reward[..., None],
-        "terminated": terminated[..., None],
-        "truncated": truncated[..., None],
-        "mask": mask,
-    }
-
-
-_WORKER_ENV: dict[str, gym.Env] = {}
-
-
-def _run_task(
-    env_id: str,
-    horizon: int,
-    policy: str,
-    seed: int,
-    start: int,
-    stop: int,
-    env: gym.Env | None = None,
-) -> dict[str, np.ndarray]:
-    """Trajectories ``start..stop-1`` under a built-in policy, one after the other."""
-    if env is None:
-        if env_id not in _WORKER_ENV:
-            _WORKER_ENV[env_id] = _make_env(env_id)
-        env = _WORKER_ENV[env_id]
-    actions = _Actions.of(env)
-    parts = []
-    for i in range(start, stop):
-        seq = _builtin_actions(policy, actions, seed, i, horizon)[None]  # (1, T, A)
-        parts.append(_rollout([env], [seed + i], horizon, actions, lambda t, _o, s=seq: s[:, t]))
-    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-
-
-def _take(counter: Any, num_tasks: int) -> int | None:
-    with counter.get_lock():
-        k = counter.value
-        if k >= num_tasks:
-            return None
-        counter.value = k + 1
-    return k
-
-
-def _worker_main(tasks, counter, results, env_id, horizon, policy, seed) -> None:
-    """Body of a worker process: take tasks from the shared counter until none are left."""
-    try:
-        env = None
-        while (k := _take(counter, len(tasks))) is not None:
-            if env is None:
-                env = _make_env(env_id)
-            results.put((k, _run_task(env_id, horizon, policy, seed, *tasks[k], env=env)))
-    except Exception:  # sent to the parent, which raises it with the worker's traceback
-        results.put((None, traceback.format_exc()))
-
-
-def _mp_context():
-    # Linux: fork, so a worker starts in milliseconds with everything already imported. It is
-    # safe here because workers never call torch (the usual fork hazard: torch thread pools
-    # and CUDA state inherited from the parent); they step numpy/MuJoCo envs and send numpy
-    # arrays back. Elsewhere fork is unsafe (macOS) or missing (Windows): spawn, whose
-    # workers re-import the caller's __main__ and this module before they join in.
-    if sys.platform.startswith("linux"):
-        return mp.get_context("fork")
-    return mp.get_context("spawn")
-
-
-def _execute(tasks, run_local, num_procs: int, worker_args: tuple):
-    """Yield ``(task_index, result)`` for every task, in completion order.
-
-    This process runs tasks with ``run_local(task)`` and ``num_procs`` worker processes take
-    the others from a shared counter, so whoever is free does the next task and a worker that
-    is still starting up holds nothing back.
-    """
-    if num_procs == 0:
-        for k, task in enumerate(tasks):
-            yield k, run_local(task)
-        return
-    ctx = _mp_context()
-    counter = ctx.Value("q", 0)
-    results = ctx.Queue()
-    procs = [
-        ctx.Process(target=_worker_main, args=(tasks, counter, results, *worker_args), daemon=True)
-        for _ in range(num_procs)
-    ]
-    for p in procs:
-        p.start()
-
-    def receive(timeout: float | None):
-        k, res = results.get(timeout=timeout) if timeout else results.get_nowait()
-        if k is None:
-            raise RuntimeError(f"a collection worker failed:\n{res}")
-        return k, res
-
-    try:
-        received = 0
-        while received < len(tasks):
-            k = _take(counter, len(tasks))
-            if k is not None:
-                yield k, run_local(tasks[k])
-                received += 1
-                while True:  # hand over whatever the workers finished meanwhile
-                    try:
-                        item = receive(None)
-                    except queue.Empty:
-                        break
-                    yield item
-                    received += 1
-                continue
-            try:
-                item = receive(1.0)
-            except queue.Empty:
-                # The remaining tasks are held by workers: they must still be running.
-                if any(p.exitcode not in (None, 0) for p in procs) or all(
-                    p.exitcode is not None for p in procs
-                ):
-                    codes = [p.exitcode for p in procs]
-                    raise RuntimeError(
-                        f"collection workers exited (exit codes {codes}) "
-                        f"with {len(tasks) - received} tasks unfinished"
-                    ) from None
-                continue
-            yield item
-            received += 1
-    finally:
-        # Every task is done (or this is failing): a worker still starting up must not take
-        # any, and nothing the workers hold is worth waiting for.
-        with counter.get_lock():
-            counter.value = len(tasks)
-        for p in procs:
-            p.join(timeout=0.05)
-            if p.is_alive():
-                p.terminate()
-                p.join()
-        results.close()
-
-
-# ----------------------------------------------------------------------------- policies
-
-
-def _policy_name(policy: Any) -> str:
-    if isinstance(policy, str):
-        return policy
-    return getattr(policy, "__qualname__", None) or type(policy).__qualname__
-
-
-def _callable_act(policy: Any, actions: _Actions) -> Callable[[int, np.ndarray], np.ndarray]:
-    """Wrap a user policy into ``act(t, obs (K, O)) -> (K, A)`` stored actions."""
-    import torch
-    from tensordict import TensorDict
-    from tensordict.nn import TensorDictModuleBase
-
-    is_td_policy = isinstance(policy, TensorDictModuleBase) or (
-        hasattr(policy, "in_keys") and hasattr(policy, "out_keys")
-    )
-    device = torch.device("cpu")
-    if isinstance(policy, torch.nn.Module):
-        for p in policy.parameters():
-            device = p.device
-            break
-
-    def act(t: int, obs: np.ndarray) -> np.ndarray:
-        k = obs.shape[0]
-        if is_td_policy:
-            td = TensorDict({"observation": torch.as_tensor(obs, device=device)}, batch_size=[k])
-            with torch.no_grad():
-                out = policy(td)
-            a = out.get("action").detach().cpu().numpy()
-        else:
-            a = np.asarray(policy(obs.copy()))
-        if actions.discrete and a.shape in ((k,), (k, 1)) and np.issubdtype(a.dtype, np.integer):
-            a = np.eye(actions.dim, dtype=np.float32)[a.reshape(k)]
-        a = np.asarray(a, np.float32)
-        if a.shape != (k, actions.dim):
-            raise ValueError(
-                f"policy returned actions of shape {a.shape}, expected ({k}, {actions.dim})"
-                + (" or integer indices" if actions.discrete else "")
-            )
-        if not np.isfinite(a).all():
-            raise ValueError(f"policy returned non-finite actions at step {t}")
-        if actions.discrete:
-            return np.eye(actions.dim, dtype=np.float32)[a.argmax(-1)]
-        return np.clip(a, actions.low, actions.high)
-
-    return act
-
-
-# ----------------------------------------------------------------------------- storage
 
 
 def _versions() -> dict[str, str | None]:
     out = {}
-    for name, dist in [
-        ("gymnasium", "gymnasium"),
-        ("mujoco", "mujoco"),
-        ("torch", "torch"),
-        ("tensordict", "tensordict"),
-        ("numpy", "numpy"),
-        ("tdm_mbrl", "tdm-mbrl"),
-    ]:
+    for dist in ("gymnasium", "mujoco", "torch", "tensordict", "torchrl", "numpy", "tdm-mbrl"):
         try:
-            out[name] = importlib.metadata.version(dist)
+            out[dist] = importlib.metadata.version(dist)
         except importlib.metadata.PackageNotFoundError:
-            out[name] = None
+            out[dist] = None
     return out
 
 
-def _write_json(path: Path, obj: dict) -> None:
+def write_json(path: Path, obj: Mapping) -> None:
     """Write ``obj`` so that readers see either the old or the new file, never a partial one."""
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
@@ -461,379 +103,510 @@ def _read_json(path: Path) -> dict:
         with open(path) as f:
             return json.load(f)
     except FileNotFoundError:
-        raise ValueError(
-            f"{path.parent} is not a complete dataset: {path.name} is missing"
-        ) from None
+        raise ValueError(f"{path.parent} is not an episode store: {path.name} is missing") from None
     except json.JSONDecodeError as err:
-        raise ValueError(f"dataset file {path} is corrupt: {err}") from None
+        raise ValueError(f"episode store file {path} is corrupt: {err}") from None
 
 
-def _template(obs_dim: int, action_dim: int) -> TensorDict:
-    """One step of the dataset, to expand to [N, T] without allocating."""
-    import torch
-    from tensordict import TensorDict
-
-    f32, b, i64 = torch.float32, torch.bool, torch.int64
-    return TensorDict(
-        {
-            "observation": torch.zeros(obs_dim, dtype=f32),
-            "action": torch.zeros(action_dim, dtype=f32),
-            "next": {
-                "observation": torch.zeros(obs_dim, dtype=f32),
-                "reward": torch.zeros(1, dtype=f32),
-                "terminated": torch.zeros(1, dtype=b),
-                "truncated": torch.zeros(1, dtype=b),
-                "done": torch.zeros(1, dtype=b),
-            },
-            "mask": torch.zeros((), dtype=b),
-            "episode": torch.zeros((), dtype=i64),
-            "reset_seed": torch.zeros((), dtype=i64),
-            "step": torch.zeros((), dtype=i64),
-        },
-        batch_size=[],
-    )
+def _trailing(kind: str, obs_dim: int, action_dim: int) -> tuple[int, ...]:
+    return {"obs": (obs_dim,), "act": (action_dim,), "one": (1,), "scalar": ()}[kind]
 
 
-def _fill(dst: TensorDict, start: int, res: dict[str, np.ndarray], seed: int) -> None:
-    """Write a task's trajectories into rows ``start..`` of ``dst`` (in memory or memmap)."""
-    import torch
+class EpisodeStore:
+    """Whole episodes of any length, flat in TorchRL's keys, in memory or memory-mapped on disk.
 
-    k, horizon = res["mask"].shape
-    sl = slice(start, start + k)
-    done = np.logical_or(res["terminated"], res["truncated"])
-    for key, value in [
-        ("observation", res["observation"]),
-        ("action", res["action"]),
-        (("next", "observation"), res["next_observation"]),
-        (("next", "reward"), res["reward"]),
-        (("next", "terminated"), res["terminated"]),
-        (("next", "truncated"), res["truncated"]),
-        (("next", "done"), done),
-        ("mask", res["mask"]),
-    ]:
-        dst.get(key)[sl] = torch.from_numpy(np.ascontiguousarray(value))
-    episode = torch.arange(start, start + k, dtype=torch.int64)[:, None].expand(k, horizon)
-    dst.get("episode")[sl] = episode
-    dst.get("reset_seed")[sl] = episode + seed
-    dst.get("step")[sl] = torch.arange(horizon, dtype=torch.int64).expand(k, horizon)
-
-
-def _sync(td: TensorDict) -> None:
-    """Push the memory-mapped data files to disk before progress.json claims them."""
-    for leaf in td.values(include_nested=True, leaves_only=True):
-        filename = getattr(leaf, "filename", None)
-        if filename:
-            fd = os.open(filename, os.O_RDWR)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-
-
-def _check_files(path: Path, meta: dict) -> None:
-    """Raise ValueError unless ``path/data`` holds every leaf with its full size."""
-    data = path / "data"
-    n, horizon = meta["num_trajectories"], meta["horizon"]
-    expected = _template(meta["obs_dim"], meta["action_dim"])
-    for key in expected.keys(include_nested=True, leaves_only=True):
-        parts = (key,) if isinstance(key, str) else key
-        leaf = expected.get(key)
-        file = data.joinpath(*parts[:-1], parts[-1] + ".memmap")
-        size = n * horizon * leaf.numel() * leaf.element_size()
-        if not file.is_file():
-            raise ValueError(f"dataset at {path} is corrupt: data file {file} is missing")
-        if file.stat().st_size != size:
-            raise ValueError(
-                f"dataset at {path} is corrupt: {file} has {file.stat().st_size} bytes, "
-                f"expected {size} for {'/'.join(parts)} of shape "
-                f"{[n, horizon, *leaf.shape]}"
-            )
-        if not data.joinpath(*parts[:-1], "meta.json").is_file():
-            raise ValueError(f"dataset at {path} is corrupt: TensorDict metadata is missing")
-
-
-def _open_data(path: Path, meta: dict) -> TensorDict:
-    from tensordict import TensorDict
-
-    _check_files(path, meta)
-    try:
-        td = TensorDict.load_memmap(path / "data")
-    except (OSError, RuntimeError, ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"dataset at {path} is corrupt: {err}") from err
-    if tuple(td.batch_size) != (meta["num_trajectories"], meta["horizon"]):
-        raise ValueError(
-            f"dataset at {path} is corrupt: data has batch size {list(td.batch_size)}, "
-            f"meta.json says [{meta['num_trajectories']}, {meta['horizon']}]"
-        )
-    return td
-
-
-def _create(path: Path, meta: dict) -> None:
-    """Preallocate the dataset in a temporary folder and move it to ``path`` in one rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
-        n, horizon = meta["num_trajectories"], meta["horizon"]
-        # Files are created sparse at their full size: disk fills as trajectories arrive.
-        _template(meta["obs_dim"], meta["action_dim"]).expand(n, horizon).memmap_like(tmp / "data")
-        _write_json(tmp / "progress.json", {"completed": 0})
-        _write_json(tmp / "meta.json", meta)
-        if path.exists():
-            path.rmdir()  # only ever an empty folder here
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
-def _prepare(path: Path, meta: dict) -> int:
-    """Create or validate the dataset at ``path``; returns the completed trajectory count."""
-    if not path.exists() or (path.is_dir() and not any(path.iterdir())):
-        _create(path, meta)
-        return 0
-    if not (path / "meta.json").is_file():
-        raise ValueError(
-            f"{path} exists and is not a tdm_mbrl dataset (no meta.json); use an empty or new path"
-        )
-    old = _read_json(path / "meta.json")
-    diffs = [
-        f"{name}: {old.get(name)!r} on disk vs {meta[name]!r} requested"
-        for name in _IDENTITY_FIELDS
-        if old.get(name) != meta[name]
-    ]
-    if diffs:
-        raise ValueError(
-            f"{path} holds a dataset collected with different arguments ({'; '.join(diffs)}). "
-            "Use another path, or delete it to collect again."
-        )
-    completed = int(_read_json(path / "progress.json").get("completed", -1))
-    if not 0 <= completed <= meta["num_trajectories"]:
-        raise ValueError(f"dataset at {path} is corrupt: progress.json says {completed}")
-    _open_data(path, old)
-    return completed
-
-
-# ----------------------------------------------------------------------------- public API
-
-
-def collect(
-    env_id: str,
-    num_trajectories: int,
-    horizon: int | None = None,
-    policy: str | Callable[..., Any] = "random",
-    seed: int = 0,
-    path: str | os.PathLike | None = None,
-    num_workers: int = 2,
-    progress: bool = True,
-    chunk_size: int = 1000,
-) -> TensorDict:
-    """Collect ``num_trajectories`` fixed-horizon trajectories from a real Gymnasium env.
-
-    Args:
-        env_id: ``"Pendulum-v1"``, ``"Acrobot-v1"`` or ``"HalfCheetah-v5"`` (with the x
-            position kept as ``obs[0]``).
-        num_trajectories: N.
-        horizon: steps per trajectory T; defaults to 200 (Pendulum, HalfCheetah) or 500
-            (Acrobot).
-        policy: ``"random"`` (uniform actions, the paper's data), ``"ou"`` (Ornstein-Uhlenbeck
-            noise with :data:`OU_THETA`, :data:`OU_SIGMA`, clipped to the bounds; for Acrobot
-            the argmax of correlated logits), a callable ``policy(obs (K, O)) -> (K, A)`` on
-            numpy arrays (discrete envs: one-hot/logits or ``(K,)`` integer actions), or a
-            TensorDict policy reading ``"observation"`` and writing ``"action"`` with batch
-            ``[K]``. Callable and TensorDict policies run in this process on batches of
-            ``K <= min(64, chunk_size)`` envs stepped in lockstep; if they have a ``reset()``
-            method it is called before each batch. Continuous actions are clipped to the
-            bounds and the clipped action is stored. A callable is recognised on resume by
-            its qualified name only.
-        seed: trajectory ``i`` is reset with seed ``seed + i``; its action noise is seeded
-            with ``(seed, i)``.
-        path: folder for a resumable memory-mapped dataset (see the module docstring).
-            Re-running with the same arguments resumes; different arguments raise.
-        num_workers: processes collecting, this one included (built-in policies only).
-        progress: show a tqdm bar over trajectories.
-        chunk_size: trajectories per progress checkpoint on disk: an interruption loses at
-            most this much work. Does not change the data.
-
-    Returns:
-        TensorDict with batch ``[N, T]`` (keys in the module docstring), memory-mapped from
-        ``path`` when given.
-
-    Example:
-        >>> td = collect("Pendulum-v1", 4, horizon=10, num_workers=1, progress=False)
-        >>> td.batch_size, td["observation"].shape, td["next", "reward"].shape
-        (torch.Size([4, 10]), torch.Size([4, 10, 3]), torch.Size([4, 10, 1]))
-    """
-    from tqdm.auto import tqdm
-
-    entry = _env_entry(env_id)
-    horizon = entry.horizon if horizon is None else horizon
-    for name, value, low in [
-        ("num_trajectories", num_trajectories, 1),
-        ("horizon", horizon, 1),
-        ("num_workers", num_workers, 1),
-        ("chunk_size", chunk_size, 1),
-        ("seed", seed, 0),
-    ]:
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    num_trajectories, horizon, seed = int(num_trajectories), int(horizon), int(seed)
-    if isinstance(policy, str) and policy not in _BUILTIN_POLICIES:
-        raise ValueError(
-            f"unknown policy {policy!r}; use one of {_BUILTIN_POLICIES} or a callable policy"
-        )
-    if not isinstance(policy, str) and not callable(policy):
-        raise ValueError(f"policy must be a name or a callable, got {type(policy).__name__}")
-
-    env = _make_env(env_id)
-    actions = _Actions.of(env)
-    obs_dim = int(np.prod(env.observation_space.shape))
-    meta = {
-        "format_version": _FORMAT_VERSION,
-        "env_id": env_id,
-        "env_kwargs": entry.kwargs,
-        "num_trajectories": num_trajectories,
-        "horizon": horizon,
-        "policy": _policy_name(policy),
-        "policy_params": {"theta": OU_THETA, "sigma": OU_SIGMA}
-        if isinstance(policy, str) and policy == "ou"
-        else {},
-        "seed": seed,
-        "obs_dim": obs_dim,
-        "action_dim": actions.dim,
-        "discrete": actions.discrete,
-        "versions": _versions(),
-        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-    }
-
-    if path is None:
-        dst, completed = (
-            _template(obs_dim, actions.dim).expand(num_trajectories, horizon).clone(),
-            0,
-        )
-    else:
-        path = Path(path)
-        completed = _prepare(path, meta)
-        dst = _open_data(path, _read_json(path / "meta.json"))
-
-    remaining = num_trajectories - completed
-    if remaining:
-        if isinstance(policy, str):
-            # Small tasks balance the processes; a trajectory is independent of its task.
-            size = max(1, min(_MAX_TASK, math.ceil(remaining / (16 * num_workers))))
-            num_procs = num_workers - 1
-            envs = [env]
-
-            def run_local(task):
-                return _run_task(env_id, horizon, policy, seed, *task, env=env)
-        else:
-            size, num_procs = min(_POLICY_BATCH, chunk_size, remaining), 0
-            envs = [env] + [_make_env(env_id) for _ in range(size - 1)]
-            act = _callable_act(policy, actions)
-
-            def run_local(task):
-                if callable(getattr(policy, "reset", None)):
-                    policy.reset()
-                start, stop = task
-                seeds = range(seed + start, seed + stop)
-                return _rollout(envs[: stop - start], seeds, horizon, actions, act)
-
-        bounds = list(range(completed, num_trajectories, size)) + [num_trajectories]
-        tasks = list(zip(bounds[:-1], bounds[1:], strict=True))
-        num_procs = min(num_procs, len(tasks) - 1)
-        done = [False] * len(tasks)
-        prefix, recorded = 0, completed  # tasks finished in order, trajectories on record
-        bar = tqdm(
-            total=num_trajectories,
-            initial=completed,
-            disable=not progress,
-            desc=f"collect {env_id}",
-            unit="traj",
-        )
-        results = _execute(tasks, run_local, num_procs, (env_id, horizon, policy, seed))
-        try:
-            for k, res in results:
-                _fill(dst, tasks[k][0], res, seed)
-                bar.update(tasks[k][1] - tasks[k][0])
-                done[k] = True
-                while prefix < len(tasks) and done[prefix]:
-                    prefix += 1
-                on_record = tasks[prefix - 1][1] if prefix else completed
-                if path is not None and (
-                    on_record >= recorded + chunk_size or on_record == num_trajectories
-                ):
-                    _sync(dst)
-                    _write_json(path / "progress.json", {"completed": on_record})
-                    recorded = on_record
-        finally:
-            results.close()  # stops the workers now, also when this loop raised
-            bar.close()
-            for e in envs:
-                e.close()
-    else:
-        env.close()
-    return dst if path is None else load_dataset(path)
-
-
-def dataset_meta(path: str | os.PathLike) -> dict:
-    """The ``meta.json`` of a dataset folder, plus ``"completed"`` from ``progress.json``."""
-    path = Path(path)
-    if not path.is_dir():
-        raise ValueError(f"no dataset at {path}: the folder does not exist")
-    meta = _read_json(path / "meta.json")
-    meta["completed"] = int(_read_json(path / "progress.json").get("completed", 0))
-    return meta
-
-
-def load_dataset(path: str | os.PathLike) -> TensorDict:
-    """Open a complete dataset written by :func:`collect` (memory-mapped, nothing is read yet).
-
-    Raises ValueError when the folder is missing, incomplete (an interrupted collection: re-run
-    :func:`collect` with the same arguments to finish it) or corrupt. Call ``.clone()`` on the
-    result (or a slice of it) to load it into memory.
-    """
-    path = Path(path)
-    meta = dataset_meta(path)
-    if meta["completed"] != meta["num_trajectories"]:
-        raise ValueError(
-            f"dataset at {path} is incomplete: {meta['completed']} of "
-            f"{meta['num_trajectories']} trajectories collected; re-run collect() with the "
-            "same arguments and path to resume"
-        )
-    return _open_data(path, meta)
-
-
-def split_dataset(
-    td: TensorDict, fractions: Sequence[float] = (0.9, 0.05, 0.05), seed: int = 0
-) -> tuple[TensorDict, ...]:
-    """Split a ``[N, T]`` dataset by trajectory into ``len(fractions)`` disjoint parts.
-
-    Trajectories are shuffled with ``seed`` (same seed, same split), then each part gets its
-    fraction of N, at least one trajectory for every positive fraction. Within a part the
-    trajectories keep their original order. The parts are in-memory copies.
+    Create one with :meth:`create` (on disk) or :meth:`in_memory`, add episodes with
+    :meth:`extend` (a flat TensorDict of steps such as :func:`tdm_mbrl.envs.rollout` returns;
+    episode ids are renumbered to follow the ones already stored), and read it back as
+    :attr:`steps` (the flat TensorDict), :meth:`episodes` (a padded ``[n, T]`` view for
+    open-loop evaluation) or :meth:`sample_windows` (training windows that never cross an
+    episode). :meth:`replay_buffer` wraps the steps in a TorchRL ``ReplayBuffer`` with a
+    ``SliceSampler(traj_key="episode")``.
 
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
-        >>> td = TensorDict({"observation": torch.randn(20, 5, 3)}, batch_size=[20, 5])
-        >>> [p.batch_size[0] for p in split_dataset(td)]
+        >>> store = EpisodeStore.in_memory(obs_dim=3, action_dim=1)
+        >>> steps = TensorDict({"observation": torch.randn(7, 3), "action": torch.randn(7, 1),
+        ...                     ("next", "observation"): torch.randn(7, 3),
+        ...                     "episode": torch.tensor([0, 0, 0, 0, 1, 1, 1])}, batch_size=[7])
+        >>> ids = store.extend(steps)
+        >>> store.num_episodes, store.num_steps, store.lengths.tolist()
+        (2, 7, [4, 3])
+        >>> store.sample_windows(5, 3, torch.Generator().manual_seed(0)).batch_size
+        torch.Size([5, 3])
+    """
+
+    def __init__(
+        self,
+        path: Path | None,
+        meta: dict,
+        arrays: dict[str, np.ndarray],
+        episodes: dict[str, np.ndarray],
+        num_steps: int,
+        num_episodes: int,
+        writable: bool,
+    ) -> None:
+        self.path = path
+        self.meta = meta
+        self._arrays = arrays
+        self._episodes = episodes
+        self._num_steps = num_steps
+        self._num_episodes = num_episodes
+        self.writable = writable
+        self._subset: np.ndarray | None = None  # episode ids of a view, see subset()
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def in_memory(
+        cls, obs_dim: int, action_dim: int, meta: Mapping | None = None, capacity: int = 1024
+    ) -> EpisodeStore:
+        """An empty store in RAM (grows as episodes arrive)."""
+        meta = cls._meta(obs_dim, action_dim, meta)
+        arrays = {
+            stem: np.zeros((capacity, *_trailing(kind, obs_dim, action_dim)), dtype)
+            for _, stem, kind, dtype in _STEP_KEYS
+        }
+        episodes = {k: np.zeros(max(1, capacity // 8), np.int64) for k in _EPISODE_KEYS}
+        return cls(None, meta, arrays, episodes, 0, 0, writable=True)
+
+    @classmethod
+    def create(
+        cls,
+        path: str | os.PathLike,
+        obs_dim: int,
+        action_dim: int,
+        meta: Mapping | None = None,
+        capacity: int = 1 << 16,
+        max_episodes: int | None = None,
+    ) -> EpisodeStore:
+        """An empty store at ``path`` (a new or empty folder), preallocated for ``capacity`` steps.
+
+        The folder appears in one rename, so a killed ``create`` leaves nothing behind. Files
+        are created sparse: the disk fills as episodes arrive.
+        """
+        path = Path(path)
+        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+            raise ValueError(f"{path} exists and is not empty; use a new path or open() it")
+        meta = cls._meta(obs_dim, action_dim, meta)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+        try:
+            _allocate(tmp, meta, capacity, max_episodes or max(1, capacity // 8))
+            write_json(tmp / "meta.json", meta)
+            write_json(tmp / "progress.json", {"steps": 0, "episodes": 0})
+            if path.exists():
+                path.rmdir()  # only ever an empty folder here
+            os.replace(tmp, path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return cls.open(path, writable=True)
+
+    @classmethod
+    def open(cls, path: str | os.PathLike, writable: bool = False) -> EpisodeStore:
+        """Open the store at ``path``: read-only (copy-on-write) unless ``writable``.
+
+        Raises ValueError naming the problem when the folder is missing, is not a store, or
+        its files are truncated or do not match ``meta.json``.
+        """
+        path = Path(path)
+        if not path.is_dir():
+            raise ValueError(f"no episode store at {path}: the folder does not exist")
+        meta = _read_json(path / "meta.json")
+        if meta.get("format") != _FORMAT:
+            raise ValueError(
+                f"{path} is not an episode store of this version (format "
+                f"{meta.get('format')!r}, expected {_FORMAT!r}); collect it again"
+            )
+        progress = _read_json(path / "progress.json")
+        steps, eps = int(progress.get("steps", -1)), int(progress.get("episodes", -1))
+        mode = "r+" if writable else "c"
+        arrays = {}
+        for _, stem, kind, dtype in _STEP_KEYS:
+            arrays[stem] = _open_array(
+                path / "steps" / f"{stem}.npy",
+                mode,
+                dtype,
+                _trailing(kind, meta["obs_dim"], meta["action_dim"]),
+                steps,
+            )
+        episodes = {
+            k: _open_array(path / "episodes" / f"{k}.npy", mode, np.int64, (), eps)
+            for k in _EPISODE_KEYS
+        }
+        store = cls(path, meta, arrays, episodes, steps, eps, writable)
+        if eps and int(store.starts[-1] + store.lengths[-1]) != steps:
+            raise ValueError(f"episode store at {path} is corrupt: episode index and steps disagree")
+        return store
+
+    @staticmethod
+    def _meta(obs_dim: int, action_dim: int, meta: Mapping | None) -> dict:
+        for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        return {
+            "format": _FORMAT,
+            "obs_dim": int(obs_dim),
+            "action_dim": int(action_dim),
+            "identity": dict(meta or {}),
+            "versions": _versions(),
+            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        }
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def obs_dim(self) -> int:
+        return int(self.meta["obs_dim"])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.meta["action_dim"])
+
+    @property
+    def num_episodes(self) -> int:
+        return self._num_episodes if self._subset is None else len(self._subset)
+
+    def __len__(self) -> int:
+        return self.num_steps
+
+    def _episode_array(self, name: str) -> np.ndarray:
+        arr = np.asarray(self._episodes[name][: self._num_episodes])
+        return arr if self._subset is None else arr[self._subset]
+
+    @property
+    def starts(self) -> np.ndarray:
+        """First step of every episode, ``(E,)``."""
+        return self._episode_array("start")
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """Steps of every episode, ``(E,)``."""
+        return self._episode_array("length")
+
+    @property
+    def tags(self) -> np.ndarray:
+        """Source tag of every episode, ``(E,)`` (0: the first source, e.g. random actions)."""
+        return self._episode_array("tag")
+
+    def subset(self, ids: Sequence[int] | np.ndarray) -> EpisodeStore:
+        """A read-only view of episodes ``ids`` (ids of this store or view); nothing is copied."""
+        ids = np.asarray(ids, np.int64)
+        if ids.size and (ids.min() < 0 or ids.max() >= self.num_episodes):
+            raise ValueError(f"episode ids must be in 0..{self.num_episodes - 1}")
+        view = EpisodeStore(
+            self.path, self.meta, self._arrays, self._episodes, self._num_steps,
+            self._num_episodes, writable=False,
+        )
+        view._subset = ids if self._subset is None else self._subset[ids]
+        return view
+
+    def split(
+        self, fractions: Sequence[float] = (0.9, 0.05, 0.05), seed: int = 0
+    ) -> tuple[EpisodeStore, ...]:
+        """Disjoint views by episode (:func:`split_episodes`): same seed, same split."""
+        return tuple(self.subset(ids) for ids in split_episodes(self.num_episodes, fractions, seed))
+
+    def identity(self) -> dict:
+        """What the store (or view) holds, for cache keys: its identity metadata and sizes."""
+        out = {
+            "identity": self.meta["identity"],
+            "steps": int(self.lengths.sum()),
+            "episodes": self.num_episodes,
+            "tags": np.bincount(self.tags, minlength=1).tolist() if self.num_episodes else [],
+        }
+        if self._subset is not None:
+            out["subset"] = hashlib.sha1(self._subset.tobytes()).hexdigest()
+        return out
+
+    # ------------------------------------------------------------------ reading
+    @property
+    def num_steps(self) -> int:
+        return self._num_steps if self._subset is None else int(self.lengths.sum())
+
+    @property
+    def steps(self) -> TensorDict:
+        """All steps as a flat TensorDict ``[S]``: memory-mapped for a store (nothing is read
+        yet), gathered into memory for a view."""
+        if self._subset is None:
+            return self._steps(slice(0, self._num_steps))
+        return self._steps(self._rows())
+
+    def _rows(self) -> np.ndarray:
+        """Flat step indices of every episode, in order."""
+        if self.num_episodes == 0:
+            return np.zeros(0, np.int64)
+        return np.concatenate(
+            [np.arange(s, s + n) for s, n in zip(self.starts, self.lengths, strict=True)]
+        )
+
+    def _steps(self, index: Any) -> TensorDict:
+        out = TensorDict(batch_size=[])
+        for key, stem, _, _ in _STEP_KEYS:
+            out.set(key, torch.from_numpy(np.asarray(self._arrays[stem][index])))
+        out.batch_size = out.get("episode").shape[:1]
+        return out
+
+    def episodes(self, ids: Sequence[int] | np.ndarray | None = None) -> TensorDict:
+        """Episodes ``ids`` (default: all) as a padded ``[n, T_max]`` TensorDict in memory.
+
+        Adds :data:`MASK_KEY` (True on real steps). Padding sits after the end of a shorter episode:
+        its last observation repeated, zero action and reward, flags of the last step kept.
+        This is the layout of open-loop evaluation (:mod:`tdm_mbrl.evaluate`).
+        """
+        ids = np.arange(self.num_episodes) if ids is None else np.asarray(ids, np.int64)
+        if ids.size == 0:
+            raise ValueError("episodes() needs at least one episode id")
+        if ids.min() < 0 or ids.max() >= self.num_episodes:
+            raise ValueError(f"episode ids must be in 0..{self.num_episodes - 1}")
+        lengths = self.lengths[ids]
+        t_max = int(lengths.max())
+        offs = np.arange(t_max)
+        mask = offs[None, :] < lengths[:, None]  # (n, T)
+        rows = self.starts[ids][:, None] + np.minimum(offs[None, :], lengths[:, None] - 1)
+        td = self._steps(rows.reshape(-1)).reshape(len(ids), t_max)
+        m = torch.from_numpy(mask)
+        for key in ("action", ("next", "reward")):
+            td.set(key, td.get(key) * m[..., None])
+        pad_obs = td.get(("next", "observation"))
+        td.set("observation", torch.where(m[..., None], td.get("observation"), pad_obs))
+        td.set(MASK_KEY, m)
+        return td
+
+    def sample_windows(
+        self,
+        batch_size: int,
+        length: int,
+        generator: torch.Generator,
+        episodes: np.ndarray | None = None,
+        tag_weights: Mapping[int, float] | None = None,
+    ) -> TensorDict:
+        """``batch_size`` windows ``[B, length]`` of consecutive steps, each inside one episode.
+
+        A window is drawn uniformly over all (episode, start) pairs of ``episodes`` (default:
+        all), each episode weighted by ``tag_weights[tag]`` (default 1): the mixing weight of
+        random and on-policy data. An episode shorter than ``length`` gives a window padded on
+        the left with :data:`MASK_KEY` False (the model sees the start of that episode).
+        """
+        ids = np.arange(self.num_episodes) if episodes is None else np.asarray(episodes)
+        if ids.size == 0:
+            raise ValueError("no episodes to sample windows from")
+        lengths = self.lengths[ids]
+        starts_per = np.maximum(lengths - length + 1, 1)  # valid window starts per episode
+        weight = starts_per.astype(np.float64)
+        if tag_weights:
+            weight = weight * np.array([tag_weights.get(int(t), 1.0) for t in self.tags[ids]])
+        if not weight.sum() > 0:
+            raise ValueError("the sampling weights of every episode are zero")
+        cdf = torch.from_numpy(np.cumsum(weight) / weight.sum())
+        u = torch.rand(batch_size, generator=generator, dtype=torch.float64)
+        pick = torch.searchsorted(cdf, u).clamp_max(len(ids) - 1).numpy()  # (B,)
+        off = (
+            torch.rand(batch_size, generator=generator, dtype=torch.float64).numpy()
+            * starts_per[pick]
+        ).astype(np.int64)
+        lens = lengths[pick]
+        first = self.starts[ids[pick]] + off - np.maximum(length - lens, 0)  # left padding
+        rows = first[:, None] + np.arange(length)[None, :]  # (B, L)
+        mask = rows >= self.starts[ids[pick]][:, None]
+        rows = np.maximum(rows, self.starts[ids[pick]][:, None])
+        td = self._steps(rows.reshape(-1)).reshape(batch_size, length)
+        td.set(MASK_KEY, torch.from_numpy(mask))
+        return td
+
+    def replay_buffer(self, slice_len: int, batch_size: int, **sampler_kwargs: Any):
+        """A TorchRL ``ReplayBuffer`` over the stored steps, sampling with
+        ``SliceSampler(slice_len=..., traj_key="episode")``: flat ``[batch_size]`` samples of
+        ``batch_size // slice_len`` windows, each inside one episode."""
+        from torchrl.data import ReplayBuffer, TensorStorage
+        from torchrl.data.replay_buffers import SliceSampler
+
+        sampler = SliceSampler(slice_len=slice_len, traj_key="episode", **sampler_kwargs)
+        return ReplayBuffer(storage=TensorStorage(self.steps), sampler=sampler, batch_size=batch_size)
+
+    # ------------------------------------------------------------------ writing
+    def extend(self, steps: TensorDictBase, tag: int = 0, commit: bool = True) -> np.ndarray:
+        """Append the whole episodes in ``steps`` (flat ``[S]``, grouped by ``"episode"``).
+
+        Episode ids are renumbered to follow the stored ones, in order of appearance; missing
+        ``("next", ...)`` flags, ``"step"`` and ``"reset_seed"`` are filled in. Returns the new
+        episode ids. With a path, the new data is synced and committed before this returns
+        (``commit=False`` leaves the commit to a later :meth:`commit`).
+        """
+        if not self.writable:
+            raise ValueError(
+                f"episode store at {self.path} is open read-only; open(path, writable=True)"
+            )
+        if steps.batch_dims != 1:
+            raise ValueError(f"extend takes flat steps [S], got batch_size {steps.batch_size}")
+        n = steps.batch_size[0]
+        if n == 0:
+            return np.zeros(0, np.int64)
+        for key, dim in (("observation", self.obs_dim), ("action", self.action_dim)):
+            x = steps.get(key, None)
+            if x is None or x.shape != (n, dim):
+                got = None if x is None else tuple(x.shape)
+                raise ValueError(f"steps {key!r} must have shape ({n}, {dim}), got {got}")
+        for key in _FLOAT_KEYS:
+            if key in steps.keys(include_nested=True) and not bool(
+                torch.isfinite(steps.get(key)).all()
+            ):
+                raise ValueError(f"steps {key!r} contain NaN or inf; nothing was stored")
+        if "episode" not in steps.keys():
+            raise ValueError("steps need an 'episode' key to be grouped into episodes")
+        ep = steps.get("episode").reshape(n).cpu().numpy()
+        change = np.flatnonzero(ep[1:] != ep[:-1]) + 1
+        seg_starts = np.concatenate([[0], change])
+        seg_lengths = np.diff(np.concatenate([seg_starts, [n]]))
+        if len(np.unique(ep[seg_starts])) != len(seg_starts):
+            raise ValueError("the steps of an episode must be contiguous in 'episode'")
+        k = len(seg_starts)
+        new_ids = np.arange(self._num_episodes, self._num_episodes + k)
+        self._reserve(self._num_steps + n, self._num_episodes + k)
+        s0 = self._num_steps
+        ids = np.repeat(new_ids, seg_lengths)
+        local_step = np.arange(n) - np.repeat(seg_starts, seg_lengths)
+        nxt = steps.get("next", None)
+        for key, stem, _, dtype in _STEP_KEYS:
+            if key == "episode":
+                value = ids
+            elif key == "step":
+                value = local_step
+            elif key == "reset_seed" and "reset_seed" not in steps.keys():
+                value = np.full(n, -1)
+            elif key == ("next", "done") and (nxt is None or "done" not in nxt.keys()):
+                value = self._flag(steps, "terminated", n) | self._flag(steps, "truncated", n)
+            elif key[0] == "next" and key[1] in ("reward", "terminated", "truncated"):
+                value = self._flag(steps, key[1], n)
+            else:
+                value = steps.get(key).detach().cpu().numpy()
+            self._arrays[stem][s0 : s0 + n] = np.asarray(value).reshape(n, *self._arrays[stem].shape[1:])
+        e0 = self._num_episodes
+        self._episodes["start"][e0 : e0 + k] = s0 + seg_starts
+        self._episodes["length"][e0 : e0 + k] = seg_lengths
+        self._episodes["tag"][e0 : e0 + k] = int(tag)
+        self._num_steps += n
+        self._num_episodes += k
+        if commit:
+            self.commit()
+        return new_ids
+
+    @staticmethod
+    def _flag(steps: TensorDictBase, name: str, n: int) -> np.ndarray:
+        value = steps.get(("next", name), None)
+        if value is None:
+            return np.zeros((n, 1), np.float32 if name == "reward" else np.bool_)
+        return value.detach().cpu().numpy().reshape(n, 1)
+
+    def commit(self) -> None:
+        """Sync the arrays and record the current sizes in ``progress.json`` (atomic)."""
+        if self.path is None:
+            return
+        for arr in (*self._arrays.values(), *self._episodes.values()):
+            arr.flush()
+        write_json(
+            self.path / "progress.json", {"steps": self._num_steps, "episodes": self._num_episodes}
+        )
+
+    def _reserve(self, steps: int, episodes: int) -> None:
+        """Grow the arrays (doubling) so they hold ``steps`` steps and ``episodes`` episodes."""
+        for group, needed, names in (
+            (self._arrays, steps, [s for _, s, _, _ in _STEP_KEYS]),
+            (self._episodes, episodes, list(_EPISODE_KEYS)),
+        ):
+            capacity = next(iter(group.values())).shape[0]
+            if needed <= capacity:
+                continue
+            new_capacity = max(needed, 2 * capacity)
+            for name in names:
+                old = group[name]
+                if self.path is None:
+                    grown = np.zeros((new_capacity, *old.shape[1:]), old.dtype)
+                    grown[: old.shape[0]] = old
+                else:
+                    grown = _grow_file(old, new_capacity)
+                group[name] = grown
+
+
+def _allocate(root: Path, meta: dict, capacity: int, max_episodes: int) -> None:
+    (root / "steps").mkdir()
+    (root / "episodes").mkdir()
+    for _, stem, kind, dtype in _STEP_KEYS:
+        shape = (capacity, *_trailing(kind, meta["obs_dim"], meta["action_dim"]))
+        np.lib.format.open_memmap(root / "steps" / f"{stem}.npy", "w+", dtype, shape).flush()
+    for k in _EPISODE_KEYS:
+        np.lib.format.open_memmap(root / "episodes" / f"{k}.npy", "w+", np.int64, (max_episodes,))
+
+
+def _grow_file(old: np.memmap, capacity: int) -> np.memmap:
+    """A copy of ``old`` with ``capacity`` rows, swapped into place with one rename."""
+    filename = Path(old.filename)
+    tmp = filename.with_name(filename.name + ".grow")
+    new = np.lib.format.open_memmap(tmp, "w+", old.dtype, (capacity, *old.shape[1:]))
+    block = 1 << 20
+    for i in range(0, old.shape[0], block):
+        new[i : i + block] = old[i : i + block]
+    new.flush()
+    del new
+    os.replace(tmp, filename)
+    return np.load(filename, mmap_mode="r+")
+
+
+def _open_array(file: Path, mode: str, dtype: Any, trailing: tuple, rows: int) -> np.ndarray:
+    try:
+        arr = np.load(file, mmap_mode=mode)
+    except FileNotFoundError:
+        raise ValueError(f"episode store is corrupt: {file} is missing") from None
+    except (ValueError, OSError) as err:
+        raise ValueError(f"episode store is corrupt: {file} cannot be read ({err})") from None
+    if arr.dtype != np.dtype(dtype) or arr.shape[1:] != trailing or arr.shape[0] < rows:
+        raise ValueError(
+            f"episode store is corrupt: {file} holds {arr.dtype} {arr.shape}, expected "
+            f"{np.dtype(dtype)} with at least {rows} rows of shape {trailing}"
+        )
+    if rows < 0:
+        raise ValueError(f"episode store is corrupt: progress.json gives {rows} rows")
+    return arr
+
+
+def load_dataset(path: str | os.PathLike) -> EpisodeStore:
+    """Open the episode store at ``path`` read-only (edits never reach the files)."""
+    store = EpisodeStore.open(path)
+    identity = store.meta["identity"]
+    wanted = identity.get("num_trajectories")
+    if wanted is not None and store.num_episodes != wanted:
+        raise ValueError(
+            f"dataset at {path} is incomplete: {store.num_episodes} of {wanted} trajectories "
+            "collected; re-run collect() with the same arguments and path to resume"
+        )
+    return store
+
+
+def split_episodes(
+    num_episodes: int, fractions: Sequence[float] = (0.9, 0.05, 0.05), seed: int = 0
+) -> tuple[np.ndarray, ...]:
+    """Split episode ids ``0..num_episodes-1`` into ``len(fractions)`` disjoint sorted parts.
+
+    Episodes are shuffled with ``seed`` (same seed, same split); each part gets its fraction
+    of the episodes, at least one for every positive fraction. Nothing is copied: train on
+    ``store.sample_windows(..., episodes=train_ids)`` and evaluate on ``store.episodes(ids)``.
+
+    Example:
+        >>> [len(p) for p in split_episodes(20)]
         [18, 1, 1]
     """
-    import torch
-
     fractions = [float(f) for f in fractions]
-    if not fractions or any(not math.isfinite(f) or f < 0 for f in fractions):
+    if not fractions or any(not np.isfinite(f) or f < 0 for f in fractions):
         raise ValueError(f"fractions must be non-negative numbers, got {fractions}")
     if abs(sum(fractions) - 1.0) > 1e-6:
         raise ValueError(f"fractions must sum to 1, got {fractions} (sum {sum(fractions)})")
-    if td.batch_dims < 1:
-        raise ValueError("split_dataset needs a dataset with a trajectory batch dimension")
-    n = td.batch_size[0]
+    n = int(num_episodes)
     positive = sum(f > 0 for f in fractions)
     if n < positive:
-        raise ValueError(f"cannot split {n} trajectories into {positive} non-empty parts")
-    # Largest remainder, then every positive fraction gets at least one trajectory.
+        raise ValueError(f"cannot split {n} episodes into {positive} non-empty parts")
+    # Largest remainder, then every positive fraction gets at least one episode.
     exact = [f * n for f in fractions]
-    counts = [math.floor(x) for x in exact]
+    counts = [int(np.floor(x)) for x in exact]
     order = sorted(range(len(exact)), key=lambda i: counts[i] - exact[i])
     for i in order[: n - sum(counts)]:
         counts[i] += 1
@@ -841,126 +614,38 @@ def split_dataset(
         if f > 0 and counts[i] == 0:
             counts[i] = 1
             counts[max(range(len(counts)), key=counts.__getitem__)] -= 1
-    perm = torch.from_numpy(np.random.default_rng(seed).permutation(n))
-    parts, start = [], 0
-    for c in counts:
-        idx, _ = torch.sort(perm[start : start + c])
-        parts.append(td[idx])
-        start += c
-    return tuple(parts)
+    perm = np.random.default_rng(seed).permutation(n)
+    bounds = np.cumsum([0, *counts])
+    return tuple(np.sort(perm[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True))
 
 
-def episodes_to_dataset(
-    episodes: Sequence[dict[str, np.ndarray]],
-    horizon: int,
-    terminated: Sequence[bool] | None = None,
-    first_episode: int = 0,
-) -> TensorDict:
-    """Closed-loop episodes as a dataset ``[N, horizon]`` with :func:`collect`'s keys.
+def fit_normalizer(store: EpisodeStore, episodes: np.ndarray | None = None, eps: float = 1e-6):
+    """A :class:`~tdm_mbrl.normalizer.Normalizer` fitted on ``episodes`` of ``store`` (default:
+    all; pass the training split only). Reads the steps in blocks, so memory stays bounded."""
+    from tdm_mbrl.normalizer import Normalizer
 
-    Each episode (``"observations" (T+1, O)``, ``"actions" (T, A)``, ``"rewards" (T,)``, as in
-    :attr:`~tdm_mbrl.controllers.ClosedLoopResult.trajectories`) is cut into consecutive
-    pieces of ``horizon`` steps; the last piece is padded as :func:`collect` pads (the last
-    observation repeated, zero action, ``mask`` False). So data gathered by a controller can
-    be concatenated with random-policy data and trained on with the same loop.
-
-    Args:
-        episodes: the episodes, each at least one step long.
-        horizon: steps per row of the dataset.
-        terminated: per episode, whether its last step was a termination (default: none).
-        first_episode: ``"episode"`` index given to the first episode's rows.
-
-    Example:
-        >>> ep = {"observations": np.zeros((6, 3)), "actions": np.zeros((5, 1)),
-        ...       "rewards": np.zeros(5)}
-        >>> td = episodes_to_dataset([ep], horizon=4)
-        >>> td.batch_size, td["mask"].sum().item()
-        (torch.Size([2, 4]), 5)
-    """
-    import torch
-
-    if horizon < 1:
-        raise ValueError(f"horizon must be >= 1, got {horizon}")
-    if not episodes:
-        raise ValueError("episodes_to_dataset needs at least one episode")
-    terminated = [False] * len(episodes) if terminated is None else list(terminated)
-    if len(terminated) != len(episodes):
-        raise ValueError(f"{len(terminated)} terminated flags for {len(episodes)} episodes")
-    rows: list[dict[str, np.ndarray]] = []
-    for e, (ep, term) in enumerate(zip(episodes, terminated, strict=True)):
-        obs = np.asarray(ep["observations"], dtype=np.float32)
-        act = np.asarray(ep["actions"], dtype=np.float32)
-        rew = np.asarray(ep.get("rewards", np.zeros(len(act))), dtype=np.float32)
-        t = act.shape[0]
-        if t < 1 or obs.ndim != 2 or act.ndim != 2 or obs.shape[0] != t + 1 or rew.shape != (t,):
-            raise ValueError(
-                f"episode {e}: expected observations (T+1, O), actions (T, A) and rewards (T,) "
-                f"with T >= 1, got {obs.shape}, {act.shape} and {rew.shape}"
-            )
-        for name, x in (("observations", obs), ("actions", act), ("rewards", rew)):
-            if not np.isfinite(x).all():
-                raise ValueError(f"episode {e}: {name} contain NaN or inf")
-        for lo in range(0, t, horizon):
-            k = min(horizon, t - lo)
-            pad = horizon - k
-            last = obs[lo + k]
-            cur = np.concatenate([obs[lo : lo + k], np.repeat(last[None], pad, 0)])
-            nxt = np.concatenate([obs[lo + 1 : lo + k + 1], np.repeat(last[None], pad, 0)])
-            ended = np.zeros(horizon, dtype=bool)
-            ended[k - 1 :] = lo + k == t
-            term_flags = ended & bool(term)
-            rows.append(
-                {
-                    "observation": cur,
-                    "action": np.concatenate([act[lo : lo + k], np.zeros((pad, act.shape[1]))]),
-                    "next_observation": nxt,
-                    "reward": np.concatenate([rew[lo : lo + k], np.zeros(pad)])[:, None],
-                    "terminated": term_flags[:, None],
-                    "truncated": (ended & ~term_flags)[:, None],
-                    "mask": np.arange(horizon) < k,
-                    "episode": np.full(horizon, first_episode + e),
-                    "step": lo + np.arange(horizon),
-                }
-            )
-    out = _template(obs.shape[1], act.shape[1]).expand(len(rows), horizon).clone()
-    for key, name in [
-        ("observation", "observation"),
-        ("action", "action"),
-        (("next", "observation"), "next_observation"),
-        (("next", "reward"), "reward"),
-        (("next", "terminated"), "terminated"),
-        (("next", "truncated"), "truncated"),
-        ("mask", "mask"),
-        ("episode", "episode"),
-        ("step", "step"),
-    ]:
-        value = np.stack([r[name] for r in rows])
-        out.set(key, torch.from_numpy(value).to(out.get(key).dtype))
-    out.set(("next", "done"), out.get(("next", "terminated")) | out.get(("next", "truncated")))
-    out.set("reset_seed", torch.full((len(rows), horizon), -1, dtype=torch.int64))
-    return out
-
-
-def check_dataset(td: TensorDict) -> None:
-    """Raise ValueError naming the key when observations, actions or rewards are not finite.
-
-    Reads ``[N, T]`` datasets in blocks of trajectories, so memory-mapped datasets of any size
-    are checked in bounded memory.
-    """
-    import torch
-
-    block = 1024
-    for key in _FLOAT_KEYS:
-        if key not in td.keys(include_nested=True):
-            if key == ("next", "reward"):
-                continue
-            raise ValueError(f"dataset is missing the key {key!r}")
-        value = td.get(key)
-        for start in range(0, max(value.shape[0], 1), block):
-            finite = torch.isfinite(value[start : start + block])
-            if not bool(finite.all()):
-                bad = (~finite).reshape(finite.shape[0], -1).any(-1).nonzero().flatten()
-                raise ValueError(
-                    f"dataset key {key!r} has NaN/inf values "
-                    f"(first in trajectory {start + int(bad[0])})"
-                )
+    ids = np.arange(store.num_episodes) if episodes is None else np.asarray(episodes)
+    if isinstance(store, TensorDictBase):
+        raise ValueError("fit_normalizer takes an EpisodeStore; use Normalizer.fit for a TensorDict")
+    if ids.size == 0:
+        raise ValueError("cannot fit a Normalizer on an empty dataset")
+    norm = Normalizer(store.obs_dim, store.action_dim)
+    sums: dict[str, list] = {}
+    block = 1 << 18
+    rows = store.subset(ids)._rows()
+    for i in range(0, rows.size, block):
+        td = store._steps(rows[i : i + block])
+        obs, nxt = td.get("observation").double(), td.get(("next", "observation")).double()
+        for name, x in (("obs", obs), ("act", td.get("action").double()), ("delta", nxt - obs)):
+            if not bool(torch.isfinite(x).all()):
+                raise ValueError(f"cannot fit a Normalizer: {name} data contains NaN or inf")
+            acc = sums.setdefault(name, [0, 0.0, 0.0])
+            acc[0] += x.shape[0]
+            acc[1] = acc[1] + x.sum(0)
+            acc[2] = acc[2] + (x * x).sum(0)
+    for name, (count, s1, s2) in sums.items():
+        mean = s1 / count
+        std = (s2 / count - mean * mean).clamp_min(0.0).sqrt().clamp_min(eps)
+        getattr(norm, f"{name}_mean").copy_(mean.float())
+        getattr(norm, f"{name}_std").copy_(std.float())
+    return norm

@@ -1,15 +1,56 @@
 """The small protocol every dynamics model follows: learned, analytic, or a control baseline.
 
 ``ModelBasedEnv``, the planners and the open-loop evaluation only talk to this interface, so
-learned and exact dynamics are compared through one code path.
+learned and exact dynamics are compared through one code path. It also owns the one checkpoint
+format of the project (:data:`CHECKPOINT_FORMAT`): every model that can describe its
+constructor (:meth:`DynamicsModel.config_dict`) saves and loads the same way.
 """
 
 from __future__ import annotations
 
+import contextlib
 import inspect
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Self
 
 import torch
 from torch import Tensor, nn
+
+CHECKPOINT_FORMAT = "tdm_mbrl.checkpoint/1"
+_REQUIRED_KEYS = ("kind", "config", "state_dict")
+# Every DynamicsModel subclass by class name, filled by __init_subclass__, so that
+# DynamicsModel.load can rebuild any kind of model from its checkpoint.
+_KINDS: dict[str, type[DynamicsModel]] = {}
+
+
+def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:
+    """Read a :data:`CHECKPOINT_FORMAT` file safely (``weights_only=True``, no pickled code).
+
+    Returns the whole dict: ``format``, ``kind``, ``config``, ``state_dict``, ``extra`` and,
+    for a training loop's resumable checkpoint, ``train_state``.
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for a truncated or
+    corrupt file, a foreign file, or another format.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # torch raises several types for truncated or foreign files
+        raise ValueError(
+            f"{path} is not a readable checkpoint (truncated, corrupt or not a torch file): {err}"
+        ) from err
+    found = ckpt.get("format") if isinstance(ckpt, dict) else None
+    if found != CHECKPOINT_FORMAT:
+        detail = f"its format is {found!r}" if found is not None else "it has no 'format' entry"
+        raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint: {detail}")
+    missing = [k for k in _REQUIRED_KEYS if k not in ckpt]
+    if missing:
+        raise ValueError(f"{path} is an incomplete {CHECKPOINT_FORMAT} checkpoint: no {missing}")
+    return ckpt
 
 
 class DynamicsModel(nn.Module):
@@ -36,6 +77,11 @@ class DynamicsModel(nn.Module):
     obs_dim: int
     action_dim: int
     context_length: int
+    checkpoint_extra: dict  # set by load(): the provenance saved with the model
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        _KINDS[cls.__name__] = cls
 
     def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
         """Next observation for every step of a window.
@@ -153,3 +199,93 @@ class DynamicsModel(nn.Module):
             act_seq = act_full
             mask_seq = torch.cat([mask_seq, mask_seq.new_ones(n, 1)], dim=1)
         return torch.cat(preds, dim=1)  # (N, H, O)
+
+    # ------------------------------------------------------------------ checkpoints
+    def config_dict(self) -> dict[str, Any]:
+        """The constructor config as a JSON-able dict; :meth:`from_config_dict` inverts it.
+
+        Models that can be saved implement it. Weights and buffers (the normalizer's
+        statistics included) are not config: they travel in the ``state_dict``.
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} cannot be saved: it does not implement config_dict()"
+        )
+
+    @classmethod
+    def from_config_dict(cls, config: dict[str, Any]) -> Self:
+        """A freshly initialised model built from :meth:`config_dict`'s output."""
+        return cls(**config)
+
+    def save(
+        self, path: str | Path, train_state: dict[str, Any] | None = None, **extra: Any
+    ) -> None:
+        """Write the model to one :data:`CHECKPOINT_FORMAT` file, atomically.
+
+        Args:
+            path: the file; its folder is created. The file is written to a temporary file
+                in the same folder and renamed, so a killed job never leaves half a file.
+            train_state: resumable training state (optimizer and generator state, step,
+                history), stored under ``"train_state"``; :meth:`load` ignores it and
+                :func:`load_checkpoint` returns it. Tensors, numbers, strings and
+                lists/tuples/dicts of them only.
+            extra: JSON-able provenance (data path, seeds, step, ...), given back as
+                ``checkpoint_extra`` by :meth:`load`.
+        """
+        try:
+            json.dumps(extra)
+        except TypeError as err:
+            raise TypeError(f"checkpoint extra must be JSON-able: {err}") from err
+        ckpt: dict[str, Any] = {
+            "format": CHECKPOINT_FORMAT,
+            "kind": type(self).__name__,
+            "config": self.config_dict(),
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+            "extra": dict(extra),
+        }
+        if train_state is not None:
+            ckpt["train_state"] = train_state
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(ckpt, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path: str | Path, map_location: Any = None) -> Self:
+        """Rebuild a model saved by :meth:`save`; never unpickles code.
+
+        ``DynamicsModel.load`` returns whatever kind the file holds; ``SomeModel.load``
+        insists on ``SomeModel`` or a subclass of it. The saved provenance is set as
+        ``model.checkpoint_extra``. With a device (or device string) as ``map_location`` the
+        model is moved there.
+        """
+        ckpt = load_checkpoint(path, map_location)
+        kind = ckpt["kind"]
+        target = _KINDS.get(kind)
+        if target is None:
+            raise ValueError(
+                f"{path} is a checkpoint of kind {kind}, which is not a known DynamicsModel "
+                f"(known: {', '.join(sorted(_KINDS))}); import the module that defines it"
+            )
+        if not issubclass(target, cls):
+            raise ValueError(
+                f"{path} is a checkpoint of kind {kind}, not {cls.__name__}; "
+                f"load it with {kind}.load or DynamicsModel.load"
+            )
+        model = target.from_config_dict(ckpt["config"])
+        try:
+            model.load_state_dict(ckpt["state_dict"])
+        except RuntimeError as err:
+            raise ValueError(f"checkpoint {path} does not match its config: {err}") from err
+        model.checkpoint_extra = dict(ckpt.get("extra") or {})
+        if isinstance(map_location, str | torch.device):
+            model.to(map_location)
+        return model

@@ -27,6 +27,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from tdm_mbrl.data import MASK_KEY
 from tdm_mbrl.dynamics import DynamicsModel
 
 #: Scalar metrics reported per model by :func:`evaluate_models`.
@@ -51,7 +52,7 @@ def _dataset_tensors(
     obs = td["observation"].to(device=device, dtype=torch.float32)
     act = td["action"].to(device=device, dtype=torch.float32)
     nxt = td["next", "observation"].to(device=device, dtype=torch.float32)
-    mask = td.get("mask", None)
+    mask = td.get(MASK_KEY, None)
     if mask is None:
         mask = torch.ones(obs.shape[:2], dtype=torch.bool, device=device)
     else:
@@ -156,7 +157,7 @@ def sample_starts(
     candidates are drawn without replacement with ``seed`` (all of them if there are fewer),
     sorted by (trajectory, step). The same arguments always give the same starts.
     """
-    mask = test_td.get("mask", None)
+    mask = test_td.get(MASK_KEY, None)
     n, t = test_td.batch_size
     if rollout_length > t:
         raise ValueError(f"rollout_length {rollout_length} is longer than the episodes ({t})")
@@ -186,7 +187,7 @@ def _fitted_obs_var(model: DynamicsModel) -> Tensor | None:
 def data_obs_var(td: TensorDictBase) -> Tensor:
     """Per-dimension variance ``(O,)`` of the observations over the real steps of ``td``."""
     obs = td["observation"].reshape(-1, td["observation"].shape[-1]).double()
-    mask = td.get("mask", None)
+    mask = td.get(MASK_KEY, None)
     if mask is not None:
         obs = obs[mask.reshape(-1).bool()]
     return obs.var(0, unbiased=False).float()

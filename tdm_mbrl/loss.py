@@ -1,25 +1,20 @@
-"""Teacher-forced next-state loss, usable as a TorchRL ``LossModule`` in any training loop."""
+"""Teacher-forced next-state loss as a TorchRL ``LossModule``, usable in any training loop."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives import LossModule
 
 from tdm_mbrl.dynamics import DynamicsModel
 
-
-def _masked_mean(err: Tensor, mask: Tensor | None) -> Tensor:
-    err = err.mean(-1)  # (B, T)
-    if mask is None:
-        return err.mean()
-    mask = mask.to(err.dtype)
-    return (err * mask).sum() / mask.sum().clamp_min(1.0)
-
-
 #: Elementwise losses on normalized deltas: the paper compares MSE with smooth L1 (its Fig. 5).
 LOSS_FUNCTIONS = ("mse", "smooth_l1")
+REDUCTIONS = ("mean", "sum", "none")
 
 
 def check_loss(loss: str) -> None:
@@ -29,55 +24,38 @@ def check_loss(loss: str) -> None:
 
 
 def _elementwise(pred: Tensor, target: Tensor, loss: str) -> Tensor:
-    check_loss(loss)
     if loss == "smooth_l1":
         return torch.nn.functional.smooth_l1_loss(pred, target, reduction="none", beta=1.0)
     return (pred - target) ** 2
 
 
-def world_model_loss(
-    model: DynamicsModel, td: TensorDictBase, kstep: int = 0, loss: str = "mse"
-) -> TensorDict:
-    """Losses over windows ``td`` of shape ``[B, T]`` (``T <= model.context_length``).
-
-    ``loss_world_model`` is the MSE (or, with ``loss="smooth_l1"``, the smooth L1 loss with
-    beta 1) between the predicted and the true normalized delta ``x_{t+1} - x_t`` at every
-    step: the output at step t is scored against x_{t+1}, never x_t.
-    With ``kstep > 0``, ``loss_kstep`` is the normalized-state MSE of a ``kstep``-step
-    open-loop rollout over the last ``kstep`` steps of each window, fed the true actions.
-    """
-    obs, action, nxt = td["observation"], td["action"], td["next", "observation"]
-    mask = td.get("mask", None)
-    if obs.dim() != 3:
-        raise ValueError(f"expected windows [B, T, O], got observation of shape {tuple(obs.shape)}")
-    norm = model.normalizer
-    pred = model.predict_delta(obs, action, mask)  # (B, T, O)
-    target = norm.norm_delta(nxt - obs)
-    out = {"loss_world_model": _masked_mean(_elementwise(pred, target, loss), mask)}
-    if kstep > 0:
-        t = obs.shape[1]
-        if kstep >= t:
-            raise ValueError(f"kstep={kstep} must be shorter than the window ({t} steps)")
-        start = t - kstep
-        cur = obs[:, start]
-        seq = obs[:, : start + 1]
-        loss = obs.new_zeros(())
-        for j in range(kstep):
-            i = start + j
-            m = None if mask is None else mask[:, : i + 1]
-            cur = model.predict_next(seq, action[:, : i + 1], m)[:, -1]  # (B, O) predicted x_{i+1}
-            err = (norm.norm_obs(cur) - norm.norm_obs(nxt[:, i])) ** 2
-            loss = loss + _masked_mean(err[:, None], None if mask is None else mask[:, i : i + 1])
-            seq = torch.cat([seq, cur[:, None]], dim=1)
-        out["loss_kstep"] = loss / kstep
-    return TensorDict(out, batch_size=[])
+def _reduce(err: Tensor, mask: Tensor | None, reduction: str) -> Tensor:
+    """``err (B, T, D)`` -> per-step ``(B, T)`` losses (padding zeroed), reduced."""
+    per_step = err.mean(-1)  # (B, T)
+    if mask is not None:
+        per_step = per_step * mask.to(per_step.dtype)
+    if reduction == "none":
+        return per_step
+    if reduction == "sum":
+        return per_step.sum()
+    count = per_step.new_tensor(per_step.numel()) if mask is None else mask.sum()
+    return per_step.sum() / count.to(per_step.dtype).clamp_min(1.0)
 
 
 class WorldModelLoss(LossModule):
     """TorchRL loss module for a :class:`~tdm_mbrl.dynamics.DynamicsModel` with ``predict_delta``.
 
-    Accepts windows ``[B, T]`` directly, or the flat ``[B * slice_len]`` batches that a TorchRL
-    ``ReplayBuffer`` with a ``SliceSampler(slice_len=...)`` returns.
+    ``loss_world_model`` is the MSE (or, with ``loss="smooth_l1"``, the smooth L1 loss with
+    beta 1) between the predicted and the true normalized delta ``x_{t+1} - x_t`` at every
+    step: the output at step t is scored against x_{t+1}, never x_t. With ``kstep > 0``,
+    ``loss_kstep`` is ``kstep_weight`` times the normalized-state MSE of a ``kstep``-step
+    open-loop rollout over the last ``kstep`` steps of each window, fed the true actions. As in
+    every TorchRL loss, the training objective is the sum of the ``loss_*`` entries.
+
+    Takes windows ``[B, T]`` directly, or the flat ``[B * slice_len]`` batches that a TorchRL
+    ``ReplayBuffer`` with a ``SliceSampler(slice_len=...)`` returns. Steps whose mask entry
+    (TorchRL's ``("collector", "mask")`` by default) is False do not count. Keys are set with
+    :meth:`set_keys`, as in any TorchRL loss.
 
     Example:
         >>> import torch
@@ -91,30 +69,101 @@ class WorldModelLoss(LossModule):
         torch.Size([])
     """
 
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (see :meth:`set_keys`)."""
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        next_observation: NestedKey = ("next", "observation")
+        mask: NestedKey = ("collector", "mask")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
     def __init__(
         self,
         world_model: DynamicsModel,
         slice_len: int | None = None,
         kstep: int = 0,
+        kstep_weight: float = 1.0,
         loss: str = "mse",
+        reduction: str = "mean",
     ) -> None:
         super().__init__()
         check_loss(loss)
-        self.loss = loss
+        if reduction not in REDUCTIONS:
+            raise ValueError(f"unknown reduction {reduction!r}; known: {', '.join(REDUCTIONS)}")
+        if kstep < 0:
+            raise ValueError(f"kstep must be >= 0, got {kstep}")
+        if kstep and reduction == "none":
+            raise ValueError("reduction='none' gives per-step losses; use kstep=0 with it")
         self.world_model = world_model
         self.slice_len = slice_len
-        self.kstep = kstep
-        self.in_keys = ["observation", "action", ("next", "observation")]
-        self.out_keys = ["loss_world_model"] + (["loss_kstep"] if kstep else [])
+        self.kstep = int(kstep)
+        self.kstep_weight = float(kstep_weight)
+        self.loss = loss
+        self.reduction = reduction
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        td = tensordict
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass  # no value estimator: the keys are read straight from tensor_keys
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        k = self.tensor_keys
+        return [k.observation, k.action, k.next_observation, k.mask]
+
+    @property
+    def out_keys(self) -> list[str]:
+        return ["loss_world_model"] + (["loss_kstep"] if self.kstep else [])
+
+    def _windows(self, td: TensorDictBase) -> TensorDictBase:
         if td.batch_dims == 1:
             if self.slice_len is None:
                 raise ValueError("a flat batch needs slice_len to be cut into windows [B, T]")
             if td.batch_size[0] % self.slice_len:
                 raise ValueError(
-                    f"batch of {td.batch_size[0]} steps is not a multiple of slice_len={self.slice_len}"
+                    f"batch of {td.batch_size[0]} steps is not a multiple of "
+                    f"slice_len={self.slice_len}"
                 )
             td = td.reshape(-1, self.slice_len)
-        return world_model_loss(self.world_model, td, self.kstep, self.loss)
+        if td.batch_dims != 2:
+            raise ValueError(f"expected windows [B, T] or flat steps [S], got {td.batch_size}")
+        return td
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        td = self._windows(tensordict)
+        keys = self.tensor_keys
+        obs, action = td.get(keys.observation), td.get(keys.action)
+        nxt = td.get(keys.next_observation)
+        mask = td.get(keys.mask, None)
+        if mask is not None:
+            mask = mask.reshape(td.batch_size).bool()
+        model, norm = self.world_model, self.world_model.normalizer
+        pred = model.predict_delta(obs, action, mask)  # (B, T, O)
+        target = norm.norm_delta(nxt - obs)
+        out = {
+            "loss_world_model": _reduce(_elementwise(pred, target, self.loss), mask, self.reduction)
+        }
+        if self.kstep:
+            out["loss_kstep"] = self.kstep_weight * self._kstep_loss(obs, action, nxt, mask)
+        return TensorDict(out, batch_size=[])
+
+    def _kstep_loss(self, obs: Tensor, action: Tensor, nxt: Tensor, mask: Tensor | None) -> Tensor:
+        t = obs.shape[1]
+        if self.kstep >= t:
+            raise ValueError(f"kstep={self.kstep} must be shorter than the window ({t} steps)")
+        model, norm = self.world_model, self.world_model.normalizer
+        start = t - self.kstep
+        seq = obs[:, : start + 1]  # real history up to x_start
+        total = obs.new_zeros(())
+        for j in range(self.kstep):
+            i = start + j
+            m = None if mask is None else mask[:, : i + 1]
+            cur = model.predict_next(seq, action[:, : i + 1], m)[:, -1]  # (B, O) x_{i+1}
+            err = (norm.norm_obs(cur) - norm.norm_obs(nxt[:, i])) ** 2
+            total = total + _reduce(
+                err[:, None], None if mask is None else mask[:, i : i + 1], self.reduction
+            )
+            seq = torch.cat([seq, cur[:, None]], dim=1)
+        return total / self.kstep

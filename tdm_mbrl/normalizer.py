@@ -6,6 +6,8 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 
+from tdm_mbrl.data import MASK_KEY
+
 
 def _masked_stats(x: Tensor, mask: Tensor | None, eps: float) -> tuple[Tensor, Tensor]:
     x = x.reshape(-1, x.shape[-1]).double()
@@ -44,7 +46,7 @@ class Normalizer(nn.Module):
     def fit(cls, td: TensorDictBase, eps: float = 1e-6) -> Normalizer:
         """Fit on a dataset TensorDict ``[N, T]`` (use the training split only)."""
         obs, act, nxt = td["observation"], td["action"], td["next", "observation"]
-        mask = td.get("mask", None)
+        mask = td.get(MASK_KEY, None)
         norm = cls(obs.shape[-1], act.shape[-1])
         for name, x in (("obs", obs), ("act", act), ("delta", nxt - obs)):
             if not torch.isfinite(x).all():

@@ -1,9 +1,14 @@
-"""Figures for open-loop evaluation and training (matplotlib, Agg backend: no display needed).
+"""Figures for open-loop evaluation and training (matplotlib).
 
 The paper's figures: predicted vs true trajectory (Fig. 1), their difference (6a), the loss
 accumulated over the rollout (6b), the histogram of per-trajectory MSE (4b), plus error vs
 horizon for several models and training/validation loss curves. Every function saves a PNG and
 returns its path.
+
+Importing this module leaves matplotlib's backend alone: figures are written with
+``fig.savefig``, which works under any backend, and matplotlib falls back to Agg by itself when
+there is no display. Observation labels come from the caller, usually ``task.obs_names``
+(:class:`tdm_mbrl.envs.Task`); without them the axes read ``x[i]``.
 """
 
 from __future__ import annotations
@@ -12,41 +17,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 ArrayLike = Any  # numpy array, torch tensor or nested list
-
-#: Observation names of the known tasks, for axis labels.
-OBS_NAMES = {
-    "Pendulum-v1": ["cos θ", "sin θ", "θ̇"],
-    "Acrobot-v1": ["cos θ1", "sin θ1", "cos θ2", "sin θ2", "θ̇1", "θ̇2"],
-    # HalfCheetah-v5 with the x position kept: qpos (9) then qvel (9).
-    "HalfCheetah-v5": [
-        "x",
-        "z",
-        "θ torso",
-        "θ bthigh",
-        "θ bshin",
-        "θ bfoot",
-        "θ fthigh",
-        "θ fshin",
-        "θ ffoot",
-        "ẋ",
-        "ż",
-        "θ̇ torso",
-        "θ̇ bthigh",
-        "θ̇ bshin",
-        "θ̇ bfoot",
-        "θ̇ fthigh",
-        "θ̇ fshin",
-        "θ̇ ffoot",
-    ],
-}
 
 
 def _np(x: ArrayLike) -> np.ndarray:
@@ -75,6 +49,15 @@ def _time_axis(n: int, dt: float | None, start: int = 1) -> tuple[np.ndarray, st
     return (steps * dt, "time [s]") if dt else (steps, "step")
 
 
+def _obs_labels(obs_names: Sequence[str] | None, o: int) -> list[str]:
+    """One label per observation dim: ``obs_names`` (e.g. ``task.obs_names``) or ``x[i]``."""
+    if obs_names is None:
+        return [f"x[{i}]" for i in range(o)]
+    if len(obs_names) != o:
+        raise ValueError(f"{len(obs_names)} obs_names for {o} observation dims")
+    return list(obs_names)
+
+
 def _check_traj(true: np.ndarray, preds: dict) -> None:
     if true.ndim != 2:
         raise ValueError(f"true trajectory must be (T, O), got shape {true.shape}")
@@ -96,11 +79,12 @@ def plot_trajectory(
     Args:
         true: ``(T, O)`` true x_1..x_T.
         preds: ``(T, O)`` prediction, or ``{model name: (T, O)}`` to overlay several models.
+        obs_names: ``O`` axis labels, e.g. ``task.obs_names``; ``x[i]`` when None.
     """
     true, preds = _np(true), _as_dict(preds)
     _check_traj(true, preds)
     t, o = true.shape
-    names = list(obs_names) if obs_names is not None else [f"x[{i}]" for i in range(o)]
+    names = _obs_labels(obs_names, o)
     time, xlabel = _time_axis(t, dt)
     fig, axes = plt.subplots(o, 1, figsize=(8, 1.9 * o + 0.6), sharex=True, squeeze=False)
     for i, ax in enumerate(axes[:, 0]):
@@ -127,7 +111,7 @@ def plot_trajectory_difference(
     true, preds = _np(true), _as_dict(preds)
     _check_traj(true, preds)
     t, o = true.shape
-    names = list(obs_names) if obs_names is not None else [f"x[{i}]" for i in range(o)]
+    names = _obs_labels(obs_names, o)
     time, xlabel = _time_axis(t, dt)
     fig, axes = plt.subplots(o, 1, figsize=(8, 1.9 * o + 0.6), sharex=True, squeeze=False)
     for i, ax in enumerate(axes[:, 0]):
@@ -385,6 +369,7 @@ def plot_open_loop_figures(
     Args:
         true, preds: one test trajectory ``(T, O)`` and each model's open-loop prediction of it.
         results: :func:`~tdm_mbrl.evaluate.evaluate_models` output with ``details=True``.
+        obs_names: ``O`` axis labels, e.g. ``task.obs_names``; ``x[i]`` when None.
         threshold: the valid-horizon threshold drawn on the normalized error.
     """
     fig_dir = Path(fig_dir)

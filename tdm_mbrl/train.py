@@ -1,4 +1,5 @@
-"""Training loop for world models: AdamW, warmup + cosine decay, validation, checkpoints."""
+"""Training loop for world models on an episode store or a TorchRL replay buffer: AdamW,
+warmup + cosine decay, validation, resumable checkpoints in the one checkpoint format."""
 
 from __future__ import annotations
 
@@ -6,14 +7,15 @@ import math
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
-from tdm_mbrl.dynamics import DynamicsModel
-from tdm_mbrl.loss import check_loss, world_model_loss
-from tdm_mbrl.normalizer import Normalizer
+from tdm_mbrl.data import EpisodeStore, fit_normalizer
+from tdm_mbrl.dynamics import DynamicsModel, load_checkpoint
+from tdm_mbrl.loss import WorldModelLoss, check_loss
 
 _KEYS = ("observation", "action", ("next", "observation"))
 
@@ -32,15 +34,17 @@ class TrainConfig:
     kstep: int = 0  # extra k-step open-loop loss over the end of each window; 0 disables
     kstep_weight: float = 1.0
     loss: str = "mse"  # "mse" or "smooth_l1" on the normalized next-state delta
-    val_fraction: float = 0.05  # held-out trajectories when no val_dataset is given
+    val_fraction: float = 0.05  # held-out episodes when no val_data is given
     val_every: int = 250
     val_windows: int = 512  # fixed validation windows, drawn once
     checkpoint_dir: str | None = None  # best.pt and last.pt are written here
     resume: bool = False  # continue from checkpoint_dir/last.pt when it exists
     seed: int = 0
-    device: str = "cpu"
+    device: str | None = None  # None: train on the model's own device
     bf16: bool = False  # bfloat16 autocast for the forward pass
     fit_normalizer: bool = True  # fit the model's normalizer on the training split
+    keep: str = "last"  # weights the model keeps: "last" step or "best" validation loss
+    tag_weights: dict[int, float] | None = None  # sampling weight per episode tag (data mix)
     log_dir: str | None = None  # CSV logs (TorchRL CSVLogger) go here
     progress: bool = True
 
@@ -68,23 +72,43 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
     return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress))
 
 
-class WindowSampler:
-    """Draws windows ``[B, L]`` from trajectories ``[N, T]``, uniformly over (trajectory, start)."""
+def _slice_len(buffer: Any) -> int:
+    sampler = getattr(buffer, "sampler", None)
+    slice_len = getattr(sampler, "slice_len", None)
+    if not slice_len:
+        raise ValueError(
+            "a ReplayBuffer trains the world model only with a SliceSampler(slice_len=...)"
+        )
+    return int(slice_len)
 
-    def __init__(self, data: TensorDictBase, length: int, device: torch.device) -> None:
-        n, t = data.batch_size
-        if t < length:
-            raise ValueError(f"trajectories have {t} steps, shorter than the window of {length}")
-        keys = list(_KEYS) + (["mask"] if "mask" in data.keys() else [])
-        self.data = data.select(*keys).to(device)
-        self.length, self.n, self.t = length, n, t
-        self.offsets = torch.arange(length, device=device)
+
+class _Windows:
+    """Training windows ``[B, L]`` from an :class:`EpisodeStore` or a TorchRL ``ReplayBuffer``."""
+
+    def __init__(self, data: Any, length: int, cfg: TrainConfig) -> None:
+        self.data, self.length, self.cfg = data, length, cfg
+        if isinstance(data, EpisodeStore):
+            if data.num_episodes == 0:
+                raise ValueError("the episode store is empty")
+            return
+        if not hasattr(data, "sample"):
+            raise ValueError(
+                "train_world_model takes an EpisodeStore or a TorchRL ReplayBuffer, got "
+                f"{type(data).__name__}"
+            )
+        if _slice_len(data) != length:
+            raise ValueError(
+                f"the ReplayBuffer's SliceSampler has slice_len={_slice_len(data)}, the training "
+                f"window is {length} steps"
+            )
 
     def sample(self, batch_size: int, generator: torch.Generator) -> TensorDictBase:
-        dev = self.offsets.device
-        traj = torch.randint(self.n, (batch_size,), generator=generator).to(dev)
-        start = torch.randint(self.t - self.length + 1, (batch_size,), generator=generator).to(dev)
-        return self.data[traj[:, None], start[:, None] + self.offsets]  # (B, L)
+        if isinstance(self.data, EpisodeStore):
+            return self.data.sample_windows(
+                batch_size, self.length, generator, tag_weights=self.cfg.tag_weights
+            )
+        # The buffer's own sampler draws (its batch size, in steps); windows follow.
+        return self.data.sample().reshape(-1, self.length)
 
 
 def check_finite(data: TensorDictBase, name: str = "dataset") -> None:
@@ -93,83 +117,98 @@ def check_finite(data: TensorDictBase, name: str = "dataset") -> None:
             raise ValueError(f"{name} entry {key!r} contains NaN or inf")
 
 
-def _split(
-    data: TensorDictBase, fraction: float, seed: int
-) -> tuple[TensorDictBase, TensorDictBase]:
-    n = data.batch_size[0]
-    n_val = max(1, int(round(n * fraction)))
-    if n_val >= n:
-        raise ValueError(f"need at least 2 trajectories to hold some out, got {n}")
-    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
-    return data[perm[n_val:]], data[perm[:n_val]]
-
-
-def _save_model(model: DynamicsModel, path: Path, **extra: object) -> None:
-    if hasattr(model, "save"):
-        model.save(path, **extra)
-    else:
-        torch.save({"state_dict": model.state_dict(), "extra": extra}, path)
-
-
 def train_world_model(
     model: DynamicsModel,
-    dataset: TensorDictBase,
+    data: EpisodeStore | Any,
     cfg: TrainConfig | None = None,
-    val_dataset: TensorDictBase | None = None,
+    val_data: EpisodeStore | Any | None = None,
 ) -> dict:
-    """Train ``model`` on trajectories ``dataset`` ``[N, T]``; returns the loss history.
+    """Train ``model`` on windows of whole episodes; returns the loss history.
 
-    ``model`` is any :class:`DynamicsModel` with ``predict_delta``, ``normalizer`` and
-    ``configure_optimizers`` (the transformer, the MLP baseline). Training windows have the
-    model's own ``context_length`` unless ``cfg.window`` says otherwise, so training and
-    evaluation see the same context. A Markov model (``context_length == 1``) may take longer
-    windows: it predicts each step on its own, so a window only batches transitions.
+    Args:
+        model: any :class:`DynamicsModel` with ``predict_delta``, ``normalizer`` and
+            ``configure_optimizers`` (the transformer, the MLP baseline).
+        data: an :class:`~tdm_mbrl.data.EpisodeStore` (or a view of one, e.g. the training
+            split), or a TorchRL ``ReplayBuffer`` with a ``SliceSampler(slice_len=window)``
+            whose batch size is ``batch_size * window`` steps.
+        cfg: the :class:`TrainConfig`.
+        val_data: held-out episodes (a store or view). Default: for a store, ``val_fraction``
+            of its episodes are held out; for a replay buffer, validation windows are drawn
+            from the same buffer (no held-out data: pass ``val_data`` to have some).
+
+    Training windows have the model's own ``context_length`` unless ``cfg.window`` says
+    otherwise, so training and evaluation see the same context. A Markov model
+    (``context_length == 1``) may take longer windows: it predicts each step on its own.
+    The loss is :class:`~tdm_mbrl.loss.WorldModelLoss` (the sum of its ``loss_*`` entries).
+
+    The model keeps the weights of the last step (``cfg.keep="last"``) or is given back the
+    weights of the best validation loss (``cfg.keep="best"``); ``history["kept"]`` says which.
+    It stays on its device unless ``cfg.device`` names one.
     """
     cfg = cfg or TrainConfig()
-    device = torch.device(cfg.device)
-    if dataset.batch_dims != 2:
-        raise ValueError(
-            f"dataset must be trajectories [N, T], got batch_size {dataset.batch_size}"
-        )
-    check_finite(dataset)
     check_loss(cfg.loss)
-    for key, dim in (("observation", model.obs_dim), ("action", model.action_dim)):
-        if dataset[key].shape[-1] != dim:
-            raise ValueError(
-                f"dataset {key!r} has dimension {dataset[key].shape[-1]}, the model expects {dim}"
-            )
-    if val_dataset is None:
-        dataset, val_dataset = _split(dataset, cfg.val_fraction, cfg.seed)
-    else:
-        check_finite(val_dataset, "val_dataset")
+    if cfg.keep not in ("last", "best"):
+        raise ValueError(f"keep must be 'last' or 'best', got {cfg.keep!r}")
+    if isinstance(data, TensorDictBase):
+        raise ValueError(
+            "train_world_model takes an EpisodeStore or a TorchRL ReplayBuffer, not a "
+            "TensorDict; wrap steps with EpisodeStore.in_memory(...).extend(td)"
+        )
+    if isinstance(data, EpisodeStore):
+        for name, dim in (("observation", model.obs_dim), ("action", model.action_dim)):
+            have = data.obs_dim if name == "observation" else data.action_dim
+            if have != dim:
+                raise ValueError(f"dataset {name!r} has dimension {have}, the model expects {dim}")
+        if val_data is None:
+            if data.num_episodes < 2:
+                raise ValueError(f"need at least 2 episodes to hold some out, got {data.num_episodes}")
+            val_fraction = min(max(cfg.val_fraction, 1.0 / data.num_episodes), 0.5)
+            data, val_data = data.split((1.0 - val_fraction, val_fraction), seed=cfg.seed)
+    elif val_data is None:
+        val_data = data
 
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    model.to(device)
+    if cfg.device is not None:
+        model.to(torch.device(cfg.device))
+    device = model.device
     ckpt_dir = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
     last_path = ckpt_dir / "last.pt" if ckpt_dir else None
     resuming = bool(cfg.resume and last_path is not None and last_path.exists())
     if cfg.fit_normalizer and not resuming:
-        model.normalizer.load_state_dict(Normalizer.fit(dataset).state_dict())
+        if not isinstance(data, EpisodeStore):
+            raise ValueError(
+                "fit_normalizer needs an EpisodeStore; with a ReplayBuffer fit the model's "
+                "normalizer first (Normalizer.fit on a sample) and set fit_normalizer=False"
+            )
+        model.normalizer.load_state_dict(fit_normalizer(data).state_dict())
     length = cfg.window or model.context_length
     if length > model.context_length and model.context_length != 1:
         raise ValueError(
             f"window={length} is longer than the model's context_length={model.context_length}"
         )
-    train_sampler = WindowSampler(dataset, length, device)
-    val_windows = WindowSampler(val_dataset, length, device).sample(
-        cfg.val_windows, torch.Generator().manual_seed(cfg.seed + 1)
+    train_windows = _Windows(data, length, cfg)
+    val_gen = torch.Generator().manual_seed(cfg.seed + 1)
+    val_windows = _Windows(val_data, length, cfg)
+    val_batch = [
+        val_windows.sample(min(256, cfg.val_windows), val_gen).to(device)
+        for _ in range(max(1, cfg.val_windows // 256))
+    ]
+    loss_fn = WorldModelLoss(
+        model, kstep=cfg.kstep, kstep_weight=cfg.kstep_weight, loss=cfg.loss
     )
+    val_fn = WorldModelLoss(model)  # always MSE, so runs with different losses compare
     optimizer = model.configure_optimizers(cfg.weight_decay, cfg.lr, cfg.betas, device.type)
     history: dict = {"train_loss": [], "val_loss": [], "best_val": math.inf, "best_step": -1}
     step = 0
     if resuming:
-        state = torch.load(last_path, map_location=device, weights_only=True)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        gen.set_state(state["generator"])
-        step = int(state["step"])
-        history = state["history"]
+        state = load_checkpoint(last_path, map_location=device)
+        model.load_state_dict(state["state_dict"])
+        train_state = state["train_state"]
+        optimizer.load_state_dict(train_state["optimizer"])
+        gen.set_state(train_state["generator"])
+        step = int(train_state["step"])
+        history = train_state["history"]
     logger = None
     if cfg.log_dir:
         from torchrl.record.loggers import CSVLogger
@@ -180,15 +219,12 @@ def train_world_model(
         ckpt_dir.mkdir(parents=True, exist_ok=True)
 
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
+    best_state = None
 
     def evaluate() -> float:
-        # Always MSE, so runs trained with different losses compare on one scale.
         model.eval()
         with torch.no_grad(), autocast:
-            losses = [
-                world_model_loss(model, w)["loss_world_model"].item()
-                for w in val_windows.split(256)
-            ]
+            losses = [val_fn(w)["loss_world_model"].item() for w in val_batch]
         model.train()
         return float(sum(losses) / len(losses))
 
@@ -201,12 +237,10 @@ def train_world_model(
     while step < cfg.steps:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, cfg)
-        batch = train_sampler.sample(cfg.batch_size, gen)
+        batch = train_windows.sample(cfg.batch_size, gen).to(device)
         with autocast:
-            losses = world_model_loss(model, batch, cfg.kstep, cfg.loss)
-            loss = losses["loss_world_model"]
-            if cfg.kstep:
-                loss = loss + cfg.kstep_weight * losses["loss_kstep"]
+            losses = loss_fn(batch)
+            loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip > 0:
@@ -229,20 +263,23 @@ def train_world_model(
             bar.set_postfix(loss=f"{loss_value:.2e}", val=f"{val:.2e}")
             if val < history["best_val"]:
                 history["best_val"], history["best_step"] = val, step
+                if cfg.keep == "best":
+                    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
                 if ckpt_dir:
-                    _save_model(model, ckpt_dir / "best.pt", step=step, val_loss=val)
+                    model.save(ckpt_dir / "best.pt", step=step, val_loss=val)
             if ckpt_dir:
-                torch.save(
-                    {
-                        "model": model.state_dict(),
-                        "optimizer": optimizer.state_dict(),
-                        "generator": gen.get_state(),
-                        "step": step,
-                        "history": history,
-                    },
-                    last_path,
-                )
+                train_state = {
+                    "optimizer": optimizer.state_dict(),
+                    "generator": gen.get_state(),
+                    "step": step,
+                    "history": history,
+                }
+                model.save(last_path, train_state=train_state, step=step)
     bar.close()
+    if best_state is not None:
+        model.load_state_dict(best_state)
     seconds = time.perf_counter() - t0
-    history.update(steps=step, seconds=seconds, tokens_per_s=tokens / max(seconds, 1e-9))
+    history.update(
+        steps=step, seconds=seconds, tokens_per_s=tokens / max(seconds, 1e-9), kept=cfg.keep
+    )
     return history

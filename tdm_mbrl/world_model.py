@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -25,10 +24,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 
+from tdm_mbrl.dynamics import CHECKPOINT_FORMAT as CHECKPOINT_FORMAT  # re-exported
 from tdm_mbrl.dynamics import DynamicsModel
+from tdm_mbrl.dynamics import load_checkpoint as load_checkpoint  # re-exported
 from tdm_mbrl.normalizer import Normalizer
-
-CHECKPOINT_FORMAT = "tdm_mbrl.TransformerWorldModel/1"
 
 
 @dataclass
@@ -101,6 +100,11 @@ Rope = tuple[Tensor, Tensor] | None
 def _step_rope(rope: Rope, k: int) -> Rope:
     """The rotary angles of imagined step k out of those precomputed for all steps."""
     return None if rope is None else (rope[0][:, k : k + 1], rope[1][:, k : k + 1])
+
+
+def _imagined_positions(last_pos: Tensor, h: int) -> Tensor:
+    """Step positions ``(B, H)`` of imagined steps t..t+H-1 from that of x_t, ``(B, 1)``."""
+    return last_pos + torch.arange(h, device=last_pos.device)
 
 
 class CausalSelfAttention(nn.Module):
@@ -414,7 +418,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
                 kt[..., :prefix_tokens] = kb
                 vc[:, :, :prefix_tokens] = vb
         # Positions of all imagined steps at once; B = 1 broadcasts over the N candidates.
-        step_p = last_pos + torch.arange(h, device=dev)  # (B, H)
+        step_p = _imagined_positions(last_pos, h)  # (B, H)
         if tps == 1:
             rope_u = self._rope(step_p)
         else:
@@ -455,52 +459,13 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         return x
 
     # ------------------------------------------------------------------ checkpoints
-    def save(self, path: str | Path, **extra: object) -> None:
-        """Save config, weights (normalizer included) and any extra provenance."""
-        torch.save(
-            {
-                "format": CHECKPOINT_FORMAT,
-                "config": asdict(self.config),
-                "state_dict": self.state_dict(),
-                "extra": dict(extra),
-            },
-            Path(path),
-        )
+    # save / load are DynamicsModel's; the config is the WorldModelConfig.
+    def config_dict(self) -> dict:
+        return asdict(self.config)
 
     @classmethod
-    def load(
-        cls, path: str | Path, map_location: str | torch.device | None = None
-    ) -> TransformerWorldModel:
-        """Load a checkpoint written by :meth:`save`; never unpickles code."""
-        ckpt = load_checkpoint(path, map_location)
-        model = cls(config_from_dict(ckpt["config"]))
-        try:
-            model.load_state_dict(ckpt["state_dict"])
-        except RuntimeError as err:
-            raise ValueError(f"checkpoint {path} does not match its config: {err}") from err
-        model.checkpoint_extra = ckpt.get("extra", {})
-        return model
-
-
-def config_from_dict(d: dict) -> WorldModelConfig:
-    known = {f.name for f in fields(WorldModelConfig)}
-    unknown = set(d) - known
-    if unknown:
-        raise ValueError(f"checkpoint config has unknown fields {sorted(unknown)}")
-    return WorldModelConfig(**d)
-
-
-def load_checkpoint(path: str | Path, map_location: str | torch.device | None = None) -> dict:
-    """Read a model checkpoint safely (``weights_only=True``) and check its format."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # torch raises several types for truncated or foreign files
-        raise ValueError(
-            f"{path} is not a readable checkpoint (corrupt or not a torch file): {err}"
-        ) from err
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")
-    return ckpt
+    def from_config_dict(cls, config: dict) -> TransformerWorldModel:
+        unknown = set(config) - {f.name for f in fields(WorldModelConfig)}
+        if unknown:
+            raise ValueError(f"checkpoint config has unknown fields {sorted(unknown)}")
+        return cls(WorldModelConfig(**config))

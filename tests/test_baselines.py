@@ -5,6 +5,8 @@ import torch
 from tensordict import TensorDict
 
 from tdm_mbrl.baselines import ConstantModel, MLPDynamics, MLPEnsemble, ZeroDeltaModel
+from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.dynamics import DynamicsModel, load_checkpoint
 from tdm_mbrl.normalizer import Normalizer
 from tdm_mbrl.train import TrainConfig, train_world_model
 
@@ -25,6 +27,16 @@ def linear_system(n: int = 24, t: int = 20, seed: int = 0) -> TensorDict:
         {"observation": xs[:, :-1], "action": u, ("next", "observation"): xs[:, 1:]},
         batch_size=[n, t],
     )
+
+
+def as_store(td: TensorDict) -> EpisodeStore:
+    """The trajectories ``[N, T]`` of ``td`` as N episodes of an in-memory store."""
+    n, t = td.batch_size
+    steps = td.reshape(-1)
+    steps["episode"] = torch.arange(n).repeat_interleave(t)
+    store = EpisodeStore.in_memory(obs_dim=td["observation"].shape[-1], action_dim=1)
+    store.extend(steps)
+    return store
 
 
 def one_step_mse(model, td: TensorDict) -> float:
@@ -62,7 +74,7 @@ def test_mlp_trains_on_linear_system():
     cfg = TrainConfig(
         steps=150, batch_size=128, lr=3e-3, warmup_steps=20, val_every=50, progress=False
     )
-    hist = train_world_model(model, train, cfg, val_dataset=val)
+    hist = train_world_model(model, as_store(train), cfg, val_data=as_store(val))
     after = one_step_mse(model, val)
     assert hist["val_loss"][-1][1] < 0.2 * hist["val_loss"][0][1]
     assert after < 0.05 * before
@@ -101,9 +113,26 @@ def test_mlp_save_load_roundtrip(tmp_path):
         model.predict_next(td["observation"], td["action"]),
     )
     assert loaded.checkpoint_extra == {"step": 3}
-    torch.save({"kind": "other"}, tmp_path / "bad.pt")
-    with pytest.raises(ValueError, match="not an MLPDynamics"):
+    assert load_checkpoint(tmp_path / "mlp.pt")["config"] == model.config_dict()
+    torch.save({"kind": "MLPDynamics"}, tmp_path / "bad.pt")  # the old layout: no format
+    with pytest.raises(ValueError, match="is not a tdm_mbrl.checkpoint/1 checkpoint"):
         MLPDynamics.load(tmp_path / "bad.pt")
+    (tmp_path / "truncated.pt").write_bytes((tmp_path / "mlp.pt").read_bytes()[:100])
+    with pytest.raises(ValueError, match="truncated"):
+        MLPDynamics.load(tmp_path / "truncated.pt")
+
+
+def test_control_models_round_trip_through_the_base_class(tmp_path):
+    td = linear_system(n=4)
+    for model in (ConstantModel.fit(td), ZeroDeltaModel(2, 1)):
+        path = tmp_path / f"{type(model).__name__}.pt"
+        model.save(path)
+        loaded = DynamicsModel.load(path)
+        assert type(loaded) is type(model) and loaded.checkpoint_extra == {}
+        torch.testing.assert_close(
+            loaded.predict_next(td["observation"], td["action"]),
+            model.predict_next(td["observation"], td["action"]),
+        )
 
 
 def test_ensemble_mean_and_fit(tmp_path):
@@ -116,7 +145,7 @@ def test_ensemble_mean_and_fit(tmp_path):
     cfg = TrainConfig(
         steps=20, batch_size=32, val_every=20, progress=False, checkpoint_dir=str(tmp_path)
     )
-    hists = ens.fit(td, cfg)
+    hists = ens.fit(as_store(td), cfg)
     assert len(hists) == 2 and (tmp_path / "member1" / "best.pt").exists()
     # Bootstrap resamples and seeds differ, so the members differ.
     p0, p1 = (m.predict_next(obs, act) for m in ens.members)
@@ -128,12 +157,28 @@ def test_ensemble_save_load_roundtrip_and_wrong_kind(tmp_path):
     torch.manual_seed(0)
     td = linear_system(n=12)
     ens = MLPEnsemble(members=3, obs_dim=2, action_dim=1, hidden=16, layers=1)
-    ens.fit(td, TrainConfig(steps=5, batch_size=16, val_every=5, progress=False))
+    ens.fit(as_store(td), TrainConfig(steps=5, batch_size=16, val_every=5, progress=False))
     ens.save(tmp_path / "ens.pt", note="x")
     back = MLPEnsemble.load(tmp_path / "ens.pt")
     obs, act = td["observation"][:2], td["action"][:2]
     torch.testing.assert_close(back.predict_next(obs, act), ens.predict_next(obs, act))
     assert len(back.members) == 3 and back.checkpoint_extra == {"note": "x"}
+    assert load_checkpoint(tmp_path / "ens.pt")["config"] == {
+        "members": 3,
+        "obs_dim": 2,
+        "action_dim": 1,
+        "hidden": 16,
+        "layers": 1,
+    }
+    # Every member's normalizer travels with the ensemble.
+    for a, b in zip(ens.members, back.members, strict=True):
+        torch.testing.assert_close(a.normalizer.delta_std, b.normalizer.delta_std)
+    assert not torch.allclose(back.members[0].normalizer.delta_std, torch.ones(2))
+    loaded = DynamicsModel.load(tmp_path / "ens.pt")
+    assert type(loaded) is MLPEnsemble
+    torch.testing.assert_close(loaded.predict_next(obs, act), ens.predict_next(obs, act))
     MLPDynamics(2, 1, hidden=8, layers=1).save(tmp_path / "mlp.pt")
-    with pytest.raises(ValueError, match="not an MLPEnsemble checkpoint"):
+    with pytest.raises(ValueError, match="kind MLPDynamics, not MLPEnsemble"):
         MLPEnsemble.load(tmp_path / "mlp.pt")
+    with pytest.raises(ValueError, match="kind MLPEnsemble, not MLPDynamics"):
+        MLPDynamics.load(tmp_path / "ens.pt")

@@ -12,6 +12,7 @@ from tdm_mbrl.controllers.cem import CEM
 from tdm_mbrl.controllers.closed_loop import run_closed_loop
 from tdm_mbrl.controllers.mppi import MPPI
 from tdm_mbrl.controllers.optim import CEMOptimizer, MPPIOptimizer
+from tdm_mbrl.controllers.policy import make_planner
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
 
@@ -257,10 +258,48 @@ def test_policy_rejects_batches_and_nan_observations():
         policy.act(np.array([np.nan, 0.0, 0.0], dtype=np.float32))
 
 
+def test_planner_defaults_are_the_tuned_pendulum_settings():
+    assert MPPI(pendulum_env()).settings() == {
+        "horizon": 20,
+        "num_samples": 200,
+        "iterations": 1,
+        "momentum": 0.0,
+        "seed": 0,
+        "temperature": 0.2,
+        "noise_sigma": [2.0],  # half the action range
+    }
+    assert CEM(pendulum_env()).settings() == {
+        "horizon": 20,
+        "num_samples": 100,
+        "iterations": 2,
+        "momentum": 0.1,
+        "seed": 0,
+        "num_elites": 10,
+        "min_std": 0.05,
+        "return_best": False,
+        "noise_sigma": [1.0],  # a quarter of the action range
+    }
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_make_planner_builds_the_named_planner(name):
+    settings = dict(horizon=15, num_samples=64, seed=2)
+    settings.update(temperature=0.2) if name == "mppi" else settings.update(num_elites=8)
+    policy = make_planner(name, pendulum_env(), **settings)
+    assert type(policy) is {"mppi": MPPI, "cem": CEM}[name]
+    direct = POLICIES[name](seed=2)
+    policy.reset(), direct.reset()
+    np.testing.assert_array_equal(policy.act(HANGING), direct.act(HANGING))
+    with pytest.raises(ValueError, match="unknown planner 'ilqr'"):
+        make_planner("ilqr", pendulum_env())
+    with pytest.raises(TypeError, match="unexpected keyword argument 'colour'"):
+        make_planner(name, pendulum_env(), colour="red")
+
+
 def test_mppi_swings_the_exact_pendulum_up():
     policy = MPPI(pendulum_env(), horizon=20, num_samples=100, temperature=0.2, noise_sigma=2.0)
     res = run_closed_loop("Pendulum-v1", policy, [0], progress=False)
-    obs = res.trajectories[0]["observations"]
+    obs = res.episode(0)["observation"].numpy()
     assert bool((obs[-30:, 0] > 0.99).all())  # upright (cos th ~ 1) for the last 1.5 s
     assert res.returns[0] > -300
 

@@ -1,10 +1,15 @@
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
 
-from tdm_mbrl.dynamics import DynamicsModel
+import tdm_mbrl.world_model as wm
+from tdm_mbrl.baselines import MLPDynamics
+from tdm_mbrl.dynamics import CHECKPOINT_FORMAT, DynamicsModel, load_checkpoint
+from tdm_mbrl.normalizer import Normalizer
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 VARIANTS = [(layout, pos) for layout in ("step", "interleaved") for pos in ("rope", "learned")]
@@ -23,6 +28,47 @@ def small_model(layout: str = "step", pos: str = "rope", **kw) -> TransformerWor
         **kw,
     )
     return TransformerWorldModel(cfg).eval()
+
+
+# Data far from the identity normalizer's assumptions: non-zero means, non-unit stds.
+OBS_MEAN, OBS_STD = torch.tensor([1.5, -2.0, 0.3]), torch.tensor([0.5, 3.0, 1.7])
+ACT_MEAN, ACT_STD = torch.tensor([-0.7, 2.0]), torch.tensor([2.5, 0.4])
+
+
+def fitted_normalizer(seed: int = 0) -> Normalizer:
+    g = torch.Generator().manual_seed(seed)
+    obs = OBS_MEAN + OBS_STD * torch.randn(16, 10, 3, generator=g)
+    nxt = obs + 0.1 * torch.randn(16, 10, 3, generator=g) + torch.tensor([0.05, -0.2, 0.0])
+    act = ACT_MEAN + ACT_STD * torch.randn(16, 10, 2, generator=g)
+    td = TensorDict(
+        {"observation": obs, "action": act, ("next", "observation"): nxt}, batch_size=[16, 10]
+    )
+    norm = Normalizer.fit(td)
+    assert not torch.allclose(norm.obs_mean, torch.zeros(3), atol=0.1)
+    assert not torch.allclose(norm.delta_std, torch.ones(3), atol=0.1)
+    return norm
+
+
+def trained_like_model(layout: str = "step", pos: str = "rope") -> TransformerWorldModel:
+    """A small model with a fitted, non-identity normalizer and weights moved off their init."""
+    model = small_model(layout, pos)
+    model.normalizer.load_state_dict(fitted_normalizer().state_dict())
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.2 * torch.randn(p.shape, generator=g))
+    return model
+
+
+def history(t: int, h: int, seed: int) -> tuple[torch.Tensor, ...]:
+    """A real history ``(1, t)``, part of it left padding, and 6 candidates ``(6, h)``."""
+    gen = torch.Generator().manual_seed(seed)
+    obs = OBS_MEAN + OBS_STD * torch.randn(1, t, 3, generator=gen)
+    act = ACT_MEAN + ACT_STD * torch.randn(1, t - 1, 2, generator=gen)
+    mask = torch.ones(1, t, dtype=torch.bool)
+    mask[:, : max(0, t - 3) // 2] = False
+    actions = ACT_MEAN + ACT_STD * torch.randn(6, h, 2, generator=gen)
+    return obs, act, actions, mask
 
 
 def test_defaults_are_the_paper_size():
@@ -71,16 +117,28 @@ def test_left_padding_is_masked(layout, pos):
 @pytest.mark.parametrize("layout,pos", VARIANTS)
 @pytest.mark.parametrize("t,h", [(1, 5), (4, 3), (4, 12), (8, 4), (11, 6)])
 def test_kv_cache_imagination_equals_reencoding(layout, pos, t, h):
-    model = small_model(layout, pos)
-    gen = torch.Generator().manual_seed(t * 100 + h)
-    obs, act = torch.randn(1, t, 3, generator=gen), torch.randn(1, t - 1, 2, generator=gen)
-    mask = torch.ones(1, t, dtype=torch.bool)
-    mask[:, : max(0, t - 3) // 2] = False  # part of the history is left padding
-    actions = torch.randn(6, h, 2, generator=gen)
+    model = trained_like_model(layout, pos)
+    obs, act, actions, mask = history(t, h, seed=t * 100 + h)
     fast = model.imagine(obs, act, actions, mask)
     slow = DynamicsModel.imagine(model, obs, act, actions, mask)
     assert fast.shape == (6, h, 3)
     torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-5)
+    # The comparison is not trivial: the rollouts move far from the current state.
+    assert float((slow - obs[:, -1:]).abs().max()) > 0.1
+
+
+@pytest.mark.parametrize("layout,pos", VARIANTS)
+def test_kv_cache_equality_check_catches_shifted_positions(layout, pos, monkeypatch):
+    # Mutation check: with every imagined token one position later than it should be, the
+    # cached rollout must differ clearly from re-encoding, so the test above would fail.
+    model = trained_like_model(layout, pos)
+    obs, act, actions, mask = history(3, 5, seed=7)  # fits the window: all steps cached
+    slow = DynamicsModel.imagine(model, obs, act, actions, mask)
+    torch.testing.assert_close(model.imagine(obs, act, actions, mask), slow, atol=1e-5, rtol=1e-5)
+    correct = wm._imagined_positions
+    monkeypatch.setattr(wm, "_imagined_positions", lambda last, h: correct(last, h) + 1)
+    broken = model.imagine(obs, act, actions, mask)
+    assert float((broken - slow).abs().max()) > 1e-2  # a thousand times the tolerance
 
 
 def test_imagine_accepts_one_history_per_candidate():
@@ -123,35 +181,59 @@ def test_wrong_dimensions_are_named():
 
 
 def test_save_load_round_trip(tmp_path):
-    model = small_model("interleaved", "learned")
-    model.normalizer.obs_mean.fill_(0.5)
+    model = trained_like_model("interleaved", "learned")
     path = tmp_path / "m.pt"
     model.save(path, env_id="Pendulum-v1")
     loaded = TransformerWorldModel.load(path)
     assert loaded.config == model.config
-    assert loaded.checkpoint_extra["env_id"] == "Pendulum-v1"
-    obs, act = torch.randn(2, 8, 3), torch.randn(2, 8, 2)
+    assert loaded.checkpoint_extra == {"env_id": "Pendulum-v1"}
+    obs, act = OBS_MEAN + torch.randn(2, 8, 3), ACT_MEAN + torch.randn(2, 8, 2)
     torch.testing.assert_close(loaded.predict_next(obs, act), model.predict_next(obs, act))
-    torch.testing.assert_close(loaded.normalizer.obs_mean, torch.full((3,), 0.5))
+    for name, buf in model.normalizer.state_dict().items():
+        torch.testing.assert_close(loaded.normalizer.state_dict()[name], buf)
+    ckpt = load_checkpoint(path)
+    assert ckpt["format"] == CHECKPOINT_FORMAT == wm.CHECKPOINT_FORMAT
+    assert ckpt["kind"] == "TransformerWorldModel" and "train_state" not in ckpt
+
+
+def test_base_class_load_dispatches_on_the_kind(tmp_path):
+    small_model().save(tmp_path / "t.pt")
+    MLPDynamics(3, 2, hidden=8, layers=1).save(tmp_path / "m.pt")
+    assert type(DynamicsModel.load(tmp_path / "t.pt")) is TransformerWorldModel
+    assert type(DynamicsModel.load(tmp_path / "m.pt")) is MLPDynamics
+
+
+def test_wrong_kind_is_named(tmp_path):
+    MLPDynamics(3, 2, hidden=8, layers=1).save(tmp_path / "m.pt")
+    with pytest.raises(ValueError, match="kind MLPDynamics, not TransformerWorldModel"):
+        TransformerWorldModel.load(tmp_path / "m.pt")
 
 
 def test_corrupt_and_mismatched_checkpoints_raise_clearly(tmp_path):
     model = small_model()
     path = tmp_path / "m.pt"
     model.save(path)
-    corrupt = tmp_path / "corrupt.pt"
-    corrupt.write_bytes(path.read_bytes()[:200])
-    with pytest.raises(ValueError, match="corrupt"):
-        TransformerWorldModel.load(corrupt)
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(ValueError, match="truncated, corrupt"):
+        TransformerWorldModel.load(truncated)
     foreign = tmp_path / "foreign.pt"
     torch.save({"weights": torch.zeros(3)}, foreign)
-    with pytest.raises(ValueError, match="is not a"):
+    with pytest.raises(ValueError, match="is not a tdm_mbrl.checkpoint/1 checkpoint"):
         TransformerWorldModel.load(foreign)
+    old = tmp_path / "old.pt"
+    torch.save({"format": "tdm_mbrl.TransformerWorldModel/1", "config": {}}, old)
+    with pytest.raises(ValueError, match="format is 'tdm_mbrl.TransformerWorldModel/1'"):
+        DynamicsModel.load(old)
     ckpt = torch.load(path, weights_only=True)
     ckpt["config"]["n_embd"] = 64
     mismatched = tmp_path / "mismatched.pt"
     torch.save(ckpt, mismatched)
     with pytest.raises(ValueError, match="does not match its config"):
+        TransformerWorldModel.load(mismatched)
+    ckpt["config"]["colour"] = "red"
+    torch.save(ckpt, mismatched)
+    with pytest.raises(ValueError, match="unknown fields"):
         TransformerWorldModel.load(mismatched)
     with pytest.raises(FileNotFoundError):
         TransformerWorldModel.load(tmp_path / "missing.pt")
@@ -159,8 +241,55 @@ def test_corrupt_and_mismatched_checkpoints_raise_clearly(tmp_path):
 
 def test_checkpoint_with_pickled_code_is_refused(tmp_path):
     path = tmp_path / "evil.pt"
-    torch.save(
-        {"format": "tdm_mbrl.TransformerWorldModel/1", "config": {}, "payload": object()}, path
-    )
+    torch.save({"format": CHECKPOINT_FORMAT, "config": {}, "payload": object()}, path)
     with pytest.raises(ValueError, match="corrupt or not a torch file"):
         TransformerWorldModel.load(path)
+
+
+def test_extra_must_be_json(tmp_path):
+    with pytest.raises(TypeError, match="JSON-able"):
+        small_model().save(tmp_path / "m.pt", data=tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_training_checkpoint_with_train_state_loads_as_a_model(tmp_path):
+    # What the training loop writes as last.pt: the model plus everything needed to resume.
+    model = trained_like_model()
+    opt = model.configure_optimizers(0.1, 1e-3, (0.9, 0.95), "cpu")
+    obs, act = OBS_MEAN + torch.randn(2, 8, 3), ACT_MEAN + torch.randn(2, 8, 2)
+    model.predict_delta(obs, act).square().mean().backward()
+    opt.step()
+    gen = torch.Generator().manual_seed(3)
+    history = {"train_loss": [(1, 0.5), (2, 0.25)], "val_loss": [(2, 0.3)], "best_val": math.inf}
+    train_state = {"optimizer": opt.state_dict(), "generator": gen.get_state(), "step": 2}
+    path = tmp_path / "ckpt" / "last.pt"  # the folder is created
+    model.save(path, train_state={**train_state, "history": history}, step=2)
+    loaded = TransformerWorldModel.load(path)
+    assert loaded.checkpoint_extra == {"step": 2}
+    torch.testing.assert_close(loaded.predict_next(obs, act), model.predict_next(obs, act))
+    state = load_checkpoint(path)["train_state"]
+    assert state["step"] == 2 and state["history"] == history
+    resumed = torch.Generator()
+    resumed.set_state(state["generator"])
+    assert torch.equal(torch.rand(4, generator=resumed), torch.rand(4, generator=gen))
+    opt2 = loaded.configure_optimizers(0.1, 1e-3, (0.9, 0.95), "cpu")
+    opt2.load_state_dict(state["optimizer"])
+    assert opt2.state_dict()["state"][0]["step"] == opt.state_dict()["state"][0]["step"]
+
+
+def test_save_is_atomic(tmp_path, monkeypatch):
+    model = small_model()
+    path = tmp_path / "m.pt"
+    model.save(path, version=1)
+    model.save(path, version=2)  # overwrites in place
+    assert [p.name for p in tmp_path.iterdir()] == ["m.pt"]  # no temporary file left
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", killed)
+    with pytest.raises(KeyboardInterrupt):
+        model.save(path, version=3)
+    # A write that dies keeps the previous checkpoint intact and leaves nothing behind.
+    assert [p.name for p in tmp_path.iterdir()] == ["m.pt"]
+    assert TransformerWorldModel.load(path).checkpoint_extra == {"version": 2}

@@ -1,0 +1,127 @@
+"""The one train-or-load cache: a trained model is reused only when everything that made it
+is the same.
+
+The key is a hash of the model's kind and full config, its initial weights (so a different
+seed or initialization is a different model), every :class:`~tdm_mbrl.train.TrainConfig`
+field that changes the result, and the identity of the training and validation data
+(:meth:`~tdm_mbrl.data.EpisodeStore.identity`). Scripts, benchmarks and the CLI all go through
+:func:`train_or_load`, so changing any of these never silently reuses a stale checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.dynamics import DynamicsModel
+from tdm_mbrl.train import TrainConfig, train_world_model
+
+__all__ = ["cache_key", "train_or_load"]
+
+# TrainConfig fields that never change the trained weights.
+_NOT_IN_KEY = ("checkpoint_dir", "log_dir", "progress", "resume", "device")
+
+
+def _weights_digest(model: DynamicsModel) -> str:
+    h = hashlib.sha1()
+    for name, value in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(value.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def cache_key(
+    model: DynamicsModel,
+    data: EpisodeStore | Any,
+    cfg: TrainConfig,
+    val_data: EpisodeStore | None = None,
+    **extra: Any,
+) -> dict:
+    """Everything that determines the trained model, as a JSON-able dict (hash it for a name)."""
+    train = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_IN_KEY}
+    identity = getattr(data, "identity", None)
+    if identity is None:
+        raise ValueError(
+            f"cannot cache a model trained on {type(data).__name__}: it has no identity(); "
+            "use an EpisodeStore"
+        )
+    return json.loads(
+        json.dumps(
+            {
+                "kind": type(model).__name__,
+                "config": model.config_dict(),
+                "initial_weights": _weights_digest(model),
+                "train": train,
+                "data": identity(),
+                "val_data": None if val_data is None else val_data.identity(),
+                "extra": extra,
+            },
+            sort_keys=True,
+            default=str,
+        )
+    )
+
+
+def train_or_load(
+    model: DynamicsModel,
+    data: EpisodeStore,
+    cfg: TrainConfig,
+    cache_dir: str | Path,
+    val_data: EpisodeStore | None = None,
+    fit: Callable[..., Any] | None = None,
+    **extra: Any,
+) -> tuple[DynamicsModel, dict]:
+    """``model`` trained on ``data`` with ``cfg``, from ``cache_dir`` if that exact run is there.
+
+    Args:
+        model: the untrained model (its initial weights are part of the key).
+        data, val_data: episode stores or views (see :func:`~tdm_mbrl.train.train_world_model`).
+        cfg: the training config.
+        cache_dir: folder of ``<kind>-<hash>.pt`` checkpoints (the one checkpoint format).
+        fit: ``fit(model, data, cfg, val_data) -> history`` instead of
+            :func:`train_world_model` (e.g. ``MLPEnsemble.fit``); name it in ``extra``.
+        extra: anything else that changes the result (JSON-able), part of the key.
+
+    Returns:
+        The model in eval mode (the cached one, or ``model`` trained) and a dict with
+        ``reused``, ``path``, ``history`` and ``key``.
+
+    Example:
+        >>> from tdm_mbrl.envs import collect
+        >>> from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+        >>> import tempfile
+        >>> store = collect("Pendulum-v1", 4, horizon=12, num_workers=1, progress=False)
+        >>> cfg = TrainConfig(steps=2, batch_size=4, warmup_steps=1, progress=False)
+        >>> d = tempfile.mkdtemp()
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <...>
+        >>> m = TransformerWorldModel(WorldModelConfig(obs_dim=3, action_dim=1, n_layer=1, n_embd=16))
+        >>> _, info = train_or_load(m, store, cfg, d)
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <...>
+        >>> m = TransformerWorldModel(WorldModelConfig(obs_dim=3, action_dim=1, n_layer=1, n_embd=16))
+        >>> train_or_load(m, store, cfg, d)[1]["reused"]
+        True
+    """
+    key = cache_key(model, data, cfg, val_data, **extra)
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    path = Path(cache_dir) / f"{type(model).__name__}-{digest}.pt"
+    if path.exists():
+        cached = type(model).load(path, map_location=model.device)
+        if cached.checkpoint_extra.get("cache_key") == key:
+            history = cached.checkpoint_extra.get("history")
+            return cached.eval(), {"reused": True, "path": str(path), "history": history, "key": key}
+    history = (fit or train_world_model)(model, data, cfg, val_data)
+    model.save(path, cache_key=key, history=_jsonable(history))
+    return model.eval(), {"reused": False, "path": str(path), "history": history, "key": key}
+
+
+def _jsonable(x: Any) -> Any:
+    return json.loads(json.dumps(x, default=float))
