@@ -1,4 +1,4 @@
-"""Collection speed: tdm_mbrl.data.collect against a plain single-env Gymnasium loop.
+"""Collection speed: tdm_mbrl.envs.collect against a plain single-env Gymnasium loop.
 
 Both collect the same number of random-action trajectories of the same horizon and keep the
 data (the plain loop stacks its observations, actions and rewards per trajectory). They run
@@ -16,8 +16,6 @@ The last stdout line is one JSON object:
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import functools
 import json
 import statistics
@@ -25,11 +23,11 @@ import sys
 import time
 from dataclasses import dataclass
 
-import gymnasium as gym
 import numpy as np
 import torch
 
-from tdm_mbrl.data import collect, gym_kwargs
+from tdm_mbrl.args import parse_args
+from tdm_mbrl.envs import collect, get_task
 
 
 @dataclass
@@ -48,18 +46,9 @@ class Args:
     """torch threads"""
 
 
-def parse_args(argv: list[str]) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in dataclasses.fields(Args):
-        parser.add_argument(
-            "--" + f.name.replace("_", "-"), type=type(f.default), default=f.default
-        )
-    return Args(**vars(parser.parse_args(argv)))
-
-
 def plain_loop(env_id: str, num_trajectories: int, horizon: int) -> None:
     """What one writes without a collector: one env, ``env.action_space.sample()``."""
-    env = gym.make(env_id, **gym_kwargs(env_id))
+    env = get_task(env_id).make_env()
     trajectories = []
     for i in range(num_trajectories):
         obs, _ = env.reset(seed=i)
@@ -84,7 +73,7 @@ def rate(fn, num_trajectories: int) -> float:
 
 
 def main(argv: list[str]) -> dict:
-    args = parse_args(argv)
+    args = parse_args(Args, argv, __doc__.splitlines()[0])
     torch.set_num_threads(args.threads)
     envs = args.envs.split(",")
     counts = [int(n) for n in args.num_trajectories.split(",")]

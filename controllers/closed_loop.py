@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from tensordict import TensorDict
 
-from tdm_mbrl.envs.rollout import rollout, seed_list
+from tdm_mbrl.envs.real import rollout, seed_list
 from tdm_mbrl.envs.tasks import get_task
 
 __all__ = ["ClosedLoopResult", "run_closed_loop", "seed_list"]

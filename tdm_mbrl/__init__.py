@@ -11,7 +11,7 @@ if TYPE_CHECKING:  # so IDEs and type checkers see the lazy exports
     from tdm_mbrl.cache import train_or_load
     from tdm_mbrl.data import EpisodeStore, fit_normalizer, load_dataset
     from tdm_mbrl.dynamics import DynamicsModel
-    from tdm_mbrl.envs.rollout import collect
+    from tdm_mbrl.envs.real import collect
     from tdm_mbrl.evaluate import evaluate_models
     from tdm_mbrl.loss import WorldModelLoss
     from tdm_mbrl.train import TrainConfig, train_world_model
@@ -26,7 +26,7 @@ _EXPORTS = {
     "TransformerWorldModel": "tdm_mbrl.world_model",
     "WorldModelConfig": "tdm_mbrl.world_model",
     "WorldModelLoss": "tdm_mbrl.loss",
-    "collect": "tdm_mbrl.envs.rollout",
+    "collect": "tdm_mbrl.envs.real",
     "evaluate_models": "tdm_mbrl.evaluate",
     "fit_normalizer": "tdm_mbrl.data",
     "load_dataset": "tdm_mbrl.data",

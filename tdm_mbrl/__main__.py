@@ -15,7 +15,7 @@ from pathlib import Path
 
 
 def _collect(args: argparse.Namespace) -> None:
-    from tdm_mbrl.envs.rollout import collect
+    from tdm_mbrl.envs.real import collect
 
     store = collect(
         args.env,

@@ -545,7 +545,8 @@ def _grow_file(old: np.memmap, capacity: int) -> np.memmap:
     new = np.lib.format.open_memmap(tmp, "w+", old.dtype, (capacity, *old.shape[1:]))
     block = 1 << 20
     for i in range(0, old.shape[0], block):
-        new[i : i + block] = old[i : i + block]
+        j = min(i + block, old.shape[0])
+        new[i:j] = old[i:j]
     new.flush()
     del new
     os.replace(tmp, filename)

@@ -9,10 +9,11 @@ constructor (:meth:`DynamicsModel.config_dict`) saves and loads the same way.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import inspect
 import json
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Any, Self
 
@@ -24,6 +25,7 @@ _REQUIRED_KEYS = ("kind", "config", "state_dict")
 # Every DynamicsModel subclass by class name, filled by __init_subclass__, so that
 # DynamicsModel.load can rebuild any kind of model from its checkpoint.
 _KINDS: dict[str, type[DynamicsModel]] = {}
+_CORE_MODULES = ("tdm_mbrl.world_model", "tdm_mbrl.baselines")  # the library's own kinds
 
 
 def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:
@@ -246,9 +248,11 @@ class DynamicsModel(nn.Module):
             ckpt["train_state"] = train_state
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        # A unique name next to the target (so the rename stays on one file system), opened
+        # with the umask's permissions, unlike mkstemp's owner-only ones.
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
         try:
-            with os.fdopen(fd, "wb") as f:
+            with open(tmp, "xb") as f:
                 torch.save(ckpt, f)
                 f.flush()
                 os.fsync(f.fileno())
@@ -269,6 +273,9 @@ class DynamicsModel(nn.Module):
         """
         ckpt = load_checkpoint(path, map_location)
         kind = ckpt["kind"]
+        if kind not in _KINDS:  # a fresh process may not have imported the model's module
+            for module in _CORE_MODULES:
+                importlib.import_module(module)
         target = _KINDS.get(kind)
         if target is None:
             raise ValueError(
@@ -280,7 +287,10 @@ class DynamicsModel(nn.Module):
                 f"{path} is a checkpoint of kind {kind}, not {cls.__name__}; "
                 f"load it with {kind}.load or DynamicsModel.load"
             )
-        model = target.from_config_dict(ckpt["config"])
+        try:
+            model = target.from_config_dict(ckpt["config"])
+        except TypeError as err:  # a key the constructor does not take
+            raise ValueError(f"{path}: its config does not fit {kind}: {err}") from err
         try:
             model.load_state_dict(ckpt["state_dict"])
         except RuntimeError as err:

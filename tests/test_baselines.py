@@ -117,6 +117,11 @@ def test_mlp_save_load_roundtrip(tmp_path):
     torch.save({"kind": "MLPDynamics"}, tmp_path / "bad.pt")  # the old layout: no format
     with pytest.raises(ValueError, match="is not a tdm_mbrl.checkpoint/1 checkpoint"):
         MLPDynamics.load(tmp_path / "bad.pt")
+    ckpt = load_checkpoint(tmp_path / "mlp.pt")
+    ckpt["config"]["width"] = 3
+    torch.save(ckpt, tmp_path / "odd.pt")
+    with pytest.raises(ValueError, match="config does not fit MLPDynamics"):
+        DynamicsModel.load(tmp_path / "odd.pt")
     (tmp_path / "truncated.pt").write_bytes((tmp_path / "mlp.pt").read_bytes()[:100])
     with pytest.raises(ValueError, match="truncated"):
         MLPDynamics.load(tmp_path / "truncated.pt")

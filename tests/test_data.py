@@ -1,420 +1,170 @@
+"""The episode store: flat whole episodes, windows inside one episode, read-only loading."""
+
 from __future__ import annotations
 
 import json
-import os
-import re
-import sys
-import time
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from tensordict import MemoryMappedTensor, TensorDict
-from tensordict.nn import TensorDictModule
+from tensordict import TensorDict
 
-import tdm_mbrl.data as data
-from tdm_mbrl.data import (
-    check_dataset,
-    collect,
-    dataset_meta,
-    gym_kwargs,
-    known_env_ids,
-    load_dataset,
-    split_dataset,
-)
-
-KEYS = {
-    "observation",
-    "action",
-    ("next", "observation"),
-    ("next", "reward"),
-    ("next", "terminated"),
-    ("next", "truncated"),
-    ("next", "done"),
-    "mask",
-    "episode",
-    "reset_seed",
-    "step",
-}
-DIMS = {"Pendulum-v1": (3, 1), "Acrobot-v1": (6, 3), "HalfCheetah-v5": (18, 6)}
+from tdm_mbrl.data import MASK_KEY, EpisodeStore, fit_normalizer, load_dataset, split_episodes
+from tdm_mbrl.envs import collect
+from tdm_mbrl.normalizer import Normalizer
 
 
-def small(env_id="Pendulum-v1", n=4, horizon=6, **kw):
-    kw.setdefault("progress", False)
-    kw.setdefault("num_workers", 1)
-    return collect(env_id, n, horizon=horizon, **kw)
+def steps(lengths, obs_dim=2, action_dim=1, offset=0.0):
+    """Flat steps of episodes with the given lengths; observation[0] is a global step counter."""
+    n = sum(lengths)
+    obs = torch.arange(n, dtype=torch.float32)[:, None].repeat(1, obs_dim) + offset
+    episode = torch.cat([torch.full((k,), i) for i, k in enumerate(lengths)])
+    return TensorDict(
+        {
+            "observation": obs,
+            "action": torch.randn(n, action_dim),
+            ("next", "observation"): obs + 1,
+            ("next", "reward"): torch.ones(n, 1),
+            "episode": episode,
+        },
+        batch_size=[n],
+    )
 
 
-def leaf_keys(td):
-    return set(td.keys(include_nested=True, leaves_only=True))
+def test_extend_renumbers_episodes_and_fills_keys():
+    store = EpisodeStore.in_memory(2, 1, capacity=4)  # grows past its capacity
+    assert store.extend(steps([3, 5])).tolist() == [0, 1]
+    assert store.extend(steps([2]), tag=1).tolist() == [2]
+    assert store.lengths.tolist() == [3, 5, 2] and store.starts.tolist() == [0, 3, 8]
+    assert store.tags.tolist() == [0, 0, 1]
+    s = store.steps
+    assert s["episode"].tolist() == [0] * 3 + [1] * 5 + [2] * 2
+    assert s["step"].tolist() == [0, 1, 2, 0, 1, 2, 3, 4, 0, 1]
+    assert (s["reset_seed"] == -1).all() and not s["next", "done"].any()
 
 
-def swing_up(obs):
-    """Acrobot torque along the second joint's velocity: reaches the goal in ~100 steps."""
-    return np.where(obs[:, 5] > 0, 2, 0)
+def test_windows_never_cross_an_episode_and_short_episodes_are_masked():
+    store = EpisodeStore.in_memory(2, 1)
+    store.extend(steps([3, 40, 12, 9]))
+    w = store.sample_windows(2000, 10, torch.Generator().manual_seed(0))
+    assert w.batch_size == (2000, 10)
+    mask = w[MASK_KEY]
+    ep = w["episode"]
+    for b in range(2000):
+        assert (ep[b] == ep[b, -1]).all()  # padding repeats the episode's own first step
+        real = w["step"][b][mask[b]]
+        assert torch.equal(real, torch.arange(real[0], real[0] + len(real)))  # consecutive
+    lengths = torch.tensor([3, 40, 12, 9])[ep[:, -1]]  # episodes shorter than the window
+    assert mask.sum(-1).eq(lengths.clamp_max(10)).all()  # are left padded, real steps last
+    assert all(mask[b, 10 - int(k) :].all() for b, k in enumerate(lengths.clamp_max(10)))
+    # windows are uniform over (episode, start): 1 + 31 + 3 + 1 starts per episode
+    counts = torch.bincount(ep[:, -1], minlength=4).float() / 2000
+    assert torch.allclose(counts, torch.tensor([1, 31, 3, 1]) / 36, atol=0.03)
 
 
-class FailAfter:
-    """A numpy policy that raises after ``calls`` calls (None: never), to interrupt a run."""
-
-    def __init__(self, calls=None):
-        self.calls = calls
-
-    def __call__(self, obs):
-        if self.calls is not None:
-            if self.calls == 0:
-                raise RuntimeError("interrupted")
-            self.calls -= 1
-        return np.clip(-2.0 * obs[:, 1:2] - 0.5 * obs[:, 2:3], -2, 2)
+def test_tag_weights_mix_sources_without_copies():
+    store = EpisodeStore.in_memory(2, 1)
+    store.extend(steps([20] * 9))
+    store.extend(steps([20]), tag=1)
+    g = torch.Generator().manual_seed(0)
+    plain = store.sample_windows(4000, 5, g)["episode"][:, 0]
+    mixed = store.sample_windows(4000, 5, g, tag_weights={1: 9.0})["episode"][:, 0]
+    assert abs((plain == 9).float().mean().item() - 0.1) < 0.03
+    assert abs((mixed == 9).float().mean().item() - 0.5) < 0.03
+    assert store.num_steps == 200
 
 
-@pytest.mark.parametrize("env_id", ["Pendulum-v1", "Acrobot-v1", "HalfCheetah-v5"])
-def test_keys_shapes_dtypes(env_id):
-    n, horizon = 3, 5
-    td = small(env_id, n, horizon, seed=7)
-    obs_dim, act_dim = DIMS[env_id]
-    assert leaf_keys(td) == KEYS
-    assert td.batch_size == (n, horizon)
-    assert td["observation"].shape == (n, horizon, obs_dim)
-    assert td["next", "observation"].shape == (n, horizon, obs_dim)
-    assert td["action"].shape == (n, horizon, act_dim)
-    for key in ["observation", "action", ("next", "observation"), ("next", "reward")]:
-        assert td[key].dtype == torch.float32, key
-    for key in ["terminated", "truncated", "done"]:
-        assert td["next", key].shape == (n, horizon, 1)
-        assert td["next", key].dtype == torch.bool
-    assert td["next", "reward"].shape == (n, horizon, 1)
-    for key in ["episode", "reset_seed", "step"]:
-        assert td[key].shape == (n, horizon) and td[key].dtype == torch.int64
-    assert td["mask"].dtype == torch.bool and td["mask"].all()
-    assert (td["episode"] == torch.arange(n)[:, None]).all()
-    assert (td["reset_seed"] == 7 + torch.arange(n)[:, None]).all()
-    assert (td["step"] == torch.arange(horizon)).all()
-    # consecutive steps chain: x_{t+1} is the next step's observation
-    assert torch.equal(td["next", "observation"][:, :-1], td["observation"][:, 1:])
-    truncated = td["next", "truncated"][..., 0]
-    assert truncated[:, -1].all() and not truncated[:, :-1].any()
-    assert torch.equal(td["next", "done"], td["next", "terminated"] | td["next", "truncated"])
-    check_dataset(td)
+def test_torchrl_slice_sampler_samples_the_store():
+    store = EpisodeStore.in_memory(2, 1)
+    store.extend(steps([7, 30, 11]))
+    batch = store.replay_buffer(slice_len=6, batch_size=60).sample()
+    windows = batch.reshape(10, 6)
+    assert (windows["episode"] == windows["episode"][:, :1]).all()
 
 
-def test_default_horizons_and_halfcheetah_x_position():
-    assert set(known_env_ids()) == set(DIMS)
-    td = collect("Pendulum-v1", 1, num_workers=1, progress=False)
-    assert td.batch_size == (1, 200)
-    hc = small("HalfCheetah-v5", 2, 30)
-    # obs[0] is the x position, so the reward is a function of (obs, action, next_obs)
-    dx = hc["next", "observation"][..., 0] - hc["observation"][..., 0]
-    reward = dx / 0.05 - 0.1 * hc["action"].square().sum(-1)
-    assert torch.allclose(hc["next", "reward"][..., 0], reward, atol=1e-3)
-    assert dx.abs().max() > 1e-3
+def test_on_disk_store_round_trip_and_read_only_loading(tmp_path):
+    path = tmp_path / "store"
+    store = EpisodeStore.create(path, 2, 1, meta={"what": "test"}, capacity=4)
+    store.extend(steps([3, 6]))
+    store.extend(steps([5]), tag=1)  # grows the files
+    loaded = EpisodeStore.open(path)
+    assert loaded.lengths.tolist() == [3, 6, 5] and loaded.tags.tolist() == [0, 0, 1]
+    assert (loaded.steps == store.steps).all()
+    assert loaded.meta["identity"] == {"what": "test"}
+    # an in-place edit of a loaded dataset never reaches the files
+    loaded.steps["observation"][0] = float("nan")
+    assert np.isfinite(np.load(path / "steps" / "observation.npy")).all()
+    assert torch.isfinite(EpisodeStore.open(path).steps["observation"]).all()
+    with pytest.raises(ValueError, match="read-only"):
+        loaded.extend(steps([2]))
 
 
-@pytest.mark.parametrize(
-    "env_id, policy, horizon",
-    [("Pendulum-v1", "random", 8), ("HalfCheetah-v5", "ou", 8), ("Acrobot-v1", swing_up, 300)],
-)
-def test_matches_a_plain_gymnasium_loop(env_id, policy, horizon):
-    # The collector steps the unwrapped env: the data must equal what gym.make gives.
-    td = small(env_id, 2, horizon, seed=3, policy=policy)
-    env = gym.make(env_id, **gym_kwargs(env_id))
-    for i in range(2):
-        obs, _ = env.reset(seed=3 + i)
-        assert np.allclose(td["observation"][i, 0].numpy(), obs, atol=1e-6)
-        for t in range(int(td["mask"][i].sum())):
-            action = td["action"][i, t].numpy()
-            if env_id == "Acrobot-v1":
-                action = int(action.argmax())
-            obs, reward, terminated, *_ = env.step(action)
-            assert np.allclose(td["next", "observation"][i, t].numpy(), obs, atol=1e-5)
-            assert np.isclose(td["next", "reward"][i, t, 0].item(), reward, atol=1e-5)
-            assert td["next", "terminated"][i, t, 0].item() == terminated
-        assert env_id != "Acrobot-v1" or terminated  # the comparison covered the last step
+def test_uncommitted_steps_are_invisible(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", 2, 1)
+    store.extend(steps([4]))
+    store.extend(steps([5]), commit=False)  # a writer killed before its commit
+    again = EpisodeStore.open(tmp_path / "s")
+    assert again.num_episodes == 1 and again.num_steps == 4
 
 
-def test_acrobot_actions_are_one_hot():
-    td = small("Acrobot-v1", 4, 50)
-    action = td["action"]
-    assert ((action == 0) | (action == 1)).all()
-    assert (action.sum(-1) == 1).all()
-    counts = action.sum((0, 1))
-    assert (counts > 30).all(), counts  # uniform over the 3 actions
-    ou = small("Acrobot-v1", 2, 50, policy="ou")
-    assert (ou["action"].sum(-1) == 1).all()
+def test_corrupt_or_missing_store_gives_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        EpisodeStore.open(tmp_path / "nope")
+    path = tmp_path / "s"
+    EpisodeStore.create(path, 2, 1, capacity=8).extend(steps([4, 4]))
+    (path / "steps" / "action.npy").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="action.npy"):
+        EpisodeStore.open(path)
+    path2 = tmp_path / "s2"
+    EpisodeStore.create(path2, 2, 1, capacity=8).extend(steps([4, 4]))
+    (path2 / "progress.json").write_text(json.dumps({"steps": 100, "episodes": 2}))
+    with pytest.raises(ValueError, match="corrupt"):
+        EpisodeStore.open(path2)
+    (path2 / "meta.json").write_text("{")
+    with pytest.raises(ValueError, match="corrupt"):
+        EpisodeStore.open(path2)
+    with pytest.raises(ValueError, match="not empty"):
+        EpisodeStore.create(path2, 2, 1)
 
 
-def test_same_seed_same_data_any_workers_or_chunks():
-    a = small(n=6, horizon=10, seed=5)
-    b = small(n=6, horizon=10, seed=5, num_workers=2, chunk_size=2)
-    c = small(n=6, horizon=10, seed=6)
-    assert (a == b).all()
-    assert not torch.equal(a["observation"], c["observation"])
-    # trajectory i only depends on (seed, i)
-    d = small(n=3, horizon=10, seed=5)
-    assert (a[:3] == d).all()
-
-
-def test_ou_policy_is_correlated_and_bounded():
-    rand = small("HalfCheetah-v5", 2, 100)["action"]
-    ou = small("HalfCheetah-v5", 2, 100, policy="ou")["action"]
-    assert ou.abs().max() <= 1.0 and rand.abs().max() <= 1.0
-
-    def lag1(a):
-        a = a - a.mean(1, keepdim=True)
-        return ((a[:, 1:] * a[:, :-1]).mean() / (a * a).mean()).item()
-
-    assert lag1(ou) > 0.6 and abs(lag1(rand)) < 0.2
-    assert ou.std() > 0.3  # the noise still covers the range
-
-
-def test_callable_and_tensordict_policies():
-    def big(obs):
-        return 10 * np.ones((obs.shape[0], 1))
-
-    td = small(policy=big)
-    assert (td["action"] == 2.0).all()  # clipped to the bounds and stored clipped
-
-    torch.manual_seed(0)
-    module = TensorDictModule(torch.nn.Linear(3, 1), in_keys=["observation"], out_keys=["action"])
-    td = small(policy=module)
-    with torch.no_grad():
-        expected = module.module(td["observation"]).clamp(-2, 2)
-    assert torch.allclose(td["action"], expected, atol=1e-6)
-
-    class Stateful:
-        resets = 0
-
-        def reset(self):
-            self.resets += 1
-
-        def __call__(self, obs):
-            return np.zeros((obs.shape[0], 1))
-
-    policy = Stateful()
-    small(n=5, policy=policy, chunk_size=2)  # batches of 2, 2 and 1 envs
-    assert policy.resets == 3
-
+def test_bad_steps_are_refused_and_nothing_is_stored():
+    store = EpisodeStore.in_memory(2, 1)
+    bad = steps([4])
+    bad["observation"][1, 0] = float("inf")
+    with pytest.raises(ValueError, match="observation.*NaN or inf"):
+        store.extend(bad)
     with pytest.raises(ValueError, match="shape"):
-        small(policy=lambda obs: np.zeros((obs.shape[0], 2)))
-    with pytest.raises(ValueError, match="unknown policy"):
-        small(policy="greedy")
+        store.extend(steps([4], obs_dim=3))
+    assert store.num_steps == 0
 
 
-def test_early_termination_is_padded_and_masked():
-    td = small("Acrobot-v1", 3, 300, policy=swing_up)
-    mask = td["mask"]
-    lengths = mask.sum(-1)
-    assert (lengths < 300).all()  # every episode reached the goal
-    for i, length in enumerate(lengths.tolist()):
-        assert mask[i, :length].all() and not mask[i, length:].any()
-        term = td["next", "terminated"][i, :, 0]
-        assert term[length - 1] and not term[: length - 1].any()
-        assert td["next", "done"][i, length - 1 :].all()
-        assert not td["next", "truncated"][i].any()
-        final = td["next", "observation"][i, length - 1]
-        assert not torch.equal(final, td["observation"][i, length - 1])
-        assert (td["observation"][i, length:] == final).all()
-        assert (td["next", "observation"][i, length:] == final).all()
-        assert (td["action"][i, length:] == 0).all()
-        assert (td["next", "reward"][i, length:] == 0).all()
-        assert (td["next", "reward"][i, : length - 1] == -1).all()
-
-
-def test_resume_after_interrupted_callable_policy(tmp_path):
-    path = tmp_path / "ds"
-    expected = small(n=7, horizon=5, policy=FailAfter())
-    with pytest.raises(RuntimeError, match="interrupted"):
-        # chunks of 2 trajectories in lockstep: 5 steps each, so the third chunk fails
-        small(n=7, horizon=5, policy=FailAfter(12), path=path, chunk_size=2)
-    assert dataset_meta(path)["completed"] == 4
-    with pytest.raises(ValueError, match="incomplete"):
-        load_dataset(path)
-    resumed = small(n=7, horizon=5, policy=FailAfter(), path=path, chunk_size=3)
-    assert (resumed == expected).all()
-    loaded = load_dataset(path)
-    assert isinstance(loaded["observation"], MemoryMappedTensor)
-    assert (loaded == expected).all()
-
-
-def test_resume_after_interrupted_builtin_policy(tmp_path, monkeypatch):
-    path = tmp_path / "ds"
-    expected = small(n=9, horizon=5, seed=2)
-    original, calls = data._run_task, []
-
-    def crash_on_fourth_task(*args, **kwargs):
-        calls.append(args)
-        if len(calls) == 4:
-            raise KeyboardInterrupt
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr(data, "_run_task", crash_on_fourth_task)
-    with pytest.raises(KeyboardInterrupt):
-        small(n=9, horizon=5, seed=2, path=path, chunk_size=2)
-    completed = dataset_meta(path)["completed"]
-    assert 0 < completed < 9
-    monkeypatch.setattr(data, "_run_task", original)
-    resumed = small(n=9, horizon=5, seed=2, path=path, num_workers=2)
-    assert (resumed == expected).all()
-
-    # a complete dataset is returned as is, nothing is collected again
-    monkeypatch.setattr(data, "_run_task", crash_on_fourth_task)
-    calls.clear()
-    again = small(n=9, horizon=5, seed=2, path=path)
-    assert not calls and (again == expected).all()
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="patches a forked worker")
-def test_worker_failure_is_reported(monkeypatch):
-    parent, original = os.getpid(), data._run_task
-
-    def fail_in_worker(*args, **kwargs):
-        if os.getpid() != parent:
-            raise ValueError("worker boom")
-        time.sleep(0.05)  # leaves tasks for the worker
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr(data, "_run_task", fail_in_worker)
-    with pytest.raises(RuntimeError, match="worker boom"):
-        small(n=16, horizon=5, num_workers=2)
-
-
-def test_existing_path_with_other_arguments_raises(tmp_path):
-    path = tmp_path / "ds"
-    small(n=3, horizon=4, path=path)
-    for change, field in [
-        (dict(env_id="Acrobot-v1"), "env_id"),
-        (dict(n=4), "num_trajectories"),
-        (dict(horizon=5), "horizon"),
-        (dict(seed=1), "seed"),
-        (dict(policy="ou"), "policy"),
-    ]:
-        with pytest.raises(ValueError, match=field):
-            small(**{"n": 3, "horizon": 4, "path": path, **change})
-    other = tmp_path / "other"
-    other.mkdir()
-    (other / "notes.txt").write_text("hello")
-    with pytest.raises(ValueError, match="not a tdm_mbrl dataset"):
-        small(path=other)
-
-
-def test_meta_json(tmp_path):
-    small("HalfCheetah-v5", 2, 4, path=tmp_path / "ds", policy="ou", seed=3)
-    meta = dataset_meta(tmp_path / "ds")
-    assert meta["env_id"] == "HalfCheetah-v5" and meta["num_trajectories"] == 2
-    assert meta["horizon"] == 4 and meta["policy"] == "ou" and meta["seed"] == 3
-    assert (meta["obs_dim"], meta["action_dim"]) == (18, 6)
-    assert meta["completed"] == 2 and meta["created"]
-    assert meta["policy_params"] == {"theta": data.OU_THETA, "sigma": data.OU_SIGMA}
-    for package in ["gymnasium", "mujoco", "torch", "numpy", "tdm_mbrl"]:
-        assert meta["versions"][package], package
-
-
-def test_unknown_env_and_bad_arguments():
-    with pytest.raises(ValueError, match="Pendulum-v1.*Acrobot-v1.*HalfCheetah-v5"):
-        collect("CartPole-v1", 2)
-    for kwargs in [dict(n=0), dict(horizon=0), dict(seed=-1), dict(num_workers=0)]:
-        with pytest.raises(ValueError):
-            small(**kwargs)
-
-
-def test_split_is_disjoint_and_deterministic():
-    td = small(n=40, horizon=3)
-    train, val, test = split_dataset(td, seed=1)
-    assert [p.batch_size[0] for p in (train, val, test)] == [36, 2, 2]
-    ids = [set(p["episode"][:, 0].tolist()) for p in (train, val, test)]
+def test_split_is_disjoint_deterministic_and_copies_nothing():
+    store = collect("Pendulum-v1", 40, horizon=3, num_workers=1, progress=False)
+    train, val, test = store.split(seed=1)
+    assert [p.num_episodes for p in (train, val, test)] == [36, 2, 2]
+    ids = [set(p.steps["episode"].tolist()) for p in (train, val, test)]
     assert ids[0].isdisjoint(ids[1]) and ids[0].isdisjoint(ids[2]) and ids[1].isdisjoint(ids[2])
     assert set.union(*ids) == set(range(40))
-    again = split_dataset(td, seed=1)
-    assert all((a == b).all() for a, b in zip(again, (train, val, test), strict=True))
-    other = split_dataset(td, seed=2)
-    assert set(other[1]["episode"][:, 0].tolist()) != ids[1]
-    # every positive fraction gets a trajectory, even on tiny datasets
-    assert [p.batch_size[0] for p in split_dataset(td[:5])] == [3, 1, 1]
-    for bad in [(0.5, 0.4), (1.2, -0.1, -0.1), (float("nan"), 0.5, 0.5)]:
-        with pytest.raises(ValueError, match="fractions"):
-            split_dataset(td, bad)
-    with pytest.raises(ValueError, match="non-empty"):
-        split_dataset(td[:2])
+    parts = (train.starts // 3, val.starts // 3, test.starts // 3)
+    assert all(np.array_equal(a, b) for a, b in zip(split_episodes(40, seed=1), parts, strict=True))
+    assert not np.array_equal(split_episodes(40, seed=2)[1], split_episodes(40, seed=1)[1])
+    w = train.sample_windows(64, 3, torch.Generator().manual_seed(0))
+    assert set(w["episode"].flatten().tolist()) <= ids[0]
+    with pytest.raises(ValueError, match="sum to 1"):
+        split_episodes(10, (0.5, 0.4))
 
 
-@pytest.mark.parametrize("key", ["observation", "action", ("next", "observation")])
-def test_check_dataset_names_the_bad_key(key):
-    td = small(n=3, horizon=4).clone()
-    td[key][1, 2, 0] = float("nan")
-    with pytest.raises(ValueError, match=re.escape(repr(key)) + ".*trajectory 1"):
-        check_dataset(td)
-    td[key][1, 2, 0] = float("inf")
-    with pytest.raises(ValueError, match="NaN/inf"):
-        check_dataset(td)
-    with pytest.raises(ValueError, match="missing"):
-        check_dataset(TensorDict({"observation": torch.zeros(2, 3, 1)}, batch_size=[2, 3]))
+def test_fit_normalizer_matches_normalizer_fit_on_the_padded_episodes():
+    store = collect("Acrobot-v1", 5, horizon=40, num_workers=1, progress=False)
+    streamed = fit_normalizer(store)
+    direct = Normalizer.fit(store.episodes())
+    for name, value in streamed.state_dict().items():
+        assert torch.allclose(value, direct.state_dict()[name], atol=1e-4), name
 
 
-def test_corrupt_or_missing_dataset_gives_clear_errors(tmp_path):
-    with pytest.raises(ValueError, match="does not exist"):
-        load_dataset(tmp_path / "nothing")
-    path = tmp_path / "ds"
-    small(n=3, horizon=4, path=path)
-    obs = path / "data" / "observation.memmap"
-    size = obs.stat().st_size
-    with open(obs, "r+b") as f:
-        f.truncate(size // 2)
-    with pytest.raises(ValueError, match="corrupt.*observation"):
+def test_load_dataset_refuses_an_incomplete_collection(tmp_path):
+    path = tmp_path / "d"
+    store = EpisodeStore.create(path, 3, 1, meta={"num_trajectories": 3})
+    store.extend(steps([4, 4], obs_dim=3))
+    with pytest.raises(ValueError, match="incomplete: 2 of 3"):
         load_dataset(path)
-    with pytest.raises(ValueError, match="corrupt"):
-        small(n=3, horizon=4, path=path)  # resuming does not silently zero-fill
-    obs.unlink()
-    with pytest.raises(ValueError, match="missing"):
-        load_dataset(path)
-    (path / "progress.json").write_text("{not json")
-    with pytest.raises(ValueError, match="progress.json"):
-        load_dataset(path)
-    (path / "meta.json").unlink()
-    with pytest.raises(ValueError, match="meta.json"):
-        load_dataset(path)
-
-
-def test_progress_json_is_written_after_each_chunk(tmp_path, monkeypatch):
-    path, seen = tmp_path / "ds", []
-    original = data._write_json
-
-    def spy(file, obj):
-        original(file, obj)
-        if file.name == "progress.json":
-            seen.append(json.loads(file.read_text())["completed"])
-
-    monkeypatch.setattr(data, "_write_json", spy)
-    small(n=10, horizon=3, path=path, chunk_size=4)
-    assert seen == [0, 4, 8, 10]
-
-
-def test_episodes_to_dataset_chunks_pads_and_trains():
-    from tdm_mbrl.data import episodes_to_dataset
-
-    rng = np.random.default_rng(0)
-    eps = [
-        {
-            "observations": rng.normal(size=(t + 1, 3)),
-            "actions": rng.normal(size=(t, 1)),
-            "rewards": rng.normal(size=t),
-        }
-        for t in (10, 4)
-    ]
-    td = episodes_to_dataset(eps, horizon=4, terminated=[False, True], first_episode=7)
-    assert td.batch_size == (4, 4)  # 10 steps -> 3 rows (last one half padded), 4 -> 1
-    assert td["mask"].sum().item() == 14
-    assert td["episode"][:, 0].tolist() == [7, 7, 7, 8]
-    # Consecutive rows continue the episode: row 1 starts where row 0 ended.
-    np.testing.assert_allclose(td["observation"][1, 0].numpy(), eps[0]["observations"][4])
-    np.testing.assert_allclose(td["next", "observation"][0, -1].numpy(), eps[0]["observations"][4])
-    # The padded tail repeats the last observation, as collect pads.
-    np.testing.assert_allclose(td["observation"][2, 2:].numpy(), eps[0]["observations"][[10, 10]])
-    assert td["next", "truncated"][2, 1].item() and not td["next", "terminated"][2, 1].item()
-    assert td["next", "terminated"][3, -1].item() and td["next", "done"][3, -1].item()
-    check_dataset(td)
-    bad = dict(eps[0], actions=np.full((10, 1), np.nan))
-    with pytest.raises(ValueError, match="episode 0: actions contain NaN"):
-        episodes_to_dataset([bad], horizon=4)
-    with pytest.raises(ValueError, match="expected observations"):
-        episodes_to_dataset([dict(eps[0], rewards=np.zeros(3))], horizon=4)

@@ -19,32 +19,15 @@ from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
 H, A = 10, 1
 
 
+BASE = dict(horizon=H, action_dim=A, low=-1.0, high=1.0, num_samples=128, seed=0)
+
+
 def make_mppi(**kw) -> MPPIOptimizer:
-    base = dict(
-        horizon=H,
-        action_dim=A,
-        low=-1.0,
-        high=1.0,
-        num_samples=128,
-        temperature=0.05,
-        noise_sigma=0.5,
-        seed=0,
-    )
-    return MPPIOptimizer(**{**base, **kw})
+    return MPPIOptimizer(**{**BASE, "temperature": 0.05, "noise_sigma": 0.5, **kw})
 
 
 def make_cem(**kw) -> CEMOptimizer:
-    base = dict(
-        horizon=H,
-        action_dim=A,
-        low=-1.0,
-        high=1.0,
-        num_samples=128,
-        num_elites=16,
-        iterations=3,
-        seed=0,
-    )
-    return CEMOptimizer(**{**base, **kw})
+    return CEMOptimizer(**{**BASE, "num_elites": 16, "iterations": 3, **kw})
 
 
 OPTIMIZERS = {"mppi": make_mppi, "cem": make_cem}
