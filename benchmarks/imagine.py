@@ -3,6 +3,9 @@
 Both paths roll the same N candidate action sequences H steps from the same L-step real
 history, in the same run, and must agree to float tolerance. Last stdout line: JSON
 ``{"cache_ms": .., "recompute_ms": .., "speedup": .., ...}``.
+
+    python benchmarks/imagine.py --history 4 --horizon 3 --num-samples 8 --n-layer 1 \
+        --n-embd 16 --repeats 1                                       # smoke run
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from tdm_mbrl.args import parse_args
+from tdm_mbrl.args import config_from, parse_args
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -56,14 +59,8 @@ def main(args: Args) -> dict:
     torch.manual_seed(args.seed)
     device = torch.device(args.device)
     # The window holds the history and every imagined step, so the cache never has to slide.
-    cfg = WorldModelConfig(
-        obs_dim=3,
-        action_dim=1,
-        context_length=args.history + args.horizon - 1,
-        n_layer=args.n_layer,
-        n_embd=args.n_embd,
-        n_head=args.n_head,
-        layout=args.layout,
+    cfg = config_from(
+        WorldModelConfig, args, obs_dim=3, action_dim=1, context_length=args.history + args.horizon - 1
     )
     model = TransformerWorldModel(cfg).to(device).eval()
     obs = torch.randn(1, args.history, 3, device=device)

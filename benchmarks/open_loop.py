@@ -2,8 +2,9 @@
 
 Pipeline: collect random-policy trajectories (cached under the output folder) -> split by
 trajectory -> train the transformer and a Markov MLP on the same budget (same optimizer steps,
-same number of transitions per step) -> evaluate both, the dataset-mean constant and the
-zero-delta (persistence) model with the paper's protocol and k-step errors -> plots.
+same number of transitions per step), or load both from the train-or-load cache when that
+exact run was done before -> evaluate both, the dataset-mean constant and the zero-delta
+(persistence) model with the paper's protocol and k-step errors -> plots.
 
     python benchmarks/open_loop.py --env Pendulum-v1
     python benchmarks/open_loop.py --num-trajectories 32 --steps 50 --num-starts 64   # smoke
@@ -28,13 +29,13 @@ from typing import Any
 import torch
 
 from tdm_mbrl import plots
-from tdm_mbrl.args import parse_args
+from tdm_mbrl.args import config_from, parse_args
 from tdm_mbrl.baselines import ConstantModel, MLPDynamics, ZeroDeltaModel
-from tdm_mbrl.data import collect, split_dataset
-from tdm_mbrl.envs import get_task
+from tdm_mbrl.cache import train_or_load
+from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.envs import collect, get_task
 from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, paper_protocol
-from tdm_mbrl.normalizer import Normalizer
-from tdm_mbrl.train import TrainConfig, train_world_model
+from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 
@@ -93,28 +94,25 @@ class Args:
     bf16: bool = False
     """bfloat16 autocast in training"""
     out_dir: str = "outputs/open_loop"
-    """folder for plots, checkpoints and the cached dataset"""
+    """folder for plots, the model cache and the cached dataset"""
     data_path: str | None = None
     """dataset cache (default: <out_dir>/data/<env>_n<N>_s<seed>); reused when present"""
-    checkpoint: str | None = None
-    """transformer checkpoint (default: <out_dir>/transformer.pt)"""
-    mlp_checkpoint: str | None = None
-    """MLP checkpoint (default: <out_dir>/mlp.pt)"""
-    reuse_checkpoints: bool = False
-    """load existing checkpoints instead of training"""
+    cache_dir: str | None = None
+    """train-or-load cache (default: <out_dir>/models): a model is reused only when its config,
+    initial weights, training config and data are all the same"""
     plots: bool = True
     """write the PNG figures"""
     progress: bool = True
     """tqdm bars on stderr"""
 
 
-def load_or_collect(args: Args, out: Path) -> tuple[Any, Path, float]:
+def load_or_collect(args: Args, out: Path) -> tuple[EpisodeStore, Path, float]:
     """The dataset at the cache path: collected once, then reused (or resumed) by collect."""
     path = Path(
         args.data_path or out / "data" / f"{args.env}_n{args.num_trajectories}_s{args.seed}"
     )
     t0 = time.perf_counter()
-    td = collect(
+    store = collect(
         args.env,
         args.num_trajectories,
         horizon=args.episode_steps,
@@ -124,49 +122,23 @@ def load_or_collect(args: Args, out: Path) -> tuple[Any, Path, float]:
         num_workers=args.collect_workers,
         progress=args.progress,
     )
-    return td, path, time.perf_counter() - t0
+    return store, path, time.perf_counter() - t0
 
 
-def model_config(args: Args, obs_dim: int, action_dim: int) -> WorldModelConfig:
-    known = {f.name for f in dataclasses.fields(WorldModelConfig)}
-    extra = {}
-    for name in ("layout", "pos"):
-        value = getattr(args, name)
-        if value is None:
-            continue
-        if name not in known:
-            raise ValueError(f"--{name} is not supported: WorldModelConfig has no field {name!r}")
-        extra[name] = value
-    return WorldModelConfig(
-        obs_dim=obs_dim,
-        action_dim=action_dim,
-        context_length=args.context_length,
-        n_layer=args.n_layer,
-        n_head=args.n_head,
-        n_embd=args.n_embd,
-        **extra,
-    )
-
-
-def train_or_load(
-    model: Any, path: Path, train_td: Any, val_td: Any, cfg: TrainConfig, reuse: bool
-) -> tuple[Any, dict | None, float]:
-    """Train ``model`` (and save it to ``path``) or load it from ``path`` when reusing."""
-    if reuse and path.exists():
-        return type(model).load(path, map_location=cfg.device), None, 0.0
-    path.parent.mkdir(parents=True, exist_ok=True)
+def train_cached(
+    model: Any, train: EpisodeStore, val: EpisodeStore, cfg: TrainConfig, cache_dir: Path
+) -> tuple[Any, dict, float]:
+    """``model`` trained on ``train`` (or loaded from the cache); info and training seconds."""
     t0 = time.perf_counter()
-    history = train_world_model(model, train_td, cfg, val_dataset=val_td)
-    seconds = time.perf_counter() - t0
-    model.save(path)
-    return model, history, seconds
+    model, info = train_or_load(model, train, cfg, cache_dir, val_data=val)
+    return model, info, 0.0 if info["reused"] else time.perf_counter() - t0
 
 
 def make_plots(
     args: Args, out: Path, models: dict, test_td: Any, results: dict, histories: dict
 ) -> list[str]:
-    names = plots.OBS_NAMES.get(args.env)
-    dt = get_task(args.env).dt
+    task = get_task(args.env)
+    names, dt = task.obs_names, task.dt
     learned = [k for k in ("transformer", "mlp") if k in models]
     # One test trajectory for the paper's Fig. 1 / 6a.
     one = {k: paper_protocol(models[k], test_td[:1]) for k in learned}
@@ -203,55 +175,36 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
-    td, data_path, collect_s = load_or_collect(args, out)
+    store, data_path, collect_s = load_or_collect(args, out)
     train_frac = 1.0 - args.val_fraction - args.test_fraction
-    train_td, val_td, test_td = split_dataset(
-        td, fractions=(train_frac, args.val_fraction, args.test_fraction), seed=args.seed
+    train, val, test = store.split(
+        (train_frac, args.val_fraction, args.test_fraction), seed=args.seed
     )
-    obs_dim, action_dim = td["observation"].shape[-1], td["action"].shape[-1]
-    normalizer = Normalizer.fit(train_td)
+    test_td = test.episodes()  # [N, T] padded, with the mask key
+    obs_dim, action_dim = store.obs_dim, store.action_dim
+    cache_dir = Path(args.cache_dir or out / "models")
+    device = torch.device(args.device)
 
-    base = TrainConfig(
-        steps=args.steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        warmup_steps=args.warmup_steps,
-        kstep=args.kstep,
-        seed=args.seed,
-        device=args.device,
-        bf16=args.bf16,
-        progress=args.progress,
+    # train_world_model fits each model's normalizer on the training split.
+    base = config_from(TrainConfig, args)
+    torch.manual_seed(args.seed)
+    transformer = TransformerWorldModel(
+        config_from(WorldModelConfig, args, obs_dim=obs_dim, action_dim=action_dim)
     )
-    transformer = TransformerWorldModel(model_config(args, obs_dim, action_dim), normalizer)
-    transformer, tf_hist, tf_s = train_or_load(
-        transformer,
-        Path(args.checkpoint or out / "transformer.pt"),
-        train_td,
-        val_td,
-        base,
-        args.reuse_checkpoints,
-    )
+    transformer, tf_info, tf_s = train_cached(transformer.to(device), train, val, base, cache_dir)
     # Same steps and the same number of transitions per step: the Markov MLP is trained on
     # windows of one step, so it gets batch_size * context_length of them.
     mlp_cfg = dataclasses.replace(base, batch_size=args.batch_size * args.context_length, kstep=0)
-    mlp = MLPDynamics(
-        obs_dim, action_dim, args.mlp_hidden, args.mlp_layers, normalizer=Normalizer.fit(train_td)
-    )
-    mlp, mlp_hist, mlp_s = train_or_load(
-        mlp,
-        Path(args.mlp_checkpoint or out / "mlp.pt"),
-        train_td,
-        val_td,
-        mlp_cfg,
-        args.reuse_checkpoints,
-    )
-    device = torch.device(args.device)
+    torch.manual_seed(args.seed)
+    mlp = MLPDynamics(obs_dim, action_dim, args.mlp_hidden, args.mlp_layers)
+    mlp, mlp_info, mlp_s = train_cached(mlp.to(device), train, val, mlp_cfg, cache_dir)
     models = {
         "transformer": transformer.to(device),
         "mlp": mlp.to(device),
-        "constant": ConstantModel.fit(train_td).to(device),
+        "constant": ConstantModel.fit(train).to(device),
         "zero_delta": ZeroDeltaModel(obs_dim, action_dim),
     }
+    histories = {"transformer": tf_info["history"], "mlp": mlp_info["history"]}
     t0 = time.perf_counter()
     results = evaluate_models(
         models,
@@ -265,7 +218,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     eval_s = time.perf_counter() - t0
     figures = (
-        make_plots(args, out, models, test_td, results, {"transformer": tf_hist, "mlp": mlp_hist})
+        make_plots(args, out, models, test_td, results, histories)
         if args.plots
         else []
     )
@@ -273,17 +226,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     summary: dict[str, dict[str, Any]] = {}
     for name, r in results.items():
         summary[name] = {k: r[k] for k in METRIC_KEYS} | {"eval_seconds": r["eval_seconds"]}
-    for name, hist, secs in (("transformer", tf_hist, tf_s), ("mlp", mlp_hist, mlp_s)):
+    for name, info, secs in (("transformer", tf_info, tf_s), ("mlp", mlp_info, mlp_s)):
         summary[name]["train_seconds"] = secs
-        if hist is not None:
-            summary[name]["best_val"] = hist["best_val"]
+        if info["history"] is not None:
+            summary[name]["best_val"] = info["history"]["best_val"]
         summary[name]["params"] = sum(p.numel() for p in models[name].parameters())
+        summary[name]["reused"] = info["reused"]
+        summary[name]["checkpoint"] = info["path"]
     report = {
         "env": args.env,
         "threads": args.threads,
         "device": str(device),
         "num_trajectories": args.num_trajectories,
-        "num_test_trajectories": test_td.batch_size[0],
+        "num_test_trajectories": test.num_episodes,
         "episode_steps": test_td.batch_size[1],
         "steps": args.steps,
         "batch_size": args.batch_size,

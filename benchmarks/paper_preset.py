@@ -4,6 +4,9 @@ Both train the paper-size transformer on whole 200-step trajectories (context 20
 steps of 64: ``TrainConfig.paper()`` (AdamW, constant lr 0.1, weight decay 1e-4) and our
 schedule (lr 1e-3, warmup, cosine decay). Last stdout line: JSON
 ``{"paper_lr0.1": {...}, "ours_lr1e-3_same_budget": {...}}`` with the open-loop metrics.
+
+    python benchmarks/paper_preset.py --num-trajectories 40 --steps 3 --num-starts 8 \
+        --data-path /tmp/paper_preset_smoke                           # smoke run
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from dataclasses import dataclass
 import torch
 
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.data import collect, split_dataset
+from tdm_mbrl.envs import collect
 from tdm_mbrl.evaluate import evaluate_models
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
@@ -40,8 +43,9 @@ class Args:
 def main(args: Args) -> dict:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    td = collect("Pendulum-v1", args.num_trajectories, seed=args.seed, path=args.data_path)
-    train, val, test = split_dataset(td, fractions=(0.9, 0.05, 0.05), seed=args.seed)
+    store = collect("Pendulum-v1", args.num_trajectories, seed=args.seed, path=args.data_path)
+    train, val, test = store.split((0.9, 0.05, 0.05), seed=args.seed)
+    test_episodes = test.episodes()
     common = dict(
         steps=args.steps, val_every=100, progress=False, device=args.device, seed=args.seed
     )
@@ -51,15 +55,16 @@ def main(args: Args) -> dict:
     }
     out: dict = {"threads": args.threads}
     for name, cfg in settings.items():
+        torch.manual_seed(args.seed)  # both settings start from the same weights
         model = TransformerWorldModel(WorldModelConfig(obs_dim=3, action_dim=1, context_length=200))
         t0 = time.perf_counter()
         try:
-            hist = train_world_model(model, train, cfg, val_dataset=val)
+            hist = train_world_model(model, train, cfg, val_data=val)
         except FloatingPointError as err:  # a diverged run is a result too
             out[name] = {"error": str(err)}
             continue
         res = evaluate_models(
-            {"transformer": model.eval()}, test.to(args.device), num_starts=args.num_starts
+            {"transformer": model.eval()}, test_episodes.to(args.device), num_starts=args.num_starts
         )
         out[name] = {
             "best_val": hist["best_val"],

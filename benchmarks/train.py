@@ -1,8 +1,13 @@
 """Training throughput of the world model, as a fraction of the machine's matmul FLOP/s.
 
 Both the training steps and a torch matmul of the size of the model's MLP layer are timed in
-the same run, so the ratio does not depend on how fast this machine happens to be. Last stdout
-line: JSON ``{"tokens_per_s": .., "achieved_flops": .., "matmul_flops": .., "ratio": .., ...}``.
+the same run, so the ratio does not depend on how fast this machine happens to be. Each step
+draws its windows from an in-memory ``EpisodeStore`` and runs ``WorldModelLoss``, as
+``train_world_model`` does. Last stdout line: JSON ``{"tokens_per_s": .., "achieved_flops": ..,
+"matmul_flops": .., "ratio": .., ...}``.
+
+    python benchmarks/train.py --batch-size 4 --context-length 8 --n-layer 1 --n-embd 16 \
+        --steps 2                                                     # smoke run
 """
 
 from __future__ import annotations
@@ -14,9 +19,9 @@ from dataclasses import asdict, dataclass
 import torch
 from tensordict import TensorDict
 
-from tdm_mbrl.args import parse_args
-from tdm_mbrl.loss import world_model_loss
-from tdm_mbrl.train import WindowSampler
+from tdm_mbrl.args import config_from, parse_args
+from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.loss import WorldModelLoss
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 
@@ -46,17 +51,19 @@ def flops_per_token(cfg: WorldModelConfig, n_params: int) -> float:
     return 6.0 * n_params + 12.0 * cfg.n_layer * cfg.n_embd * tokens
 
 
-def time_training(model: TransformerWorldModel, data: TensorDict, args: Args, bf16: bool) -> float:
+def time_training(
+    model: TransformerWorldModel, data: EpisodeStore, args: Args, bf16: bool
+) -> float:
     device = torch.device(args.device)
-    sampler = WindowSampler(data, model.context_length, device)
+    loss_fn = WorldModelLoss(model)
     opt = model.configure_optimizers(1e-4, 1e-3, (0.9, 0.95), device.type)
     gen = torch.Generator().manual_seed(args.seed)
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
 
     def step() -> None:
-        batch = sampler.sample(args.batch_size, gen)
+        batch = data.sample_windows(args.batch_size, model.context_length, gen).to(device)
         with autocast:
-            loss = world_model_loss(model, batch)["loss_world_model"]
+            loss = loss_fn(batch)["loss_world_model"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -97,24 +104,20 @@ def main(args: Args) -> dict:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     device = torch.device(args.device)
-    cfg = WorldModelConfig(
-        obs_dim=3,
-        action_dim=1,
-        context_length=args.context_length,
-        n_layer=args.n_layer,
-        n_embd=args.n_embd,
-        n_head=args.n_head,
-        layout=args.layout,
-    )
+    cfg = config_from(WorldModelConfig, args, obs_dim=3, action_dim=1)
     model = TransformerWorldModel(cfg).to(device).train()
     n, t = 256, 200  # throughput does not depend on the values, only on the shapes
-    data = TensorDict(
-        {
-            "observation": torch.randn(n, t, 3),
-            "action": torch.randn(n, t, 1),
-            ("next", "observation"): torch.randn(n, t, 3),
-        },
-        batch_size=[n, t],
+    data = EpisodeStore.in_memory(obs_dim=3, action_dim=1, capacity=n * t)
+    data.extend(
+        TensorDict(
+            {
+                "observation": torch.randn(n * t, 3),
+                "action": torch.randn(n * t, 1),
+                ("next", "observation"): torch.randn(n * t, 3),
+                "episode": torch.arange(n).repeat_interleave(t),
+            },
+            batch_size=[n * t],
+        )
     )
     per_token = flops_per_token(cfg, model.num_params())
     rows = args.batch_size * cfg.block_size

@@ -7,8 +7,9 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
 
-from tdm_mbrl.loss import WorldModelLoss, world_model_loss
-from tdm_mbrl.train import TrainConfig, WindowSampler, lr_at, train_world_model
+from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.loss import WorldModelLoss
+from tdm_mbrl.train import TrainConfig, lr_at, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 A = torch.tensor([[0.95, 0.2], [-0.2, 0.95]])
@@ -16,7 +17,7 @@ B = torch.tensor([[0.0], [0.5]])
 
 
 def linear_system(n: int, t: int, seed: int) -> TensorDict:
-    """Trajectories of x_{t+1} = A x_t + B u_t under random actions."""
+    """Trajectories ``[N, T]`` of x_{t+1} = A x_t + B u_t under random actions."""
     gen = torch.Generator().manual_seed(seed)
     x = torch.randn(n, 2, generator=gen)
     u = torch.rand(n, t, 1, generator=gen) * 2 - 1
@@ -35,6 +36,15 @@ def linear_system(n: int, t: int, seed: int) -> TensorDict:
         },
         batch_size=[n, t],
     )
+
+
+def as_store(windows: TensorDict) -> EpisodeStore:
+    n, t = windows.batch_size
+    windows = windows.clone()
+    windows["episode"] = torch.arange(n)[:, None].expand(n, t)
+    store = EpisodeStore.in_memory(windows["observation"].shape[-1], windows["action"].shape[-1])
+    store.extend(windows.reshape(-1))
+    return store
 
 
 def tiny_model(context: int = 8) -> TransformerWorldModel:
@@ -59,7 +69,7 @@ def test_target_alignment_on_a_linear_system():
     cfg = TrainConfig(
         steps=250, batch_size=32, lr=3e-3, warmup_steps=20, val_every=250, progress=False
     )
-    train_world_model(model, train, cfg)
+    train_world_model(model, as_store(train), cfg)
     model.eval()
     with torch.no_grad():
         learned = relative_one_step_error(model.predict_next, test)
@@ -74,7 +84,7 @@ def test_loss_scores_step_t_against_next_state():
     with torch.no_grad():
         model.head.weight.zero_()
         model.head.bias.zero_()  # predicts the mean normalized delta: zero
-    out = world_model_loss(model, data)
+    out = WorldModelLoss(model)(data)
     target = model.normalizer.norm_delta(data["next", "observation"] - data["observation"])
     torch.testing.assert_close(out["loss_world_model"], target.pow(2).mean())
 
@@ -114,23 +124,73 @@ def test_kstep_loss_is_reported():
     assert math.isfinite(out["loss_kstep"].item())
 
 
-def test_nan_data_and_wrong_dimensions_raise():
-    data = linear_system(8, 16, seed=5)
-    bad = data.clone()
-    bad["observation"][2, 3, 0] = float("nan")
-    with pytest.raises(ValueError, match="observation.*NaN"):
-        train_world_model(tiny_model(), bad, TrainConfig(steps=1, progress=False))
+def test_wrong_inputs_raise():
+    data = as_store(linear_system(8, 16, seed=5))
     wrong = TransformerWorldModel(
         WorldModelConfig(obs_dim=3, action_dim=1, context_length=8, n_layer=1)
     )
     with pytest.raises(ValueError, match="dimension 2, the model expects 3"):
         train_world_model(wrong, data, TrainConfig(steps=1, progress=False))
-    with pytest.raises(ValueError, match="shorter than the window"):
-        train_world_model(tiny_model(context=32), data, TrainConfig(steps=1, progress=False))
+    with pytest.raises(ValueError, match="EpisodeStore or a TorchRL ReplayBuffer"):
+        train_world_model(tiny_model(), linear_system(8, 16, seed=5), TrainConfig(steps=1))
+    with pytest.raises(ValueError, match="keep"):
+        train_world_model(tiny_model(), data, TrainConfig(steps=1, keep="first"))
+
+
+def test_keep_best_or_last_weights_and_device_none_keeps_the_model_device():
+    data = as_store(linear_system(24, 16, seed=7))
+    cfg = TrainConfig(steps=30, batch_size=8, warmup_steps=2, val_every=10, progress=False)
+    last = tiny_model()
+    hist = train_world_model(last, data, cfg)
+    assert hist["kept"] == "last" and cfg.device is None and last.device.type == "cpu"
+    best = tiny_model()
+    hist_best = train_world_model(best, data, TrainConfig(**{**cfg.__dict__, "keep": "best"}))
+    assert hist_best["kept"] == "best"
+    val = dict(hist_best["val_loss"])
+    if hist_best["best_step"] != 30:  # the best weights differ from the last ones
+        assert val[hist_best["best_step"]] < val[30]
+        assert any(not torch.equal(a, b) for a, b in zip(last.parameters(), best.parameters(), strict=True))
+
+
+def test_loss_module_set_keys_round_trip_and_mask_key():
+    data = linear_system(4, 8, seed=8)
+    model = tiny_model()
+    loss_fn = WorldModelLoss(model)
+    renamed = TensorDict(
+        {"obs": data["observation"], "act": data["action"], ("nxt", "obs"): data["next", "observation"]},
+        batch_size=data.batch_size,
+    )
+    loss_fn.set_keys(observation="obs", action="act", next_observation=("nxt", "obs"), mask="valid")
+    assert loss_fn.in_keys == ["obs", "act", ("nxt", "obs"), "valid"]
+    a = loss_fn(renamed)["loss_world_model"]
+    loss_fn.set_keys(observation=None, action=None, next_observation=None, mask=None)
+    assert loss_fn.tensor_keys.observation == "observation"
+    assert loss_fn.tensor_keys.mask == ("collector", "mask")
+    torch.testing.assert_close(a, loss_fn(data)["loss_world_model"])
+    # masked steps do not count; reduction "none" gives per-step losses that zero them
+    mask = torch.ones(4, 8, dtype=torch.bool)
+    mask[:, :3] = False
+    data["collector", "mask"] = mask
+    per_step = WorldModelLoss(model, reduction="none")(data)["loss_world_model"]
+    assert per_step.shape == (4, 8) and (per_step[:, :3] == 0).all()
+    torch.testing.assert_close(
+        WorldModelLoss(model)(data)["loss_world_model"], per_step[:, 3:].mean()
+    )
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        loss_fn.set_keys(reward="r")
+    with pytest.raises(ValueError, match="unknown reduction"):
+        WorldModelLoss(model, reduction="max")
+
+
+def test_kstep_weight_lives_in_the_loss_module():
+    data = linear_system(8, 8, seed=4)
+    one = WorldModelLoss(tiny_model(), kstep=3)(data)["loss_kstep"]
+    three = WorldModelLoss(tiny_model(), kstep=3, kstep_weight=3.0)(data)["loss_kstep"]
+    torch.testing.assert_close(three, 3 * one)
 
 
 def test_resume_continues_exactly(tmp_path, monkeypatch):
-    data = linear_system(24, 16, seed=6)
+    data = as_store(linear_system(24, 16, seed=6))
     cfg = TrainConfig(
         steps=20,
         batch_size=8,
@@ -144,18 +204,20 @@ def test_resume_continues_exactly(tmp_path, monkeypatch):
 
     interrupted = TrainConfig(**{**cfg.__dict__, "checkpoint_dir": str(tmp_path / "b")})
     calls = {"n": 0}
-    original = WindowSampler.sample
+    original = EpisodeStore.sample_windows
 
     def crash_after_ten(self, *args, **kwargs):
         calls["n"] += 1
-        if calls["n"] > 10:
+        if calls["n"] > 12:  # two blocks of validation windows, then ten training steps
             raise KeyboardInterrupt
         return original(self, *args, **kwargs)
 
-    monkeypatch.setattr(WindowSampler, "sample", crash_after_ten)
+    monkeypatch.setattr(EpisodeStore, "sample_windows", crash_after_ten)
     with pytest.raises(KeyboardInterrupt):
         train_world_model(tiny_model(), data, interrupted)
-    monkeypatch.setattr(WindowSampler, "sample", original)
+    monkeypatch.setattr(EpisodeStore, "sample_windows", original)
+    # last.pt is an ordinary checkpoint too
+    assert TransformerWorldModel.load(tmp_path / "b" / "last.pt").checkpoint_extra["step"] == 10
 
     resumed = tiny_model()  # a fresh process starts from fresh weights
     hist = train_world_model(resumed, data, TrainConfig(**{**interrupted.__dict__, "resume": True}))
@@ -186,11 +248,11 @@ def test_smooth_l1_loss_option():
         },
         batch_size=[4, 6],
     )
-    mse = world_model_loss(model, td)["loss_world_model"]
-    sl1 = world_model_loss(model, td, loss="smooth_l1")["loss_world_model"]
+    mse = WorldModelLoss(model)(td)["loss_world_model"]
+    sl1 = WorldModelLoss(model, loss="smooth_l1")(td)["loss_world_model"]
     # Large errors: smooth L1 grows linearly, so it is far below the MSE.
     assert 0 < sl1.item() < mse.item()
     with pytest.raises(ValueError, match="unknown loss 'huber'"):
-        world_model_loss(model, td, loss="huber")
+        WorldModelLoss(model, loss="huber")
     with pytest.raises(ValueError, match="unknown loss"):
-        train_world_model(model, td, TrainConfig(steps=1, loss="l2", progress=False))
+        train_world_model(model, as_store(td), TrainConfig(steps=1, loss="l2", progress=False))
