@@ -1,8 +1,8 @@
 """Tune CasadiPendulumMPC on the real Gymnasium Pendulum-v1: return, solve time, failures.
 
-Every variant runs the same seeded episodes (``env.reset(seed=s)``). Besides the return it
-checks that the plan agrees with the real env: the first predicted state against the state
-Gymnasium actually reaches.
+Every variant runs the same seeded episodes (``env.reset(seed=s)``) through
+``run_closed_loop``. Besides the return it checks that the plan agrees with the real env: the
+first predicted state against the state Gymnasium actually reaches.
 
     python benchmarks/casadi_mpc.py --seeds 100 --variants first,stuck,always
     python benchmarks/casadi_mpc.py --seeds 2 --max-steps 50    # smoke run
@@ -12,19 +12,17 @@ The last stdout line is one JSON object: {"args": ..., "variants": {name: figure
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import math
 import sys
 from dataclasses import dataclass
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from tdm_mbrl.args import parse_args
+from tdm_mbrl.controllers import run_closed_loop
 from tdm_mbrl.controllers.casadi_mpc import CasadiPendulumMPC
 
 # Name -> constructor overrides on top of the defaults below.
@@ -81,18 +79,6 @@ class Args:
     """also report every episode's return"""
 
 
-def parse_args(argv: list[str]) -> Args:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"))
-        else:
-            parser.add_argument(flag, type=type(f.default))
-        parser.set_defaults(**{f.name: f.default})
-    return Args(**vars(parser.parse_args(argv)))
-
-
 def parse_overrides(text: str) -> dict[str, Any]:
     """ "a=1,b=x" -> {"a": 1, "b": "x"} (numbers and booleans are converted)."""
     out: dict[str, Any] = {}
@@ -105,62 +91,69 @@ def parse_overrides(text: str) -> dict[str, Any]:
     return out
 
 
+class Recorder:
+    """The MPC as a controller for ``run_closed_loop``, keeping every step's solver stats and
+    its predicted next state ``[th, thdot]`` (NaN where the MPC had no plan)."""
+
+    def __init__(self, mpc: CasadiPendulumMPC) -> None:
+        self.mpc = mpc
+        self.stats: list[dict[str, Any]] = []
+        self.predicted: list[np.ndarray] = []
+
+    @property
+    def failures(self) -> int:  # per episode: the MPC's count restarts at reset()
+        return self.mpc.failures
+
+    def reset(self) -> None:
+        self.mpc.reset()
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        action = self.mpc.act(obs)
+        self.stats.append(self.mpc.stats[-1])
+        pred = self.mpc.predicted_states
+        self.predicted.append(np.full(2, np.nan) if pred is None else pred[1])
+        return action
+
+
 def run_variant(name: str, args: Args) -> dict[str, Any]:
     overrides = parse_overrides(args.custom) if name == "custom" else VARIANTS[name]
     kwargs = {"horizon": args.horizon, **overrides}
-    mpc = CasadiPendulumMPC(**kwargs)
-    env = gym.make("Pendulum-v1")
-    returns, solve_ms, failures, restart_steps = [], [], 0, 0
-    max_pred_err, max_speed, clip_steps = 0.0, 0.0, 0
-    if args.seed_list:
-        seeds = [int(s) for s in args.seed_list.split(",")]
-    else:
-        seeds = list(range(args.seed_start, args.seed_start + args.seeds))
-    for seed in tqdm(seeds, desc=name, disable=not args.progress, file=sys.stderr):
-        obs, _ = env.reset(seed=seed)
-        mpc.reset()
-        total = 0.0
-        for _ in range(args.max_steps):
-            action = mpc.act(obs)
-            pred = None if mpc.predicted_states is None else mpc.predicted_states[1]
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            th, thdot = env.unwrapped.state
-            max_speed = max(max_speed, abs(thdot))
-            clip_steps += abs(thdot) >= 8.0
-            if pred is not None:
-                dth = (pred[0] - th + math.pi) % (2 * math.pi) - math.pi
-                max_pred_err = max(max_pred_err, abs(dth), abs(pred[1] - thdot))
-            if terminated or truncated:
-                break
-        returns.append(total)
-        solve_ms += [s["solve_ms"] for s in mpc.stats]
-        failures += mpc.failures
-        restart_steps += sum(s["solves"] > 1 for s in mpc.stats)
-    r = np.asarray(returns)
+    rec = Recorder(CasadiPendulumMPC(**kwargs))
+    seeds = args.seed_list or list(range(args.seed_start, args.seed_start + args.seeds))
+    res = run_closed_loop(
+        "Pendulum-v1", rec, seeds, max_steps=args.max_steps, progress=args.progress
+    )
+    # The state Gymnasium reached after each step, from the observation [cos, sin, thdot].
+    nxt = res.episodes["next", "observation"].double().numpy()
+    th, thdot = np.arctan2(nxt[:, 1], nxt[:, 0]), nxt[:, 2]
+    pred = np.stack(rec.predicted)  # (S, 2), in the same step order
+    dth = (pred[:, 0] - th + np.pi) % (2 * np.pi) - np.pi
+    pred_err = np.maximum(np.abs(dth), np.abs(pred[:, 1] - thdot))
+    solve_ms = [s["solve_ms"] for s in rec.stats]
+    r = res.returns
     out = {
         "kwargs": kwargs,
         "mean_return": float(r.mean()),
         "median_return": float(np.median(r)),
         "min_return": float(r.min()),
-        "worst_seed": int(seeds[int(r.argmin())]),
+        "worst_seed": int(res.seeds[int(r.argmin())]),
         "episodes_below_-500": int((r < -500).sum()),
         "median_solve_ms": float(np.median(solve_ms)),
         "p95_solve_ms": float(np.percentile(solve_ms, 95)),
         "max_solve_ms": float(np.max(solve_ms)),
-        "failures": failures,
-        "multi_start_steps": int(restart_steps),
-        "max_first_state_error": max_pred_err,
-        "max_abs_thdot": float(max_speed),
-        "speed_clip_steps": int(clip_steps),
+        "failures": int(res.failures.sum()),
+        "multi_start_steps": int(sum(s["solves"] > 1 for s in rec.stats)),
+        "max_first_state_error": float(np.nanmax(pred_err, initial=0.0)),
+        "max_abs_thdot": float(np.abs(thdot).max()),
+        "speed_clip_steps": int((np.abs(thdot) >= 8.0).sum()),
     }
     if args.per_seed:
-        out["returns"] = [round(x, 2) for x in returns]
+        out["returns"] = [round(float(x), 2) for x in r]
     return out
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    args = parse_args(sys.argv[1:] if argv is None else argv)
+    args = parse_args(Args, sys.argv[1:] if argv is None else argv, __doc__.splitlines()[0])
     torch.set_num_threads(args.threads)
     names = [n for n in args.variants.split(",") if n]
     if args.custom:

@@ -3,7 +3,8 @@
 Every controller runs the same seeded real Gymnasium episodes. The exact and the learned
 planners share all planner settings and differ only in the dynamics inside the
 ``ModelBasedEnv``: ``PendulumDynamics`` or a ``TransformerWorldModel``. Without
-``--checkpoint`` a world model is trained first with the project's defaults (random-policy data).
+``--checkpoint`` a world model is trained first with the project's defaults (random-policy data),
+or loaded from the train-or-load cache under ``<out_dir>/models`` when that exact run was done.
 
     python benchmarks/closed_loop.py --seeds 0-99                     # the full comparison
     python benchmarks/closed_loop.py --checkpoint outputs/closed_loop/transformer.pt
@@ -25,13 +26,11 @@ from typing import Any
 import torch
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig
-from tdm_mbrl.args import parse_args
-from tdm_mbrl.controllers.cem import CEM
-from tdm_mbrl.controllers.closed_loop import run_closed_loop, seed_list
-from tdm_mbrl.controllers.mppi import MPPI
-from tdm_mbrl.controllers.policy import RandomPolicy
-from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, get_task
-from tdm_mbrl.pipeline import train_or_load_world_model
+from tdm_mbrl.args import config_from, parse_args, parse_seeds
+from tdm_mbrl.cache import train_or_load
+from tdm_mbrl.controllers import RandomPolicy, make_planner, run_closed_loop
+from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings, SamplingSettings
+from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect, get_task
 
 CONTROLLERS = ("mppi_exact", "mppi_learned", "cem_exact", "cem_learned", "random")
 
@@ -99,34 +98,44 @@ class Args:
 def train_default_model(args: Args) -> tuple[TransformerWorldModel, str]:
     """The default world model: random-policy data, then training; both cached on disk."""
     task = get_task(args.env)
-    config = WorldModelConfig(
-        obs_dim=task.obs_dim,
-        action_dim=task.action_dim,
-        context_length=args.context_length,
-        n_layer=args.n_layer,
-        n_head=args.n_head,
-        n_embd=args.n_embd,
+    out = Path(args.out_dir)
+    store = collect(
+        args.env,
+        args.train_trajectories,
+        seed=args.data_seed,
+        path=out / "data" / f"{args.env}_random_n{args.train_trajectories}_s{args.data_seed}",
+        progress=args.progress,
     )
-    cfg = TrainConfig(
+    train, val = store.split((0.95, 0.05), seed=args.data_seed)
+    cfg = config_from(
+        TrainConfig,
+        args,
         steps=args.train_steps,
         warmup_steps=min(100, args.train_steps // 10),
         val_every=max(1, args.train_steps // 10),
         seed=args.data_seed,
-        device=args.device,
-        progress=args.progress,
     )
-    path = Path(args.out_dir) / f"transformer_{args.env}.pt"
-    model, _ = train_or_load_world_model(
-        args.env,
-        config,
-        cfg,
-        args.train_trajectories,
-        Path(args.out_dir) / "data",
-        path,
-        seed=args.data_seed,
-        progress=args.progress,
-    )
-    return model, str(path)
+    torch.manual_seed(args.data_seed)
+    config = config_from(WorldModelConfig, args, obs_dim=task.obs_dim, action_dim=task.action_dim)
+    model = TransformerWorldModel(config).to(args.device)
+    model, info = train_or_load(model, train, cfg, out / "models", val_data=val)
+    return model, info["path"]
+
+
+def planner_settings(args: Args) -> dict[str, SamplingSettings]:
+    """The MPPI and CEM settings, shared by the exact and the learned planners."""
+    return {
+        "mppi": config_from(MPPISettings, args, num_samples=args.samples, seed=args.planner_seed),
+        "cem": CEMSettings(
+            horizon=args.horizon,
+            num_samples=args.cem_samples,
+            num_elites=args.cem_elites,
+            noise_sigma=args.cem_noise_sigma,
+            iterations=args.cem_iterations,
+            momentum=args.cem_momentum,
+            seed=args.planner_seed,
+        ),
+    }
 
 
 def make_controller(name: str, args: Args, learned: TransformerWorldModel | None) -> Any:
@@ -141,26 +150,7 @@ def make_controller(name: str, args: Args, learned: TransformerWorldModel | None
         if learned is None:
             raise ValueError(f"{name} needs a learned model")
         env = ModelBasedEnv(learned, args.env, device=args.device, real_context=args.real_context)
-    if planner == "mppi":
-        return MPPI(
-            env,
-            horizon=args.horizon,
-            num_samples=args.samples,
-            temperature=args.temperature,
-            noise_sigma=args.noise_sigma,
-            iterations=args.iterations,
-            seed=args.planner_seed,
-        )
-    return CEM(
-        env,
-        horizon=args.horizon,
-        num_samples=args.cem_samples,
-        num_elites=args.cem_elites,
-        noise_sigma=args.cem_noise_sigma,
-        iterations=args.cem_iterations,
-        momentum=args.cem_momentum,
-        seed=args.planner_seed,
-    )
+    return make_planner(planner, env, **asdict(planner_settings(args)[planner]))
 
 
 def main(args: Args) -> dict[str, Any]:
@@ -169,7 +159,7 @@ def main(args: Args) -> dict[str, Any]:
     unknown = sorted(set(names) - set(CONTROLLERS))
     if unknown:
         raise ValueError(f"unknown controllers {unknown}; known: {', '.join(CONTROLLERS)}")
-    seeds = seed_list(args.seeds)
+    seeds = parse_seeds(args.seeds)
     result: dict[str, Any] = {"env": args.env, "seeds": seeds, "threads": args.threads}
     learned = None
     if any(n.endswith("_learned") for n in names):

@@ -17,15 +17,18 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 
+from tdm_mbrl.data import MASK_KEY, EpisodeStore
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.normalizer import Normalizer
 
 
-def _real_steps(td: TensorDictBase, key: Any = "observation") -> Tensor:
-    """``(M, D)`` entries of ``td[key]`` on real (unpadded) steps."""
+def _real_steps(td: TensorDictBase | EpisodeStore, key: Any = "observation") -> Tensor:
+    """``(M, D)`` entries of ``td[key]`` on real (unpadded) steps (every step of a store)."""
+    if isinstance(td, EpisodeStore):
+        return td.steps[key]
     x = td[key]
     x = x.reshape(-1, x.shape[-1])
-    mask = td.get("mask", None)
+    mask = td.get(MASK_KEY, None)
     if mask is not None:
         x = x[mask.reshape(-1).bool()]
     return x
@@ -57,7 +60,12 @@ class ConstantModel(DynamicsModel):
         obs = _real_steps(train_td)
         if obs.shape[0] == 0:
             raise ValueError("cannot fit a ConstantModel on an empty dataset")
-        return cls(obs.double().mean(0).float(), action_dim=train_td["action"].shape[-1])
+        action_dim = (
+            train_td.action_dim
+            if isinstance(train_td, EpisodeStore)
+            else train_td["action"].shape[-1]
+        )
+        return cls(obs.double().mean(0).float(), action_dim=action_dim)
 
     def config_dict(self) -> dict[str, int]:
         return {"obs_dim": self.obs_dim, "action_dim": self.action_dim}

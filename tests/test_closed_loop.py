@@ -35,6 +35,9 @@ class ConstantController:
 class TensorDictOnly:
     """A policy with only the TensorDict interface (no ``act``)."""
 
+    in_keys = ["observation"]
+    out_keys = ["action"]
+
     def __init__(self) -> None:
         self.resets = 0
 
@@ -52,10 +55,11 @@ def test_every_controller_gets_identical_starts():
     b = run_closed_loop(ENV, ConstantController(1.0), seeds, max_steps=3, progress=False)
     env = get_task(ENV).make_env()
     starts = []
-    for seed, ta, tb in zip(seeds, a.trajectories, b.trajectories, strict=True):
+    for i, seed in enumerate(seeds):
         expected, _ = env.reset(seed=seed)
-        np.testing.assert_array_equal(ta["observations"][0], expected)
-        np.testing.assert_array_equal(tb["observations"][0], expected)
+        np.testing.assert_array_equal(a.episode(i)["observation"][0].numpy(), expected)
+        np.testing.assert_array_equal(b.episode(i)["observation"][0].numpy(), expected)
+        assert (a.episode(i)["reset_seed"] == seed).all()
         starts.append(expected)
     assert not np.allclose(starts[0], starts[1])  # different seeds, different starts
 
@@ -64,12 +68,16 @@ def test_result_shapes_and_summary():
     res = run_closed_loop(ENV, ConstantController(0.5), "0-3", max_steps=7, progress=False)
     assert isinstance(res, ClosedLoopResult)
     assert res.returns.shape == (4,) and res.seeds.tolist() == [0, 1, 2, 3]
-    for traj, lat in zip(res.trajectories, res.latencies_ms, strict=True):
-        assert traj["observations"].shape == (8, 3)
-        assert traj["actions"].shape == (7, 1)
-        assert traj["rewards"].shape == (7,)
+    assert res.episodes.batch_size == (28,)
+    for i, lat in enumerate(res.latencies_ms):
+        ep = res.episode(i)
+        assert ep["observation"].shape == (7, 3) and ep["next", "observation"].shape == (7, 3)
+        assert ep["action"].shape == (7, 1) and ep["next", "reward"].shape == (7, 1)
+        assert ep["next", "truncated"][-1].item() and not ep["next", "terminated"].any()
         assert lat.shape == (7,) and bool((lat > 0).all())
-    np.testing.assert_allclose(res.returns, [t["rewards"].sum() for t in res.trajectories])
+    np.testing.assert_allclose(
+        res.returns, [res.episode(i)["next", "reward"].double().sum().item() for i in range(4)]
+    )
     s = res.summary()
     assert set(s) >= {"mean", "median", "std", "min", "ms_per_step", "returns", "failures"}
     assert s["mean"] == pytest.approx(res.returns.mean())
@@ -84,7 +92,8 @@ def test_random_policy_matches_a_manual_loop():
     res = run_closed_loop(ENV, RandomPolicy(ENV, seed=3), seeds, max_steps=25, progress=False)
     policy = RandomPolicy(ENV, seed=3)
     env = task.make_env()
-    for seed, ret, traj in zip(seeds, res.returns, res.trajectories, strict=True):
+    for i, (seed, ret) in enumerate(zip(seeds, res.returns, strict=True)):
+        ep = res.episode(i)
         obs, _ = env.reset(seed=seed)
         policy.reset()
         total, actions = 0.0, []
@@ -93,9 +102,9 @@ def test_random_policy_matches_a_manual_loop():
             actions.append(a)
             obs, r, terminated, truncated, _ = env.step(task.to_env_action(a))
             total += float(r)
-        assert ret == pytest.approx(total, abs=1e-9)
-        np.testing.assert_array_equal(traj["actions"], np.stack(actions))
-        np.testing.assert_array_equal(traj["observations"][-1], obs)
+        assert ret == pytest.approx(total, rel=1e-6)  # rewards are stored as float32
+        np.testing.assert_array_equal(ep["action"].numpy(), np.stack(actions))
+        np.testing.assert_array_equal(ep["next", "observation"][-1].numpy(), obs)
 
 
 def test_random_policy_is_uniform_within_bounds_and_seeded():
@@ -112,7 +121,7 @@ def test_random_policy_is_uniform_within_bounds_and_seeded():
 
 def test_full_episode_runs_to_the_time_limit():
     res = run_closed_loop(ENV, RandomPolicy(ENV), [0], progress=False)
-    assert res.trajectories[0]["rewards"].shape == (200,)
+    assert res.episode(0).batch_size == (200,)
     assert -2000 < res.returns[0] < 0
 
 
@@ -128,8 +137,8 @@ def test_tensordict_only_controller_and_reset_per_episode():
     controller = TensorDictOnly()
     res = run_closed_loop(ENV, controller, "0-2", max_steps=4, progress=False)
     assert controller.resets == 3
-    traj = res.trajectories[0]
-    np.testing.assert_allclose(traj["actions"][0], -traj["observations"][0, 2:3], rtol=1e-6)
+    ep = res.episode(0)
+    torch.testing.assert_close(ep["action"][0], -ep["observation"][0, 2:3])
 
 
 def test_bad_arguments_raise():

@@ -8,6 +8,7 @@ import torch
 from tensordict import TensorDict
 
 from tdm_mbrl.baselines import ConstantModel, ZeroDeltaModel
+from tdm_mbrl.envs import get_task
 from tdm_mbrl.envs.pendulum import PendulumDynamics
 from tdm_mbrl.evaluate import (
     data_obs_var,
@@ -116,7 +117,7 @@ def test_mask_excludes_padding():
     padded = td.clone()
     mask = torch.ones(2, 10, dtype=torch.bool)
     mask[:, 6:] = False  # both episodes "terminate" after 6 steps
-    padded["mask"] = mask
+    padded["collector", "mask"] = mask
     padded["observation"][:, 6:] = float("nan")
     padded["next", "observation"][:, 6:] = 1e6
     res = paper_protocol(model, padded)
@@ -183,7 +184,7 @@ def test_plots_write_png(tmp_path):
     papers = {k: paper_protocol(m, td) for k, m in models.items()}
     true = papers["zero_delta"]["true"][0]
     preds = {k: p["pred"][0] for k, p in papers.items()}
-    names = plots.OBS_NAMES["Pendulum-v1"]
+    names = get_task("Pendulum-v1").obs_names
     hor = {
         k: horizon_errors(m, td, num_starts=20, valid_horizon_steps=30) for k, m in models.items()
     }

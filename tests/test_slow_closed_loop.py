@@ -36,7 +36,6 @@ def test_learned_mppi_swings_up_like_exact_mppi(tmp_path):
     random = run_closed_loop("Pendulum-v1", RandomPolicy("Pendulum-v1"), seeds, progress=False)
     assert learned.returns.mean() >= 1.1 * exact.returns.mean()  # within 10 % (returns < 0)
     assert learned.returns.mean() > 0.3 * random.returns.mean()
-    final_angle = [
-        np.arctan2(t["observations"][-1, 1], t["observations"][-1, 0]) for t in learned.trajectories
-    ]
+    last = [learned.episode(i)["next", "observation"][-1] for i in range(len(seeds))]
+    final_angle = [np.arctan2(x[1].item(), x[0].item()) for x in last]
     assert np.all(np.abs(final_angle) < 0.2)  # every episode ends upright
