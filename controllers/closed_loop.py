@@ -87,7 +87,9 @@ def run_closed_loop(
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1 or None, got {max_steps}")
     timing: dict = {}
-    episodes = rollout(task, controller, episode_seeds, max_steps=max_steps, progress=progress, timing=timing)
+    episodes = rollout(
+        task, controller, episode_seeds, max_steps=max_steps, progress=progress, timing=timing
+    )
     ep = episodes["episode"].numpy()
     reward = episodes["next", "reward"].reshape(-1).double().numpy()
     returns = np.bincount(ep, weights=reward, minlength=len(episode_seeds))

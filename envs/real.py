@@ -104,9 +104,14 @@ def _loop(
     """
     k = len(envs)
     obs = np.stack(
-        [np.asarray(e.reset(seed=int(s))[0], np.float32) for e, s in zip(envs, reset_seeds, strict=True)]
+        [
+            np.asarray(e.reset(seed=int(s))[0], np.float32)
+            for e, s in zip(envs, reset_seeds, strict=True)
+        ]
     )  # (K, O)
-    rec: dict[str, list] = {n: [[] for _ in range(k)] for n in ("obs", "act", "next", "rew", "term")}
+    rec: dict[str, list] = {
+        n: [[] for _ in range(k)] for n in ("obs", "act", "next", "rew", "term")
+    }
     lat: list[list[float]] = [[] for _ in range(k)]
     running = list(range(k))
     for t in range(horizon):
@@ -230,9 +235,11 @@ def _policy_act(policy: Any, task: Task) -> Act:
     elif isinstance(policy, TensorDictModuleBase) or (
         hasattr(policy, "in_keys") and hasattr(policy, "out_keys")
     ):
-        device = next(
-            (p.device for p in policy.parameters()), torch.device("cpu")
-        ) if isinstance(policy, torch.nn.Module) else torch.device("cpu")
+        device = (
+            next((p.device for p in policy.parameters()), torch.device("cpu"))
+            if isinstance(policy, torch.nn.Module)
+            else torch.device("cpu")
+        )
 
         def raw(obs: np.ndarray) -> np.ndarray:
             td = TensorDict({"observation": torch.as_tensor(obs, device=device)}, [obs.shape[0]])
@@ -305,7 +312,9 @@ def rollout(
     horizon = task.max_episode_steps if max_steps is None else int(max_steps)
     if horizon < 1 or num_envs < 1:
         raise ValueError(f"max_steps and num_envs must be >= 1, got {max_steps} and {num_envs}")
-    envs = [_make_env(task.env_id, task.env_kwargs) for _ in range(min(num_envs, len(episode_seeds)))]
+    envs = [
+        _make_env(task.env_id, task.env_kwargs) for _ in range(min(num_envs, len(episode_seeds)))
+    ]
     info = (task.discrete, *_bounds(task))
     builtin = isinstance(policy, str)
     if builtin and policy not in _BUILTIN_POLICIES:
@@ -549,7 +558,9 @@ def collect(
         envs = [env]
 
         def run_local(task_range):
-            return _run_task(task.env_id, task.env_kwargs, info, horizon, policy, seed, *task_range, env=env)
+            return _run_task(
+                task.env_id, task.env_kwargs, info, horizon, policy, seed, *task_range, env=env
+            )
     else:
         size, num_procs = min(64, chunk_size, remaining), 0
         envs = [env] + [_make_env(task.env_id, task.env_kwargs) for _ in range(size - 1)]
@@ -559,14 +570,22 @@ def collect(
             if callable(getattr(policy, "reset", None)):
                 policy.reset()
             start, stop = task_range
-            return _loop(envs[: stop - start], range(seed + start, seed + stop), horizon, task.discrete, act)
+            return _loop(
+                envs[: stop - start], range(seed + start, seed + stop), horizon, task.discrete, act
+            )
 
     bounds = list(range(completed, num_trajectories, size)) + [num_trajectories]
     tasks = list(zip(bounds[:-1], bounds[1:], strict=True))
     num_procs = min(num_procs, len(tasks) - 1)
     pending: dict[int, dict] = {}
     nxt, recorded = 0, completed  # next task to append, trajectories committed
-    bar = tqdm(total=num_trajectories, initial=completed, disable=not progress, desc=f"collect {task.env_id}", unit="traj")
+    bar = tqdm(
+        total=num_trajectories,
+        initial=completed,
+        disable=not progress,
+        desc=f"collect {task.env_id}",
+        unit="traj",
+    )
     worker_args = (task.env_id, task.env_kwargs, info, horizon, policy, seed)
     results = _execute(tasks, run_local, num_procs, worker_args)
     try:
@@ -577,7 +596,10 @@ def collect(
             while nxt in pending:
                 store.extend(_to_tensordict([pending.pop(nxt)]), commit=False)
                 nxt += 1
-                if store.num_episodes >= recorded + chunk_size or store.num_episodes == num_trajectories:
+                if (
+                    store.num_episodes >= recorded + chunk_size
+                    or store.num_episodes == num_trajectories
+                ):
                     store.commit()
                     recorded = store.num_episodes
     finally:
@@ -595,7 +617,9 @@ def _open_or_create(path, task: Task, identity: dict, capacity: int, episodes: i
 
     path = Path(path)
     if not path.exists() or (path.is_dir() and not any(path.iterdir())):
-        return EpisodeStore.create(path, task.obs_dim, task.action_dim, identity, capacity, episodes)
+        return EpisodeStore.create(
+            path, task.obs_dim, task.action_dim, identity, capacity, episodes
+        )
     if not (path / "meta.json").is_file():
         raise ValueError(
             f"{path} exists and is not a tdm_mbrl dataset (no meta.json); use an empty or new path"

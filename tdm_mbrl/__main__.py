@@ -26,7 +26,11 @@ def _collect(args: argparse.Namespace) -> None:
         path=args.out,
         num_workers=args.workers,
     )
-    print(json.dumps({"path": str(args.out), "episodes": store.num_episodes, "steps": store.num_steps}))
+    print(
+        json.dumps(
+            {"path": str(args.out), "episodes": store.num_episodes, "steps": store.num_steps}
+        )
+    )
 
 
 def _train(args: argparse.Namespace) -> None:

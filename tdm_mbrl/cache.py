@@ -117,7 +117,12 @@ def train_or_load(
         cached = type(model).load(path, map_location=model.device)
         if cached.checkpoint_extra.get("cache_key") == key:
             history = cached.checkpoint_extra.get("history")
-            return cached.eval(), {"reused": True, "path": str(path), "history": history, "key": key}
+            return cached.eval(), {
+                "reused": True,
+                "path": str(path),
+                "history": history,
+                "key": key,
+            }
     history = (fit or train_world_model)(model, data, cfg, val_data)
     model.save(path, cache_key=key, history=_jsonable(history))
     return model.eval(), {"reused": False, "path": str(path), "history": history, "key": key}

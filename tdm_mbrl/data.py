@@ -237,7 +237,9 @@ class EpisodeStore:
         }
         store = cls(path, meta, arrays, episodes, steps, eps, writable)
         if eps and int(store.starts[-1] + store.lengths[-1]) != steps:
-            raise ValueError(f"episode store at {path} is corrupt: episode index and steps disagree")
+            raise ValueError(
+                f"episode store at {path} is corrupt: episode index and steps disagree"
+            )
         return store
 
     @staticmethod
@@ -295,8 +297,13 @@ class EpisodeStore:
         if ids.size and (ids.min() < 0 or ids.max() >= self.num_episodes):
             raise ValueError(f"episode ids must be in 0..{self.num_episodes - 1}")
         view = EpisodeStore(
-            self.path, self.meta, self._arrays, self._episodes, self._num_steps,
-            self._num_episodes, writable=False,
+            self.path,
+            self.meta,
+            self._arrays,
+            self._episodes,
+            self._num_steps,
+            self._num_episodes,
+            writable=False,
         )
         view._subset = ids if self._subset is None else self._subset[ids]
         return view
@@ -422,7 +429,9 @@ class EpisodeStore:
         from torchrl.data.replay_buffers import SliceSampler
 
         sampler = SliceSampler(slice_len=slice_len, traj_key="episode", **sampler_kwargs)
-        return ReplayBuffer(storage=TensorStorage(self.steps), sampler=sampler, batch_size=batch_size)
+        return ReplayBuffer(
+            storage=TensorStorage(self.steps), sampler=sampler, batch_size=batch_size
+        )
 
     # ------------------------------------------------------------------ writing
     def extend(self, steps: TensorDictBase, tag: int = 0, commit: bool = True) -> np.ndarray:
@@ -467,7 +476,7 @@ class EpisodeStore:
         ids = np.repeat(new_ids, seg_lengths)
         local_step = np.arange(n) - np.repeat(seg_starts, seg_lengths)
         nxt = steps.get("next", None)
-        for key, stem, _, dtype in _STEP_KEYS:
+        for key, stem, _, _ in _STEP_KEYS:
             if key == "episode":
                 value = ids
             elif key == "step":
@@ -480,7 +489,9 @@ class EpisodeStore:
                 value = self._flag(steps, key[1], n)
             else:
                 value = steps.get(key).detach().cpu().numpy()
-            self._arrays[stem][s0 : s0 + n] = np.asarray(value).reshape(n, *self._arrays[stem].shape[1:])
+            self._arrays[stem][s0 : s0 + n] = np.asarray(value).reshape(
+                n, *self._arrays[stem].shape[1:]
+            )
         e0 = self._num_episodes
         self._episodes["start"][e0 : e0 + k] = s0 + seg_starts
         self._episodes["length"][e0 : e0 + k] = seg_lengths
@@ -627,7 +638,9 @@ def fit_normalizer(store: EpisodeStore, episodes: np.ndarray | None = None, eps:
 
     ids = np.arange(store.num_episodes) if episodes is None else np.asarray(episodes)
     if isinstance(store, TensorDictBase):
-        raise ValueError("fit_normalizer takes an EpisodeStore; use Normalizer.fit for a TensorDict")
+        raise ValueError(
+            "fit_normalizer takes an EpisodeStore; use Normalizer.fit for a TensorDict"
+        )
     if ids.size == 0:
         raise ValueError("cannot fit a Normalizer on an empty dataset")
     norm = Normalizer(store.obs_dim, store.action_dim)

@@ -161,7 +161,9 @@ def train_world_model(
                 raise ValueError(f"dataset {name!r} has dimension {have}, the model expects {dim}")
         if val_data is None:
             if data.num_episodes < 2:
-                raise ValueError(f"need at least 2 episodes to hold some out, got {data.num_episodes}")
+                raise ValueError(
+                    f"need at least 2 episodes to hold some out, got {data.num_episodes}"
+                )
             val_fraction = min(max(cfg.val_fraction, 1.0 / data.num_episodes), 0.5)
             data, val_data = data.split((1.0 - val_fraction, val_fraction), seed=cfg.seed)
     elif val_data is None:
@@ -194,9 +196,7 @@ def train_world_model(
         val_windows.sample(min(256, cfg.val_windows), val_gen).to(device)
         for _ in range(max(1, cfg.val_windows // 256))
     ]
-    loss_fn = WorldModelLoss(
-        model, kstep=cfg.kstep, kstep_weight=cfg.kstep_weight, loss=cfg.loss
-    )
+    loss_fn = WorldModelLoss(model, kstep=cfg.kstep, kstep_weight=cfg.kstep_weight, loss=cfg.loss)
     val_fn = WorldModelLoss(model)  # always MSE, so runs with different losses compare
     optimizer = model.configure_optimizers(cfg.weight_decay, cfg.lr, cfg.betas, device.type)
     history: dict = {"train_loss": [], "val_loss": [], "best_val": math.inf, "best_step": -1}

@@ -193,10 +193,12 @@ class Block(nn.Module):
 class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
     """Causal transformer dynamics model and TensorDict module.
 
-    Reads ``observation`` and ``action`` shaped ``[*B, T, D]`` and writes the predicted
-    ``("next", "observation")`` for every step, each conditioned on steps ``<= t`` only.
-    An optional boolean ``mask`` entry ``[*B, T]`` marks real steps (left padding at an
-    episode's start).
+    Reads ``in_keys`` (default ``observation``, ``action``, and an optional boolean mask,
+    TorchRL's ``("collector", "mask")``, marking real steps ``[*B, T]``: left padding at an
+    episode's start) shaped ``[*B, T, D]`` and writes ``out_keys[0]`` (default
+    ``("next", "observation")``) for every step, each conditioned on steps ``<= t`` only.
+    Set other keys with ``model.in_keys = [...]`` / ``model.out_keys = [...]``. A flat batch of
+    steps ``[N]`` has no time dimension and is refused: reshape it into windows first.
 
     Example:
         >>> import torch
@@ -210,7 +212,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         torch.Size([16, 10, 3])
     """
 
-    in_keys = ["observation", "action"]
+    in_keys = ["observation", "action", ("collector", "mask")]
     out_keys = [("next", "observation")]
 
     def __init__(self, config: WorldModelConfig, normalizer: Normalizer | None = None) -> None:
@@ -321,12 +323,19 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         return obs + self.normalizer.denorm_delta(self.predict_delta(obs, action, mask))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs, action = tensordict["observation"], tensordict["action"]
-        mask = tensordict.get("mask", None)
+        obs_key, action_key, *rest = self.in_keys
+        obs, action = tensordict.get(obs_key), tensordict.get(action_key)
+        mask = tensordict.get(rest[0], None) if rest else None
+        if obs.dim() < 3 or tensordict.batch_dims < 1 or obs.shape[:-1] != action.shape[:-1]:
+            raise ValueError(
+                f"expected {obs_key!r} and {action_key!r} over a time dimension [*B, T, D], got "
+                f"{tuple(obs.shape)} and {tuple(action.shape)} (batch {list(tensordict.batch_size)});"
+                " reshape flat steps [N] into windows [B, T] first"
+            )
         batch = obs.shape[:-2]
         flat = lambda x: x.reshape(-1, *x.shape[len(batch) :])  # noqa: E731
         nxt = self.predict_next(flat(obs), flat(action), None if mask is None else flat(mask))
-        tensordict.set(("next", "observation"), nxt.reshape(obs.shape))
+        tensordict.set(self.out_keys[0], nxt.reshape(obs.shape))
         return tensordict
 
     # ------------------------------------------------------------------ imagination

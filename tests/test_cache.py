@@ -40,7 +40,9 @@ def test_checkpoint_is_reused_only_when_everything_matches(tmp_path):
     other = TransformerWorldModel(first.config)
     assert not train_or_load(other, train, cfg, tmp_path, val)[1]["reused"]
     # device and progress never change the weights: same key
-    assert train_or_load(model(), train, dataclasses.replace(cfg, progress=True), tmp_path, val)[1]["reused"]
+    assert train_or_load(model(), train, dataclasses.replace(cfg, progress=True), tmp_path, val)[1][
+        "reused"
+    ]
 
 
 def test_a_torchrl_users_loop_collector_replay_buffer_loss_and_planning():

@@ -40,7 +40,10 @@ def test_mppi_pendulum_quick(tmp_path, capsys):
     # A second run reuses the cached dataset and checkpoint: the same returns.
     again = example.main(example.Args(quick=True, gif=False, out_dir=str(out)))
     assert "world model: reused" in capsys.readouterr().out
-    assert again["controllers"]["mppi_learned"]["returns"] == report["controllers"]["mppi_learned"]["returns"]
+    assert (
+        again["controllers"]["mppi_learned"]["returns"]
+        == report["controllers"]["mppi_learned"]["returns"]
+    )
 
 
 def test_cli_collect_train_evaluate(tmp_path, capsys):

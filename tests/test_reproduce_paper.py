@@ -41,8 +41,10 @@ def check_system(system: dict, seeds: int = 1) -> None:
 
 
 def test_tiny_pendulum_in_process(tmp_path, capsys):
+    # --tiny with smaller models, so the whole pipeline runs in seconds on 2 cores.
+    small = dict(n_layer=1, n_head=2, n_embd=32, ensemble_members=2, mlp_hidden=32, mlp_layers=1)
     args = rp.Args(
-        tiny=True, envs="Pendulum-v1", out_dir=str(tmp_path), progress=False, num_starts=32
+        tiny=True, envs="Pendulum-v1", out_dir=str(tmp_path), progress=False, num_starts=32, **small
     )
     report = rp.main(args)
     on_disk = json.loads((tmp_path / "results.json").read_text())

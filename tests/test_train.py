@@ -149,7 +149,9 @@ def test_keep_best_or_last_weights_and_device_none_keeps_the_model_device():
     val = dict(hist_best["val_loss"])
     if hist_best["best_step"] != 30:  # the best weights differ from the last ones
         assert val[hist_best["best_step"]] < val[30]
-        assert any(not torch.equal(a, b) for a, b in zip(last.parameters(), best.parameters(), strict=True))
+        assert any(
+            not torch.equal(a, b) for a, b in zip(last.parameters(), best.parameters(), strict=True)
+        )
 
 
 def test_loss_module_set_keys_round_trip_and_mask_key():
@@ -157,7 +159,11 @@ def test_loss_module_set_keys_round_trip_and_mask_key():
     model = tiny_model()
     loss_fn = WorldModelLoss(model)
     renamed = TensorDict(
-        {"obs": data["observation"], "act": data["action"], ("nxt", "obs"): data["next", "observation"]},
+        {
+            "obs": data["observation"],
+            "act": data["action"],
+            ("nxt", "obs"): data["next", "observation"],
+        },
         batch_size=data.batch_size,
     )
     loss_fn.set_keys(observation="obs", action="act", next_observation=("nxt", "obs"), mask="valid")

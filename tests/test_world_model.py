@@ -163,7 +163,7 @@ def test_tensordict_interface_with_extra_batch_dims():
         out["next", "observation"][1, 2],
         model.predict_next(td["observation"][1, 2][None], td["action"][1, 2][None])[0],
     )
-    assert model.in_keys == ["observation", "action"] and model.out_keys == [
+    assert model.in_keys == ["observation", "action", ("collector", "mask")] and model.out_keys == [
         ("next", "observation")
     ]
 
@@ -293,3 +293,17 @@ def test_save_is_atomic(tmp_path, monkeypatch):
     # A write that dies keeps the previous checkpoint intact and leaves nothing behind.
     assert [p.name for p in tmp_path.iterdir()] == ["m.pt"]
     assert TransformerWorldModel.load(path).checkpoint_extra == {"version": 2}
+
+
+def test_forward_honours_in_and_out_keys_and_refuses_flat_steps():
+    from tensordict import TensorDict
+
+    torch.manual_seed(0)
+    m = TransformerWorldModel(WorldModelConfig(obs_dim=3, action_dim=1, n_layer=1, n_embd=16))
+    obs, act = torch.randn(2, 5, 3), torch.randn(2, 5, 1)
+    default = m(TensorDict({"observation": obs, "action": act}, [2, 5]))["next", "observation"]
+    m.in_keys, m.out_keys = ["x", "u", "valid"], ["x_next"]
+    renamed = m(TensorDict({"x": obs, "u": act}, [2, 5]))["x_next"]
+    torch.testing.assert_close(renamed, default)
+    with pytest.raises(ValueError, match="time dimension"):
+        m(TensorDict({"x": obs[0], "u": act[0]}, [5]))  # flat [N] steps, not one sequence
