@@ -7,7 +7,7 @@ planners share all planner settings and differ only in the dynamics inside the
 or loaded from the train-or-load cache under ``<out_dir>/models`` when that exact run was done.
 
     python benchmarks/closed_loop.py --seeds 0-99                     # the full comparison
-    python benchmarks/closed_loop.py --checkpoint outputs/closed_loop/transformer.pt
+    python benchmarks/closed_loop.py --checkpoint outputs/closed_loop/models/TransformerWorldModel-<hash>.pt
     python benchmarks/closed_loop.py --seeds 0-1 --max-steps 20 --train-trajectories 8 \\
         --train-steps 5                                               # smoke run
 

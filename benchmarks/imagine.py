@@ -60,7 +60,11 @@ def main(args: Args) -> dict:
     device = torch.device(args.device)
     # The window holds the history and every imagined step, so the cache never has to slide.
     cfg = config_from(
-        WorldModelConfig, args, obs_dim=3, action_dim=1, context_length=args.history + args.horizon - 1
+        WorldModelConfig,
+        args,
+        obs_dim=3,
+        action_dim=1,
+        context_length=args.history + args.horizon - 1,
     )
     model = TransformerWorldModel(cfg).to(device).eval()
     obs = torch.randn(1, args.history, 3, device=device)

@@ -35,7 +35,7 @@ from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import collect, get_task
 from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, paper_protocol
-from tdm_mbrl.train import TrainConfig
+from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 
@@ -98,8 +98,10 @@ class Args:
     data_path: str | None = None
     """dataset cache (default: <out_dir>/data/<env>_n<N>_s<seed>); reused when present"""
     cache_dir: str | None = None
-    """train-or-load cache (default: <out_dir>/models): a model is reused only when its config,
-    initial weights, training config and data are all the same"""
+    """train-or-load cache (default: <out_dir>/models)"""
+    reuse_checkpoints: bool = True
+    """load a model from the cache when this exact run (model config, initial weights, training
+    config, data) was trained before; --no-reuse-checkpoints trains afresh and saves nothing"""
     plots: bool = True
     """write the PNG figures"""
     progress: bool = True
@@ -126,12 +128,17 @@ def load_or_collect(args: Args, out: Path) -> tuple[EpisodeStore, Path, float]:
 
 
 def train_cached(
-    model: Any, train: EpisodeStore, val: EpisodeStore, cfg: TrainConfig, cache_dir: Path
+    model: Any, train: EpisodeStore, val: EpisodeStore, cfg: TrainConfig, args: Args, out: Path
 ) -> tuple[Any, dict, float]:
-    """``model`` trained on ``train`` (or loaded from the cache); info and training seconds."""
+    """``model`` trained on ``train`` or loaded from the cache; its info and training seconds."""
     t0 = time.perf_counter()
-    model, info = train_or_load(model, train, cfg, cache_dir, val_data=val)
-    return model, info, 0.0 if info["reused"] else time.perf_counter() - t0
+    if args.reuse_checkpoints:
+        cache_dir = Path(args.cache_dir or out / "models")
+        model, info = train_or_load(model, train, cfg, cache_dir, val_data=val)
+    else:
+        history = train_world_model(model, train, cfg, val_data=val)
+        info = {"reused": False, "path": None, "history": history}
+    return model.eval(), info, 0.0 if info["reused"] else time.perf_counter() - t0
 
 
 def make_plots(
@@ -182,7 +189,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     test_td = test.episodes()  # [N, T] padded, with the mask key
     obs_dim, action_dim = store.obs_dim, store.action_dim
-    cache_dir = Path(args.cache_dir or out / "models")
     device = torch.device(args.device)
 
     # train_world_model fits each model's normalizer on the training split.
@@ -191,13 +197,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     transformer = TransformerWorldModel(
         config_from(WorldModelConfig, args, obs_dim=obs_dim, action_dim=action_dim)
     )
-    transformer, tf_info, tf_s = train_cached(transformer.to(device), train, val, base, cache_dir)
+    transformer, tf_info, tf_s = train_cached(transformer.to(device), train, val, base, args, out)
     # Same steps and the same number of transitions per step: the Markov MLP is trained on
     # windows of one step, so it gets batch_size * context_length of them.
     mlp_cfg = dataclasses.replace(base, batch_size=args.batch_size * args.context_length, kstep=0)
     torch.manual_seed(args.seed)
     mlp = MLPDynamics(obs_dim, action_dim, args.mlp_hidden, args.mlp_layers)
-    mlp, mlp_info, mlp_s = train_cached(mlp.to(device), train, val, mlp_cfg, cache_dir)
+    mlp, mlp_info, mlp_s = train_cached(mlp.to(device), train, val, mlp_cfg, args, out)
     models = {
         "transformer": transformer.to(device),
         "mlp": mlp.to(device),
@@ -217,11 +223,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         progress=args.progress,
     )
     eval_s = time.perf_counter() - t0
-    figures = (
-        make_plots(args, out, models, test_td, results, histories)
-        if args.plots
-        else []
-    )
+    figures = make_plots(args, out, models, test_td, results, histories) if args.plots else []
 
     summary: dict[str, dict[str, Any]] = {}
     for name, r in results.items():
