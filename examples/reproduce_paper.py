@@ -160,13 +160,9 @@ def budget(args: Args, env_id: str) -> System:
             num_elites=4, iterations=1, seeds="0", max_steps=15,
             refit_rounds=min(s.refit_rounds, 1), refit_steps=5,
         )  # fmt: skip
-    overrides = {
-        "num_trajectories": args.num_trajectories,
-        "train_steps": args.train_steps,
-        "seeds": args.seeds,
-        "refit_rounds": args.refit_rounds,
-    }
-    return dataclasses.replace(s, **{k: v for k, v in overrides.items() if v is not None})
+    names = ("num_trajectories", "train_steps", "seeds", "refit_rounds")
+    overrides = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
+    return dataclasses.replace(s, **overrides)
 
 
 def progress_signal(task: Any, episode: Any) -> tuple[np.ndarray, str, float | None]:
@@ -296,9 +292,8 @@ def closed_loop(args, s, task, model, cfg, train_view, val_view, fig_dir):
     """6. MPC through the learned transformer on the real env, against random actions, after
     ``s.refit_rounds`` plan-collect-refit rounds (which fine-tune ``model`` in place)."""
     env_id = task.env_id
-    plan_task = (
-        dataclasses.replace(task, height_weight=s.height_weight) if s.height_weight else task
-    )
+    shaping = {"height_weight": s.height_weight} if s.height_weight else {}  # Acrobot only
+    plan_task = dataclasses.replace(task, **shaping)
     env = ModelBasedEnv(model, plan_task, device=args.device, real_context=s.real_context)
     settings = config_from(PLANNER_SETTINGS[s.planner], s, seed=args.seed)
     policy = make_planner(s.planner, env, **dataclasses.asdict(settings))
