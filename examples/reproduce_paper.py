@@ -231,7 +231,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         if name == "mlp_ensemble":
             name, history = "mlp_ensemble (member 0)", history[0] if history else None
         histories[name] = history
-    models["constant"] = ConstantModel.fit(train_view.steps).to(args.device)
+    models["constant"] = ConstantModel.fit(train_view).to(args.device)
     models["zero_delta"] = ZeroDeltaModel(store.obs_dim, store.action_dim)
 
     # 4. open-loop evaluation on the held-out trajectories
