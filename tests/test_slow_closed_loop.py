@@ -5,20 +5,22 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import torch
+
+from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.controllers import MPPI, RandomPolicy, run_closed_loop
-from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
-from tdm_mbrl.pipeline import train_or_load_world_model
+from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect
 from tdm_mbrl.train import TrainConfig
-from tdm_mbrl.world_model import WorldModelConfig
+from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 
 @pytest.mark.slow
 def test_learned_mppi_swings_up_like_exact_mppi(tmp_path):
     cfg = WorldModelConfig(obs_dim=3, action_dim=1, context_length=32, n_layer=2, n_embd=64)
     train = TrainConfig(steps=1500, warmup_steps=100, val_every=500, progress=False)
-    model, _ = train_or_load_world_model(
-        "Pendulum-v1", cfg, train, 500, tmp_path / "data", tmp_path / "model.pt", progress=False
-    )
+    store = collect("Pendulum-v1", 500, path=tmp_path / "data", progress=False)
+    torch.manual_seed(0)
+    model, _ = train_or_load(TransformerWorldModel(cfg), store, train, tmp_path / "models")
     planner = dict(horizon=20, num_samples=200, temperature=0.2, noise_sigma=2.0, seed=0)
     seeds = "0-3"
     learned = run_closed_loop(
