@@ -47,8 +47,8 @@ def one_step_mse(model, td: TensorDict) -> float:
 
 def test_constant_model_fit_ignores_padding():
     td = linear_system(n=4, t=6)
-    td["mask"] = torch.ones(4, 6, dtype=torch.bool)
-    td["mask"][:, 4:] = False
+    td["collector", "mask"] = torch.ones(4, 6, dtype=torch.bool)
+    td["collector", "mask"][:, 4:] = False
     td["observation"][:, 4:] = 1e3
     model = ConstantModel.fit(td)
     expected = td["observation"][:, :4].reshape(-1, 2).mean(0)
