@@ -17,8 +17,6 @@ from tdm_mbrl.data import EpisodeStore, fit_normalizer
 from tdm_mbrl.dynamics import DynamicsModel, load_checkpoint
 from tdm_mbrl.loss import WorldModelLoss, check_loss
 
-_KEYS = ("observation", "action", ("next", "observation"))
-
 
 @dataclass
 class TrainConfig:
@@ -109,12 +107,6 @@ class _Windows:
             )
         # The buffer's own sampler draws (its batch size, in steps); windows follow.
         return self.data.sample().reshape(-1, self.length)
-
-
-def check_finite(data: TensorDictBase, name: str = "dataset") -> None:
-    for key in _KEYS:
-        if not torch.isfinite(data[key]).all():
-            raise ValueError(f"{name} entry {key!r} contains NaN or inf")
 
 
 def train_world_model(
