@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass
@@ -32,9 +31,9 @@ from tdm_mbrl import plots
 from tdm_mbrl.args import config_from, parse_args
 from tdm_mbrl.baselines import ConstantModel, MLPDynamics, ZeroDeltaModel
 from tdm_mbrl.cache import train_or_load
-from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.data import EpisodeStore, json_safe
 from tdm_mbrl.envs import collect, get_task
-from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, paper_protocol
+from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, median_trajectory
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -88,7 +87,10 @@ class Args:
     collect_workers: int = 2
     """processes for data collection"""
     seed: int = 0
-    """seed for collection, split, initialization and sampling"""
+    """seed for collection, split and the evaluation's start points"""
+    train_seed: int | None = None
+    """seed of the models' initial weights and training windows (default: --seed); the
+    dataset and its split stay those of --seed, so training seeds compare on the same test set"""
     device: str = "cpu"
     """torch device for training and evaluation"""
     bf16: bool = False
@@ -147,10 +149,9 @@ def make_plots(
     task = get_task(args.env)
     names, dt = task.obs_names, task.dt
     learned = [k for k in ("transformer", "mlp") if k in models]
-    # One test trajectory for the paper's Fig. 1 / 6a.
-    one = {k: paper_protocol(models[k], test_td[:1]) for k in learned}
-    true = next(iter(one.values()))["true"][0]
-    preds = {k: v["pred"][0] for k, v in one.items()}
+    # The paper's Fig. 1 / 6a on the test trajectory of median transformer error.
+    per_traj = results[learned[0]]["per_traj"]
+    _, true, preds = median_trajectory({k: models[k] for k in learned}, test_td, per_traj)
     paths = plots.plot_open_loop_figures(
         true,
         preds,
@@ -162,17 +163,6 @@ def make_plots(
         threshold=args.threshold,
     )
     return [str(p) for p in paths]
-
-
-def _json_safe(x: Any) -> Any:
-    """NaN/inf -> None, so the last line is strict JSON."""
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -192,8 +182,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     device = torch.device(args.device)
 
     # train_world_model fits each model's normalizer on the training split.
-    base = config_from(TrainConfig, args)
-    torch.manual_seed(args.seed)
+    train_seed = args.seed if args.train_seed is None else args.train_seed
+    base = config_from(TrainConfig, args, seed=train_seed)
+    torch.manual_seed(train_seed)
     transformer = TransformerWorldModel(
         config_from(WorldModelConfig, args, obs_dim=obs_dim, action_dim=action_dim)
     )
@@ -201,7 +192,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     # Same steps and the same number of transitions per step: the Markov MLP is trained on
     # windows of one step, so it gets batch_size * context_length of them.
     mlp_cfg = dataclasses.replace(base, batch_size=args.batch_size * args.context_length, kstep=0)
-    torch.manual_seed(args.seed)
+    torch.manual_seed(train_seed)
     mlp = MLPDynamics(obs_dim, action_dim, args.mlp_hidden, args.mlp_layers)
     mlp, mlp_info, mlp_s = train_cached(mlp.to(device), train, val, mlp_cfg, args, out)
     models = {
@@ -232,13 +223,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         summary[name]["train_seconds"] = secs
         if info["history"] is not None:
             summary[name]["best_val"] = info["history"]["best_val"]
-        summary[name]["params"] = sum(p.numel() for p in models[name].parameters())
+        summary[name]["params"] = models[name].num_params()
         summary[name]["reused"] = info["reused"]
         summary[name]["checkpoint"] = info["path"]
     report = {
         "env": args.env,
         "threads": args.threads,
         "device": str(device),
+        "seed": args.seed,
+        "train_seed": train_seed,
         "num_trajectories": args.num_trajectories,
         "num_test_trajectories": test.num_episodes,
         "episode_steps": test_td.batch_size[1],
@@ -250,7 +243,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "data_path": str(data_path),
         "figures": figures,
     }
-    print(json.dumps(_json_safe(report)))
+    print(json.dumps(json_safe(report)))
     return report
 
 

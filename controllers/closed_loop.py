@@ -53,8 +53,10 @@ class ClosedLoopResult:
         return self.episodes[self.episodes["episode"] == i]
 
     def summary(self) -> dict[str, Any]:
-        """Mean, median, std and min return, median ms per step and the list of returns."""
+        """Mean, median, std and min return, median ms per step, the list of returns, each
+        episode's length and the success rate under the task's :meth:`~Task.success` rule."""
         lat = np.concatenate(self.latencies_ms) if self.latencies_ms else np.zeros(0)
+        task, episodes = get_task(self.env_id), [self.episode(i) for i in range(len(self.seeds))]
         out: dict[str, Any] = {
             "mean": float(np.mean(self.returns)),
             "median": float(np.median(self.returns)),
@@ -62,6 +64,8 @@ class ClosedLoopResult:
             "min": float(np.min(self.returns)),
             "ms_per_step": float(np.median(lat)) if lat.size else float("nan"),
             "returns": [float(r) for r in self.returns],
+            "episode_steps": [int(ep.batch_size[0]) for ep in episodes],
+            "success_rate": float(np.mean([task.success(ep) for ep in episodes])),
         }
         if self.failures is not None:
             out["failures"] = int(np.sum(self.failures))

@@ -14,7 +14,7 @@ trajectories are scored exactly as the real env would score them.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -94,6 +94,19 @@ class Task:
         """The rule :meth:`success` applies, in words (for reports)."""
         raise NotImplementedError
 
+    #: What :meth:`progress` measures, for plot labels.
+    progress_label: ClassVar[str] = "obs[0]"
+
+    @property
+    def progress_goal(self) -> float | None:
+        """The :meth:`progress` value that means the goal is reached (a plot's reference line)."""
+        return None
+
+    def progress(self, episode: TensorDict) -> Tensor:
+        """One scalar per visited state x_0..x_T of a real episode that shows how it went,
+        ``(T + 1,)``: ``obs[0]`` unless the task says otherwise (see :attr:`progress_label`)."""
+        return _visited(episode)[:, 0]
+
     def make_env(self, **overrides: Any) -> gym.Env:
         """``gym.make`` with this task's keyword arguments (``overrides`` win)."""
         return gym.make(self.env_id, **{**self.env_kwargs, **overrides})
@@ -172,6 +185,11 @@ class PendulumTask(Task):
     params: PendulumParams = PendulumParams()
     upright_cos: float = 0.95
     upright_steps: int = 20
+    progress_label: ClassVar[str] = "cos θ (1 = upright)"
+
+    @property
+    def progress_goal(self) -> float:
+        return 1.0
 
     @property
     def success_rule(self) -> str:
@@ -215,6 +233,14 @@ class AcrobotTask(Task):
 
     goal_height: float = 1.0
     height_weight: float = 0.0
+    progress_label: ClassVar[str] = "tip height"
+
+    @property
+    def progress_goal(self) -> float:
+        return self.goal_height
+
+    def progress(self, episode: TensorDict) -> Tensor:
+        return self.tip_height(_visited(episode))
 
     @property
     def success_rule(self) -> str:
@@ -258,6 +284,7 @@ class HalfCheetahTask(Task):
     forward_reward_weight: float = 1.0
     ctrl_cost_weight: float = 0.1
     success_return: float = 0.0
+    progress_label: ClassVar[str] = "x position (m)"
 
     @property
     def success_rule(self) -> str:

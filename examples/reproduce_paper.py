@@ -1,18 +1,16 @@
 """Reproduce TransDynaMo on Pendulum, Acrobot and HalfCheetah next to honest controls, then
 control each real env by planning through the learned transformer.
 
-Per system: collect random-action trajectories and split them by trajectory; train the
-transformer (MSE; on Pendulum also smooth L1, Fig. 5), a PETS-style ensemble of 5 MLPs on the
-same data and budget, and the constant and zero-delta predictors; score them open loop on
-held-out trajectories (the paper's per-trajectory MSE from x_0, our 1/10/30-step errors and
-valid horizon); redraw the paper's figures under ``<out>/<env>/figures``; then run MPC through
-the transformer on the real env against random actions (MPPI on Pendulum, CEM over relaxed
-one-hot actions on Acrobot, MPPI on HalfCheetah for 1000 steps after plan-collect-refit rounds).
-Trained models are reused from ``<out>/<env>/models`` when nothing that made them changed.
-Writes ``<out>/results.json`` (running a subset of systems keeps the others' entries).
+Per system: collect random-action trajectories, split by trajectory; train the transformer
+(on Pendulum also with smooth L1, Fig. 5) and an ensemble of 5 MLPs on the same data and
+budget; score them, the constant and the zero-delta predictor open loop on held-out
+trajectories; redraw the paper's figures in ``<out>/<env>/figures``; then run MPC through the
+transformer on the real env against random actions (MPPI; CEM over relaxed one-hot actions on
+Acrobot; on HalfCheetah after plan-collect-refit rounds). Models are reused from
+``<out>/<env>/models`` when nothing that made them changed. Writes ``<out>/results.json``.
 
     python examples/reproduce_paper.py                          # default budget, 2 CPU cores
-    python examples/reproduce_paper.py --envs Acrobot-v1        # one system
+    python examples/reproduce_paper.py --envs Acrobot-v1        # one system (keeps the others)
     python examples/reproduce_paper.py --paper-scale --device cuda   # 100k trajectories each
     python examples/reproduce_paper.py --tiny                   # smoke run
 """
@@ -21,13 +19,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from tdm_mbrl import plots
@@ -36,9 +32,9 @@ from tdm_mbrl.baselines import ConstantModel, MLPEnsemble, ZeroDeltaModel
 from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.controllers import RandomPolicy, make_planner, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
-from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.data import json_safe, write_json
 from tdm_mbrl.envs import ModelBasedEnv, collect, get_task
-from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, paper_protocol
+from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, median_trajectory
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -165,23 +161,6 @@ def budget(args: Args, env_id: str) -> System:
     return dataclasses.replace(s, **overrides)
 
 
-def progress_signal(task: Any, episode: Any) -> tuple[np.ndarray, str, float | None]:
-    """The scalar that shows how an episode went: cos θ, tip height or x position."""
-    obs = torch.cat([episode["observation"][:1], episode["next", "observation"]])  # x_0..x_T
-    if task.env_id == "Pendulum-v1":
-        return obs[:, 0].numpy(), "cos θ (1 = upright)", 1.0
-    if task.env_id == "Acrobot-v1":
-        return task.tip_height(obs).numpy(), "tip height", task.goal_height
-    return obs[:, 0].numpy(), "x position (m)", None
-
-
-def summarize(task: Any, result: Any) -> dict[str, Any]:
-    episodes = [result.episode(i) for i in range(len(result.seeds))]
-    wins = [task.success(ep) for ep in episodes]
-    steps = [int(ep.batch_size[0]) for ep in episodes]
-    return result.summary() | {"success_rate": float(np.mean(wins)), "episode_steps": steps}
-
-
 def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     s, task = budget(args, env_id), get_task(env_id)
     fig_dir, model_dir = out / env_id / "figures", out / env_id / "models"
@@ -195,9 +174,8 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         path=path, num_workers=args.collect_workers, progress=args.progress,
     )  # fmt: skip
     seconds["collect"] = time.perf_counter() - t0
-    train_frac = 1.0 - args.val_fraction - args.test_fraction
-    fractions = (train_frac, args.val_fraction, args.test_fraction)
-    train_view, val_view, test_view = store.split(fractions, seed=args.seed)
+    val, test = args.val_fraction, args.test_fraction
+    train_view, val_view, test_view = store.split((1.0 - val - test, val, test), seed=args.seed)
 
     # 2-3. the transformer(s) and the ensemble, trained or reused from model_dir
     batch = max(1, args.batch_tokens // s.context_length)
@@ -213,13 +191,12 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     models, histories, checkpoints = {}, {}, {}
     for name, run_cfg in runs.items():
         torch.manual_seed(args.seed)  # the initial weights are part of the cache key
-        extra: dict[str, Any] = {}
         if name == "mlp_ensemble":
             members, hidden, layers = args.ensemble_members, args.mlp_hidden, args.mlp_layers
             model = MLPEnsemble(members, hidden=hidden, layers=layers, **dims)
-            extra = {"fit": lambda m, d, c, v: m.fit(d, c, v), "method": "bootstrap_ensemble"}
+            extra = {"fit": MLPEnsemble.fit, "method": "bootstrap_ensemble"}
         else:
-            model = TransformerWorldModel(wm_cfg)
+            model, extra = TransformerWorldModel(wm_cfg), {}
         t0 = time.perf_counter()
         model, info = train_or_load(
             model.to(args.device), train_view, run_cfg, model_dir, val_data=val_view, **extra
@@ -244,28 +221,22 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     seconds["evaluate"] = time.perf_counter() - t0
     report: dict[str, Any] = {
         "paper_reported_median": PAPER_MEDIAN[env_id],
-        "num_trajectories": s.num_trajectories,
         "num_test_trajectories": test_view.num_episodes,
-        "episode_steps": s.episode_steps,
-        "train_steps": s.train_steps,
+        **{k: getattr(s, k) for k in ("num_trajectories", "episode_steps", "train_steps")},
         "models": {},
         "checkpoints": checkpoints,
     }
     for name, r in results.items():
-        entry = {k: r[k] for k in METRIC_KEYS}
-        entry["params"] = sum(p.numel() for p in models[name].parameters())
-        if name in runs:
-            entry["train_seconds"] = seconds[f"train_{name}"]
-        report["models"][name] = entry
+        entry = {k: r[k] for k in METRIC_KEYS} | {"params": models[name].num_params()}
+        report["models"][name] = entry | (
+            {"train_seconds": seconds[f"train_{name}"]} if name in runs else {}
+        )
 
     # 5. the paper's figures, on the test trajectory with the median transformer error
     figures: list[Path] = []
     if args.plots:
-        per_traj = np.asarray(results["transformer"]["per_traj"])
-        pick = int(np.nanargmin(np.abs(per_traj - np.nanmedian(per_traj))))
-        rollouts = {k: paper_protocol(models[k], test_td[pick : pick + 1]) for k in runs}
-        true = rollouts["transformer"]["true"][0]
-        preds = {k: r["pred"][0] for k, r in rollouts.items()}
+        learned = {k: models[k] for k in runs}
+        pick, true, preds = median_trajectory(learned, test_td, results["transformer"]["per_traj"])
         sl1 = preds.pop("transformer_smooth_l1", None)
         title = f"{env_id}: open-loop prediction from x_0 vs truth (test trajectory {pick})"
         figures += plots.plot_open_loop_figures(
@@ -291,42 +262,35 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
 def closed_loop(args, s, task, model, cfg, train_view, val_view, fig_dir):
     """6. MPC through the learned transformer on the real env, against random actions, after
     ``s.refit_rounds`` plan-collect-refit rounds (which fine-tune ``model`` in place)."""
-    env_id = task.env_id
-    shaping = {"height_weight": s.height_weight} if s.height_weight else {}  # Acrobot only
-    plan_task = dataclasses.replace(task, **shaping)
+    env_id, plan_task = task.env_id, task
+    if s.height_weight:  # Acrobot: the planner sees a shaped reward, the real env scores
+        plan_task = dataclasses.replace(task, height_weight=s.height_weight)
     env = ModelBasedEnv(model, plan_task, device=args.device, real_context=s.real_context)
     settings = config_from(PLANNER_SETTINGS[s.planner], s, seed=args.seed)
     policy = make_planner(s.planner, env, **dataclasses.asdict(settings))
-    rounds: list[dict] = []
-    t0 = time.perf_counter()
+    rounds, seconds, t0 = [], {}, time.perf_counter()
     if s.refit_rounds:
-        # A writable store of the training episodes; the planner's episodes join it, tagged.
-        dims = train_view.obs_dim, train_view.action_dim
-        mem = EpisodeStore.in_memory(*dims, train_view.meta["identity"])
-        mem.extend(train_view.steps)
-        n = s.refit_episodes
+        n, steps = s.refit_episodes, s.refit_steps
         seeds = [[10_000 + r * n + e for e in range(n)] for r in range(s.refit_rounds)]
-        fine = dataclasses.replace(
-            cfg, steps=s.refit_steps, warmup_steps=min(50, s.refit_steps), lr=cfg.lr * 0.3,
-            seed=cfg.seed + 1,
-        )  # fmt: skip
+        fine = dataclasses.replace(cfg, steps=steps, warmup_steps=min(50, steps), lr=cfg.lr * 0.3,
+                                   seed=cfg.seed + 1)  # fmt: skip
+        # The planner's episodes join a writable copy of the training episodes, tagged.
         rounds = plan_collect_refit(
-            model, mem, policy, env_id, seeds, fine, share=0.5, val_data=val_view,
-            max_steps=s.max_steps, progress=args.progress,
+            model, train_view.to_memory(), policy, env_id, seeds, fine, share=0.5,
+            val_data=val_view, max_steps=s.max_steps, progress=args.progress,
         )  # fmt: skip
-    refit_seconds = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    seconds["refit"], t0 = time.perf_counter() - t0, time.perf_counter()
     learned = run_closed_loop(env_id, policy, s.seeds, s.max_steps, progress=args.progress)
-    learned_seconds = time.perf_counter() - t0
-    random_policy = RandomPolicy(task, seed=args.seed)
-    random = run_closed_loop(env_id, random_policy, s.seeds, s.max_steps, progress=False)
+    seconds["learned_episodes"] = time.perf_counter() - t0
+    rand = RandomPolicy(task, seed=args.seed)
+    random = run_closed_loop(env_id, rand, s.seeds, s.max_steps, progress=False)
     out = {
         "settings": dataclasses.asdict(s),
         "success": task.success_rule,
-        "learned": summarize(task, learned) | {"planner": policy.settings()},
-        "random": summarize(task, random),
+        "learned": learned.summary() | {"planner": policy.settings()},
+        "random": random.summary(),
         "refit_rounds": rounds,
-        "seconds": {"refit": refit_seconds, "learned_episodes": learned_seconds},
+        "seconds": seconds,
     }
     if not args.plots:
         return out, []
@@ -335,53 +299,32 @@ def closed_loop(args, s, task, model, cfg, train_view, val_view, fig_dir):
     figures = [plots.plot_returns(returns, fig_dir / "closed_loop_returns.png", title)]
     if rounds:
         per_round = {f"round {r['round']}": r["returns"] for r in rounds}
-        title = f"{env_id}: return of the episodes collected before each refit, then of the evaluation episodes"
-        path = fig_dir / "refit_rounds.png"
-        figures.append(plots.plot_returns(per_round | {"evaluation": learned.returns}, path, title))
-    signals: dict[str, list] = {}
-    for name, res in (("learned MPC", learned), ("random", random)):
-        traces = [progress_signal(task, res.episode(i)) for i in range(len(res.seeds))]
-        signals[name] = [y for y, _, _ in traces]
-    _, ylabel, goal = traces[0]
-    figures.append(plots.plot_signal(
-        signals, fig_dir / "closed_loop_episodes.png", ylabel=ylabel, dt=task.dt, goal=goal,
-        title=f"{env_id}: closed-loop episodes",
-    ))  # fmt: skip
+        per_round["evaluation"] = learned.returns
+        title = f"{env_id}: return before each refit, then of the evaluation episodes"
+        figures.append(plots.plot_returns(per_round, fig_dir / "refit_rounds.png", title))
+    results = {"learned MPC": learned, "random": random}
+    figures.append(plots.plot_progress(task, results, fig_dir / "closed_loop_episodes.png"))
     return out, figures
 
 
-def _json_safe(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
-def _fmt(x: Any) -> str:
-    return "–" if x is None else str(x) if isinstance(x, int) else f"{x:.3g}"
-
-
 def tables(report: dict) -> str:
-    row = lambda *cells: "| " + " | ".join(str(c) for c in cells) + " |"  # noqa: E731
-    lines = [
-        row("system", "model", "paper median (reported)", "paper median", "MSE@1", "MSE@10",
-            "MSE@30", "valid horizon"),
-        row(*["---"] * 8),
-    ]  # fmt: skip
-    for env_id, sysr in report["systems"].items():
-        for name, m in sysr["models"].items():
-            reported = _fmt(sysr["paper_reported_median"]) if name == "transformer" else ""
-            errors = [_fmt(m[k]) for k in ("paper_median", "mse_1", "mse_10", "mse_30")]
+    """The open-loop and closed-loop tables of ``report`` in Markdown."""
+    fmt = lambda x: "–" if x is None else str(x) if isinstance(x, int) else f"{x:.3g}"  # noqa: E731
+    row = lambda *cells: "| " + " | ".join(map(str, cells)) + " |"  # noqa: E731
+    head = ("system", "model", "paper median (reported)", "paper median", "MSE@1", "MSE@10",
+            "MSE@30", "valid horizon")  # fmt: skip
+    lines = [row(*head), row(*["---"] * 8)]
+    for env_id, r in report["systems"].items():
+        for name, m in r["models"].items():
+            reported = fmt(r["paper_reported_median"]) if name == "transformer" else ""
+            errors = [fmt(m[k]) for k in ("paper_median", "mse_1", "mse_10", "mse_30")]
             lines.append(row(env_id, name, reported, *errors, m["valid_horizon"]))
-    lines += ["", row("system", "controller", "mean return", "success rate", "ms/step", "episodes")]
-    lines.append(row(*["---"] * 6))
-    for env_id, sysr in report["systems"].items():
-        for name in ("learned", "random") if sysr.get("closed_loop") else ():
-            c = sysr["closed_loop"][name]
-            cells = f"{c['mean']:.1f}", f"{c['success_rate']:.2f}", _fmt(c["ms_per_step"])
+    head = ("system", "controller", "mean return", "success rate", "ms/step", "episodes")
+    lines += ["", row(*head), row(*["---"] * 6)]
+    for env_id, r in report["systems"].items():
+        for name in ("learned", "random") if "closed_loop" in r else ():
+            c = r["closed_loop"][name]
+            cells = f"{c['mean']:.1f}", f"{c['success_rate']:.2f}", fmt(c["ms_per_step"])
             lines.append(row(env_id, name, *cells, len(c["returns"])))
     return "\n".join(lines)
 
@@ -403,9 +346,9 @@ def main(args: Args) -> dict[str, Any]:
             print(f"{results_path} is not valid JSON; starting a new one")
     for env_id in env_ids:
         print(f"== {env_id}", flush=True)
-        report["systems"][env_id] = _json_safe(run_system(args, env_id, out))
+        report["systems"][env_id] = json_safe(run_system(args, env_id, out))
         report.update(threads=args.threads, device=args.device, torch=torch.__version__)
-        results_path.write_text(json.dumps(report, indent=1))
+        write_json(results_path, report)
     print(tables(report))
     print(f"results: {results_path}")
     return report

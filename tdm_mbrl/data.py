@@ -44,6 +44,7 @@ import datetime
 import hashlib
 import importlib.metadata
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -55,7 +56,15 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["MASK_KEY", "EpisodeStore", "fit_normalizer", "load_dataset", "split_episodes"]
+__all__ = [
+    "MASK_KEY",
+    "EpisodeStore",
+    "fit_normalizer",
+    "json_safe",
+    "load_dataset",
+    "split_episodes",
+    "write_json",
+]
 
 #: TorchRL's mask key: True on real steps of a window or a padded episode.
 MASK_KEY = ("collector", "mask")
@@ -88,11 +97,24 @@ def _versions() -> dict[str, str | None]:
     return out
 
 
-def write_json(path: Path, obj: Mapping) -> None:
-    """Write ``obj`` so that readers see either the old or the new file, never a partial one."""
+def json_safe(x: Any) -> Any:
+    """``x`` with every non-finite float replaced by ``None``, so it is strict JSON."""
+    if isinstance(x, Mapping):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def write_json(path: str | Path, obj: Mapping) -> None:
+    """Write ``obj`` as strict JSON (NaN/inf as ``null``) so that readers see either the old
+    or the new file, never a partial one."""
+    path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
+        json.dump(json_safe(obj), f, indent=1, allow_nan=False)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
@@ -313,6 +335,19 @@ class EpisodeStore:
     ) -> tuple[EpisodeStore, ...]:
         """Disjoint views by episode (:func:`split_episodes`): same seed, same split."""
         return tuple(self.subset(ids) for ids in split_episodes(self.num_episodes, fractions, seed))
+
+    def to_memory(self) -> EpisodeStore:
+        """A writable copy in RAM of this store or view: same episodes, order, tags and
+        identity (for a refit loop that adds episodes to a read-only dataset)."""
+        out = EpisodeStore.in_memory(
+            self.obs_dim, self.action_dim, self.meta["identity"], capacity=max(1, self.num_steps)
+        )
+        tags = self.tags
+        # extend() tags a whole call, so consecutive episodes with one tag go in together.
+        cuts = np.flatnonzero(np.diff(tags)) + 1
+        for ids in np.split(np.arange(self.num_episodes), cuts) if self.num_episodes else []:
+            out.extend(self.subset(ids).steps, tag=int(tags[ids[0]]))
+        return out
 
     def identity(self) -> dict:
         """What the store (or view) holds, for cache keys: its identity metadata and sizes."""

@@ -105,6 +105,10 @@ class DynamicsModel(nn.Module):
             return t.device
         return torch.device("cpu")
 
+    def num_params(self) -> int:
+        """Number of parameters (buffers such as a normalizer's statistics not counted)."""
+        return sum(p.numel() for p in self.parameters())
+
     def check_inputs(self, obs: Tensor, action: Tensor) -> None:
         """Raise a clear error on wrong trailing dimensions or non-finite inputs."""
         if obs.shape[-1] != self.obs_dim:

@@ -147,6 +147,22 @@ def paper_protocol(
     }
 
 
+def median_trajectory(
+    models: Mapping[str, DynamicsModel], test_td: TensorDictBase, per_traj: Sequence[float]
+) -> tuple[int, np.ndarray, dict[str, np.ndarray]]:
+    """The test trajectory whose error in ``per_traj`` (one model's :func:`paper_protocol`
+    ``per_traj``) is the median, for the paper's figures.
+
+    Returns its index, the true trajectory ``(T, O)`` and each model's open-loop prediction
+    of it from x_0 ``{name: (T, O)}``.
+    """
+    per_traj = np.asarray(per_traj, dtype=np.float64)
+    pick = int(np.nanargmin(np.abs(per_traj - np.nanmedian(per_traj))))
+    rollouts = {k: paper_protocol(m, test_td[pick : pick + 1]) for k, m in models.items()}
+    true = next(iter(rollouts.values()))["true"][0]
+    return pick, true, {k: r["pred"][0] for k, r in rollouts.items()}
+
+
 def sample_starts(
     test_td: TensorDictBase, num_starts: int, rollout_length: int, seed: int = 0
 ) -> tuple[Tensor, Tensor]:

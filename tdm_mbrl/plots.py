@@ -315,33 +315,30 @@ def plot_returns(
     return _save(fig, path)
 
 
-def plot_signal(
-    signals: Mapping[str, Sequence[ArrayLike]],
-    path: str | Path,
-    ylabel: str,
-    dt: float | None = None,
-    goal: float | None = None,
-    title: str | None = None,
+def plot_progress(
+    task: Any, results: Mapping[str, Any], path: str | Path, title: str | None = None
 ) -> Path:
-    """A scalar of the closed-loop state over time (e.g. tip height), every episode of each
-    controller drawn thin in the controller's colour.
+    """The task's progress signal (:meth:`~tdm_mbrl.envs.Task.progress`: cos θ, tip height or
+    x position) over every closed-loop episode, thin lines in one colour per controller, with
+    the task's goal (:attr:`~tdm_mbrl.envs.Task.progress_goal`) dotted.
 
     Args:
-        signals: ``{controller: [(T_e,) per episode]}``; episodes may differ in length.
-        goal: a horizontal line (e.g. Acrobot's goal height).
+        task: the :class:`~tdm_mbrl.envs.Task` the episodes ran on.
+        results: ``{controller: ClosedLoopResult}`` (anything with ``seeds`` and ``episode(i)``);
+            episodes may differ in length.
     """
     fig, ax = plt.subplots(figsize=(8, 4))
-    for k, (name, episodes) in enumerate(signals.items()):
-        color = f"C{k}"
-        for j, y in enumerate(episodes):
-            y = _np(y).ravel()
-            time, xlabel = _time_axis(y.size, dt, start=0)
-            ax.plot(time, y, color=color, lw=1, alpha=0.7, label=name if j == 0 else None)
+    for k, (name, res) in enumerate(results.items()):
+        for i in range(len(res.seeds)):
+            y = _np(task.progress(res.episode(i))).ravel()  # x_0..x_T
+            time, _ = _time_axis(y.size, task.dt, start=0)
+            ax.plot(time, y, color=f"C{k}", lw=1, alpha=0.7, label=name if i == 0 else None)
+    goal = task.progress_goal
     if goal is not None:
         ax.axhline(goal, color="black", ls=":", lw=1, label=f"goal {goal:g}")
-    ax.set_xlabel(xlabel if signals else "step")
-    ax.set_ylabel(ylabel)
-    ax.set_title(title or "closed-loop episodes")
+    ax.set_xlabel(_time_axis(1, task.dt)[1])
+    ax.set_ylabel(task.progress_label)
+    ax.set_title(title or f"{task.env_id}: closed-loop episodes")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)

@@ -252,9 +252,6 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         elif isinstance(module, nn.Embedding):
             nn.init.normal_(module.weight, mean=0.0, std=0.02)
 
-    def num_params(self) -> int:
-        return sum(p.numel() for p in self.parameters())
-
     # ------------------------------------------------------------------ tokens
     def _tokens(self, obs: Tensor, action: Tensor, step_pos: Tensor) -> Tensor:
         """Token embeddings ``(B, T * tokens_per_step, D)`` from raw (obs, action)."""

@@ -84,6 +84,26 @@ def test_result_shapes_and_summary():
     assert s["min"] == pytest.approx(res.returns.min())
     assert s["ms_per_step"] == pytest.approx(np.median(np.concatenate(res.latencies_ms)))
     assert s["returns"] == pytest.approx(res.returns.tolist())
+    assert s["episode_steps"] == [7] * 4
+    assert s["success_rate"] == 0.0  # 7 steps from a random start: never upright at the end
+
+
+def test_success_rate_follows_the_task_rule():
+    # Two 25-step episodes: one held upright (cos θ = 1), one hanging (cos θ = -1).
+    obs = torch.tensor([[1.0, 0.0, 0.0]] * 25 + [[-1.0, 0.0, 0.0]] * 25)
+    episodes = TensorDict(
+        {
+            "observation": obs,
+            "action": torch.zeros(50, 1),
+            ("next", "observation"): obs,
+            ("next", "reward"): torch.zeros(50, 1),
+            "episode": torch.arange(2).repeat_interleave(25),
+        },
+        batch_size=[50],
+    )
+    res = ClosedLoopResult(ENV, np.array([3, 4]), np.zeros(2), [np.ones(25)] * 2, episodes=episodes)
+    assert res.summary()["success_rate"] == 0.5 and res.summary()["episode_steps"] == [25, 25]
+    assert get_task(ENV).progress(res.episode(0)).tolist() == [1.0] * 26  # cos θ of x_0..x_T
 
 
 def test_random_policy_matches_a_manual_loop():

@@ -9,7 +9,15 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from tdm_mbrl.data import MASK_KEY, EpisodeStore, fit_normalizer, load_dataset, split_episodes
+from tdm_mbrl.data import (
+    MASK_KEY,
+    EpisodeStore,
+    fit_normalizer,
+    json_safe,
+    load_dataset,
+    split_episodes,
+    write_json,
+)
 from tdm_mbrl.envs import collect
 from tdm_mbrl.normalizer import Normalizer
 
@@ -168,3 +176,31 @@ def test_load_dataset_refuses_an_incomplete_collection(tmp_path):
     store.extend(steps([4, 4], obs_dim=3))
     with pytest.raises(ValueError, match="incomplete: 2 of 3"):
         load_dataset(path)
+
+
+def test_to_memory_copies_a_view_with_its_tags_and_leaves_the_source_alone():
+    store = EpisodeStore.in_memory(2, 1)
+    store.extend(steps([3, 5]))
+    store.extend(steps([2, 4], offset=100.0), tag=1)
+    store.extend(steps([6], offset=200.0))
+    view = store.subset([4, 2, 0, 3])  # tags 0, 1, 0, 1
+    copy = view.to_memory()
+    assert copy.writable and copy.num_episodes == 4
+    assert copy.tags.tolist() == [0, 1, 0, 1] and copy.lengths.tolist() == [6, 2, 3, 4]
+    a, b = view.steps, copy.steps
+    assert torch.equal(a["observation"], b["observation"]) and torch.equal(a["step"], b["step"])
+    assert b["episode"].tolist() == [0] * 6 + [1] * 2 + [2] * 3 + [3] * 4
+    copy.extend(steps([7]), tag=1)
+    assert copy.num_episodes == 5 and store.num_episodes == 5 and view.num_episodes == 4
+    assert copy.meta["identity"] == store.meta["identity"]
+
+
+def test_write_json_is_strict_json_and_replaces_atomically(tmp_path):
+    report = {"a": [1.0, float("nan")], "b": {"c": float("inf")}, "d": (2, "x")}
+    assert json_safe(report) == {"a": [1.0, None], "b": {"c": None}, "d": [2, "x"]}
+    path = tmp_path / "r.json"
+    write_json(path, report)
+    text = path.read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == json_safe(report)
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]  # no temporary file left

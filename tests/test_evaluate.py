@@ -14,6 +14,7 @@ from tdm_mbrl.evaluate import (
     data_obs_var,
     evaluate_models,
     horizon_errors,
+    median_trajectory,
     paper_protocol,
     sample_starts,
     valid_horizon,
@@ -209,6 +210,18 @@ def test_plots_write_png(tmp_path):
         assert p.exists() and p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="shape"):
         plots.plot_trajectory(true, true[:10], tmp_path / "bad.png")
+
+
+def test_median_trajectory_picks_the_median_error_and_rolls_every_model_out():
+    td = pendulum_dataset(n=5, t=30)
+    models = {"zero_delta": ZeroDeltaModel(3, 1), "constant": ConstantModel.fit(td)}
+    per_traj = np.array([0.3, 5.0, 0.1, 2.0, 9.0])  # median 2.0: trajectory 3
+    pick, true, preds = median_trajectory(models, td, per_traj)
+    assert pick == 3
+    torch.testing.assert_close(torch.as_tensor(true), td[3]["next", "observation"])
+    one = paper_protocol(models["constant"], td[3:4])
+    np.testing.assert_allclose(preds["constant"], one["pred"][0])
+    assert set(preds) == set(models) and preds["zero_delta"].shape == (30, 3)
 
 
 def test_open_loop_benchmark_smoke(tmp_path):

@@ -81,3 +81,31 @@ def test_obs_names_of_the_wrong_length_are_refused(tmp_path):
 
 def test_obs_names_table_is_gone():
     assert not hasattr(plots, "OBS_NAMES")  # names live on the Task: task.obs_names
+
+
+def test_plot_progress_draws_the_task_signal_of_every_episode(tmp_path, monkeypatch):
+    from tdm_mbrl.controllers import RandomPolicy, run_closed_loop
+
+    task = get_task("Acrobot-v1")
+    res = run_closed_loop(task.env_id, RandomPolicy(task, seed=0), "0-1", 6, progress=False)
+    drawn: list = []
+    close = plt.close
+
+    def record_then_close(fig):
+        ax = fig.axes[0]
+        drawn.append((ax.get_ylabel(), [line.get_ydata() for line in ax.get_lines()]))
+        close(fig)
+
+    monkeypatch.setattr(plots.plt, "close", record_then_close)
+    path = plots.plot_progress(task, {"random": res}, tmp_path / "p.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    ((ylabel, lines),) = drawn
+    assert ylabel == "tip height" and len(lines) == 3  # two episodes and the goal line
+    np.testing.assert_allclose(lines[0], task.tip_height(task_states(res.episode(0))).numpy())
+    assert set(lines[2]) == {task.goal_height}
+
+
+def task_states(episode):
+    import torch
+
+    return torch.cat([episode["observation"][:1], episode["next", "observation"]])
