@@ -177,6 +177,8 @@ class EpisodeStore:
         self._num_episodes = num_episodes
         self.writable = writable
         self._subset: np.ndarray | None = None  # episode ids of a view, see subset()
+        self._files: dict[str, _RowFile] = {}  # pread readers of a read-only store, shared
+        self._window_index: tuple | None = None  # see sample_windows
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -328,6 +330,7 @@ class EpisodeStore:
             writable=False,
         )
         view._subset = ids if self._subset is None else self._subset[ids]
+        view._files = self._files
         return view
 
     def split(
@@ -382,12 +385,28 @@ class EpisodeStore:
             [np.arange(s, s + n) for s, n in zip(self.starts, self.lengths, strict=True)]
         )
 
-    def _steps(self, index: Any) -> TensorDict:
-        out = TensorDict(batch_size=[])
+    def _steps(self, index: Any, keys: Sequence[Any] | None = None) -> TensorDict:
+        """Steps ``index`` (a slice: memory-mapped; an index array: read into memory)."""
+        out, rows = TensorDict(batch_size=[]), 0
         for key, stem, _, _ in _STEP_KEYS:
-            out.set(key, torch.from_numpy(np.asarray(self._arrays[stem][index])))
-        out.batch_size = out.get("episode").shape[:1]
+            if keys is not None and key not in keys:
+                continue
+            if isinstance(index, np.ndarray) and not self.writable and self.path is not None:
+                # Read with pread, not through the mapping: pages a read touches stay in the
+                # OS page cache instead of this process's memory, so training memory does not
+                # grow with the dataset however many windows it draws.
+                value = self._row_file(stem).gather(index)
+            else:
+                value = np.asarray(self._arrays[stem][index])
+            out.set(key, torch.from_numpy(value))
+            rows = value.shape[0]
+        out.batch_size = [rows]
         return out
+
+    def _row_file(self, stem: str) -> _RowFile:
+        if stem not in self._files:
+            self._files[stem] = _RowFile(self._arrays[stem])
+        return self._files[stem]
 
     def episodes(self, ids: Sequence[int] | np.ndarray | None = None) -> TensorDict:
         """Episodes ``ids`` (default: all) as a padded ``[n, T_max]`` TensorDict in memory.
@@ -422,6 +441,8 @@ class EpisodeStore:
         generator: torch.Generator,
         episodes: np.ndarray | None = None,
         tag_weights: Mapping[int, float] | None = None,
+        keys: Sequence[Any] | None = None,
+        shard: tuple[int, int] | None = None,
     ) -> TensorDict:
         """``batch_size`` windows ``[B, length]`` of consecutive steps, each inside one episode.
 
@@ -429,7 +450,43 @@ class EpisodeStore:
         all), each episode weighted by ``tag_weights[tag]`` (default 1): the mixing weight of
         random and on-policy data. An episode shorter than ``length`` gives a window padded on
         the left with :data:`MASK_KEY` False (the model sees the start of that episode).
+
+        ``keys`` limits the keys read (default: all). ``shard=(rank, world)`` draws the same
+        ``batch_size`` windows as without it but reads and returns only this rank's contiguous
+        ``batch_size // world`` of them, so data-parallel ranks together see one global batch.
+        A read-only store on disk reads windows with ``pread``, so memory does not grow with
+        the dataset.
         """
+        cdf, starts_per, ep_start, ep_len = self._index(length, episodes, tag_weights)
+        u = torch.rand(batch_size, generator=generator, dtype=torch.float64)
+        pick = torch.searchsorted(cdf, u).clamp_max(len(cdf) - 1).numpy()  # (B,)
+        off = torch.rand(batch_size, generator=generator, dtype=torch.float64).numpy()
+        if shard is not None:
+            rank, world = shard
+            if batch_size % world or not 0 <= rank < world:
+                raise ValueError(f"batch_size {batch_size} does not split into {world} shards")
+            part = slice(rank * batch_size // world, (rank + 1) * batch_size // world)
+            pick, off, batch_size = pick[part], off[part], batch_size // world
+        off = (off * starts_per[pick]).astype(np.int64)
+        start, lens = ep_start[pick], ep_len[pick]
+        first = start + off - np.maximum(length - lens, 0)  # left padding
+        rows = first[:, None] + np.arange(length)[None, :]  # (B, L)
+        mask = rows >= start[:, None]
+        rows = np.maximum(rows, start[:, None])
+        td = self._steps(rows.reshape(-1), keys).reshape(batch_size, length)
+        td.set(MASK_KEY, torch.from_numpy(mask))
+        return td
+
+    def _index(
+        self, length: int, episodes: np.ndarray | None, tag_weights: Mapping[int, float] | None
+    ) -> tuple[torch.Tensor, np.ndarray, np.ndarray, np.ndarray]:
+        """The sampling CDF over the episodes, and each one's number of window starts, first
+        row and length; cached for the whole store or view, so that a training step costs
+        O(batch), not O(episodes)."""
+        weights = tuple(sorted((tag_weights or {}).items()))
+        key = (length, weights, self.num_episodes)
+        if episodes is None and self._window_index is not None and self._window_index[0] == key:
+            return self._window_index[1]
         ids = np.arange(self.num_episodes) if episodes is None else np.asarray(episodes)
         if ids.size == 0:
             raise ValueError("no episodes to sample windows from")
@@ -441,20 +498,10 @@ class EpisodeStore:
         if not weight.sum() > 0:
             raise ValueError("the sampling weights of every episode are zero")
         cdf = torch.from_numpy(np.cumsum(weight) / weight.sum())
-        u = torch.rand(batch_size, generator=generator, dtype=torch.float64)
-        pick = torch.searchsorted(cdf, u).clamp_max(len(ids) - 1).numpy()  # (B,)
-        off = (
-            torch.rand(batch_size, generator=generator, dtype=torch.float64).numpy()
-            * starts_per[pick]
-        ).astype(np.int64)
-        lens = lengths[pick]
-        first = self.starts[ids[pick]] + off - np.maximum(length - lens, 0)  # left padding
-        rows = first[:, None] + np.arange(length)[None, :]  # (B, L)
-        mask = rows >= self.starts[ids[pick]][:, None]
-        rows = np.maximum(rows, self.starts[ids[pick]][:, None])
-        td = self._steps(rows.reshape(-1)).reshape(batch_size, length)
-        td.set(MASK_KEY, torch.from_numpy(mask))
-        return td
+        out = cdf, starts_per, self.starts[ids], lengths
+        if episodes is None:
+            self._window_index = (key, out)
+        return out
 
     def replay_buffer(self, slice_len: int, batch_size: int, **sampler_kwargs: Any):
         """A TorchRL ``ReplayBuffer`` over the stored steps, sampling with
@@ -574,6 +621,41 @@ class EpisodeStore:
                 group[name] = grown
 
 
+class _RowFile:
+    """Rows of one ``.npy`` file read with ``os.pread``: nothing is mapped into memory."""
+
+    def __init__(self, arr: np.memmap) -> None:
+        self.filename, self.offset = arr.filename, int(arr.offset)
+        self.dtype, self.trailing = arr.dtype, arr.shape[1:]
+        self.row_bytes = self.dtype.itemsize * int(np.prod(self.trailing, dtype=np.int64))
+        self.fd = os.open(self.filename, os.O_RDONLY)
+
+    def __del__(self) -> None:
+        fd = getattr(self, "fd", None)
+        if fd is not None:
+            os.close(fd)
+
+    def gather(self, rows: np.ndarray) -> np.ndarray:
+        """``rows`` (any shape) of the file. Runs of rows that each step by 0 or 1 (windows,
+        episodes) are read as one contiguous span each."""
+        flat = rows.reshape(-1).astype(np.int64, copy=False)
+        out = np.empty((flat.size, *self.trailing), self.dtype)
+        if flat.size:
+            step = np.diff(flat)
+            cuts = np.flatnonzero((step < 0) | (step > 1)) + 1
+            bounds = np.concatenate([[0], cuts, [flat.size]])
+            for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+                lo, hi = int(flat[a]), int(flat[b - 1]) + 1
+                buf = os.pread(
+                    self.fd, (hi - lo) * self.row_bytes, self.offset + lo * self.row_bytes
+                )
+                if len(buf) != (hi - lo) * self.row_bytes:
+                    raise ValueError(f"episode store is corrupt: {self.filename} is truncated")
+                span = np.frombuffer(buf, self.dtype).reshape(hi - lo, *self.trailing)
+                out[a:b] = span[flat[a:b] - lo]
+        return out.reshape(*rows.shape, *self.trailing)
+
+
 def _allocate(root: Path, meta: dict, capacity: int, max_episodes: int) -> None:
     (root / "steps").mkdir()
     (root / "episodes").mkdir()
@@ -683,7 +765,7 @@ def fit_normalizer(store: EpisodeStore, episodes: np.ndarray | None = None, eps:
     block = 1 << 18
     rows = store.subset(ids)._rows()
     for i in range(0, rows.size, block):
-        td = store._steps(rows[i : i + block])
+        td = store._steps(rows[i : i + block], ("observation", "action", ("next", "observation")))
         obs, nxt = td.get("observation").double(), td.get(("next", "observation")).double()
         for name, x in (("obs", obs), ("act", td.get("action").double()), ("delta", nxt - obs)):
             if not bool(torch.isfinite(x).all()):

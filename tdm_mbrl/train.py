@@ -13,6 +13,7 @@ import torch
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
+from tdm_mbrl import distributed
 from tdm_mbrl.data import EpisodeStore, fit_normalizer
 from tdm_mbrl.dynamics import DynamicsModel, load_checkpoint
 from tdm_mbrl.loss import WorldModelLoss, check_loss
@@ -80,6 +81,10 @@ def _slice_len(buffer: Any) -> int:
     return int(slice_len)
 
 
+#: What a training window needs from the store (the mask is added by the sampler).
+_TRAIN_KEYS = ("observation", "action", ("next", "observation"))
+
+
 class _Windows:
     """Training windows ``[B, L]`` from an :class:`EpisodeStore` or a TorchRL ``ReplayBuffer``."""
 
@@ -100,13 +105,30 @@ class _Windows:
                 f"window is {length} steps"
             )
 
-    def sample(self, batch_size: int, generator: torch.Generator) -> TensorDictBase:
+    def sample(
+        self, batch_size: int, generator: torch.Generator, shard: tuple[int, int] | None = None
+    ) -> TensorDictBase:
         if isinstance(self.data, EpisodeStore):
             return self.data.sample_windows(
-                batch_size, self.length, generator, tag_weights=self.cfg.tag_weights
+                batch_size,
+                self.length,
+                generator,
+                tag_weights=self.cfg.tag_weights,
+                keys=_TRAIN_KEYS,
+                shard=shard,
             )
-        # The buffer's own sampler draws (its batch size, in steps); windows follow.
+        # The buffer's own sampler draws (its batch size, in steps); windows follow. Under
+        # DDP each rank's buffer samples on its own.
         return self.data.sample().reshape(-1, self.length)
+
+
+def _global_mean(loss: torch.Tensor, world: int) -> float:
+    """The loss averaged over ranks (the global batch's loss), as a float on every rank."""
+    if world > 1:
+        loss = loss.clone()
+        torch.distributed.all_reduce(loss)
+        loss /= world
+    return loss.item()
 
 
 def train_world_model(
@@ -136,6 +158,13 @@ def train_world_model(
     The model keeps the weights of the last step (``cfg.keep="last"``) or is given back the
     weights of the best validation loss (``cfg.keep="best"``); ``history["kept"]`` says which.
     It stays on its device unless ``cfg.device`` names one.
+
+    Under ``torchrun`` (a process group from :func:`tdm_mbrl.distributed.init_from_env`) the
+    loss is wrapped in ``DistributedDataParallel``. ``batch_size`` is the global batch: every
+    rank draws the same window positions from the store and reads its own
+    ``batch_size / world_size`` of them, so N ranks take the steps of one process (exactly
+    where windows are unpadded; a rank's loss is the mean over its own real steps). Rank 0
+    alone shows progress, logs and writes checkpoints; every rank returns the same weights.
     """
     cfg = cfg or TrainConfig()
     check_loss(cfg.loss)
@@ -161,6 +190,11 @@ def train_world_model(
     elif val_data is None:
         val_data = data
 
+    rank, world = distributed.rank(), distributed.world_size()
+    main = rank == 0
+    if world > 1 and cfg.batch_size % world:
+        raise ValueError(f"batch_size {cfg.batch_size} must be a multiple of the {world} ranks")
+    shard = (rank, world) if world > 1 else None
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     if cfg.device is not None:
@@ -201,13 +235,21 @@ def train_world_model(
         gen.set_state(train_state["generator"])
         step = int(train_state["step"])
         history = train_state["history"]
+    step_loss = loss_fn
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        # DDP wraps the loss module (its forward runs the model), so gradients are averaged
+        # over ranks during backward; it also starts every rank from rank 0's weights.
+        ids = [device.index] if device.type == "cuda" else None
+        step_loss = DistributedDataParallel(loss_fn, device_ids=ids)
     logger = None
-    if cfg.log_dir:
+    if cfg.log_dir and main:
         from torchrl.record.loggers import CSVLogger
 
         logger = CSVLogger(exp_name="train", log_dir=cfg.log_dir)
         logger.log_hparams({k: str(v) for k, v in asdict(cfg).items()})
-    if ckpt_dir:
+    if ckpt_dir and main:
         ckpt_dir.mkdir(parents=True, exist_ok=True)
 
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
@@ -224,14 +266,18 @@ def train_world_model(
     tokens = 0
     model.train()
     bar = tqdm(
-        total=cfg.steps, initial=step, disable=not cfg.progress, desc="train", dynamic_ncols=True
+        total=cfg.steps,
+        initial=step,
+        disable=not (cfg.progress and main),
+        desc="train",
+        dynamic_ncols=True,
     )
     while step < cfg.steps:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, cfg)
-        batch = train_windows.sample(cfg.batch_size, gen).to(device)
+        batch = train_windows.sample(cfg.batch_size, gen, shard).to(device)
         with autocast:
-            losses = loss_fn(batch)
+            losses = step_loss(batch)
             loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -239,8 +285,8 @@ def train_world_model(
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         optimizer.step()
         step += 1
-        tokens += batch.numel()
-        loss_value = loss.item()
+        tokens += batch.numel() * world
+        loss_value = _global_mean(loss.detach(), world)
         if not math.isfinite(loss_value):
             raise FloatingPointError(f"training loss became {loss_value} at step {step}; lower lr")
         history["train_loss"].append((step, loss_value))
@@ -257,9 +303,9 @@ def train_world_model(
                 history["best_val"], history["best_step"] = val, step
                 if cfg.keep == "best":
                     best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-                if ckpt_dir:
+                if ckpt_dir and main:
                     model.save(ckpt_dir / "best.pt", step=step, val_loss=val)
-            if ckpt_dir:
+            if ckpt_dir and main:
                 train_state = {
                     "optimizer": optimizer.state_dict(),
                     "generator": gen.get_state(),
@@ -267,6 +313,7 @@ def train_world_model(
                     "history": history,
                 }
                 model.save(last_path, train_state=train_state, step=step)
+            distributed.barrier()  # no rank runs ahead of a checkpoint it could resume from
     bar.close()
     if best_state is not None:
         model.load_state_dict(best_state)

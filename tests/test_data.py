@@ -204,3 +204,23 @@ def test_write_json_is_strict_json_and_replaces_atomically(tmp_path):
     assert "NaN" not in text and "Infinity" not in text
     assert json.loads(text) == json_safe(report)
     assert [p.name for p in tmp_path.iterdir()] == ["r.json"]  # no temporary file left
+
+
+def test_on_disk_windows_read_with_pread_equal_the_in_memory_ones(tmp_path):
+    disk = EpisodeStore.create(tmp_path / "s", 2, 1)
+    disk.extend(steps([3, 40, 12, 9]))
+    disk.extend(steps([25], offset=500.0), tag=1)
+    ro = EpisodeStore.open(tmp_path / "s")
+    assert not ro.writable
+    mem = ro.to_memory()
+    weights = {0: 1.0, 1: 4.0}
+    a = ro.sample_windows(300, 10, torch.Generator().manual_seed(3), tag_weights=weights)
+    b = mem.sample_windows(300, 10, torch.Generator().manual_seed(3), tag_weights=weights)
+    assert (a == b).all()
+    view = ro.split((0.6, 0.4), seed=1)[0]
+    flat, copy = view.steps, view.to_memory().steps  # the copy renumbers episodes 0..n-1
+    for key in ("observation", "action", ("next", "observation"), "step", ("next", "reward")):
+        assert torch.equal(flat[key], copy[key]), key
+    # Only the keys asked for are read.
+    c = ro.sample_windows(4, 10, torch.Generator(), keys=("observation",))
+    assert set(c.keys(True, True)) == {"observation", MASK_KEY}

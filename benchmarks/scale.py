@@ -1,0 +1,185 @@
+"""Paper scale on one machine: collect 100k trajectories, train from the on-disk store with
+memory that does not grow with it, and data-parallel training with 2 gloo ranks.
+
+1. ``collect`` 100k random-action Pendulum-v1 trajectories of 200 steps (and a 1k set) to
+   disk; reused when already there (``collect`` resumes).
+2. Train the paper-size transformer for ``--steps`` steps on each set, each in a fresh
+   process: steps/s and the process's peak RSS (``ru_maxrss``). Windows are read from the
+   store with ``pread``, so the ratio of the two peaks should stay near 1.
+3. Tokens/s of ``train_world_model`` under DDP: 2 gloo ranks with 1 thread each against 1
+   process with 2 threads (both use both cores), same model, global batch and data.
+
+    python benchmarks/scale.py                                  # ~10 minutes on 2 cores
+    python benchmarks/scale.py --num-trajectories 2000 --small 200 --steps 20   # smoke
+
+The last stdout line is one JSON object: {"collect_s", "train_steps_per_s", "peak_rss_mb":
+{"large", "small", "ratio"}, "ddp_speedup", "ddp_tokens_per_s": {"1", "2"}, ...}.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.multiprocessing as mp
+
+from tdm_mbrl.args import config_from, parse_args
+from tdm_mbrl.data import EpisodeStore, write_json
+from tdm_mbrl.envs import collect
+from tdm_mbrl.train import TrainConfig, train_world_model
+from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+
+
+@dataclass
+class Args:
+    env: str = "Pendulum-v1"
+    """gymnasium id"""
+    num_trajectories: int = 100_000
+    """trajectories of the large set"""
+    small: int = 1000
+    """trajectories of the small set (peak-RSS reference)"""
+    horizon: int = 200
+    """steps per trajectory"""
+    steps: int = 300
+    """training steps per RSS/throughput measurement"""
+    ddp_steps: int = 100
+    """training steps per DDP measurement"""
+    batch_size: int = 64
+    """global windows per step"""
+    context_length: int = 16
+    n_layer: int = 3
+    n_head: int = 4
+    n_embd: int = 128
+    threads: int = 2
+    """torch threads of the single-process runs (each DDP rank gets threads // 2)"""
+    collect_workers: int = 2
+    out_dir: str = "outputs/scale"
+    """datasets go here"""
+    child: str = ""
+    """internal: train on this store in this process and print one JSON line"""
+
+
+def model_for(args: Args) -> TransformerWorldModel:
+    torch.manual_seed(0)
+    return TransformerWorldModel(config_from(WorldModelConfig, args, obs_dim=3, action_dim=1))
+
+
+def train_cfg(args: Args, steps: int) -> TrainConfig:
+    return TrainConfig(
+        steps=steps, batch_size=args.batch_size, val_every=steps, val_windows=256, progress=False
+    )
+
+
+def train_child(args: Args) -> dict:
+    """One training run in this (fresh) process: throughput and peak RSS."""
+    torch.set_num_threads(args.threads)
+    store = EpisodeStore.open(args.child)
+    train, val = store.split((0.95, 0.05), seed=0)
+    model = model_for(args)
+    t0 = time.perf_counter()
+    history = train_world_model(model, train, train_cfg(args, args.steps), val_data=val)
+    seconds = time.perf_counter() - t0  # includes fitting the normalizer on every step
+    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    return {
+        "episodes": store.num_episodes,
+        "steps_per_s": args.steps / history["seconds"],
+        "seconds_with_normalizer_fit": seconds,
+        "peak_rss_mb": peak_kb / 1024,
+    }
+
+
+def measure(args: Args, path: Path) -> dict:
+    cmd = [sys.executable, __file__, "--child", str(path), "--steps", str(args.steps)]
+    for name in ("batch_size", "context_length", "n_layer", "n_head", "n_embd", "threads"):
+        cmd += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if proc.returncode:
+        raise RuntimeError(f"training child failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _ddp_rank(rank: int, world: int, port: int, args: Args, path: str, out: str) -> None:
+    os.environ.update(
+        RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
+    )
+    from tdm_mbrl import distributed
+
+    torch.set_num_threads(max(1, args.threads // world))
+    distributed.init_from_env(backend="gloo")
+    try:
+        store = EpisodeStore.open(path)
+        history = train_world_model(
+            model_for(args), store, train_cfg(args, args.ddp_steps), val_data=store
+        )
+        if rank == 0:
+            write_json(Path(out), {"tokens_per_s": history["tokens_per_s"]})
+    finally:
+        distributed.cleanup()
+
+
+def ddp_tokens_per_s(args: Args, path: Path, world: int) -> float:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = Path(args.out_dir) / f"ddp_{world}.json"
+    mp.start_processes(
+        _ddp_rank, args=(world, port, args, str(path), str(out)), nprocs=world,
+        start_method="spawn", join=True,
+    )  # fmt: skip
+    return json.loads(out.read_text())["tokens_per_s"]
+
+
+def main(args: Args) -> dict:
+    torch.set_num_threads(args.threads)
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    collect_s, collected = {}, {}
+    for name, n in (("large", args.num_trajectories), ("small", args.small)):
+        paths[name] = out / f"{args.env}_n{n}_T{args.horizon}"
+        had = EpisodeStore.open(paths[name]).num_episodes if paths[name].exists() else 0
+        t0 = time.perf_counter()
+        collect(
+            args.env, n, horizon=args.horizon, seed=0, path=paths[name],
+            num_workers=args.collect_workers,
+        )  # fmt: skip
+        collect_s[name] = time.perf_counter() - t0
+        collected[name] = n - had
+    large, small = measure(args, paths["large"]), measure(args, paths["small"])
+    ddp = {str(w): ddp_tokens_per_s(args, paths["small"], w) for w in (1, 2)}
+    bytes_on_disk = sum(f.stat().st_size for f in paths["large"].rglob("*.npy"))
+    return {
+        "env": args.env,
+        "threads": args.threads,
+        "num_trajectories": args.num_trajectories,
+        "horizon": args.horizon,
+        "store_gb": bytes_on_disk / 1e9,
+        "collect_s": collect_s["large"],
+        "collected_trajectories": collected["large"],  # fewer than asked: resumed or reused
+        "train_steps_per_s": large["steps_per_s"],
+        "train": {"large": large, "small": small},
+        "peak_rss_mb": {
+            "large": large["peak_rss_mb"],
+            "small": small["peak_rss_mb"],
+            "ratio": large["peak_rss_mb"] / small["peak_rss_mb"],
+            "compares": f"training on {args.num_trajectories} against {args.small} trajectories",
+        },
+        "ddp_tokens_per_s": ddp,
+        "ddp_speedup": ddp["2"] / ddp["1"],
+        "ddp_compares": f"2 gloo ranks x {max(1, args.threads // 2)} thread against "
+        f"1 process x {args.threads} threads, global batch {args.batch_size}",
+        "args": asdict(args),
+    }
+
+
+if __name__ == "__main__":
+    cli = parse_args(Args, description=__doc__.splitlines()[0])
+    print(json.dumps(train_child(cli) if cli.child else main(cli)))
