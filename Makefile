@@ -1,14 +1,24 @@
 # The two set-up commands of the README. Each one creates .venv and installs the project
-# (CPU build of torch, pinned) the first time it runs.
+# (pinned versions) the first time it runs.
+#
+# TORCH_INDEX: a wheel index to install torch from before the project, e.g. PyTorch's CPU
+# index, https://download.pytorch.org/whl/cpu, so that a CPU-only Linux machine does not
+# download the default (CUDA) build. Empty: pip's own index resolves torch==2.13.0.
 PYTHON ?= python3
+TORCH_INDEX ?=
 VENV := .venv
 BIN := $(VENV)/bin
 
 .PHONY: run test lint slow
 
 $(BIN)/.installed: pyproject.toml
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "tdm-mbrl needs Python 3.11 or newer (mujoco 4.0 does); this is " + sys.version.split()[0] + ": run make PYTHON=python3.11 ...")'
+	@$(PYTHON) -c 'import ensurepip, venv' 2>/dev/null || { echo "$(PYTHON) has no venv/ensurepip module: on Debian/Ubuntu, apt install python3-venv"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
+ifneq ($(TORCH_INDEX),)
+	$(BIN)/python -m pip install --quiet --index-url $(TORCH_INDEX) torch==2.13.0
+endif
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	touch $@
 
