@@ -87,10 +87,19 @@ def train_child(args: Args) -> dict:
     t0 = time.perf_counter()
     history = train_world_model(model, train, train_cfg(args, args.steps), val_data=val)
     seconds = time.perf_counter() - t0  # includes fitting the normalizer on every step
+    # What reading the windows costs per step, alone: the case for a prefetch thread.
+    gen, n = torch.Generator().manual_seed(1), 200
+    keys = ("observation", "action", ("next", "observation"))
+    t1 = time.perf_counter()
+    for _ in range(n):
+        train.sample_windows(args.batch_size, args.context_length, gen, keys=keys)
+    sample_ms = (time.perf_counter() - t1) / n * 1e3
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
     return {
         "episodes": store.num_episodes,
         "steps_per_s": args.steps / history["seconds"],
+        "sample_ms_per_batch": sample_ms,
+        "step_ms": history["seconds"] / args.steps * 1e3,
         "seconds_with_normalizer_fit": seconds,
         "peak_rss_mb": peak_kb / 1024,
     }

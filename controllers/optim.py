@@ -220,7 +220,8 @@ class MPPIOptimizer(_SamplingOptimizer):
     Each iteration samples ``num_samples`` action sequences around the mean plan (the mean
     itself is one of them), clamps them to the bounds, and replaces the mean by their
     softmax-weighted average, ``w = softmax((R - max R) / temperature)``. The result always lies
-    within the bounds, since it is a convex combination of clamped samples.
+    within the bounds: it is a convex combination of clamped samples, clamped once more against
+    float32 rounding.
 
     Args:
         action_dim: action dimension A.
@@ -252,6 +253,11 @@ class MPPIOptimizer(_SamplingOptimizer):
             weights = torch.softmax((returns - returns.max()) / self.temperature, dim=0)
             new_mean = (weights @ flat).view_as(self._mean)  # (H, A)
             self._mean.lerp_(new_mean, 1.0 - self.momentum)
+            # A convex combination of clamped samples is within the bounds only in exact
+            # arithmetic: float32 weights summing to 1 + 1 ulp put the mean of samples that all
+            # sit on a bound one ulp outside it (2.0000002 for Pendulum's 2.0), and that mean
+            # is the action sent to the env. Clamp away the rounding.
+            self._mean.clamp_(self.low, self.high)
         plan = self._mean.clone()
         self._shift(plan)
         return plan
@@ -307,6 +313,9 @@ class CEMOptimizer(_SamplingOptimizer):
             self._best.copy_(torch.where(better, elites[0], self._best))
             self._best_return.copy_(torch.maximum(top[0], self._best_return))
             self._mean.lerp_(elites.mean(dim=0), 1.0 - self.momentum)
+            # The float32 mean of elites that all sit on a bound can round one ulp past it;
+            # the mean is the plan (the action sent to the env), so clamp away the rounding.
+            self._mean.clamp_(self.low, self.high)
             self._std.lerp_(elites.std(dim=0, correction=0), 1.0 - self.momentum)
             self._std.clamp_(min=self.min_std)
         plan = self._best.clone() if self.return_best else self._mean.clone()

@@ -24,10 +24,12 @@ sampled up front: one process alone is several times faster than the usual
 
 from __future__ import annotations
 
+import ctypes
 import math
 import multiprocessing as mp
 import os
 import queue
+import signal
 import sys
 import time
 import traceback
@@ -377,12 +379,40 @@ def _take(counter: Any, num_tasks: int) -> int | None:
     return k
 
 
+_PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
+
+
+def _die_with_parent(parent: int) -> bool:
+    """Have the kernel SIGKILL this worker when its parent dies; False if it is already gone.
+
+    Checking ``os.getppid()`` between tasks alone lets the worker of a SIGKILLed ``collect``
+    run on for the rest of its task, or for ever: a finished result waits in a pipe that only
+    the dead parent read, and the worker's exit waits for that pipe to drain. Linux only;
+    elsewhere the check between tasks is all there is.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            # The signal comes when the *thread* that forked this worker exits; that is the
+            # thread running collect(), which stops the workers before it returns anyway.
+            libc.prctl(_PR_SET_PDEATHSIG, ctypes.c_ulong(signal.SIGKILL))
+        except (OSError, AttributeError):  # no usable libc: keep the getppid fallback
+            pass
+    # The parent may have died between the fork and prctl: then no signal will ever come.
+    return os.getppid() == parent
+
+
 def _worker_main(tasks, counter, results, parent, *args) -> None:
     """Body of a worker process: take tasks from the shared counter until none are left."""
+    if not _die_with_parent(parent):
+        return
     try:
         env = None
         while (k := _take(counter, len(tasks))) is not None:
             if os.getppid() != parent:  # the parent was killed: never outlive it
+                # Nobody will read what this worker already sent: exit without waiting for
+                # the queue's feeder thread, which may be stuck on a full pipe.
+                results.cancel_join_thread()
                 return
             if env is None:
                 env = _make_env(args[0], args[1])

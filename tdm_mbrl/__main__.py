@@ -9,14 +9,36 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
+
+
+def _read_store(path: Path, complete: bool = True) -> Any:
+    """The episode store at ``path``; a damaged one is a one-line ValueError.
+
+    ``EpisodeStore.open`` names most kinds of damage itself; a few (a ``meta.json`` without
+    ``obs_dim``, a ``progress.json`` that is not an object) still surface as KeyError,
+    TypeError or AttributeError, which here are reported as the damaged store they are.
+    """
+    from tdm_mbrl.data import EpisodeStore, load_dataset
+
+    try:
+        return load_dataset(path) if complete else EpisodeStore.open(path)
+    except (KeyError, TypeError, AttributeError) as err:
+        raise ValueError(
+            f"episode store at {path} is corrupt: {type(err).__name__}: {err}"
+        ) from None
 
 
 def _collect(args: argparse.Namespace) -> None:
     from tdm_mbrl.envs.real import collect
 
+    if (args.out / "meta.json").is_file():
+        # Resuming: a damaged store must fail here, cleanly, before collect() writes to it.
+        _read_store(args.out, complete=False)
     store = collect(
         args.env,
         args.num_trajectories,
@@ -25,6 +47,7 @@ def _collect(args: argparse.Namespace) -> None:
         seed=args.seed,
         path=args.out,
         num_workers=args.workers,
+        chunk_size=args.chunk_size,
     )
     print(
         json.dumps(
@@ -33,16 +56,87 @@ def _collect(args: argparse.Namespace) -> None:
     )
 
 
+def _at_least(args: argparse.Namespace, low: int, *names: str) -> None:
+    """Raise a one-line ValueError naming the flag when an integer option is below ``low``."""
+    for name in names:
+        value = getattr(args, name)
+        if value is not None and value < low:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {value}")
+
+
+def _check_device(device: str | None) -> None:
+    if device is None:
+        return
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise ValueError(f"--device {device!r} is not a torch device (e.g. cpu, cuda:0)") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: CUDA is not available on this machine")
+
+
+def _check_store_folder(path: Path) -> None:
+    # Before the slow imports, so that a mistyped path fails at once.
+    if not path.is_dir():
+        raise ValueError(f"no episode store at {path}: the folder does not exist")
+
+
+def _check_resumable(last: Path, model: Any) -> None:
+    """Refuse to resume from a ``last.pt`` of another model (a traceback deep in training
+    otherwise), before anything is trained or written."""
+    from tdm_mbrl.dynamics import load_checkpoint
+
+    ckpt = load_checkpoint(last)
+    kind, config = type(model).__name__, model.config_dict()
+    if ckpt["kind"] != kind or ckpt["config"] != config:
+        theirs = ckpt["config"] if isinstance(ckpt["config"], dict) else {}
+        diffs = [
+            f"{k} {theirs.get(k)!r} there, {v!r} now"
+            for k, v in config.items()
+            if theirs.get(k) != v
+        ]
+        detail = f"kind {ckpt['kind']!r}" if ckpt["kind"] != kind else "; ".join(diffs)
+        raise ValueError(
+            f"cannot --resume from {last}: it was written by another model ({detail}); "
+            "use another --out or drop --resume"
+        )
+    if "train_state" not in ckpt:
+        raise ValueError(f"cannot --resume from {last}: it holds no training state")
+
+
 def _train(args: argparse.Namespace) -> None:
+    _at_least(args, 1, "steps", "batch_size", "val_every", "context_length")
+    _at_least(args, 1, "n_layer", "n_head", "n_embd")
+    _at_least(args, 0, "kstep")
+    if args.lr is not None and not (math.isfinite(args.lr) and args.lr > 0):
+        raise ValueError(f"--lr must be a positive number, got {args.lr}")
+    _check_store_folder(args.data)
+    _check_device(args.device)
+
+    from tdm_mbrl import distributed
+
+    # First, so that under torchrun every rank has joined the group before any work; a no-op
+    # for one process.
+    distributed.init_from_env()
+    try:
+        result = _train_model(args)
+        if distributed.is_main():  # one line of JSON, not one per rank
+            print(json.dumps(result))
+    finally:
+        distributed.cleanup()
+
+
+def _train_model(args: argparse.Namespace) -> dict:
     import torch
 
     from tdm_mbrl.args import config_from
     from tdm_mbrl.cache import train_or_load
-    from tdm_mbrl.data import load_dataset
     from tdm_mbrl.train import TrainConfig
     from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
-    store = load_dataset(args.data)
+    store = _read_store(args.data)
     train, val, _ = store.split(seed=args.split_seed)
     base = TrainConfig.paper() if args.preset == "paper" else TrainConfig()
     given = {
@@ -56,8 +150,12 @@ def _train(args: argparse.Namespace) -> None:
     model_cfg = config_from(
         WorldModelConfig, args, obs_dim=store.obs_dim, action_dim=store.action_dim
     )
+    model = TransformerWorldModel(model_cfg)
+    last = Path(args.out) / "last.pt"
+    if args.resume and last.exists():
+        _check_resumable(last, model)
     model, info = train_or_load(
-        TransformerWorldModel(model_cfg),
+        model,
         train,
         cfg,
         args.out,
@@ -66,30 +164,37 @@ def _train(args: argparse.Namespace) -> None:
         env_id=store.meta["identity"].get("env_id"),
     )
     history = info["history"] or {}
-    print(
-        json.dumps(
-            {
-                "checkpoint": info["path"],
-                "reused": info["reused"],
-                "best_val": history.get("best_val"),
-                "seconds": history.get("seconds"),
-            }
-        )
-    )
+    return {
+        "checkpoint": info["path"],
+        "reused": info["reused"],
+        "best_val": history.get("best_val"),
+        "seconds": history.get("seconds"),
+    }
 
 
 def _evaluate(args: argparse.Namespace) -> None:
+    # Before the slow imports, so that a mistyped path fails at once.
+    if not args.checkpoint.exists():
+        raise FileNotFoundError(f"no checkpoint at {args.checkpoint}")
+    _check_store_folder(args.data)
+    _check_device(args.device)
+
     import torch
 
     from tdm_mbrl.baselines import ConstantModel, ZeroDeltaModel
-    from tdm_mbrl.data import load_dataset
     from tdm_mbrl.evaluate import evaluate_models
     from tdm_mbrl.world_model import TransformerWorldModel
 
     model = TransformerWorldModel.load(args.checkpoint, map_location=args.device).eval()
     key = model.checkpoint_extra.get("cache_key", {})
     split_seed = key.get("extra", {}).get("split_seed", args.split_seed)
-    train, _, test = load_dataset(args.data).split(seed=split_seed)
+    store = _read_store(args.data)
+    if (store.obs_dim, store.action_dim) != (model.obs_dim, model.action_dim):
+        raise ValueError(
+            f"{args.checkpoint} models obs_dim={model.obs_dim}, action_dim={model.action_dim} "
+            f"but {args.data} holds obs_dim={store.obs_dim}, action_dim={store.action_dim}"
+        )
+    train, _, test = store.split(seed=split_seed)
     models = {
         "transformer": model,
         "constant": ConstantModel.fit(train).to(args.device),
@@ -112,6 +217,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="processes, this one included")
     p.add_argument("--out", type=Path, required=True, help="dataset folder (resumable)")
+    p.add_argument(
+        "--chunk-size",
+        type=int,
+        default=1000,
+        help="trajectories per commit to disk: an interruption loses at most this many",
+    )
     p.set_defaults(func=_collect)
 
     p = sub.add_parser("train", help="train a TransformerWorldModel on a collected dataset")
@@ -127,6 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--kstep", type=int, default=0, help="k-step open-loop loss length (0: off)")
+    p.add_argument(
+        "--val-every", type=int, default=None, help="validate and write last.pt every N steps"
+    )
     p.add_argument("--context-length", type=int, default=48)
     p.add_argument("--n-layer", type=int, default=3)
     p.add_argument("--n-head", type=int, default=4)
@@ -153,9 +267,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, FileNotFoundError, NotADirectoryError) as err:
-        # User errors: one line, no traceback.
-        print(f"error: {err}", file=sys.stderr)
+    except (ValueError, OSError, FloatingPointError) as err:
+        # User errors (bad values, missing or corrupt files, unwritable paths, a diverged
+        # run): one line, no traceback. Some messages quote a library's multi-line text.
+        message = " ".join(line.strip() for line in str(err).splitlines() if line.strip())
+        print(f"error: {message or type(err).__name__}", file=sys.stderr)
         return 2
     return 0
 

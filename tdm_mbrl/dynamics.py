@@ -37,13 +37,18 @@ def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:
     corrupt file, a foreign file, or another format.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder, not a checkpoint file")
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # torch raises several types for truncated or foreign files
+        # Only torch's first line: some of its messages run to a page of advice.
+        reason = next((line.strip() for line in str(err).splitlines() if line.strip()), "")
         raise ValueError(
-            f"{path} is not a readable checkpoint (truncated, corrupt or not a torch file): {err}"
+            f"{path} is not a readable checkpoint (truncated, corrupt or not a torch file): "
+            f"{type(err).__name__}: {reason}"
         ) from err
     found = ckpt.get("format") if isinstance(ckpt, dict) else None
     if found != CHECKPOINT_FORMAT:
@@ -52,6 +57,18 @@ def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:
     missing = [k for k in _REQUIRED_KEYS if k not in ckpt]
     if missing:
         raise ValueError(f"{path} is an incomplete {CHECKPOINT_FORMAT} checkpoint: no {missing}")
+    # The types the loaders rely on, so that a damaged entry is named here and not met as a
+    # TypeError deep inside load_state_dict.
+    for key, kinds in (("kind", str), ("config", dict), ("state_dict", dict), ("extra", dict)):
+        if (
+            key in ckpt
+            and not isinstance(ckpt[key], kinds)
+            and not (key == "extra" and ckpt[key] is None)
+        ):
+            raise ValueError(
+                f"{path} is a corrupt {CHECKPOINT_FORMAT} checkpoint: its {key!r} is a "
+                f"{type(ckpt[key]).__name__}, expected a {kinds.__name__}"
+            )
     return ckpt
 
 
@@ -297,7 +314,7 @@ class DynamicsModel(nn.Module):
             raise ValueError(f"{path}: its config does not fit {kind}: {err}") from err
         try:
             model.load_state_dict(ckpt["state_dict"])
-        except RuntimeError as err:
+        except (RuntimeError, TypeError, ValueError) as err:  # missing, extra or mis-shaped
             raise ValueError(f"checkpoint {path} does not match its config: {err}") from err
         model.checkpoint_extra = dict(ckpt.get("extra") or {})
         if isinstance(map_location, str | torch.device):

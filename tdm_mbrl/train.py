@@ -241,7 +241,9 @@ def train_world_model(
 
         # DDP wraps the loss module (its forward runs the model), so gradients are averaged
         # over ranks during backward; it also starts every rank from rank 0's weights.
-        ids = [device.index] if device.type == "cuda" else None
+        ids = None  # CPU: gloo, no device ids
+        if device.type == "cuda":
+            ids = [device.index if device.index is not None else torch.cuda.current_device()]
         step_loss = DistributedDataParallel(loss_fn, device_ids=ids)
     logger = None
     if cfg.log_dir and main:
