@@ -516,6 +516,24 @@ def _check_int(name: str, value: Any, low: int) -> int:
     return int(value)
 
 
+def _check_fits_in_memory(horizon: int, task: Task, processes: int) -> None:
+    """Refuse a horizon whose trajectories cannot be held in memory while they are collected
+    (a MemoryError from deep inside the loop otherwise, after the store was created)."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, OSError, ValueError):  # not every platform says
+        return
+    # Measured peak of one recorded step in _run_task: ~600 bytes of numpy row copies in
+    # lists, plus 16 per observation and action dimension.
+    need = horizon * (600 + 16 * (task.obs_dim + task.action_dim)) * processes
+    if need > total:
+        raise ValueError(
+            f"horizon {horizon} is too long: each process holds a whole trajectory in memory "
+            f"while collecting it, about {need / 2**30:.1f} GiB for {processes} processes, "
+            f"more than this machine's {total / 2**30:.1f} GiB"
+        )
+
+
 def collect(
     env_id: Task | str,
     num_trajectories: int,
@@ -559,6 +577,7 @@ def collect(
     num_workers = _check_int("num_workers", num_workers, 1)
     chunk_size = _check_int("chunk_size", chunk_size, 1)
     seed = _check_int("seed", seed, 0)
+    _check_fits_in_memory(horizon, task, min(num_workers, num_trajectories))
     builtin = isinstance(policy, str)
     if builtin and policy not in _BUILTIN_POLICIES:
         raise ValueError(f"unknown policy {policy!r}; use one of {_BUILTIN_POLICIES} or a callable")
@@ -654,6 +673,9 @@ def _open_or_create(path, task: Task, identity: dict, capacity: int, episodes: i
         raise ValueError(
             f"{path} exists and is not a tdm_mbrl dataset (no meta.json); use an empty or new path"
         )
+    # Read-only first: a writable open maps the arrays with np.memmap "r+", which silently
+    # extends a truncated file with zeros instead of reporting it.
+    EpisodeStore.open(path)
     store = EpisodeStore.open(path, writable=True)
     old = store.meta.get("identity", {})
     diffs = [

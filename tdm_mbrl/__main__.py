@@ -19,9 +19,9 @@ from typing import Any
 def _read_store(path: Path, complete: bool = True) -> Any:
     """The episode store at ``path``; a damaged one is a one-line ValueError.
 
-    ``EpisodeStore.open`` names most kinds of damage itself; a few (a ``meta.json`` without
-    ``obs_dim``, a ``progress.json`` that is not an object) still surface as KeyError,
-    TypeError or AttributeError, which here are reported as the damaged store they are.
+    ``EpisodeStore.open`` names the damage it checks for itself; a KeyError, TypeError or
+    AttributeError from a kind of damage it does not check for is still reported as the
+    damaged store it is, not as a traceback.
     """
     from tdm_mbrl.data import EpisodeStore, load_dataset
 
@@ -117,8 +117,8 @@ def _train(args: argparse.Namespace) -> None:
 
     from tdm_mbrl import distributed
 
-    # First, so that under torchrun every rank has joined the group before any work; a no-op
-    # for one process.
+    # Before any work, so that under torchrun every rank has joined the group (a no-op for one
+    # process); only the argument checks come first, and they fail alike on every rank.
     distributed.init_from_env()
     try:
         result = _train_model(args)

@@ -120,14 +120,25 @@ def write_json(path: str | Path, obj: Mapping) -> None:
     os.replace(tmp, path)
 
 
-def _read_json(path: Path) -> dict:
+def _read_json(path: Path, ints: Sequence[str] = ()) -> dict:
+    """A JSON object from ``path`` whose ``ints`` entries are non-negative integers."""
     try:
         with open(path) as f:
-            return json.load(f)
+            obj = json.load(f)
     except FileNotFoundError:
         raise ValueError(f"{path.parent} is not an episode store: {path.name} is missing") from None
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"episode store file {path} is corrupt: {err}") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"episode store file {path} is corrupt: not a JSON object")
+    for key in ints:
+        value = obj.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(
+                f"episode store file {path} is corrupt: {key!r} must be a non-negative "
+                f"integer, got {value!r}"
+            )
+    return obj
 
 
 def _trailing(kind: str, obs_dim: int, action_dim: int) -> tuple[int, ...]:
@@ -206,15 +217,19 @@ class EpisodeStore:
     ) -> EpisodeStore:
         """An empty store at ``path`` (a new or empty folder), preallocated for ``capacity`` steps.
 
-        The folder appears in one rename, so a killed ``create`` leaves nothing behind. Files
-        are created sparse: the disk fills as episodes arrive.
+        The folder is built under a hidden name and appears in one rename, so ``path`` never
+        holds half a store. A ``create`` killed before the rename leaves its hidden folder,
+        named after its process id; the next ``create`` of the same path removes it. Files are
+        created sparse: the disk fills as episodes arrive.
         """
         path = Path(path)
         if path.exists() and (not path.is_dir() or any(path.iterdir())):
             raise ValueError(f"{path} exists and is not empty; use a new path or open() it")
         meta = cls._meta(obs_dim, action_dim, meta)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+        _remove_dead_creates(path)
+        prefix = f".{path.name}.creating-{os.getpid()}-"
+        tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=path.parent))
         try:
             _allocate(tmp, meta, capacity, max_episodes or max(1, capacity // 8))
             write_json(tmp / "meta.json", meta)
@@ -238,13 +253,15 @@ class EpisodeStore:
         if not path.is_dir():
             raise ValueError(f"no episode store at {path}: the folder does not exist")
         meta = _read_json(path / "meta.json")
+        if meta.get("format") == _FORMAT:
+            meta = _read_json(path / "meta.json", ints=("obs_dim", "action_dim"))
         if meta.get("format") != _FORMAT:
             raise ValueError(
                 f"{path} is not an episode store of this version (format "
                 f"{meta.get('format')!r}, expected {_FORMAT!r}); collect it again"
             )
-        progress = _read_json(path / "progress.json")
-        steps, eps = int(progress.get("steps", -1)), int(progress.get("episodes", -1))
+        progress = _read_json(path / "progress.json", ints=("steps", "episodes"))
+        steps, eps = progress["steps"], progress["episodes"]
         mode = "r+" if writable else "c"
         arrays = {}
         for _, stem, kind, dtype in _STEP_KEYS:
@@ -260,7 +277,16 @@ class EpisodeStore:
             for k in _EPISODE_KEYS
         }
         store = cls(path, meta, arrays, episodes, steps, eps, writable)
-        if eps and int(store.starts[-1] + store.lengths[-1]) != steps:
+        # Episodes lie end to end from row 0: anything else would let a window read another
+        # episode's steps.
+        starts, lengths = store.starts, store.lengths
+        ends = np.cumsum(lengths)
+        if eps and (
+            (lengths < 1).any()
+            or starts[0] != 0
+            or (starts[1:] != ends[:-1]).any()
+            or ends[-1] != steps
+        ):
             raise ValueError(
                 f"episode store at {path} is corrupt: episode index and steps disagree"
             )
@@ -621,6 +647,21 @@ class EpisodeStore:
                 group[name] = grown
 
 
+def _remove_dead_creates(path: Path) -> None:
+    """Remove the hidden folders of ``create`` calls for ``path`` whose process is gone."""
+    for tmp in path.parent.glob(f".{path.name}.creating-*"):
+        pid = tmp.name[len(f".{path.name}.creating-") :].split("-", 1)[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # that create is still running
+        except ProcessLookupError:
+            shutil.rmtree(tmp, ignore_errors=True)
+        except PermissionError:
+            continue  # alive, another user's
+
+
 class _RowFile:
     """Rows of one ``.npy`` file read with ``os.pread``: nothing is mapped into memory."""
 
@@ -683,7 +724,11 @@ def _grow_file(old: np.memmap, capacity: int) -> np.memmap:
 
 def _open_array(file: Path, mode: str, dtype: Any, trailing: tuple, rows: int) -> np.ndarray:
     try:
-        arr = np.load(file, mmap_mode=mode)
+        # Read-only first: a writable mapping ("r+") of a truncated file would silently
+        # extend it with zeros, and the damage would then pass for data.
+        arr = np.load(file, mmap_mode="r")
+        if mode != "r":
+            arr = np.load(file, mmap_mode=mode)
     except FileNotFoundError:
         raise ValueError(f"episode store is corrupt: {file} is missing") from None
     except (ValueError, OSError) as err:

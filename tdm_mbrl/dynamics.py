@@ -72,6 +72,28 @@ def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:
     return ckpt
 
 
+def _state_dict_mismatch(model: nn.Module, state: dict) -> str:
+    """What keeps ``state`` from loading into ``model``, in one line ("" if nothing)."""
+    expected = model.state_dict()
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    shapes = [
+        f"{k} {tuple(getattr(state[k], 'shape', ()))} vs {tuple(v.shape)}"
+        for k, v in expected.items()
+        if k in state and tuple(getattr(state[k], "shape", ())) != tuple(v.shape)
+    ]
+    parts = []
+    for what, names in (
+        ("missing", missing),
+        ("unexpected", unexpected),
+        ("of another shape (saved vs built)", shapes),
+    ):
+        if names:
+            more = f" and {len(names) - 3} more" if len(names) > 3 else ""
+            parts.append(f"{len(names)} tensors {what}: {', '.join(names[:3])}{more}")
+    return "; ".join(parts)
+
+
 class DynamicsModel(nn.Module):
     """Base class for models of ``x_{t+1} = f(x_{<=t}, u_{<=t})``.
 
@@ -312,10 +334,15 @@ class DynamicsModel(nn.Module):
             model = target.from_config_dict(ckpt["config"])
         except TypeError as err:  # a key the constructor does not take
             raise ValueError(f"{path}: its config does not fit {kind}: {err}") from err
+        mismatch = _state_dict_mismatch(model, ckpt["state_dict"])
+        if mismatch:
+            raise ValueError(f"checkpoint {path} does not match its config: {mismatch}")
         try:
             model.load_state_dict(ckpt["state_dict"])
-        except (RuntimeError, TypeError, ValueError) as err:  # missing, extra or mis-shaped
-            raise ValueError(f"checkpoint {path} does not match its config: {err}") from err
+        except (RuntimeError, TypeError, ValueError) as err:
+            # torch lists every tensor on its own line; one line is enough to name it.
+            detail = " ".join(line.strip() for line in str(err).splitlines()[:2])
+            raise ValueError(f"checkpoint {path} does not match its config: {detail}") from err
         model.checkpoint_extra = dict(ckpt.get("extra") or {})
         if isinstance(map_location, str | torch.device):
             model.to(map_location)
