@@ -122,6 +122,16 @@ class _Windows:
         return self.data.sample().reshape(-1, self.length)
 
 
+#: TrainConfig fields a resumed run may change: the step budget (to train on) and where and
+#: how it runs. Everything else must match the run that wrote last.pt.
+_RESUME_FREE = ("steps", "resume", "progress", "checkpoint_dir", "log_dir", "device")
+
+
+def _run_identity(cfg: TrainConfig, data: Any) -> dict:
+    config = {k: v for k, v in asdict(cfg).items() if k not in _RESUME_FREE}
+    return {"config": config, "data": data.identity() if isinstance(data, EpisodeStore) else None}
+
+
 def _global_mean(loss: torch.Tensor, world: int) -> float:
     """The loss averaged over ranks (the global batch's loss), as a float on every rank."""
     if world > 1:
@@ -227,10 +237,21 @@ def train_world_model(
     optimizer = model.configure_optimizers(cfg.weight_decay, cfg.lr, cfg.betas, device.type)
     history: dict = {"train_loss": [], "val_loss": [], "best_val": math.inf, "best_step": -1}
     step = 0
+    run = _run_identity(cfg, data)
     if resuming:
         state = load_checkpoint(last_path, map_location=device)
-        model.load_state_dict(state["state_dict"])
         train_state = state["train_state"]
+        saved = train_state.get("run")
+        if saved is not None and saved != run:
+            differ = sorted(
+                k for k in set(saved["config"]) | set(run["config"])
+                if saved["config"].get(k) != run["config"].get(k)
+            ) + (["data"] if saved["data"] != run["data"] else [])  # fmt: skip
+            raise ValueError(
+                f"cannot resume from {last_path}: it is another run (differs in "
+                f"{', '.join(differ)}); use a new checkpoint_dir or resume=False"
+            )
+        model.load_state_dict(state["state_dict"])
         optimizer.load_state_dict(train_state["optimizer"])
         gen.set_state(train_state["generator"])
         step = int(train_state["step"])
@@ -313,6 +334,7 @@ def train_world_model(
                     "generator": gen.get_state(),
                     "step": step,
                     "history": history,
+                    "run": run,
                 }
                 model.save(last_path, train_state=train_state, step=step)
             distributed.barrier()  # no rank runs ahead of a checkpoint it could resume from

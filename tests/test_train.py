@@ -233,6 +233,19 @@ def test_resume_continues_exactly(tmp_path, monkeypatch):
     best = TransformerWorldModel.load(tmp_path / "b" / "best.pt")
     assert best.checkpoint_extra["step"] in (10, 20)
 
+    # A last.pt of another run is refused, naming what differs; more steps are allowed.
+    other = TrainConfig(**{**interrupted.__dict__, "resume": True, "lr": 3e-3})
+    with pytest.raises(ValueError, match=r"another run \(differs in lr\)"):
+        train_world_model(tiny_model(), data, other)
+    with pytest.raises(ValueError, match=r"differs in data"):
+        train_world_model(
+            tiny_model(),
+            data.subset(range(20)),
+            TrainConfig(**{**interrupted.__dict__, "resume": True}),
+        )
+    longer = TrainConfig(**{**interrupted.__dict__, "resume": True, "steps": 22})
+    assert train_world_model(tiny_model(), data, longer)["steps"] == 22
+
 
 def test_schedule_and_paper_preset():
     cfg = TrainConfig(steps=100, warmup_steps=10, lr=1e-3, min_lr=1e-5)
