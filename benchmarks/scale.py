@@ -4,7 +4,7 @@ memory that does not grow with it, and data-parallel training with 2 gloo ranks.
 1. ``collect`` 100k random-action Pendulum-v1 trajectories of 200 steps (and a 1k set) to
    disk; reused when already there (``collect`` resumes).
 2. Train the paper-size transformer for ``--steps`` steps on each set, each in a fresh
-   process: steps/s and the process's peak RSS (``ru_maxrss``). Windows are read from the
+   process: steps/s and the process's peak RSS (``VmHWM``). Windows are read from the
    store with ``pread``, so the ratio of the two peaks should stay near 1.
 3. Tokens/s of ``train_world_model`` under DDP: 2 gloo ranks with 1 thread each against 1
    process with 2 threads (both use both cores), same model, global batch and data.
@@ -78,6 +78,16 @@ def train_cfg(args: Args, steps: int) -> TrainConfig:
     )
 
 
+def peak_rss_kb() -> int:
+    """This process's peak resident set (VmHWM). Not ``ru_maxrss``: Linux carries that over
+    ``exec`` from the parent, so a child would report its parent's peak."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # no /proc: an upper bound
+
+
 def train_child(args: Args) -> dict:
     """One training run in this (fresh) process: throughput and peak RSS."""
     torch.set_num_threads(args.threads)
@@ -94,7 +104,7 @@ def train_child(args: Args) -> dict:
     for _ in range(n):
         train.sample_windows(args.batch_size, args.context_length, gen, keys=keys)
     sample_ms = (time.perf_counter() - t1) / n * 1e3
-    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    peak_kb = peak_rss_kb()
     return {
         "episodes": store.num_episodes,
         "steps_per_s": args.steps / history["seconds"],

@@ -48,7 +48,7 @@ import math
 import os
 import shutil
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -405,11 +405,18 @@ class EpisodeStore:
 
     def _rows(self) -> np.ndarray:
         """Flat step indices of every episode, in order."""
-        if self.num_episodes == 0:
-            return np.zeros(0, np.int64)
-        return np.concatenate(
-            [np.arange(s, s + n) for s, n in zip(self.starts, self.lengths, strict=True)]
-        )
+        return _episode_rows(self.starts, self.lengths)
+
+    def _row_blocks(self, block: int) -> Iterator[np.ndarray]:
+        """:meth:`_rows` in blocks of whole episodes, about ``block`` rows each (an episode
+        longer than that is a block of its own), so memory stays bounded by the block."""
+        starts, lengths = self.starts, self.lengths
+        ends = np.cumsum(lengths)
+        i = 0
+        while i < len(lengths):
+            j = max(i + 1, int(np.searchsorted(ends, (ends[i] - lengths[i]) + block, "right")))
+            yield _episode_rows(starts[i:j], lengths[i:j])
+            i = j
 
     def _steps(self, index: Any, keys: Sequence[Any] | None = None) -> TensorDict:
         """Steps ``index`` (a slice: memory-mapped; an index array: read into memory)."""
@@ -647,6 +654,15 @@ class EpisodeStore:
                 group[name] = grown
 
 
+def _episode_rows(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """The rows ``start .. start + length - 1`` of each episode, concatenated."""
+    lengths = np.asarray(lengths, np.int64)
+    if lengths.size == 0:
+        return np.zeros(0, np.int64)
+    before = np.cumsum(lengths) - lengths  # where each episode begins in the output
+    return np.arange(int(lengths.sum())) + np.repeat(np.asarray(starts) - before, lengths)
+
+
 def _remove_dead_creates(path: Path) -> None:
     """Remove the hidden folders of ``create`` calls for ``path`` whose process is gone."""
     for tmp in path.parent.glob(f".{path.name}.creating-*"):
@@ -808,9 +824,8 @@ def fit_normalizer(store: EpisodeStore, episodes: np.ndarray | None = None, eps:
     norm = Normalizer(store.obs_dim, store.action_dim)
     sums: dict[str, list] = {}
     block = 1 << 18
-    rows = store.subset(ids)._rows()
-    for i in range(0, rows.size, block):
-        td = store._steps(rows[i : i + block], ("observation", "action", ("next", "observation")))
+    for rows in store.subset(ids)._row_blocks(block):
+        td = store._steps(rows, ("observation", "action", ("next", "observation")))
         obs, nxt = td.get("observation").double(), td.get(("next", "observation")).double()
         for name, x in (("obs", obs), ("act", td.get("action").double()), ("delta", nxt - obs)):
             if not bool(torch.isfinite(x).all()):

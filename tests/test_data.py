@@ -224,3 +224,13 @@ def test_on_disk_windows_read_with_pread_equal_the_in_memory_ones(tmp_path):
     # Only the keys asked for are read.
     c = ro.sample_windows(4, 10, torch.Generator(), keys=("observation",))
     assert set(c.keys(True, True)) == {"observation", MASK_KEY}
+
+
+def test_row_blocks_cover_the_episodes_in_order_in_bounded_blocks():
+    store = EpisodeStore.in_memory(2, 1)
+    store.extend(steps([3, 40, 12, 9, 1, 5]))
+    view = store.subset([5, 1, 2, 4, 0])
+    blocks = list(view._row_blocks(10))
+    assert np.array_equal(np.concatenate(blocks), view._rows())
+    # At most 10 rows, or one episode longer than that alone: [5], [40], [12], [1, 3].
+    assert [len(b) for b in blocks] == [5, 40, 12, 4]
