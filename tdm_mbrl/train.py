@@ -169,8 +169,9 @@ def train_world_model(
     weights of the best validation loss (``cfg.keep="best"``); ``history["kept"]`` says which.
     It stays on its device unless ``cfg.device`` names one.
 
-    Under ``torchrun`` (a process group from :func:`tdm_mbrl.distributed.init_from_env`) the
-    loss is wrapped in ``DistributedDataParallel``. ``batch_size`` is the global batch: every
+    Under ``torchrun`` (``WORLD_SIZE`` > 1; the process group is joined here with
+    :func:`tdm_mbrl.distributed.init_from_env` unless the caller did) the loss is wrapped in
+    ``DistributedDataParallel``. ``batch_size`` is the global batch: every
     rank draws the same window positions from the store and reads its own
     ``batch_size / world_size`` of them, so N ranks take the steps of one process (exactly
     where windows are unpadded; a rank's loss is the mean over its own real steps). Rank 0
@@ -200,6 +201,7 @@ def train_world_model(
     elif val_data is None:
         val_data = data
 
+    distributed.init_from_env()  # under torchrun: join its process group (else a no-op)
     rank, world = distributed.rank(), distributed.world_size()
     main = rank == 0
     if world > 1 and cfg.batch_size % world:

@@ -132,3 +132,36 @@ def test_torchrun_cli_trains_with_two_ranks(store_path, tmp_path):
     assert len(lines) == 1  # rank 0 alone reports
     model = TransformerWorldModel.load(lines[0]["checkpoint"])
     assert model.num_params() > 0
+
+
+LIBRARY_SCRIPT = """
+import sys, torch
+from tdm_mbrl import distributed
+from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.train import TrainConfig, train_world_model
+from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+
+torch.manual_seed(0)
+model = TransformerWorldModel(WorldModelConfig(3, 1, context_length=8, n_layer=1, n_head=2, n_embd=16))
+store = EpisodeStore.open(sys.argv[1])
+cfg = TrainConfig(steps=3, batch_size=8, val_every=3, val_windows=16, progress=False)
+train_world_model(model, store, cfg, val_data=store)  # no set-up: the library joins the group
+torch.save(model.state_dict(), f"{sys.argv[2]}/rank{distributed.rank()}.pt")
+print("world", distributed.world_size())
+"""
+
+
+@pytest.mark.slow
+def test_library_call_under_torchrun_joins_the_group(store_path, tmp_path):
+    script = tmp_path / "user_script.py"
+    script.write_text(LIBRARY_SCRIPT)
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
+        "--master-port", str(_free_port()), str(script), str(store_path), str(tmp_path),
+    ]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("world 2") == 2
+    a, b = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1))
+    assert all(torch.equal(a[k], b[k]) for k in a)  # the ranks hold one model
