@@ -289,6 +289,51 @@ class ModelBasedEnv(ModelBasedEnvBase):
             mask[..., : mask.shape[-1] - keep] = False
         return self._state(next_obs, (hist_obs, hist_act, mask), batch)
 
+    def state_from_window(self, window: TensorDictBase) -> TensorDict:
+        """The state at the last step of real windows ``[*B, T]`` (e.g. from
+        ``EpisodeStore.sample_windows``): ``"observation"`` is that step's x_t and the history
+        holds the ``T - 1`` steps before it, with their actions, in the window's mask (TorchRL's
+        ``("collector", "mask")``; all real without one). Histories longer than
+        ``context_length - 1`` keep the newest entries; shorter ones are left padded. Pass the
+        result to :meth:`reset` (or use it as a state) to imagine from real history, e.g. to
+        branch model rollouts from replay-buffer states.
+
+        Example:
+            >>> from tdm_mbrl.envs.pendulum import PendulumDynamics
+            >>> env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1", context_length=4)
+            >>> w = TensorDict({"observation": torch.randn(2, 6, 3),
+            ...                 "action": torch.randn(2, 6, 1)}, [2, 6])
+            >>> s = env.state_from_window(w)
+            >>> s["history_observation"].shape, bool((s["observation"] == w["observation"][:, -1]).all())
+            (torch.Size([2, 3, 3]), True)
+        """
+        if window.batch_dims < 1:
+            raise ValueError(f"windows need a time dimension [*B, T], got {window.batch_size}")
+        *batch, t = window.batch_size
+        obs = self._check(
+            window.get(OBSERVATION_KEY), (*batch, t, self.task.obs_dim), "observation"
+        )
+        act = self._check(window.get("action"), (*batch, t, self.task.action_dim), "action")
+        mask = window.get(("collector", "mask"), None)
+        mask = torch.ones(*batch, t, dtype=torch.bool) if mask is None else mask.bool()
+        if not bool(mask[..., -1].all()):
+            raise ValueError("the last step of every window must be real (mask True)")
+        k = self.context_length - 1
+        hist = [x[..., :-1, :][..., -k:, :] for x in (obs, act)] + [mask[..., :-1][..., -k:]]
+        pad = k - hist[2].shape[-1]
+        if pad:  # left padding, as at an episode start
+            d = len(batch)  # the time dimension of every history entry
+            fresh = self._fresh_history(torch.Size(batch))
+            hist = [
+                torch.cat([f.narrow(d, 0, pad), h.to(f.device, f.dtype)], dim=d)
+                for f, h in zip(fresh, hist, strict=True)
+            ]
+        # Padding holds zeros, as in a fresh history (a store's windows repeat the first step).
+        real = hist[2].unsqueeze(-1)
+        hist = [torch.where(real, hist[0], 0.0), torch.where(real, hist[1], 0.0), hist[2]]
+        hist = [h.to(self.device) for h in hist]
+        return self._state(obs[..., -1, :].to(self.device), tuple(hist), torch.Size(batch))
+
     @torch.no_grad()
     def imagine(self, state: TensorDictBase, actions: Tensor) -> TensorDict:
         """Roll ``N`` candidate action sequences ``H`` steps from ``state`` with ``model.imagine``.

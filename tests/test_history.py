@@ -93,3 +93,38 @@ def test_bad_context_length_and_docstring():
         HistoryTransform(1)
     result = doctest.testmod(history_module)
     assert result.attempted > 0 and result.failed == 0
+
+
+@pytest.mark.parametrize("context_length,window", [(4, 6), (6, 3)])
+def test_state_from_window_equals_observing_the_window(context_length, window):
+    from tdm_mbrl.controllers import RandomPolicy
+    from tdm_mbrl.data import MASK_KEY, EpisodeStore
+    from tdm_mbrl.envs import rollout
+
+    steps = rollout("Pendulum-v1", RandomPolicy("Pendulum-v1"), [0, 1], max_steps=9)
+    store = EpisodeStore.in_memory(3, 1)
+    store.extend(steps)
+    store.extend(steps[steps["episode"] == 0][:2])  # a 2-step episode: left-padded windows
+    env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1", context_length=context_length)
+    w = store.sample_windows(40, window, torch.Generator().manual_seed(0))
+    state = env.state_from_window(w)
+    assert state.batch_size == (40,)
+    for b in range(40):
+        real = w[b][w[MASK_KEY][b]]  # the window's real steps, oldest first
+        ref = env.reset(TensorDict({"observation": real["observation"][0]}, []))
+        for i in range(1, real.batch_size[0]):
+            ref = env.observe(ref, real["action"][i - 1], real["observation"][i])
+        for key in ("observation", *HISTORY_KEYS):
+            assert torch.equal(state[key][b], ref[key]), (key, b)
+    # Imagined rollouts start from that real history.
+    assert env.imagine(state[:1], torch.zeros(5, 3, 1))["next", "reward"].shape == (5, 3, 1)
+
+
+def test_state_from_window_refuses_bad_windows():
+    env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1", context_length=4)
+    w = TensorDict({"observation": torch.zeros(2, 3, 3), "action": torch.zeros(2, 3, 1)}, [2, 3])
+    w.set(("collector", "mask"), torch.tensor([[True, True, False], [True, True, True]]))
+    with pytest.raises(ValueError, match="last step of every window must be real"):
+        env.state_from_window(w)
+    with pytest.raises(ValueError, match="time dimension"):
+        env.state_from_window(TensorDict({"observation": torch.zeros(3)}, []))
