@@ -9,6 +9,7 @@ work unchanged. Controllers that own their optimizer use the fast batched :meth:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -23,6 +24,8 @@ from tdm_mbrl.envs.tasks import Task, get_task
 #: Entries of a ``ModelBasedEnv`` state, per batch element.
 OBSERVATION_KEY = "observation"
 HISTORY_KEYS = ("history_observation", "history_action", "history_mask")
+#: What a non-finite prediction does (see :class:`ModelBasedEnv`).
+NONFINITE = ("-inf", "terminate", "raise")
 STATE_KEYS = (OBSERVATION_KEY, *HISTORY_KEYS)
 
 
@@ -38,9 +41,9 @@ class ModelBasedEnv(ModelBasedEnvBase):
 
     A step feeds the model the window ``history + (x_t, u_t)`` (its last
     ``model.context_length`` steps) and keeps the last prediction as x_{t+1}. The reward is
-    ``task.reward_fn(x_t, u_t, x_{t+1})``; a prediction that is not finite scores ``-inf``,
-    so ranking planners drop that candidate instead of crashing. The env does not track
-    gradients.
+    ``task.reward_fn(x_t, u_t, x_{t+1})``. What a prediction that is not finite does is
+    ``nonfinite``'s choice: by default it scores ``-inf``, so ranking planners drop that
+    candidate instead of crashing. Steps do not track gradients unless ``grad=True``.
 
     Args:
         model: any :class:`DynamicsModel`, learned or analytic. It is moved to ``device``.
@@ -53,6 +56,16 @@ class ModelBasedEnv(ModelBasedEnvBase):
             window leaves room for imagined steps, so a plan of ``H`` steps with
             ``real_context + H - 1 <= model.context_length`` never slides the window and runs
             entirely on the model's KV cache. Defaults to ``context_length``.
+        batch_size: the env's batch (e.g. ``(B,)``: B imagined episodes at once, as an RL
+            agent's training env); empty by default, which accepts states of any batch.
+        nonfinite: what a non-finite prediction in :meth:`step` does (:meth:`imagine`, the
+            planners' path, always scores it ``-inf``). ``"-inf"``: its reward is ``-inf``
+            (right for ranking candidates; it poisons value targets). ``"terminate"``: the
+            step ends the episode (terminated, reward ``task.terminal_reward``) and the next
+            observation is the current one, so everything stays finite (for RL agents).
+            ``"raise"``: a ValueError.
+        grad: let :meth:`step` keep gradients through the model (e.g. to backpropagate an
+            imagined return); :meth:`imagine`, the planners' path, never does.
 
     Example:
         >>> import torch
@@ -73,8 +86,13 @@ class ModelBasedEnv(ModelBasedEnvBase):
         context_length: int | None = None,
         device: torch.device | str | None = None,
         real_context: int | None = None,
+        batch_size: Sequence[int] | torch.Size = (),
+        nonfinite: str = "-inf",
+        grad: bool = False,
     ) -> None:
         task = get_task(task) if isinstance(task, str) else task
+        if nonfinite not in NONFINITE:
+            raise ValueError(f"nonfinite must be one of {', '.join(NONFINITE)}; got {nonfinite!r}")
         if (model.obs_dim, model.action_dim) != (task.obs_dim, task.action_dim):
             raise ValueError(
                 f"model has obs_dim={model.obs_dim}, action_dim={model.action_dim}; "
@@ -83,8 +101,10 @@ class ModelBasedEnv(ModelBasedEnvBase):
         if context_length is not None and context_length < 1:
             raise ValueError(f"context_length must be >= 1, got {context_length}")
         device = torch.device(device) if device is not None else model.device
-        super().__init__(model, device=device)
+        batch = torch.Size(batch_size)
+        super().__init__(model, device=device, batch_size=batch)
         self.task = task
+        self.nonfinite, self.grad = nonfinite, bool(grad)
         self.context_length = max(2, context_length or model.context_length)
         # The model never sees more steps than it was built for; the state may keep more.
         self.model_window = max(1, min(self.context_length, model.context_length))
@@ -95,17 +115,18 @@ class ModelBasedEnv(ModelBasedEnvBase):
         self.real_context = real_context or self.context_length
         obs_dim, act_dim, k = task.obs_dim, task.action_dim, self.context_length - 1
         self.observation_spec = Composite(
-            observation=Unbounded((obs_dim,), device=device),
-            history_observation=Unbounded((k, obs_dim), device=device),
-            history_action=Unbounded((k, act_dim), device=device),
-            history_mask=Binary(n=k, shape=(k,), device=device, dtype=torch.bool),
-            shape=(),
+            observation=Unbounded((*batch, obs_dim), device=device),
+            history_observation=Unbounded((*batch, k, obs_dim), device=device),
+            history_action=Unbounded((*batch, k, act_dim), device=device),
+            history_mask=Binary(n=k, shape=(*batch, k), device=device, dtype=torch.bool),
+            shape=batch,
         )
-        self.action_spec = Bounded(
-            task.action_low.to(device), task.action_high.to(device), (act_dim,), device=device
+        low, high = (
+            b.to(device).expand(*batch, act_dim) for b in (task.action_low, task.action_high)
         )
-        self.reward_spec = Unbounded((1,), device=device)
-        self.done_spec = Categorical(2, (1,), device=device, dtype=torch.bool)
+        self.action_spec = Bounded(low, high, (*batch, act_dim), device=device)
+        self.reward_spec = Unbounded((*batch, 1), device=device)
+        self.done_spec = Categorical(2, (*batch, 1), device=device, dtype=torch.bool)
         self._gym_env: Any = None
         self._next_seed: int | None = 0
 
@@ -200,6 +221,25 @@ class ModelBasedEnv(ModelBasedEnvBase):
         reward = reward.masked_fill(bad, -math.inf)
         return reward, self.task.termination_fn(obs, action, next_obs)
 
+    def _settle(
+        self, obs: Tensor, action: Tensor, next_obs: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``next_obs``, reward and termination of a step, non-finite predictions handled as
+        ``nonfinite`` says."""
+        bad = ~torch.isfinite(next_obs).all(-1)  # (*B,)
+        if self.nonfinite == "raise" and bool(bad.any()):
+            raise ValueError(
+                f"the model predicted a non-finite next observation for {int(bad.sum())} of "
+                f"{bad.numel()} states (ModelBasedEnv(nonfinite='raise'))"
+            )
+        if self.nonfinite == "terminate":
+            next_obs = torch.where(bad.unsqueeze(-1), obs, next_obs)
+        reward, terminated = self._score(obs, action, next_obs)
+        if self.nonfinite == "terminate":
+            reward = torch.where(bad, torch.full_like(reward, self.task.terminal_reward), reward)
+            terminated = terminated | bad
+        return next_obs, reward, terminated
+
     # ------------------------------------------------------------------ TorchRL API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         if tensordict is not None and OBSERVATION_KEY in tensordict.keys():
@@ -216,8 +256,11 @@ class ModelBasedEnv(ModelBasedEnvBase):
         out.set("terminated", done.clone())
         return out
 
-    @torch.no_grad()
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        with torch.set_grad_enabled(self.grad):
+            return self._model_step(tensordict)
+
+    def _model_step(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
         obs, hist_obs, hist_act, mask = self._context(tensordict)
         action = self._check(tensordict.get("action"), (*batch, self.task.action_dim), "action")
@@ -228,7 +271,7 @@ class ModelBasedEnv(ModelBasedEnvBase):
             window_obs, window_act, window[2][..., -w:].reshape(-1, w)
         )[:, -1].reshape(obs.shape)  # (*B, O)
         hist = self._drop_oldest(window)
-        reward, terminated = self._score(obs, action, next_obs)
+        next_obs, reward, terminated = self._settle(obs, action, next_obs)
         out = self._state(next_obs, hist, batch)
         out.set("reward", reward.unsqueeze(-1))
         out.set("terminated", terminated.unsqueeze(-1))

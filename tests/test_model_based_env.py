@@ -421,3 +421,48 @@ def test_real_context_leaves_room_for_a_cached_plan():
     torch.testing.assert_close(imagined["next", "reward"], rolled["next", "reward"], **tol)
     with pytest.raises(ValueError, match="real_context"):
         ModelBasedEnv(transformer(context_length=12), "Pendulum-v1", real_context=13)
+
+
+# ------------------------------------------------------------ as an RL env
+def test_batched_env_passes_specs_and_draws_a_start_per_env():
+    env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1", batch_size=(4,))
+    check_env_specs(env)
+    env.set_seed(0)
+    td = env.rollout(3)
+    assert td.batch_size == (4, 3)
+    starts = td["observation"][:, 0]
+    assert len({tuple(x.tolist()) for x in starts}) == 4  # four different gym resets
+
+
+@pytest.mark.parametrize("nonfinite", ["-inf", "terminate", "raise"])
+def test_nonfinite_predictions_do_what_was_chosen(nonfinite):
+    env = ModelBasedEnv(NaNAboveOne(), "Pendulum-v1", nonfinite=nonfinite)
+    state = state_of(env, torch.stack([pendulum_obs(0.3), pendulum_obs(-0.3)]))
+    state.set("action", torch.tensor([[0.5], [2.0]]))  # the second prediction is NaN
+    if nonfinite == "raise":
+        with pytest.raises(ValueError, match="non-finite next observation for 1 of 2"):
+            env.step(state)
+        return
+    nxt = env.step(state)["next"]
+    reward, terminated = nxt["reward"][:, 0], nxt["terminated"][:, 0]
+    assert torch.isfinite(reward[0]) and not terminated[0]
+    if nonfinite == "-inf":
+        assert reward[1] == -math.inf
+    else:  # an episode that ends, with finite values throughout (safe for value targets)
+        assert terminated[1] and reward[1] == env.task.terminal_reward
+        assert torch.equal(nxt["observation"][1], state["observation"][1])
+    with pytest.raises(ValueError, match="nonfinite must be one of"):
+        ModelBasedEnv(NaNAboveOne(), "Pendulum-v1", nonfinite="nan")
+
+
+def test_grad_option_keeps_gradients_through_the_model():
+    model = transformer(context_length=4)
+    for grad in (False, True):
+        env = ModelBasedEnv(model, "Pendulum-v1", grad=grad)
+        state = state_of(env, pendulum_obs(0.5)[None])
+        state.set("action", torch.zeros(1, 1, requires_grad=True))
+        out = env.step(state)["next"]
+        assert out["observation"].requires_grad == grad
+        if grad:  # (Pendulum's reward scores the state before the step, so use x_{t+1})
+            out["observation"].square().sum().backward()
+            assert state["action"].grad.abs().sum() > 0 and model.head.weight.grad is not None
