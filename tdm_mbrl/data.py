@@ -227,7 +227,7 @@ class EpisodeStore:
             raise ValueError(f"{path} exists and is not empty; use a new path or open() it")
         meta = cls._meta(obs_dim, action_dim, meta)
         path.parent.mkdir(parents=True, exist_ok=True)
-        _remove_dead_creates(path)
+        remove_orphans(path.parent, f".{path.name}.creating-")
         prefix = f".{path.name}.creating-{os.getpid()}-"
         tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=path.parent))
         try:
@@ -663,19 +663,24 @@ def _episode_rows(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return np.arange(int(lengths.sum())) + np.repeat(np.asarray(starts) - before, lengths)
 
 
-def _remove_dead_creates(path: Path) -> None:
-    """Remove the hidden folders of ``create`` calls for ``path`` whose process is gone."""
-    for tmp in path.parent.glob(f".{path.name}.creating-*"):
-        pid = tmp.name[len(f".{path.name}.creating-") :].split("-", 1)[0]
+def remove_orphans(parent: Path, prefix: str) -> None:
+    """Remove the files or folders ``parent/<prefix><pid>...`` whose process ``pid`` is gone:
+    what a job killed mid-write (SIGKILL: no cleanup runs) left next to its target."""
+    for orphan in Path(parent).glob(f"{prefix}*"):
+        pid = orphan.name[len(prefix) :].split(".", 1)[0].split("-", 1)[0]
         if not pid.isdigit():
             continue
         try:
             os.kill(int(pid), 0)
-            continue  # that create is still running
+            continue  # still running
         except ProcessLookupError:
-            shutil.rmtree(tmp, ignore_errors=True)
+            pass
         except PermissionError:
             continue  # alive, another user's
+        if orphan.is_dir():
+            shutil.rmtree(orphan, ignore_errors=True)
+        else:
+            orphan.unlink(missing_ok=True)
 
 
 class _RowFile:

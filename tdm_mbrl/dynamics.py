@@ -20,6 +20,8 @@ from typing import Any, Self
 import torch
 from torch import Tensor, nn
 
+from tdm_mbrl.data import remove_orphans
+
 CHECKPOINT_FORMAT = "tdm_mbrl.checkpoint/1"
 _REQUIRED_KEYS = ("kind", "config", "state_dict")
 # Every DynamicsModel subclass by class name, filled by __init_subclass__, so that
@@ -293,6 +295,8 @@ class DynamicsModel(nn.Module):
         path.parent.mkdir(parents=True, exist_ok=True)
         # A unique name next to the target (so the rename stays on one file system), opened
         # with the umask's permissions, unlike mkstemp's owner-only ones.
+        # A job killed while saving left its temporary file (named by its pid): remove it.
+        remove_orphans(path.parent, f".{path.name}.")
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
         try:
             with open(tmp, "xb") as f:

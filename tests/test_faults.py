@@ -820,3 +820,33 @@ def test_bad_checkpoint_gives_a_clear_error(tmp_path, checkpoints, pendulum_stor
 
 if __name__ == "__main__" and sys.argv[1:] == ["--driver"]:
     _driver()
+
+
+@linux_only
+def test_a_save_killed_mid_write_leaves_the_old_checkpoint_and_the_next_save_cleans_up(tmp_path):
+    model = MLPDynamics(3, 1, hidden=8, layers=1)
+    path = tmp_path / "last.pt"
+    model.save(path, step=1)
+    before = path.read_bytes()
+    pid = os.fork()
+    if pid == 0:
+
+        def half_then_die(obj: Any, f: Any) -> None:
+            f.write(b"PK\x03\x04 half a checkpoint")
+            f.flush()
+            os.kill(os.getpid(), signal.SIGKILL)
+
+        torch.save = half_then_die
+        try:
+            model.save(path, step=2)
+        finally:
+            os._exit(1)  # not reached: the kill comes first
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == -signal.SIGKILL
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left[0].startswith(f".last.pt.{pid}.") and left[1:] == ["last.pt"]
+    assert path.read_bytes() == before  # the old checkpoint, whole
+    assert DynamicsModel.load(path).checkpoint_extra["step"] == 1
+    model.save(path, step=3)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]
+    assert DynamicsModel.load(path).checkpoint_extra["step"] == 3
