@@ -673,10 +673,7 @@ def _open_or_create(path, task: Task, identity: dict, capacity: int, episodes: i
         raise ValueError(
             f"{path} exists and is not a tdm_mbrl dataset (no meta.json); use an empty or new path"
         )
-    # Read-only first: a writable open maps the arrays with np.memmap "r+", which silently
-    # extends a truncated file with zeros instead of reporting it.
-    EpisodeStore.open(path)
-    store = EpisodeStore.open(path, writable=True)
+    store = EpisodeStore.open(path, writable=True)  # damage is named before anything is written
     old = store.meta.get("identity", {})
     diffs = [
         f"{name}: {old.get(name)!r} on disk vs {identity[name]!r} requested"

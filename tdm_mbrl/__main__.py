@@ -16,17 +16,17 @@ from pathlib import Path
 from typing import Any
 
 
-def _read_store(path: Path, complete: bool = True) -> Any:
+def _read_store(path: Path) -> Any:
     """The episode store at ``path``; a damaged one is a one-line ValueError.
 
     ``EpisodeStore.open`` names the damage it checks for itself; a KeyError, TypeError or
     AttributeError from a kind of damage it does not check for is still reported as the
     damaged store it is, not as a traceback.
     """
-    from tdm_mbrl.data import EpisodeStore, load_dataset
+    from tdm_mbrl.data import load_dataset
 
     try:
-        return load_dataset(path) if complete else EpisodeStore.open(path)
+        return load_dataset(path)
     except (KeyError, TypeError, AttributeError) as err:
         raise ValueError(
             f"episode store at {path} is corrupt: {type(err).__name__}: {err}"
@@ -36,9 +36,8 @@ def _read_store(path: Path, complete: bool = True) -> Any:
 def _collect(args: argparse.Namespace) -> None:
     from tdm_mbrl.envs.real import collect
 
-    if (args.out / "meta.json").is_file():
-        # Resuming: a damaged store must fail here, cleanly, before collect() writes to it.
-        _read_store(args.out, complete=False)
+    # Resuming a damaged store fails inside collect(), with the store's own one-line error,
+    # before anything is written.
     store = collect(
         args.env,
         args.num_trajectories,

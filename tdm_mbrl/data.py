@@ -120,8 +120,8 @@ def write_json(path: str | Path, obj: Mapping) -> None:
     os.replace(tmp, path)
 
 
-def _read_json(path: Path, ints: Sequence[str] = ()) -> dict:
-    """A JSON object from ``path`` whose ``ints`` entries are non-negative integers."""
+def _read_json(path: Path) -> dict:
+    """The JSON object in ``path`` (a ValueError naming the file if it is not one)."""
     try:
         with open(path) as f:
             obj = json.load(f)
@@ -131,14 +131,18 @@ def _read_json(path: Path, ints: Sequence[str] = ()) -> dict:
         raise ValueError(f"episode store file {path} is corrupt: {err}") from None
     if not isinstance(obj, dict):
         raise ValueError(f"episode store file {path} is corrupt: not a JSON object")
-    for key in ints:
+    return obj
+
+
+def _counts(obj: dict, path: Path, keys: Sequence[str]) -> None:
+    """Check that ``obj[key]`` (read from ``path``) is a non-negative integer for each key."""
+    for key in keys:
         value = obj.get(key)
         if isinstance(value, bool) or not isinstance(value, int) or value < 0:
             raise ValueError(
                 f"episode store file {path} is corrupt: {key!r} must be a non-negative "
                 f"integer, got {value!r}"
             )
-    return obj
 
 
 def _trailing(kind: str, obs_dim: int, action_dim: int) -> tuple[int, ...]:
@@ -253,14 +257,14 @@ class EpisodeStore:
         if not path.is_dir():
             raise ValueError(f"no episode store at {path}: the folder does not exist")
         meta = _read_json(path / "meta.json")
-        if meta.get("format") == _FORMAT:
-            meta = _read_json(path / "meta.json", ints=("obs_dim", "action_dim"))
         if meta.get("format") != _FORMAT:
             raise ValueError(
                 f"{path} is not an episode store of this version (format "
                 f"{meta.get('format')!r}, expected {_FORMAT!r}); collect it again"
             )
-        progress = _read_json(path / "progress.json", ints=("steps", "episodes"))
+        _counts(meta, path / "meta.json", ("obs_dim", "action_dim"))
+        progress = _read_json(path / "progress.json")
+        _counts(progress, path / "progress.json", ("steps", "episodes"))
         steps, eps = progress["steps"], progress["episodes"]
         mode = "r+" if writable else "c"
         arrays = {}
@@ -745,11 +749,11 @@ def _grow_file(old: np.memmap, capacity: int) -> np.memmap:
 
 def _open_array(file: Path, mode: str, dtype: Any, trailing: tuple, rows: int) -> np.ndarray:
     try:
-        # Read-only first: a writable mapping ("r+") of a truncated file would silently
-        # extend it with zeros, and the damage would then pass for data.
-        arr = np.load(file, mmap_mode="r")
-        if mode != "r":
-            arr = np.load(file, mmap_mode=mode)
+        # A writable mapping ("r+") of a truncated file would silently extend it with zeros,
+        # and the damage would then pass for data: map it read-only first, which refuses.
+        if mode == "r+":
+            np.load(file, mmap_mode="r")
+        arr = np.load(file, mmap_mode=mode)
     except FileNotFoundError:
         raise ValueError(f"episode store is corrupt: {file} is missing") from None
     except (ValueError, OSError) as err:
