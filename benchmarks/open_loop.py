@@ -7,6 +7,7 @@ exact run was done before -> evaluate both, the dataset-mean constant and the ze
 (persistence) model with the paper's protocol and k-step errors -> plots.
 
     python benchmarks/open_loop.py --env Pendulum-v1
+    python benchmarks/open_loop.py --env Pendulum-v1 --train-seeds 0-2   # mean and 95 % CI
     python benchmarks/open_loop.py --num-trajectories 32 --steps 50 --num-starts 64   # smoke
 
 The last stdout line is one JSON object:
@@ -28,12 +29,12 @@ from typing import Any
 import torch
 
 from tdm_mbrl import plots
-from tdm_mbrl.args import config_from, parse_args
+from tdm_mbrl.args import config_from, parse_args, parse_seeds
 from tdm_mbrl.baselines import ConstantModel, MLPDynamics, ZeroDeltaModel
 from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.data import EpisodeStore, json_safe
 from tdm_mbrl.envs import collect, get_task
-from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, median_trajectory
+from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, mean_ci95, median_trajectory
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -91,6 +92,9 @@ class Args:
     train_seed: int | None = None
     """seed of the models' initial weights and training windows (default: --seed); the
     dataset and its split stay those of --seed, so training seeds compare on the same test set"""
+    train_seeds: str | None = None
+    """several training seeds, e.g. 0-2: one run each (cached models are reused), and the
+    report adds each metric's per-seed values and mean with its 95 % CI ("across_seeds")"""
     device: str = "cpu"
     """torch device for training and evaluation"""
     bf16: bool = False
@@ -167,6 +171,33 @@ def make_plots(
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parse_args(Args, sys.argv[1:] if argv is None else argv, __doc__.splitlines()[0])
+    if not args.train_seeds:
+        report = run(args)
+    else:
+        seeds = parse_seeds(args.train_seeds)
+        runs = [
+            run(dataclasses.replace(args, train_seed=s, plots=args.plots and i == 0))
+            for i, s in enumerate(seeds)
+        ]
+        report = runs[0] | {"train_seeds": seeds, "across_seeds": across_seeds(runs)}
+    print(json.dumps(json_safe(report)))
+    return report
+
+
+def across_seeds(runs: list[dict]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per model and metric: the value of every run, their mean and its 95 % CI half-width."""
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for name in runs[0]["models"]:
+        for key in METRIC_KEYS:
+            values = [r["models"][name][key] for r in runs]
+            if all(isinstance(v, (int, float)) for v in values):
+                mean, half = mean_ci95(values)
+                out.setdefault(name, {})[key] = {"values": values, "mean": mean, "ci95": half}
+    return out
+
+
+def run(args: Args) -> dict[str, Any]:
+    """One benchmark run: data, both models (trained or cached), evaluation, plots."""
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     out = Path(args.out_dir)
@@ -243,7 +274,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "data_path": str(data_path),
         "figures": figures,
     }
-    print(json.dumps(json_safe(report)))
     return report
 
 
