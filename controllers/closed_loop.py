@@ -78,13 +78,20 @@ def run_closed_loop(
     seeds: str | int | Iterable[int],
     max_steps: int | None = None,
     progress: bool = True,
+    num_envs: int = 1,
 ) -> ClosedLoopResult:
     """One real episode per seed through :func:`~tdm_mbrl.envs.rollout`, plus a summary.
 
-    ``controller`` needs ``reset()`` (called at each episode start) and either
+    ``controller`` needs ``reset()`` (called at each start of a batch of episodes) and either
     ``act(obs: np.ndarray) -> np.ndarray`` or the TensorDict policy interface (reads
-    ``"observation"``, writes ``"action"``). Latency is the wall time of that call alone.
-    An episode ends at termination, at the env's time limit or after ``max_steps``.
+    ``"observation"``, writes ``"action"``). Latency is the wall time of that call alone (with
+    ``num_envs > 1``, of one call for all the envs). An episode ends at termination, at the
+    env's time limit or after ``max_steps``.
+
+    ``num_envs`` real envs run in lockstep, each from its own seeded reset, and a batched
+    controller (the planners) plans for all of them in one pass; each seed's episode and
+    return are those of the serial run (``num_envs=1``) up to float rounding. Controllers
+    that control one env (the CasADi MPC) run their episodes one at a time.
     """
     task = get_task(env_id)
     episode_seeds = seed_list(seeds)
@@ -92,7 +99,13 @@ def run_closed_loop(
         raise ValueError(f"max_steps must be >= 1 or None, got {max_steps}")
     timing: dict = {}
     episodes = rollout(
-        task, controller, episode_seeds, max_steps=max_steps, progress=progress, timing=timing
+        task,
+        controller,
+        episode_seeds,
+        num_envs=num_envs,
+        max_steps=max_steps,
+        progress=progress,
+        timing=timing,
     )
     ep = episodes["episode"].numpy()
     reward = episodes["next", "reward"].reshape(-1).double().numpy()

@@ -1,7 +1,10 @@
 """Sampling-based trajectory optimizers over batched action sequences.
 
 The optimizers know nothing about models: they maximize any ``objective(actions) -> returns``
-with ``actions`` of shape ``(N, H, A)`` and ``returns`` of shape ``(N,)``. The planning policies
+with ``actions`` of shape ``(N, H, A)`` and ``returns`` of shape ``(N,)``; with
+``batch_size=B`` they solve B independent problems at once, ``(B, N, H, A) -> (B, N)``, each
+with its own warm start and its own seeded generator, so problem ``b`` gets exactly what an
+unbatched optimizer with that seed would. The planning policies
 (:class:`~tdm_mbrl.controllers.MPPI`, :class:`~tdm_mbrl.controllers.CEM`) build that objective
 from a :class:`~tdm_mbrl.envs.ModelBasedEnv`.
 
@@ -106,10 +109,12 @@ class CEMSettings(SamplingSettings):
 
 
 class _SamplingOptimizer:
-    """Shared state of the sampling optimizers: bounds, mean plan, buffers, generator.
+    """Shared state of the sampling optimizers: bounds, mean plans, buffers, generators.
 
     Subclasses name their settings dataclass in ``Settings``; every field becomes an attribute
-    of the optimizer (``noise_sigma`` as an ``(A,)`` tensor).
+    of the optimizer (``noise_sigma`` as an ``(A,)`` tensor). The state is always batched over
+    ``P`` problems (``P = batch_size``, or 1 when ``batch_size`` is None); ``optimize`` hides
+    the batch dimension of an unbatched optimizer.
     """
 
     Settings: type[SamplingSettings] = SamplingSettings
@@ -127,6 +132,7 @@ class _SamplingOptimizer:
         low: float | Sequence[float] | Tensor,
         high: float | Sequence[float] | Tensor,
         *,
+        batch_size: int | None = None,
         device: torch.device | str | None = None,
         **settings: Any,
     ) -> None:
@@ -151,29 +157,79 @@ class _SamplingOptimizer:
         mid = 0.5 * (self.low + self.high)
         zero_ok = (self.low <= 0) & (self.high >= 0)
         self.initial_action = torch.where(zero_ok, torch.zeros_like(mid), mid)  # (A,)
-        shape = (self.num_samples, self.horizon, self.action_dim)
-        self._noise = torch.empty(shape, device=self.device)  # (N, H, A)
-        self._samples = torch.empty(shape, device=self.device)  # (N, H, A)
-        self._mean = torch.empty(self.horizon, self.action_dim, device=self.device)  # (H, A)
         self._worst = torch.finfo(torch.float32).min
-        self._generator = torch.Generator(device=self.device)
-        self._allocate()
-        self.reset()
+        self.batch_size: int | None = None
+        self._problems = 0
+        self.resize(batch_size)
+
+    def resize(self, batch_size: int | None, seeds: Sequence[int] | None = None) -> None:
+        """Solve ``batch_size`` problems at once from now on (None: one, unbatched), and
+        :meth:`reset` them all, problem ``b`` seeded with ``seeds[b]`` (default: ``seed``).
+
+        Buffers are reallocated only when the number of problems changes.
+        """
+        if batch_size is not None and (isinstance(batch_size, bool) or int(batch_size) < 1):
+            raise ValueError(f"batch_size must be None or >= 1, got {batch_size!r}")
+        self.batch_size = None if batch_size is None else int(batch_size)
+        p = self.batch_size or 1
+        if p != self._problems:
+            self._problems = p
+            shape = (p, self.num_samples, self.horizon, self.action_dim)
+            self._noise = torch.empty(shape, device=self.device)  # (P, N, H, A)
+            self._samples = torch.empty(shape, device=self.device)  # (P, N, H, A)
+            self._mean = torch.empty(p, self.horizon, self.action_dim, device=self.device)
+            self._generators = [torch.Generator(device=self.device) for _ in range(p)]
+            self._allocate()
+        self.reset(seeds=[self.seed] * p if seeds is None else seeds)
 
     def _allocate(self) -> None:
-        """Subclass buffers beyond the shared ones; called once by ``__init__``."""
+        """Subclass buffers beyond the shared ones; called whenever the batch size changes."""
 
     @classmethod
     def for_task(
-        cls, task: Task, device: torch.device | str | None = None, **settings: Any
+        cls,
+        task: Task,
+        device: torch.device | str | None = None,
+        batch_size: int | None = None,
+        **settings: Any,
     ) -> Self:
         """An optimizer over ``task``'s actions and bounds."""
-        return cls(task.action_dim, task.action_low, task.action_high, device=device, **settings)
+        return cls(
+            task.action_dim,
+            task.action_low,
+            task.action_high,
+            batch_size=batch_size,
+            device=device,
+            **settings,
+        )
 
-    def reset(self) -> None:
-        """Forget the warm start and restart the random stream from ``seed``."""
-        self._mean.copy_(self.initial_action.expand_as(self._mean))
-        self._generator.manual_seed(self.seed)
+    def reset(
+        self, envs: Tensor | Sequence[bool] | None = None, seeds: Sequence[int] | None = None
+    ) -> None:
+        """Forget the warm start and restart the random stream.
+
+        Args:
+            envs: a ``(B,)`` bool mask of the problems to reset (batched optimizers only);
+                default all of them.
+            seeds: the seeds of all ``B`` problems from now on (default: ``seed`` for every
+                problem); problem ``b`` restarts its generator from ``seeds[b]``.
+        """
+        p = self._problems
+        if seeds is not None:
+            seeds = [int(s) for s in seeds]
+            if len(seeds) != p:
+                raise ValueError(f"seeds must give one seed per problem ({p}), got {len(seeds)}")
+            self._seeds = seeds
+        if envs is None:
+            chosen = list(range(p))
+        else:
+            mask = torch.as_tensor(envs, dtype=torch.bool).reshape(-1).cpu()
+            if mask.numel() != p:
+                raise ValueError(f"envs must be a bool mask of {p} entries, got {mask.numel()}")
+            chosen = mask.nonzero().flatten().tolist()
+        for b in chosen:
+            self._mean[b].copy_(self.initial_action.expand(self.horizon, self.action_dim))
+            self._generators[b].manual_seed(self._seeds[b])
 
     def settings(self) -> dict[str, Any]:
         """Constructor settings as plain Python values (for reports)."""
@@ -184,33 +240,51 @@ class _SamplingOptimizer:
 
     @property
     def mean(self) -> Tensor:
-        """``(H, A)`` the current (warm-start) mean plan; a copy."""
-        return self._mean.clone()
+        """The current (warm-start) mean plan, ``(H, A)`` (``(B, H, A)`` batched); a copy."""
+        return self._mean.clone() if self.batch_size is not None else self._mean[0].clone()
 
     def _sample(self, std: Tensor) -> Tensor:
-        """Clamped samples around the mean; sample 0 is the mean itself."""
-        torch.randn(self._noise.shape, generator=self._generator, out=self._noise)
-        self._noise[0].zero_()
-        torch.addcmul(self._mean, self._noise, std, out=self._samples)
-        return self._samples.clamp_(self.low, self.high)  # (N, H, A)
+        """Clamped samples around each mean; sample 0 is the mean itself. ``std`` broadcasts
+        to ``(P, N, H, A)``."""
+        shape = self._noise.shape[1:]
+        # One draw per problem from its own generator: what an unbatched optimizer with that
+        # seed draws. P small draws cost microseconds next to scoring P * N rollouts.
+        for noise, gen in zip(self._noise, self._generators, strict=True):
+            torch.randn(shape, generator=gen, out=noise)
+        self._noise[:, 0].zero_()
+        torch.addcmul(self._mean[:, None], self._noise, std, out=self._samples)
+        return self._samples.clamp_(self.low, self.high)  # (P, N, H, A)
 
     def _score(self, objective: Objective, samples: Tensor) -> Tensor:
-        returns = objective(samples)
-        if returns.shape != (self.num_samples,):
-            raise ValueError(
-                f"objective must return shape ({self.num_samples},), got {tuple(returns.shape)}"
-            )
+        p, n = self._problems, self.num_samples
+        if self.batch_size is None:
+            returns = objective(samples[0])
+            expected: tuple[int, ...] = (n,)
+        else:
+            returns = objective(samples)
+            expected = (p, n)
+        if returns.shape != expected:
+            raise ValueError(f"objective must return shape {expected}, got {tuple(returns.shape)}")
         # A diverged rollout is the worst candidate, never a NaN in the plan.
         w = self._worst
-        return torch.nan_to_num(returns.float(), nan=w, posinf=w, neginf=w)  # (N,)
+        return torch.nan_to_num(returns.float(), nan=w, posinf=w, neginf=w).view(p, n)
 
     def _shift(self, plan: Tensor) -> None:
         """Warm start: the next call starts from the plan moved one step ahead."""
-        self._mean[:-1] = plan[1:]
-        self._mean[-1] = self.initial_action
+        self._mean[:, :-1] = plan[:, 1:]
+        self._mean[:, -1] = self.initial_action
 
     def optimize(self, objective: Objective) -> Tensor:
-        """Maximize ``objective`` and return the ``(H, A)`` plan; then shift it for warm start."""
+        """Maximize ``objective`` and return the plan, then shift it for warm start.
+
+        Unbatched: ``objective((N, H, A)) -> (N,)`` and an ``(H, A)`` plan. With
+        ``batch_size=B``: ``objective((B, N, H, A)) -> (B, N)`` and ``(B, H, A)`` plans.
+        """
+        plan = self._optimize(objective)  # (P, H, A)
+        self._shift(plan)
+        return plan if self.batch_size is not None else plan[0]
+
+    def _optimize(self, objective: Objective) -> Tensor:
         raise NotImplementedError
 
 
@@ -226,6 +300,9 @@ class MPPIOptimizer(_SamplingOptimizer):
     Args:
         action_dim: action dimension A.
         low, high: action bounds, scalars or ``(A,)``.
+        batch_size: None (one problem) or B: plan for B envs at once, each with its own warm
+            start and generator (:meth:`resize` changes it; :meth:`reset` takes per-problem
+            seeds and a mask of the problems to restart).
         device: where the buffers and samples live.
         settings: keyword arguments of :class:`MPPISettings` (``horizon``, ``num_samples``,
             ``temperature``, ``noise_sigma`` (default half the action range), ``iterations``,
@@ -244,23 +321,23 @@ class MPPIOptimizer(_SamplingOptimizer):
     temperature: float
 
     @torch.no_grad()
-    def optimize(self, objective: Objective) -> Tensor:
-        flat = self._samples.view(self.num_samples, -1)  # (N, H*A), shares memory
+    def _optimize(self, objective: Objective) -> Tensor:
+        p = self._problems
+        flat = self._samples.view(p, self.num_samples, -1)  # (P, N, H*A), shares memory
         for _ in range(self.iterations):
             samples = self._sample(self.noise_sigma)
-            returns = self._score(objective, samples)  # (N,)
+            returns = self._score(objective, samples)  # (P, N)
             # Subtracting the max first keeps an all-invalid batch finite (uniform weights).
-            weights = torch.softmax((returns - returns.max()) / self.temperature, dim=0)
-            new_mean = (weights @ flat).view_as(self._mean)  # (H, A)
+            best = returns.max(dim=-1, keepdim=True).values
+            weights = torch.softmax((returns - best) / self.temperature, dim=-1)  # (P, N)
+            new_mean = torch.bmm(weights.unsqueeze(1), flat).view_as(self._mean)  # (P, H, A)
             self._mean.lerp_(new_mean, 1.0 - self.momentum)
             # A convex combination of clamped samples is within the bounds only in exact
             # arithmetic: float32 weights summing to 1 + 1 ulp put the mean of samples that all
             # sit on a bound one ulp outside it (2.0000002 for Pendulum's 2.0), and that mean
             # is the action sent to the env. Clamp away the rounding.
             self._mean.clamp_(self.low, self.high)
-        plan = self._mean.clone()
-        self._shift(plan)
-        return plan
+        return self._mean.clone()
 
 
 class CEMOptimizer(_SamplingOptimizer):
@@ -273,7 +350,7 @@ class CEMOptimizer(_SamplingOptimizer):
     shifted previous plan.
 
     Args:
-        action_dim, low, high, device: as in :class:`MPPIOptimizer`.
+        action_dim, low, high, batch_size, device: as in :class:`MPPIOptimizer`.
         settings: keyword arguments of :class:`CEMSettings` (``horizon``, ``num_samples``,
             ``num_elites``, ``noise_sigma`` (initial std, default a quarter of the action
             range), ``iterations``, ``momentum``, ``min_std``, ``return_best``, ``seed``).
@@ -294,30 +371,28 @@ class CEMOptimizer(_SamplingOptimizer):
     return_best: bool
 
     def _allocate(self) -> None:
-        self._std = torch.empty_like(self._mean)  # (H, A)
-        self._best = torch.empty_like(self._mean)  # (H, A)
-        self._best_return = torch.empty((), device=self.device)
+        self._std = torch.empty_like(self._mean)  # (P, H, A)
+        self._best = torch.empty_like(self._mean)  # (P, H, A)
+        self._best_return = torch.empty(self._problems, device=self.device)  # (P,)
 
     @torch.no_grad()
-    def optimize(self, objective: Objective) -> Tensor:
+    def _optimize(self, objective: Objective) -> Tensor:
         self._std.copy_(self.noise_sigma.expand_as(self._std))
         self._best.copy_(self._mean)
         self._best_return.fill_(self._worst)
         for _ in range(self.iterations):
-            samples = self._sample(self._std)
-            returns = self._score(objective, samples)  # (N,)
-            top, idx = torch.topk(returns, self.num_elites, sorted=True)
-            elites = samples[idx]  # (K, H, A)
+            samples = self._sample(self._std[:, None])  # (P, N, H, A)
+            returns = self._score(objective, samples)  # (P, N)
+            top, idx = torch.topk(returns, self.num_elites, dim=-1, sorted=True)  # (P, K)
+            elites = torch.take_along_dim(samples, idx[:, :, None, None], dim=1)  # (P, K, H, A)
             # Track the best sequence without a host sync (no Python `if` on tensors).
-            better = top[0] > self._best_return
-            self._best.copy_(torch.where(better, elites[0], self._best))
-            self._best_return.copy_(torch.maximum(top[0], self._best_return))
-            self._mean.lerp_(elites.mean(dim=0), 1.0 - self.momentum)
+            better = (top[:, 0] > self._best_return)[:, None, None]  # (P, 1, 1)
+            self._best.copy_(torch.where(better, elites[:, 0], self._best))
+            self._best_return.copy_(torch.maximum(top[:, 0], self._best_return))
+            self._mean.lerp_(elites.mean(dim=1), 1.0 - self.momentum)
             # The float32 mean of elites that all sit on a bound can round one ulp past it;
             # the mean is the plan (the action sent to the env), so clamp away the rounding.
             self._mean.clamp_(self.low, self.high)
-            self._std.lerp_(elites.std(dim=0, correction=0), 1.0 - self.momentum)
+            self._std.lerp_(elites.std(dim=1, correction=0), 1.0 - self.momentum)
             self._std.clamp_(min=self.min_std)
-        plan = self._best.clone() if self.return_best else self._mean.clone()
-        self._shift(plan)
-        return plan
+        return self._best.clone() if self.return_best else self._mean.clone()

@@ -9,6 +9,7 @@ true history, not its own predictions.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -34,7 +35,15 @@ def _identity(action: Tensor) -> Tensor:
 
 
 class _ActionPolicy(TensorDictModuleBase):
-    """Shared TensorDict plumbing: ``"observation"`` in, ``"action"`` out, plus :meth:`act`."""
+    """Shared plumbing: ``"observation"`` in, ``"action"`` out, plus :meth:`act`, for one env
+    or ``K`` envs at once.
+
+    The first call after a full :meth:`reset` fixes the number of envs ``K`` of the episodes
+    that start there (``(O,)`` observations: one env); the policy keeps one context, warm
+    start and generator per env.
+    """
+
+    batched = True  # act((K, O)) controls K envs at once; run_closed_loop relies on it
 
     def __init__(self, obs_dim: int, action_dim: int, device: torch.device) -> None:
         super().__init__()
@@ -42,39 +51,99 @@ class _ActionPolicy(TensorDictModuleBase):
         self.out_keys = ["action"]
         self.obs_dim, self.action_dim = int(obs_dim), int(action_dim)
         self._device = torch.device(device)
+        self._num_envs: int | None = None  # K of the current episodes; None: not started
+        self._seeds: list[int] | None = None
 
-    def reset(self) -> None:
-        """Start a new episode."""
+    def reset(
+        self, envs: Tensor | Sequence[bool] | None = None, seeds: Sequence[int] | None = None
+    ) -> None:
+        """Start new episodes: for every env, or for the envs where the ``(K,)`` bool mask
+        ``envs`` is True (the others go on).
+
+        ``seeds`` (a full reset only) gives the random seed of each of the next ``K`` envs;
+        by default every env uses the policy's ``seed``, as a policy on one env does.
+        """
+        if envs is None:
+            self._num_envs = None
+            self._seeds = None if seeds is None else [int(s) for s in seeds]
+            return
+        if seeds is not None:
+            raise ValueError("seeds are given with a full reset (envs=None), not a partial one")
+        if self._num_envs is None:
+            return  # nothing started yet: the next call starts every env fresh anyway
+        mask = torch.as_tensor(envs, dtype=torch.bool, device=self._device).reshape(-1)
+        if mask.numel() != self._num_envs:
+            raise ValueError(
+                f"envs mask has {mask.numel()} entries; the episodes run {self._num_envs} envs"
+            )
+        if bool(mask.all()):
+            self.reset()
+        elif bool(mask.any()):
+            self._reset_envs(mask)
+
+    def _start(self, num_envs: int, seeds: list[int]) -> None:
+        """Set up ``num_envs`` fresh episodes with these seeds (the first call after reset)."""
+        raise NotImplementedError
+
+    def _reset_envs(self, mask: Tensor) -> None:
+        """Restart the episodes of the envs in ``mask`` (``(K,)`` bool) before the next call."""
         raise NotImplementedError
 
     def _act(self, obs: Tensor) -> Tensor:
-        """``(O,)`` float32 observation on the policy's device -> ``(A,)`` action."""
+        """``(K, O)`` float32 observations on the policy's device -> ``(K, A)`` actions."""
         raise NotImplementedError
 
-    def _flat_obs(self, obs: Tensor | np.ndarray) -> Tensor:
+    def _batch_obs(self, obs: Tensor | np.ndarray) -> Tensor:
+        """``(O,)`` or ``(K, O)`` observations as a ``(K, O)`` float32 tensor, checked."""
         obs = torch.as_tensor(obs, dtype=torch.float32, device=self._device)
-        if obs.numel() != self.obs_dim:
+        if obs.ndim == 1 and obs.shape[0] == self.obs_dim:
+            obs = obs[None]
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise ValueError(
-                f"{type(self).__name__} controls one environment: expected an observation with "
-                f"{self.obs_dim} entries, got shape {tuple(obs.shape)}; use one controller per env"
+                f"{type(self).__name__} expected an observation ({self.obs_dim},) or a batch "
+                f"(K, {self.obs_dim}), got shape {tuple(obs.shape)}"
             )
         if not bool(torch.isfinite(obs).all()):
             raise ValueError(f"observation contains NaN or inf: {obs}")
-        return obs.reshape(self.obs_dim)
+        k = obs.shape[0]
+        if self._num_envs is None:
+            seeds = self._seeds if self._seeds is not None else [self.seed] * k
+            if len(seeds) != k:
+                raise ValueError(f"reset() gave {len(seeds)} seeds for a batch of {k} envs")
+            self._start(k, seeds)
+            self._num_envs = k
+        elif k != self._num_envs:
+            raise ValueError(
+                f"got observations of {k} envs; these episodes started with {self._num_envs} "
+                "(call reset() to start episodes on another number of envs)"
+            )
+        return obs
+
+    @property
+    def seed(self) -> int:
+        """The seed every env uses unless :meth:`reset` was given others."""
+        raise NotImplementedError
 
     @torch.no_grad()
     def act(self, obs: np.ndarray | Tensor) -> np.ndarray:
-        """Action for one observation, as a float32 numpy array of shape ``(A,)``."""
-        return self._act(self._flat_obs(obs)).cpu().numpy()
+        """Actions as a float32 numpy array: ``(A,)`` for an ``(O,)`` observation, ``(K, A)``
+        for a batch ``(K, O)`` of envs."""
+        batch = self._batch_obs(obs)
+        action = self._act(batch).cpu().numpy()
+        return action[0] if np.ndim(obs) == 1 else action
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        # TorchRL's InitTracker marks episode starts; honour it so rollouts need no manual reset.
+        # TorchRL's InitTracker marks episode starts; honour it so rollouts need no manual
+        # reset: every env whose "is_init" is True starts a new episode.
         is_init = tensordict.get("is_init", None)
         if is_init is not None and bool(is_init.any()):
-            self.reset()
-        obs = tensordict.get("observation")
-        action = self._act(self._flat_obs(obs))  # (A,)
+            if self._num_envs is None or bool(is_init.all()):
+                self.reset()
+            else:
+                self.reset(envs=is_init.reshape(-1))
+        obs = tensordict.get("observation").reshape(-1, self.obs_dim)
+        action = self._act(self._batch_obs(obs))  # (K, A)
         tensordict.set("action", action.reshape(*tensordict.batch_size, self.action_dim))
         return tensordict
 
@@ -82,16 +151,18 @@ class _ActionPolicy(TensorDictModuleBase):
 class PlanningPolicy(_ActionPolicy):
     """Receding-horizon control through a :class:`ModelBasedEnv` with a sampling optimizer.
 
-    At every call the policy updates its real context (``env.reset`` on the first call after
-    :meth:`reset`, then ``env.observe(state, last_action, observation)``), maximizes the sum of
-    imagined rewards ``env.imagine(state, actions)[("next", "reward")]`` over ``(N, H, A)``
-    candidate sequences, and returns the first action of the plan. On a discrete task the
-    optimizer searches the continuous relaxation ``[0, 1]^A`` and every candidate step is
-    scored as the one-hot of its argmax. Use :class:`MPPI` or
-    :class:`CEM` rather than this class directly.
+    At every call the policy updates its real context (``env.reset`` at an episode start, then
+    ``env.observe(state, last_action, observation)``), maximizes the sum of imagined rewards
+    ``env.imagine(state, actions)[("next", "reward")]`` over ``(K, N, H, A)`` candidate
+    sequences, ``N`` for each of the ``K`` envs it controls, in one batched pass, and returns
+    the first action of each env's plan. Every env has its own warm start and its own seeded
+    generator, so env ``k`` of a batched run gets exactly the actions of a run on that env
+    alone with the same seed (up to float rounding). On a discrete task the optimizer searches
+    the continuous relaxation ``[0, 1]^A`` and every candidate step is scored as the one-hot
+    of its argmax. Use :class:`MPPI` or :class:`CEM` rather than this class directly.
 
     Call :meth:`reset` at every episode start (:func:`run_closed_loop` does), or put TorchRL's
-    ``InitTracker`` on the env: a true ``"is_init"`` entry resets the policy by itself.
+    ``InitTracker`` on the env: a true ``"is_init"`` entry resets that env's episode.
 
     Args:
         env: the model-based env (learned or exact dynamics) that scores candidates.
@@ -105,6 +176,9 @@ class PlanningPolicy(_ActionPolicy):
         ...               num_samples=32)
         >>> policy.act(np.array([1.0, 0.0, 0.0], dtype=np.float32)).shape
         (1,)
+        >>> policy.reset()  # three envs at once from here on
+        >>> policy.act(np.zeros((3, 3), dtype=np.float32)).shape
+        (3, 1)
     """
 
     def __init__(self, env: ModelBasedEnv, optimizer: MPPIOptimizer | CEMOptimizer) -> None:
@@ -122,44 +196,72 @@ class PlanningPolicy(_ActionPolicy):
         self._postprocess = _one_hot_argmax if task.discrete else _identity
         self._state: TensorDictBase | None = None
         self._last_action: Tensor | None = None
+        self._fresh: Tensor | None = None  # (K,) envs whose episode restarts at the next call
         self.last_plan: Tensor | None = None
 
-    def reset(self) -> None:
-        """Forget the context and the warm start; the next call starts a new episode."""
-        self._state = None
-        self._last_action = None
-        self.last_plan = None
-        self.optimizer.reset()
+    @property
+    def seed(self) -> int:
+        return self.optimizer.seed
+
+    def reset(
+        self, envs: Tensor | Sequence[bool] | None = None, seeds: Sequence[int] | None = None
+    ) -> None:
+        """Forget the context and the warm start of every env (or of the envs in the mask
+        ``envs``); the next call starts their new episodes. ``seeds``: see
+        :meth:`_ActionPolicy.reset`."""
+        if envs is None:
+            self._state = None
+            self._last_action = None
+            self._fresh = None
+            self.last_plan = None
+        super().reset(envs, seeds)
+
+    def _start(self, num_envs: int, seeds: list[int]) -> None:
+        self.optimizer.resize(num_envs, seeds=seeds)
+
+    def _reset_envs(self, mask: Tensor) -> None:
+        self.optimizer.reset(envs=mask)
+        self._fresh = mask if self._fresh is None else self._fresh | mask
 
     def settings(self) -> dict[str, Any]:
         """The optimizer's settings, for reports and benchmark JSON."""
         return self.optimizer.settings()
 
     def objective(self, state: TensorDictBase, actions: Tensor) -> Tensor:
-        """Imagined return of each ``(N, H, A)`` candidate from ``state``, shape ``(N,)``."""
+        """Imagined return of each candidate from ``state``: ``(N, H, A)`` candidates from a
+        state of batch ``[]``, ``[1]`` or ``[N]`` give ``(N,)``; ``(K, N, H, A)`` from a state
+        of batch ``[K]`` give ``(K, N)``."""
         # The env makes termination absorbing (later steps earn task.terminal_reward) and scores
         # non-finite predictions -inf, so the plain sum is the imagined return.
         # Discrete tasks: relaxed candidates are scored by the one-hot action they stand for, so
         # the model only ever sees the one-hots it was trained on.
         actions = self._postprocess(actions)
-        reward = self.env.imagine(state, actions).get(("next", "reward"))  # (N, H, 1)
-        return reward.sum(dim=(1, 2))  # (N,)
+        reward = self.env.imagine(state, actions).get(("next", "reward"))  # (..., H, 1)
+        return reward.sum(dim=(-2, -1))
 
     @torch.no_grad()
     def plan(self, state: TensorDictBase) -> Tensor:
-        """Optimize from a model-based-env state and return the ``(H, A)`` plan."""
+        """Optimize from a model-based-env state of batch ``[K]`` and return the ``(K, H, A)``
+        plans (the optimizer must have ``batch_size == K``)."""
         return self.optimizer.optimize(lambda actions: self.objective(state, actions))
 
     def _update_state(self, obs: Tensor) -> TensorDictBase:
+        k = obs.shape[0]
+        fresh = self.env.reset(TensorDict({"observation": obs}, batch_size=[k]))
         if self._state is None or self._last_action is None:
-            return self.env.reset(TensorDict({"observation": obs}, batch_size=[]))
-        return self.env.observe(self._state, self._last_action, obs)
+            return fresh
+        state = self.env.observe(self._state, self._last_action, obs)
+        if self._fresh is not None:  # envs whose episode restarted since the last call
+            state = state.clone()
+            state[self._fresh] = fresh[self._fresh]
+            self._fresh = None
+        return state
 
     def _act(self, obs: Tensor) -> Tensor:
         self._state = self._update_state(obs)
-        plan = self.plan(self._state)  # (H, A)
-        self.last_plan = plan
-        action = self._postprocess(plan[0])  # (A,)
+        plan = self.plan(self._state)  # (K, H, A)
+        self.last_plan = plan[0] if plan.shape[0] == 1 else plan
+        action = self._postprocess(plan[:, 0])  # (K, A)
         self._last_action = action
         return action
 
@@ -167,8 +269,9 @@ class PlanningPolicy(_ActionPolicy):
 class RandomPolicy(_ActionPolicy):
     """Uniform random actions within the task's bounds (a random one-hot for discrete tasks).
 
-    Same interface as the planners, for baselines. :meth:`reset` restarts the random stream, so
-    every episode sees the same action sequence for a given seed.
+    Same interface as the planners, for baselines. :meth:`reset` restarts the random stream,
+    so every episode sees the same action sequence for a given seed; on ``K`` envs at once
+    each env has its own generator (seeded with ``seed`` unless :meth:`reset` says otherwise).
 
     Example:
         >>> policy = RandomPolicy("Pendulum-v1", seed=0)
@@ -186,26 +289,35 @@ class RandomPolicy(_ActionPolicy):
         device = torch.device(device) if device is not None else torch.device("cpu")
         super().__init__(task.obs_dim, task.action_dim, device)
         self.task = task
-        self.seed = int(seed)
+        self._seed = int(seed)
         self._low = task.action_low.to(device=device, dtype=torch.float32)  # (A,)
         self._range = task.action_high.to(device=device, dtype=torch.float32) - self._low
-        self._generator = torch.Generator(device=device)
+        self._generators: list[torch.Generator] = []
+        self._env_seeds: list[int] = []
         self._draw = self._draw_discrete if task.discrete else self._draw_uniform
-        self.reset()
 
-    def reset(self) -> None:
-        self._generator.manual_seed(self.seed)
+    @property
+    def seed(self) -> int:
+        return self._seed
 
-    def _draw_uniform(self) -> Tensor:
-        u = torch.rand(self.action_dim, generator=self._generator, device=self._device)
+    def _start(self, num_envs: int, seeds: list[int]) -> None:
+        self._env_seeds = seeds
+        self._generators = [torch.Generator(device=self._device).manual_seed(s) for s in seeds]
+
+    def _reset_envs(self, mask: Tensor) -> None:
+        for k in mask.nonzero().flatten().tolist():
+            self._generators[k].manual_seed(self._env_seeds[k])
+
+    def _draw_uniform(self, gen: torch.Generator) -> Tensor:
+        u = torch.rand(self.action_dim, generator=gen, device=self._device)
         return self._low + u * self._range
 
-    def _draw_discrete(self) -> Tensor:
-        i = torch.randint(self.action_dim, (1,), generator=self._generator, device=self._device)
+    def _draw_discrete(self, gen: torch.Generator) -> Tensor:
+        i = torch.randint(self.action_dim, (1,), generator=gen, device=self._device)
         return torch.nn.functional.one_hot(i[0], self.action_dim).float()
 
     def _act(self, obs: Tensor) -> Tensor:
-        return self._draw()
+        return torch.stack([self._draw(g) for g in self._generators])  # (K, A)
 
 
 def make_planner(kind: str, env: ModelBasedEnv, **settings: Any) -> PlanningPolicy:

@@ -379,39 +379,50 @@ class ModelBasedEnv(ModelBasedEnvBase):
 
     @torch.no_grad()
     def imagine(self, state: TensorDictBase, actions: Tensor) -> TensorDict:
-        """Roll ``N`` candidate action sequences ``H`` steps from ``state`` with ``model.imagine``.
+        """Roll candidate action sequences ``H`` steps from ``state`` with ``model.imagine``.
 
         Args:
-            state: batch ``[]`` or ``[1]`` (one context shared by all candidates) or ``[N]``.
-            actions: ``(N, H, A)`` candidate actions u_t..u_{t+H-1}.
+            state: with ``(N, H, A)`` actions, batch ``[]`` or ``[1]`` (one context shared by
+                all candidates) or ``[N]``; with ``(B, N, H, A)`` actions, batch ``[B]``: ``N``
+                candidates for each of ``B`` envs, planned in one pass.
+            actions: the candidates u_t..u_{t+H-1}, ``(N, H, A)`` or ``(B, N, H, A)``.
         Returns:
-            TensorDict ``[N, H]`` with ``"observation"``, ``"action"``, and ``("next", ...)``
-            ``"observation"`` ``(N, H, O)``, ``"reward"``, ``"terminated"``, ``"done"``
-            ``(N, H, 1)``. Termination is absorbing: from the first terminated step on,
-            ``terminated`` stays True and every later step earns ``task.terminal_reward``
+            TensorDict ``[N, H]`` (or ``[B, N, H]``) with ``"observation"``, ``"action"``, and
+            ``("next", ...)`` ``"observation"`` ``(..., O)``, ``"reward"``, ``"terminated"``,
+            ``"done"`` ``(..., 1)``. Termination is absorbing: from the first terminated step
+            on, ``terminated`` stays True and every later step earns ``task.terminal_reward``
             (0 for Acrobot, as in TorchRL's planners which zero rewards after ``done``).
         """
         actions = torch.as_tensor(actions, device=self.device, dtype=torch.float32)
-        if actions.ndim != 3 or actions.shape[-1] != self.task.action_dim:
+        a = self.task.action_dim
+        if actions.ndim not in (3, 4) or actions.shape[-1] != a:
             raise ValueError(
-                f"actions has shape {tuple(actions.shape)}, expected (N, H, {self.task.action_dim})"
+                f"actions has shape {tuple(actions.shape)}, expected (N, H, {a}) or (B, N, H, {a})"
             )
-        n, h, _ = actions.shape
+        *lead, h, _ = actions.shape
         if state.batch_dims == 0:
             state = state.unsqueeze(0)
-        if state.batch_dims != 1 or state.batch_size[0] not in (1, n):
+        if actions.ndim == 4:
+            if tuple(state.batch_size) != (lead[0],):
+                raise ValueError(
+                    f"state has batch size {tuple(state.batch_size)}; (B, N, H, A) actions "
+                    f"need one state per env, [{lead[0]}]"
+                )
+        elif state.batch_dims != 1 or state.batch_size[0] not in (1, lead[0]):
             raise ValueError(
-                f"state has batch size {tuple(state.batch_size)}; expected [], [1] or [{n}]"
+                f"state has batch size {tuple(state.batch_size)}; expected [], [1] or [{lead[0]}]"
             )
         obs, hist_obs, hist_act, mask = self._context(state)  # (B, O), (B, L-1, ...)
         w = self.model_window
         window_obs, window_act, window_mask = self._window(obs, None, hist_obs, hist_act, mask)
         obs_hist, mask_hist = window_obs[:, -w:], window_mask[:, -w:]  # (B, w, O), (B, w)
         act_hist = window_act[:, self.context_length - w :]  # (B, w-1, A)
-        next_obs = self.model.imagine(obs_hist, act_hist, actions, mask_hist)  # (N, H, O)
-        prev_obs = torch.cat([obs.unsqueeze(1).expand(n, 1, -1), next_obs[:, :-1]], dim=1)
-        reward, terminated = self._score(prev_obs, actions, next_obs)  # (N, H)
-        steps_done = terminated.to(torch.int64).cumsum(dim=1)
+        next_obs = self.model.imagine(obs_hist, act_hist, actions, mask_hist)  # (*lead, H, O)
+        # x_t for every candidate: (B, 1, 1, O) -> (B, N, 1, O), or (1 or N, 1, O) -> (N, 1, O)
+        start = obs[:, None, None] if actions.ndim == 4 else obs[:, None]
+        prev_obs = torch.cat([start.expand(*lead, 1, -1), next_obs[..., :-1, :]], dim=-2)
+        reward, terminated = self._score(prev_obs, actions, next_obs)  # (*lead, H)
+        steps_done = terminated.to(torch.int64).cumsum(dim=-1)
         reward = torch.where(
             steps_done > terminated.to(torch.int64), self.task.terminal_reward, reward
         )
@@ -427,7 +438,7 @@ class ModelBasedEnv(ModelBasedEnvBase):
                     "done": terminated.clone(),
                 },
             },
-            batch_size=[n, h],
+            batch_size=[*lead, h],
             device=self.device,
         )
 

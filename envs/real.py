@@ -214,18 +214,30 @@ def _builtin_actions(policy: str, task_info: tuple, seed: int, index: int, horiz
     return (centre + half * np.clip(x, -1.0, 1.0)).astype(np.float32)
 
 
+def _batched(policy: Any) -> bool:
+    """Whether a controller with ``act`` takes a batch of envs (``batched = True``)."""
+    return bool(getattr(policy, "batched", False))
+
+
 def _policy_act(policy: Any, task: Task) -> Act:
     """``act(t, obs (K, O)) -> (K, A)`` stored actions for a controller or a policy.
 
-    Controllers with ``act(obs (O,))`` (the planners, the CasADi MPC) control one env each;
-    TensorDict policies (read ``"observation"``, write ``"action"``) and plain callables on
-    numpy ``(K, O)`` batches control all envs at once.
+    Controllers with ``act`` control all envs at once when they say ``batched = True`` (the
+    planners: ``act(obs (K, O)) -> (K, A)``), else one env (the CasADi MPC:
+    ``act(obs (O,))``; :func:`rollout` then runs one env at a time). TensorDict policies (read
+    ``"observation"``, write ``"action"``) and plain callables on numpy ``(K, O)`` batches
+    control all envs at once.
     """
     from tensordict.nn import TensorDictModuleBase
 
     low, high = _bounds(task)
     dim = task.action_dim
-    if hasattr(policy, "act"):
+    if hasattr(policy, "act") and _batched(policy):
+        batch_act = policy.act
+
+        def raw(obs: np.ndarray) -> np.ndarray:
+            return np.asarray(batch_act(obs), np.float32).reshape(obs.shape[0], -1)
+    elif hasattr(policy, "act"):
         per_env = policy.act
 
         def raw(obs: np.ndarray) -> np.ndarray:
@@ -288,14 +300,18 @@ def rollout(
     Args:
         task: a :class:`Task` or its gym id.
         policy: ``"random"``/``"ou"`` (seed ``s`` draws its actions from
-            ``default_rng([0, s])``), a controller with ``reset()`` and ``act(obs (O,))``
-            (controls one env: ``num_envs=1``), a TensorDict policy (reads ``"observation"``,
-            writes ``"action"``, batch ``[K]``) or a callable on numpy ``(K, O)`` batches.
+            ``default_rng([0, s])``), a controller with ``reset()`` and ``act`` (a batched
+            one, ``batched = True`` like the planners, takes ``(K, O)``; any other controls
+            one env, ``act(obs (O,))``, and its episodes run one at a time whatever
+            ``num_envs`` says), a TensorDict policy (reads ``"observation"``, writes
+            ``"action"``, batch ``[K]``) or a callable on numpy ``(K, O)`` batches.
             A ``reset()`` method is called before every batch of episodes. Continuous actions
             are clipped to the bounds and the clipped action is recorded; discrete ones are
             recorded one-hot.
         seeds: reset seeds, ``"0-9"``, ``[3, 5]`` or an int.
-        num_envs: envs stepped in lockstep.
+        num_envs: envs stepped in lockstep, each from its own seeded reset; the policy sees
+            their observations as one ``(K, O)`` batch. Episode ``i`` is the same whatever
+            ``num_envs`` is (up to float rounding in a batched policy).
         max_steps: steps per episode at most (default: the env's time limit).
         progress: a tqdm bar over episodes.
         timing: a dict that receives ``"ms"``, the wall time of each policy call per step.
@@ -314,6 +330,8 @@ def rollout(
     horizon = task.max_episode_steps if max_steps is None else int(max_steps)
     if horizon < 1 or num_envs < 1:
         raise ValueError(f"max_steps and num_envs must be >= 1, got {max_steps} and {num_envs}")
+    if hasattr(policy, "act") and not _batched(policy):
+        num_envs = 1  # a controller of one env (the CasADi MPC) runs its episodes in turn
     envs = [
         _make_env(task.env_id, task.env_kwargs) for _ in range(min(num_envs, len(episode_seeds)))
     ]

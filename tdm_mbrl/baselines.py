@@ -79,13 +79,9 @@ class ConstantModel(DynamicsModel):
         self.check_inputs(obs, action)
         return self.obs_mean.to(obs.dtype).expand(obs.shape).clone()
 
-    @torch.no_grad()
-    def imagine(
-        self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor | None = None
-    ) -> Tensor:
-        self.check_inputs(obs, actions)
-        n, h, _ = actions.shape
-        return self.obs_mean.to(obs.dtype).expand(n, h, self.obs_dim).clone()  # (N, H, O)
+    def _imagine(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
+        b, n, h, _ = actions.shape
+        return self.obs_mean.to(obs.dtype).expand(b, n, h, self.obs_dim).clone()  # (B, N, H, O)
 
 
 class ZeroDeltaModel(DynamicsModel):
@@ -110,13 +106,9 @@ class ZeroDeltaModel(DynamicsModel):
         self.check_inputs(obs, action)
         return obs.clone()
 
-    @torch.no_grad()
-    def imagine(
-        self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor | None = None
-    ) -> Tensor:
-        self.check_inputs(obs, actions)
-        n, h, _ = actions.shape
-        return obs[:, -1:].expand(n, h, self.obs_dim).clone()  # (N, H, O)
+    def _imagine(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
+        b, n, h, _ = actions.shape
+        return obs[:, None, -1:].expand(b, n, h, self.obs_dim).clone()  # (B, N, H, O)
 
 
 class MLPDynamics(DynamicsModel):

@@ -101,8 +101,9 @@ class DynamicsModel(nn.Module):
 
     Subclasses set ``obs_dim``, ``action_dim`` and ``context_length`` (the number of steps the
     model conditions on; 1 for a Markov model) and implement :meth:`predict_next`.
-    :meth:`imagine` has a generic re-encoding implementation; models with a faster path
-    (the transformer's KV cache) override it and must return the same values.
+    :meth:`imagine` has a generic re-encoding implementation (:meth:`_imagine`); models with a
+    faster path (the transformer's KV cache) override :meth:`_imagine` and must return the
+    same values.
 
     Example:
         >>> import torch
@@ -163,19 +164,29 @@ class DynamicsModel(nn.Module):
 
     def check_history(self, obs: Tensor, action: Tensor, actions: Tensor) -> None:
         """Raise a clear error when a history ``(B, T, O)``, ``(B, T-1, A)`` and candidates
-        ``(N, H, A)`` do not fit together."""
+        ``(N, H, A)`` (``B`` is 1 or ``N``) or ``(B, N, H, A)`` do not fit together."""
         self.check_inputs(obs, actions)
-        if obs.dim() != 3 or actions.dim() != 3:
+        if obs.dim() != 3 or actions.dim() not in (3, 4):
             raise ValueError(
-                f"expected obs (B, T, O) and actions (N, H, A), got {tuple(obs.shape)} and "
-                f"{tuple(actions.shape)}"
+                f"expected obs (B, T, O) and actions (N, H, A) or (B, N, H, A), got "
+                f"{tuple(obs.shape)} and {tuple(actions.shape)}"
+            )
+        if action.dim() != 3 or action.shape[0] != obs.shape[0]:
+            raise ValueError(
+                f"history actions must be (B, T-1, A) with B={obs.shape[0]}, got "
+                f"{tuple(action.shape)}"
             )
         if action.shape[-2] != obs.shape[-2] - 1:
             raise ValueError(
                 f"history has {obs.shape[-2]} observations and {action.shape[-2]} actions; "
                 "expected one action fewer than observations"
             )
-        if obs.shape[0] not in (1, actions.shape[0]):
+        if actions.dim() == 4 and actions.shape[0] != obs.shape[0]:
+            raise ValueError(
+                f"candidates (B, N, H, A) = {tuple(actions.shape)} need one history per batch "
+                f"element; got {obs.shape[0]} histories"
+            )
+        if actions.dim() == 3 and obs.shape[0] not in (1, actions.shape[0]):
             raise ValueError(
                 f"history batch {obs.shape[0]} must be 1 or match the {actions.shape[0]} candidates"
             )
@@ -205,47 +216,62 @@ class DynamicsModel(nn.Module):
         actions: Tensor,
         mask: Tensor | None = None,
     ) -> Tensor:
-        """Roll ``N`` candidate action sequences ``H`` steps from one shared real history.
+        """Roll candidate action sequences ``H`` steps from real histories.
 
         Args:
             obs: ``(B, T, O)`` real observations up to now; ``obs[:, -1]`` is the current x_t.
-                ``B`` is 1 (one history shared by all candidates) or ``N``.
             action: ``(B, T-1, A)`` the real actions taken between those observations.
-            actions: ``(N, H, A)`` candidate actions u_t..u_{t+H-1}.
+            actions: the candidates u_t..u_{t+H-1}: ``(N, H, A)``, all from one shared
+                history (``B == 1``) or one history each (``B == N``); or ``(B, N, H, A)``,
+                ``N`` candidates for each of ``B`` histories (B envs planned at once).
             mask: ``(B, T)`` bool, True for real steps (left padding at episode start).
         Returns:
-            ``(N, H, O)`` predicted observations x_{t+1}..x_{t+H}.
+            the predicted observations x_{t+1}..x_{t+H}, ``(N, H, O)`` or ``(B, N, H, O)``
+            like ``actions``.
 
-        This reference implementation re-encodes the last ``context_length`` steps at every
-        imagined step.
+        Subclasses implement the grouped form :meth:`_imagine`; this method only settles the
+        shapes, so every model takes the same inputs.
         """
         self.check_history(obs, action, actions)
-        n, h, _ = actions.shape
-        if self.context_length == 1:  # Markov: only the current observation matters
-            x = obs[:, -1:].expand(n, 1, self.obs_dim)  # (N, 1, O)
-            steps = []
-            for k in range(h):
-                x = self.predict_next(x, actions[:, k : k + 1])
-                steps.append(x)
-            return torch.cat(steps, dim=1)  # (N, H, O)
         b, t, _ = obs.shape
         if mask is None:
             mask = torch.ones(b, t, dtype=torch.bool, device=obs.device)
-        obs_seq = obs.expand(n, -1, -1)
-        act_seq = action.expand(n, -1, -1)
-        mask_seq = mask.expand(n, -1)
+        if actions.dim() == 4:
+            return self._imagine(obs, action, actions, mask)  # (B, N, H, O)
+        n, h, a = actions.shape
+        grouped = actions.view(b, n // b, h, a)  # B == 1: one group of N; B == N: N of one
+        return self._imagine(obs, action, grouped, mask).reshape(n, h, self.obs_dim)
+
+    def _imagine(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
+        """The rollout of :meth:`imagine` for ``(B, N, H, A)`` candidates: ``(B, N, H, O)``.
+
+        This reference implementation re-encodes the last ``context_length`` steps at every
+        imagined step, for every candidate; models with a faster path (the transformer's KV
+        cache) override it and must return the same values.
+        """
+        b, n, h, a = actions.shape
+        flat = actions.reshape(b * n, h, a)  # (M, H, A), M = B * N
+        rows = lambda x: x.repeat_interleave(n, dim=0)  # noqa: E731 - (B, ...) -> (M, ...)
+        if self.context_length == 1:  # Markov: only the current observation matters
+            x = rows(obs[:, -1:])  # (M, 1, O)
+            steps = []
+            for k in range(h):
+                x = self.predict_next(x, flat[:, k : k + 1])
+                steps.append(x)
+            return torch.cat(steps, dim=1).view(b, n, h, self.obs_dim)
+        obs_seq, act_seq, mask_seq = rows(obs), rows(action), rows(mask)
         length = self.context_length
         preds = []
         for k in range(h):
-            act_full = torch.cat([act_seq, actions[:, k : k + 1]], dim=1)  # (N, T+k, A)
+            act_full = torch.cat([act_seq, flat[:, k : k + 1]], dim=1)  # (M, T+k, A)
             nxt = self.predict_next(
                 obs_seq[:, -length:], act_full[:, -length:], mask_seq[:, -length:]
-            )[:, -1:]  # (N, 1, O)
+            )[:, -1:]  # (M, 1, O)
             preds.append(nxt)
             obs_seq = torch.cat([obs_seq, nxt], dim=1)
             act_seq = act_full
-            mask_seq = torch.cat([mask_seq, mask_seq.new_ones(n, 1)], dim=1)
-        return torch.cat(preds, dim=1)  # (N, H, O)
+            mask_seq = torch.cat([mask_seq, mask_seq.new_ones(b * n, 1)], dim=1)
+        return torch.cat(preds, dim=1).view(b, n, h, self.obs_dim)
 
     # ------------------------------------------------------------------ checkpoints
     def config_dict(self) -> dict[str, Any]:

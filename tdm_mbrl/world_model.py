@@ -145,8 +145,10 @@ class CausalSelfAttention(nn.Module):
         """Attend from new tokens at cache slots ``[n, n+T)`` to every slot of the cache.
 
         ``cache`` holds preallocated, zero-initialised buffers, keys transposed
-        ``(B, h, hd, S)`` and values ``(B, h, S, hd)``, filled in place. ``bias`` ``(B, 1, T, S)``
-        is 0 where a query may look and -inf elsewhere (the future, unfilled slots, padding).
+        ``(M, h, hd, S)`` and values ``(M, h, S, hd)``, filled in place. ``bias``
+        ``(G, 1, T, S)`` is 0 where a query may look and -inf elsewhere (the future, unfilled
+        slots, padding); it is per group of ``M / G`` consecutive rows (one history's
+        candidates).
         Attending over the whole fixed-size cache keeps every matmul contiguous, which on CPU
         is several times faster than the fused kernel or slicing the filled part.
         """
@@ -155,8 +157,10 @@ class CausalSelfAttention(nn.Module):
         kt, vc = cache
         kt[..., n : n + t] = k.transpose(-1, -2)
         vc[:, :, n : n + t] = v
-        att = (q @ kt) * (self.head_dim**-0.5) + bias  # (B, h, T, S)
-        return self._out(torch.softmax(att, dim=-1) @ vc)  # (B, T, D)
+        att = (q @ kt) * (self.head_dim**-0.5)  # (M, h, T, S)
+        g = bias.shape[0]  # histories; each owns M / g consecutive rows (its candidates)
+        att = (att.view(g, -1, *att.shape[1:]) + bias[:, None]).view_as(att)
+        return self._out(torch.softmax(att, dim=-1) @ vc)  # (M, T, D)
 
 
 class MLP(nn.Module):
@@ -336,24 +340,18 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         return tensordict
 
     # ------------------------------------------------------------------ imagination
-    @torch.no_grad()
-    def imagine(
-        self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor | None = None
-    ) -> Tensor:
-        """KV-cached rollout of ``N`` action sequences from a shared real history.
+    def _imagine(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
+        """KV-cached rollout of ``N`` candidate sequences from each of ``B`` real histories.
 
-        The history is encoded once; each imagined step then costs one (or, interleaved, two)
-        token decodes against the cache. While history plus imagined steps fit in
-        ``context_length`` this is exact. Beyond that, every further step re-encodes the last
-        ``context_length`` steps, which is what the model's semantics require, so the result
-        equals :meth:`DynamicsModel.imagine` in all cases.
+        Each history is encoded once; each imagined step then costs one (or, interleaved, two)
+        token decodes of all ``B * N`` candidates against the cache. While history plus
+        imagined steps fit in ``context_length`` this is exact. Beyond that, every further step
+        re-encodes the last ``context_length`` steps, which is what the model's semantics
+        require, so the result equals :meth:`DynamicsModel._imagine` in all cases.
         """
-        self.check_history(obs, action, actions)
         b, t, _ = obs.shape
-        n, h, _ = actions.shape
+        _, n, h, a = actions.shape
         length = self.context_length
-        if mask is None:
-            mask = torch.ones(b, t, dtype=torch.bool, device=obs.device)
         # Leading steps that are padding for every history are dropped: they are masked anyway,
         # and without them more imagined steps fit in the window.
         first_real = int(mask.any(0).long().argmax()) if t > 1 else 0
@@ -363,19 +361,26 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             action = action[:, action.shape[1] - (keep - 1) :]
             t = keep
         cached = min(h, length - t + 1)  # imagined steps that fit in the window
-        preds = self._imagine_cached(obs, action, actions[:, :cached], mask)
+        preds = self._imagine_cached(obs, action, actions[:, :, :cached], mask)  # (B, N, c, O)
         if cached == h:
             return preds
-        # The window slides from here on: continue with the exact re-encoding rollout.
-        hist_obs = torch.cat([obs.expand(n, -1, -1), preds], dim=1)
-        hist_act = torch.cat([action.expand(n, -1, -1), actions[:, :cached]], dim=1)
-        hist_mask = torch.cat([mask.expand(n, -1), mask.new_ones(n, cached)], dim=1)
-        rest = DynamicsModel.imagine(self, hist_obs, hist_act, actions[:, cached:], hist_mask)
-        return torch.cat([preds, rest], dim=1)
+        # The window slides from here on: continue with the exact re-encoding rollout, with
+        # one history per candidate.
+        m = b * n
+        rows = lambda x: x.repeat_interleave(n, dim=0)  # noqa: E731 - (B, ...) -> (M, ...)
+        flat = actions.reshape(m, h, a)
+        hist_obs = torch.cat([rows(obs), preds.reshape(m, cached, -1)], dim=1)
+        hist_act = torch.cat([rows(action), flat[:, :cached]], dim=1)
+        hist_mask = torch.cat([rows(mask), mask.new_ones(m, cached)], dim=1)
+        rest = DynamicsModel._imagine(
+            self, hist_obs, hist_act, flat[:, None, cached:], hist_mask
+        )  # (M, 1, H - c, O)
+        return torch.cat([preds, rest.view(b, n, h - cached, -1)], dim=2)
 
     def _imagine_cached(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
         b, t, _ = obs.shape
-        n, h, _ = actions.shape
+        _, n, h, _ = actions.shape
+        m = b * n  # rows of the decode: every candidate of every history
         cfg = self.config
         tps = cfg.tokens_per_step
         # Prefix: real pairs (x_k, u_k) of the history; interleaved adds the current x_t token.
@@ -392,14 +397,15 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         )  # (B, total)
         hd, dev, dt = cfg.n_embd // cfg.n_head, obs.device, obs.dtype
         # bias[:, :, j] is the additive mask of the query in slot j: it sees real slots <= j.
+        # It is per history (B), and broadcast over that history's N candidates in decode.
         causal = torch.ones(total, total, dtype=torch.bool, device=dev).tril()
         eye = torch.eye(total, dtype=torch.bool, device=dev)  # a padded query sees itself
         visible = causal & (tok_mask[:, None, None, :] | eye)  # (B, 1, S, S)
         bias = torch.zeros(visible.shape, device=dev, dtype=dt).masked_fill(~visible, float("-inf"))
         caches = [
             (
-                torch.zeros(n, cfg.n_head, hd, total, device=dev, dtype=dt),
-                torch.zeros(n, cfg.n_head, total, hd, device=dev, dtype=dt),
+                torch.zeros(m, cfg.n_head, hd, total, device=dev, dtype=dt),
+                torch.zeros(m, cfg.n_head, total, hd, device=dev, dtype=dt),
             )
             for _ in self.blocks
         ]
@@ -417,37 +423,38 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             rope = self._rope(tok_pos)
             pre_bias = bias[:, :, :prefix_tokens, :prefix_tokens]
             for block, (kt, vc) in zip(self.blocks, caches, strict=True):
-                # Shared prefix: encode once at batch B, then broadcast into the N caches.
+                # Each history's prefix is encoded once, then broadcast into its N caches.
                 kb = torch.zeros(b, cfg.n_head, hd, prefix_tokens, device=dev, dtype=dt)
                 vb = torch.zeros(b, cfg.n_head, prefix_tokens, hd, device=dev, dtype=dt)
                 x = block.decode(x, rope, (kb, vb), 0, pre_bias)
-                kt[..., :prefix_tokens] = kb
-                vc[:, :, :prefix_tokens] = vb
-        # Positions of all imagined steps at once; B = 1 broadcasts over the N candidates.
-        step_p = _imagined_positions(last_pos, h)  # (B, H)
+                kt.view(b, n, *kt.shape[1:])[..., :prefix_tokens] = kb[:, None]
+                vc.view(b, n, *vc.shape[1:])[:, :, :, :prefix_tokens] = vb[:, None]
+        # Positions of all imagined steps at once, one row per candidate.
+        step_p = _imagined_positions(last_pos, h).repeat_interleave(n, dim=0)  # (M, H)
         if tps == 1:
             rope_u = self._rope(step_p)
         else:
             rope_u, rope_x = self._rope(2 * step_p + 1), self._rope(2 * step_p)
-        wpe = self.wpe(step_p) if self.wpe is not None else None  # (B, H, D)
-        cur = obs[:, -1].expand(n, -1)  # (N, O)
+        wpe = self.wpe(step_p) if self.wpe is not None else None  # (M, H, D)
+        cur = obs[:, -1].repeat_interleave(n, dim=0)  # (M, O)
+        actions = actions.reshape(m, h, -1)  # (M, H, A)
         preds = []
         slot = prefix_tokens
         for k in range(h):
-            u = actions[:, k : k + 1]  # (N, 1, A)
+            u = actions[:, k : k + 1]  # (M, 1, A)
             if tps == 1:
                 tok = self.embed_step(
                     torch.cat(
                         [self.normalizer.norm_obs(cur[:, None]), self.normalizer.norm_act(u)], -1
                     )
-                )  # (N, 1, D)
+                )  # (M, 1, D)
             else:
                 tok = self.embed_act(self.normalizer.norm_act(u))
             if wpe is not None:
                 tok = tok + wpe[:, k : k + 1]
             y = self._decode(tok, _step_rope(rope_u, k), caches, slot, bias[:, :, slot : slot + 1])
             slot += 1
-            cur = cur + self.normalizer.denorm_delta(self.head(self.ln_f(y))[:, 0])  # (N, O)
+            cur = cur + self.normalizer.denorm_delta(self.head(self.ln_f(y))[:, 0])  # (M, O)
             preds.append(cur)
             if tps == 2 and k + 1 < h:  # feed the predicted state token x_{t+k+1}
                 tok = self.embed_obs(self.normalizer.norm_obs(cur))[:, None]
@@ -457,7 +464,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
                     tok, _step_rope(rope_x, k + 1), caches, slot, bias[:, :, slot : slot + 1]
                 )
                 slot += 1
-        return torch.stack(preds, dim=1)  # (N, H, O)
+        return torch.stack(preds, dim=1).view(b, n, h, -1)  # (B, N, H, O)
 
     def _decode(self, x: Tensor, rope: Rope, caches: list, slot: int, bias: Tensor) -> Tensor:
         for block, cache in zip(self.blocks, caches, strict=True):

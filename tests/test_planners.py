@@ -222,7 +222,7 @@ def test_policy_keeps_the_real_context():
     first = policy.act(HANGING)
     second_obs = np.array([-0.99, 0.1, 0.5], dtype=np.float32)
     policy.act(second_obs)
-    state = policy._state
+    state = policy._state[0]  # the one env's state
     # The real transition (first obs, the action sent) is now the newest history entry.
     assert bool(state["history_mask"][-1])
     np.testing.assert_allclose(state["history_observation"][-1].numpy(), HANGING)
@@ -233,10 +233,14 @@ def test_policy_keeps_the_real_context():
     assert not bool(policy._state["history_mask"].any())
 
 
-def test_policy_rejects_batches_and_nan_observations():
+def test_policy_rejects_bad_shapes_a_changed_batch_and_nan_observations():
     policy = POLICIES["mppi"]()
-    with pytest.raises(ValueError, match="one environment"):
-        policy.act(np.zeros((2, 3), dtype=np.float32))
+    with pytest.raises(ValueError, match=r"expected an observation \(3,\) or a batch"):
+        policy.act(np.zeros((2, 4), dtype=np.float32))
+    policy.act(np.zeros((2, 3), dtype=np.float32))  # two envs from here on
+    with pytest.raises(ValueError, match="these episodes started with 2"):
+        policy.act(np.zeros((3, 3), dtype=np.float32))
+    policy.reset()
     with pytest.raises(ValueError, match="NaN"):
         policy.act(np.array([np.nan, 0.0, 0.0], dtype=np.float32))
 
@@ -314,7 +318,7 @@ def test_gym_env_rollout_with_the_policy():
     assert float(td["action"].abs().max()) <= 2.0
     assert bool(torch.isfinite(td["next", "reward"]).all())
     # The policy kept the real context across the rollout.
-    state = policy._state
+    state = policy._state[0]  # the one env's state
     assert bool(state["history_mask"].all())
     np.testing.assert_allclose(state["observation"].numpy(), td["observation"][-1].numpy())
     np.testing.assert_allclose(

@@ -141,6 +141,34 @@ def test_kv_cache_equality_check_catches_shifted_positions(layout, pos, monkeypa
     assert float((broken - slow).abs().max()) > 1e-2  # a thousand times the tolerance
 
 
+@pytest.mark.parametrize("layout,pos", VARIANTS)
+@pytest.mark.parametrize("t,h", [(4, 3), (8, 12)])  # on the cache; past the window
+def test_batched_imagine_equals_one_history_at_a_time(layout, pos, t, h):
+    # B histories x N candidates in one pass give each history's own rollout, with each
+    # history's padding (a fresh episode next to a long one) and positions kept apart.
+    model = trained_like_model(layout, pos)
+    b, n = 3, 4
+    g = torch.Generator().manual_seed(5)
+    obs, act = torch.randn(b, t, 3, generator=g), torch.randn(b, t - 1, 2, generator=g)
+    mask = torch.ones(b, t, dtype=torch.bool)
+    mask[1, : t - 2] = False  # a history with only two real steps
+    actions = torch.randn(b, n, h, 2, generator=g)
+    batched = model.imagine(obs, act, actions, mask)
+    assert batched.shape == (b, n, h, 3)
+    slow = DynamicsModel.imagine(model, obs, act, actions, mask)
+    torch.testing.assert_close(batched, slow, atol=1e-5, rtol=1e-5)
+    for i in range(b):
+        one = model.imagine(obs[i : i + 1], act[i : i + 1], actions[i], mask[i : i + 1])
+        torch.testing.assert_close(batched[i], one, atol=1e-5, rtol=1e-5)
+    assert float((batched[0] - batched[1]).abs().max()) > 1e-3  # histories are not mixed up
+
+
+def test_batched_imagine_refuses_a_history_count_that_does_not_match():
+    model = small_model()
+    with pytest.raises(ValueError, match="one history per batch element"):
+        model.imagine(torch.randn(2, 3, 3), torch.randn(2, 2, 2), torch.randn(3, 4, 5, 2))
+
+
 def test_imagine_accepts_one_history_per_candidate():
     model = small_model()
     obs, act, actions = torch.randn(4, 3, 3), torch.randn(4, 2, 2), torch.randn(4, 5, 2)
