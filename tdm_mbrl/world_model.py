@@ -144,8 +144,8 @@ class CausalSelfAttention(nn.Module):
     ) -> Tensor:
         """Attend from new tokens at cache slots ``[n, n+T)`` to every slot of the cache.
 
-        ``cache`` holds preallocated, zero-initialised buffers, keys transposed
-        ``(M, h, hd, S)`` and values ``(M, h, S, hd)``, filled in place. ``bias``
+        ``cache`` holds preallocated, zero-initialised buffers of keys and values
+        ``(M, h, S, hd)``, filled in place (a contiguous write per new token). ``bias``
         ``(G, 1, T, S)`` is 0 where a query may look and -inf elsewhere (the future, unfilled
         slots, padding); it is per group of ``M / G`` consecutive rows (one history's
         candidates).
@@ -154,10 +154,10 @@ class CausalSelfAttention(nn.Module):
         """
         q, k, v = self._qkv(x, rope)
         t = x.shape[1]
-        kt, vc = cache
-        kt[..., n : n + t] = k.transpose(-1, -2)
+        kc, vc = cache
+        kc[:, :, n : n + t] = k
         vc[:, :, n : n + t] = v
-        att = (q @ kt) * (self.head_dim**-0.5)  # (M, h, T, S)
+        att = (q @ kc.transpose(-1, -2)) * (self.head_dim**-0.5)  # (M, h, T, S)
         g = bias.shape[0]  # histories; each owns M / g consecutive rows (its candidates)
         att = (att.view(g, -1, *att.shape[1:]) + bias[:, None]).view_as(att)
         return self._out(torch.softmax(att, dim=-1) @ vc)  # (M, T, D)
@@ -194,6 +194,44 @@ class Block(nn.Module):
         return x + self.mlp(self.ln_2(x))
 
 
+@dataclass
+class _FoldedLayer:
+    """One block's weights for imagined-step decoding, transposed for ``x @ W``."""
+
+    ln_1: tuple[Tensor, Tensor | None]
+    qkv_w: Tensor  # (H, 3, D, D): q, k, v of imagined step k; q, k rotated, q pre-scaled
+    qkv_b: Tensor  # (H, 3, 1, D)
+    proj_w: Tensor  # (D, D)
+    proj_b: Tensor  # (D,)
+    ln_2: tuple[Tensor, Tensor | None]
+    fc_w: Tensor  # (D, 4D)
+    fc_b: Tensor  # (4D,)
+    fc2_w: Tensor  # (4D, D)
+    fc2_b: Tensor  # (D,)
+
+
+@dataclass
+class _Folded:
+    """The ``"step"`` layout's imagined-step decoder with every per-step constant folded into
+    its weights: the input normalization into the embedding, the rotary angles and the
+    attention scale into the q/k projections, the delta denormalization into the head. A
+    decoded step is then a handful of large ops with no Python per candidate."""
+
+    embed_obs: Tensor  # (O, D)
+    embed_act: Tensor  # (A, D)
+    embed_b: Tensor  # (D,)
+    layers: list[_FoldedLayer]
+    ln_f: tuple[Tensor, Tensor | None]
+    head_w: Tensor  # (D, O)
+    head_b: Tensor  # (O,)
+
+
+def _bias_or_zeros(linear: nn.Linear) -> Tensor:
+    if linear.bias is not None:
+        return linear.bias
+    return torch.zeros(linear.out_features, device=linear.weight.device)
+
+
 class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
     """Causal transformer dynamics model and TensorDict module.
 
@@ -218,6 +256,8 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
 
     in_keys = ["observation", "action", ("collector", "mask")]
     out_keys = [("next", "observation")]
+    #: Candidates :meth:`imagine` decodes per pass; None: about 1000 on a CPU, all on a GPU.
+    imagine_rows: int | None = None
 
     def __init__(self, config: WorldModelConfig, normalizer: Normalizer | None = None) -> None:
         super().__init__()
@@ -361,7 +401,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             action = action[:, action.shape[1] - (keep - 1) :]
             t = keep
         cached = min(h, length - t + 1)  # imagined steps that fit in the window
-        preds = self._imagine_cached(obs, action, actions[:, :, :cached], mask)  # (B, N, c, O)
+        preds = self._imagine_chunked(obs, action, actions[:, :, :cached], mask)  # (B, N, c, O)
         if cached == h:
             return preds
         # The window slides from here on: continue with the exact re-encoding rollout, with
@@ -377,6 +417,44 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         )  # (M, 1, H - c, O)
         return torch.cat([preds, rest.view(b, n, h - cached, -1)], dim=2)
 
+    def _imagine_chunked(
+        self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor
+    ) -> Tensor:
+        """:meth:`_imagine_cached` in passes of at most ``imagine_rows`` candidates: whole
+        histories while their candidates fit, else slices of one history's candidates."""
+        b, n = actions.shape[:2]
+        rows = self.imagine_rows
+        if rows is None:
+            # On a CPU a pass of ~1000 candidates keeps its KV cache (~7 MB per layer for the
+            # 2x64 model) in the processor's caches: 20-35 % faster than one huge pass. On a
+            # GPU bigger passes are better.
+            rows = 1024 if obs.device.type == "cpu" else 1 << 30
+        if b * n <= rows:
+            return self._imagine_cached(obs, action, actions, mask)
+        if n <= rows:
+            per = rows // n
+            parts = [slice(g, g + per) for g in range(0, b, per)]
+            return torch.cat(
+                [self._imagine_cached(obs[g], action[g], actions[g], mask[g]) for g in parts]
+            )
+        return torch.cat(
+            [
+                torch.cat(
+                    [
+                        self._imagine_cached(
+                            obs[g : g + 1],
+                            action[g : g + 1],
+                            actions[g : g + 1, c : c + rows],
+                            mask[g : g + 1],
+                        )
+                        for c in range(0, n, rows)
+                    ],
+                    dim=1,
+                )
+                for g in range(b)
+            ]
+        )
+
     def _imagine_cached(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
         b, t, _ = obs.shape
         _, n, h, _ = actions.shape
@@ -387,6 +465,11 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         prefix_tokens = (t - 1) * tps + (tps - 1)
         total = prefix_tokens + h * tps
         step_pos = self._step_positions(mask)  # (B, T)
+        if self.rotary is not None:
+            # Rotary attention depends only on relative positions: shifting each history so
+            # that its current step sits at t - 1 changes nothing, and gives every history the
+            # same imagined positions, so their rotations can be folded into shared weights.
+            step_pos = step_pos + (t - 1 - step_pos[:, -1:])
         tok_mask = torch.cat(
             [
                 mask[:, :-1].repeat_interleave(tps, dim=1),
@@ -404,7 +487,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         bias = torch.zeros(visible.shape, device=dev, dtype=dt).masked_fill(~visible, float("-inf"))
         caches = [
             (
-                torch.zeros(m, cfg.n_head, hd, total, device=dev, dtype=dt),
+                torch.zeros(m, cfg.n_head, total, hd, device=dev, dtype=dt),
                 torch.zeros(m, cfg.n_head, total, hd, device=dev, dtype=dt),
             )
             for _ in self.blocks
@@ -422,13 +505,15 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
                 tok_pos = torch.cat([tok_pos, 2 * last_pos], dim=1)
             rope = self._rope(tok_pos)
             pre_bias = bias[:, :, :prefix_tokens, :prefix_tokens]
-            for block, (kt, vc) in zip(self.blocks, caches, strict=True):
+            for block, (kc, vc) in zip(self.blocks, caches, strict=True):
                 # Each history's prefix is encoded once, then broadcast into its N caches.
-                kb = torch.zeros(b, cfg.n_head, hd, prefix_tokens, device=dev, dtype=dt)
+                kb = torch.zeros(b, cfg.n_head, prefix_tokens, hd, device=dev, dtype=dt)
                 vb = torch.zeros(b, cfg.n_head, prefix_tokens, hd, device=dev, dtype=dt)
                 x = block.decode(x, rope, (kb, vb), 0, pre_bias)
-                kt.view(b, n, *kt.shape[1:])[..., :prefix_tokens] = kb[:, None]
+                kc.view(b, n, *kc.shape[1:])[:, :, :, :prefix_tokens] = kb[:, None]
                 vc.view(b, n, *vc.shape[1:])[:, :, :, :prefix_tokens] = vb[:, None]
+        if tps == 1 and not (self.training and cfg.dropout > 0):
+            return self._decode_folded(obs[:, -1], last_pos, actions, caches, bias, prefix_tokens)
         # Positions of all imagined steps at once, one row per candidate.
         step_p = _imagined_positions(last_pos, h).repeat_interleave(n, dim=0)  # (M, H)
         if tps == 1:
@@ -464,6 +549,118 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
                     tok, _step_rope(rope_x, k + 1), caches, slot, bias[:, :, slot : slot + 1]
                 )
                 slot += 1
+        return torch.stack(preds, dim=1).view(b, n, h, -1)  # (B, N, H, O)
+
+    def _folded(self, first_pos: int, h: int) -> _Folded:
+        """The folded decoder of imagined steps at positions ``first_pos .. first_pos + h - 1``
+        (cached until a weight or statistic changes, e.g. by an optimizer step)."""
+        tensors = [*self.parameters(), *self.normalizer.buffers()]
+        key = (first_pos, h, tuple((t.data_ptr(), t._version) for t in tensors))
+        cached = getattr(self, "_folded_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        with torch.no_grad():
+            folded = self._fold(first_pos, h)
+        self._folded_cache = (key, folded)
+        return folded
+
+    def _fold(self, first_pos: int, h: int) -> _Folded:
+        cfg, norm = self.config, self.normalizer
+        d, nh, o = cfg.n_embd, cfg.n_head, cfg.obs_dim
+        hd = d // nh
+        if self.rotary is not None:
+            cos = self.rotary.cos[first_pos : first_pos + h]  # (H, hd/2)
+            sin = self.rotary.sin[first_pos : first_pos + h]
+            rope_w = (cos.view(h, 1, 1, 1, -1), sin.view(h, 1, 1, 1, -1))
+            rope_b = (cos.view(h, 1, 1, -1), sin.view(h, 1, 1, -1))
+        layers = []
+        for block in self.blocks:
+            attn, mlp = block.attn, block.mlp
+            w = attn.c_attn.weight.t().reshape(1, d, 3, nh, hd).expand(h, -1, -1, -1, -1)
+            b = _bias_or_zeros(attn.c_attn).reshape(1, 3, nh, hd).expand(h, -1, -1, -1)
+            if self.rotary is not None:  # rotate the q and k outputs of every step's position
+                w = torch.cat([apply_rotary(w[:, :, :2], rope_w), w[:, :, 2:]], dim=2)
+                b = torch.cat([apply_rotary(b[:, :2], rope_b), b[:, 2:]], dim=1)
+            scale = torch.tensor([hd**-0.5, 1.0, 1.0], device=w.device)  # q only
+            w = w * scale.view(1, 1, 3, 1, 1)
+            b = b * scale.view(1, 3, 1, 1)
+            layers.append(
+                _FoldedLayer(
+                    ln_1=(block.ln_1.weight, block.ln_1.bias),
+                    qkv_w=w.permute(0, 2, 1, 3, 4).reshape(h, 3, d, d).contiguous(),
+                    qkv_b=b.reshape(h, 3, 1, d).contiguous(),
+                    proj_w=attn.c_proj.weight.t().contiguous(),
+                    proj_b=_bias_or_zeros(attn.c_proj),
+                    ln_2=(block.ln_2.weight, block.ln_2.bias),
+                    fc_w=mlp.c_fc.weight.t().contiguous(),
+                    fc_b=_bias_or_zeros(mlp.c_fc),
+                    fc2_w=mlp.c_proj.weight.t().contiguous(),
+                    fc2_b=_bias_or_zeros(mlp.c_proj),
+                )
+            )
+        we, be = self.embed_step.weight, self.embed_step.bias  # (D, O + A), (D,)
+        we_o, we_a = we[:, :o] / norm.obs_std, we[:, o:] / norm.act_std
+        head_w = self.head.weight * norm.delta_std[:, None]  # (O, D)
+        return _Folded(
+            embed_obs=we_o.t().contiguous(),
+            embed_act=we_a.t().contiguous(),
+            embed_b=be - we_o @ norm.obs_mean - we_a @ norm.act_mean,
+            layers=layers,
+            ln_f=(self.ln_f.weight, self.ln_f.bias),
+            head_w=head_w.t().contiguous(),
+            head_b=self.head.bias * norm.delta_std + norm.delta_mean,
+        )
+
+    def _decode_folded(
+        self,
+        x_t: Tensor,
+        last_pos: Tensor,
+        actions: Tensor,
+        caches: list,
+        bias: Tensor,
+        prefix_tokens: int,
+    ) -> Tensor:
+        """Imagined steps of the ``"step"`` layout on the filled cache, with folded weights.
+
+        ``x_t`` ``(B, O)`` current observations, ``last_pos`` ``(B, 1)`` their positions
+        (rebased to one shared value under rotary positions), ``actions`` ``(B, N, H, A)``.
+        Equals the generic decode loop to float rounding.
+        """
+        b, n, h, _ = actions.shape
+        m, d = b * n, self.config.n_embd
+        nh = self.config.n_head
+        # Rotary positions are shared (rebased), so the first imagined one says them all.
+        first = int(_imagined_positions(last_pos[:1], 1)[0, 0]) if self.rotary is not None else 0
+        f = self._folded(first, h)
+        # The action part of every imagined token at once: (H, M, D), plus learned positions.
+        acts = actions.reshape(m, h, -1).transpose(0, 1)  # (H, M, A)
+        tok_u = torch.matmul(acts, f.embed_act) + f.embed_b  # (H, M, D)
+        if self.wpe is not None:
+            pe = self.wpe(_imagined_positions(last_pos, h))  # (B, H, D)
+            tok_u = (tok_u.view(h, b, n, d) + pe.transpose(0, 1)[:, :, None]).view(h, m, d)
+        # Additive mask of each imagined query: (B, H, S); one row for all when B == 1.
+        bias_q = bias[:, 0, prefix_tokens:]
+        cur = x_t.repeat_interleave(n, dim=0)  # (M, O)
+        preds = []
+        for k in range(h):
+            slot = prefix_tokens + k
+            x = torch.addmm(tok_u[k], cur, f.embed_obs)  # (M, D)
+            bias_k = bias_q[:, k].view(b, 1, 1, 1, -1)
+            for layer, (kc, vc) in zip(f.layers, caches, strict=True):
+                z = F.layer_norm(x, (d,), *layer.ln_1)
+                qkv = torch.baddbmm(layer.qkv_b[k], z.expand(3, m, d), layer.qkv_w[k])  # (3, M, D)
+                kc[:, :, slot] = qkv[1].view(m, nh, -1)
+                vc[:, :, slot] = qkv[2].view(m, nh, -1)
+                att = torch.matmul(qkv[0].view(m, nh, 1, -1), kc.transpose(-1, -2))  # (M, h, 1, S)
+                att = (att.view(b, n, nh, 1, -1) + bias_k).view(m, nh, 1, -1)
+                y = torch.matmul(torch.softmax(att, dim=-1), vc).view(m, d)  # (M, D)
+                x = torch.addmm(x, y, layer.proj_w).add_(layer.proj_b)
+                z = F.layer_norm(x, (d,), *layer.ln_2)
+                hidden = F.gelu(torch.addmm(layer.fc_b, z, layer.fc_w))  # (M, 4D)
+                x = torch.addmm(x, hidden, layer.fc2_w).add_(layer.fc2_b)
+            z = F.layer_norm(x, (d,), *f.ln_f)
+            cur = torch.addmm(f.head_b, z, f.head_w).add_(cur)  # (M, O)
+            preds.append(cur)
         return torch.stack(preds, dim=1).view(b, n, h, -1)  # (B, N, H, O)
 
     def _decode(self, x: Tensor, rope: Rope, caches: list, slot: int, bias: Tensor) -> Tensor:

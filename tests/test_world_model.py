@@ -163,6 +163,17 @@ def test_batched_imagine_equals_one_history_at_a_time(layout, pos, t, h):
     assert float((batched[0] - batched[1]).abs().max()) > 1e-3  # histories are not mixed up
 
 
+@pytest.mark.parametrize("rows", [4, 3])  # whole histories per pass; slices of candidates
+def test_imagine_in_passes_equals_one_pass(rows, monkeypatch):
+    model = trained_like_model("step", "rope")
+    g = torch.Generator().manual_seed(9)
+    obs, act = torch.randn(3, 4, 3, generator=g), torch.randn(3, 3, 2, generator=g)
+    actions = torch.randn(3, 4, 6, 2, generator=g)
+    whole = model.imagine(obs, act, actions)
+    monkeypatch.setattr(model, "imagine_rows", rows)
+    torch.testing.assert_close(model.imagine(obs, act, actions), whole, atol=1e-6, rtol=1e-6)
+
+
 def test_batched_imagine_refuses_a_history_count_that_does_not_match():
     model = small_model()
     with pytest.raises(ValueError, match="one history per batch element"):
