@@ -7,12 +7,21 @@ planners share all planner settings and differ only in the dynamics inside the
 or loaded from the train-or-load cache under ``<out_dir>/models`` when that exact run was done.
 
     python benchmarks/closed_loop.py --seeds 0-99                     # the full comparison
+    python benchmarks/closed_loop.py --seeds 0-99 --num-envs 1        # the same, one env at a time
     python benchmarks/closed_loop.py --checkpoint outputs/closed_loop/models/TransformerWorldModel-<hash>.pt
     python benchmarks/closed_loop.py --seeds 0-1 --max-steps 20 --train-trajectories 8 \\
         --train-steps 5                                               # smoke run
 
-Last stdout line: JSON ``{"env", "seeds", "threads", "settings", "controllers": {name:
-{"mean", "median", "std", "min", "ms_per_step", "returns"}}}``.
+Every controller plans ``--num-envs`` real envs at once (batched MPPI and CEM: one imagined
+pass of ``num_envs x N`` candidates per step); each seed's episode is the one a single env
+would give. With ``--num-envs`` above 1 the first ``--serial-seeds`` seeds also run one env at
+a time in the same run, for ``"speedup"`` (batched episodes per second over serial ones) and
+``"serial_max_abs_diff"`` (the largest return difference on those seeds).
+
+Last stdout line: JSON ``{"env", "seeds", "threads", "num_envs", "wall_s", "settings",
+"controllers": {name: {"mean", "median", "std", "min", "ms_per_step", "returns",
+"episodes_per_s", "wall_s", ["serial_episodes_per_s", "speedup", "serial_max_abs_diff"]}}}``;
+``ms_per_step`` is the time of one call for all the envs.
 """
 
 from __future__ import annotations
@@ -23,6 +32,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig
@@ -67,6 +77,10 @@ class Args:
     """weight CEM keeps on the previous mean and std"""
     planner_seed: int = 0
     """seed of the planners' random generators"""
+    num_envs: int = 50
+    """real envs stepped in lockstep, planned in one batched pass"""
+    serial_seeds: int = 4
+    """with num_envs > 1: the first this many seeds also run one env at a time (0: skip)"""
     checkpoint: str | None = None
     """TransformerWorldModel checkpoint; default: train one and save it to <out_dir>"""
     real_context: int | None = 8
@@ -172,15 +186,46 @@ def main(args: Args) -> dict[str, Any]:
             result["train_s"] = time.perf_counter() - t0
         learned = learned.to(args.device).eval()
         result["checkpoint"] = checkpoint
+    result["num_envs"] = args.num_envs
     result["settings"] = asdict(args)
     result["controllers"] = {}
+    start = time.perf_counter()
     for name in names:
-        controller = make_controller(name, args, learned)
-        res = run_closed_loop(
-            args.env, controller, seeds, max_steps=args.max_steps, progress=args.progress
-        )
-        result["controllers"][name] = res.summary()
+        result["controllers"][name] = run_controller(name, args, learned, seeds)
+    result["wall_s"] = time.perf_counter() - start
     return result
+
+
+def run_controller(
+    name: str, args: Args, learned: TransformerWorldModel | None, seeds: list[int]
+) -> dict[str, Any]:
+    """Summary of ``name`` on every seed, batched, plus the serial check on the first seeds."""
+
+    def timed(seed_list: list[int], num_envs: int):
+        controller = make_controller(name, args, learned)
+        t0 = time.perf_counter()
+        res = run_closed_loop(
+            args.env,
+            controller,
+            seed_list,
+            max_steps=args.max_steps,
+            progress=args.progress,
+            num_envs=num_envs,
+        )
+        return res, time.perf_counter() - t0
+
+    res, wall = timed(seeds, args.num_envs)
+    out = res.summary()
+    out["wall_s"] = wall
+    out["episodes_per_s"] = len(seeds) / wall
+    k = min(args.serial_seeds, len(seeds))
+    if args.num_envs > 1 and k > 0:
+        serial, serial_wall = timed(seeds[:k], 1)
+        out["serial_seeds"] = seeds[:k]
+        out["serial_episodes_per_s"] = k / serial_wall
+        out["speedup"] = out["episodes_per_s"] / out["serial_episodes_per_s"]
+        out["serial_max_abs_diff"] = float(np.max(np.abs(serial.returns - res.returns[:k])))
+    return out
 
 
 if __name__ == "__main__":

@@ -27,11 +27,14 @@ class ClosedLoopResult:
         env_id: the Gymnasium id.
         seeds: reset seed of each episode, ``(E,)``.
         returns: undiscounted return of each episode, ``(E,)``.
-        latencies_ms: per episode, the controller's wall time of each step in ms, ``(T,)``.
+        latencies_ms: per episode, the controller's wall time of each step in ms, ``(T,)``
+            (with several envs per call, the time of the call that acted for all of them).
         episodes: every step of every episode, flat ``[S]`` in TorchRL's keys
             (:func:`~tdm_mbrl.envs.rollout`); ``"episode"`` indexes ``seeds``.
         failures: per episode, how many solver failures the controller reported (controllers
             with a ``failures`` attribute, such as the CasADi MPC), else ``None``.
+        envs_per_call: per episode and step, how many envs the controller's call acted for
+            (1 when envs run one at a time), ``(T,)``.
 
     Example:
         >>> from tdm_mbrl.controllers.policy import RandomPolicy
@@ -47,15 +50,18 @@ class ClosedLoopResult:
     latencies_ms: list[np.ndarray]
     episodes: TensorDict
     failures: np.ndarray | None = field(default=None)
+    envs_per_call: list[np.ndarray] | None = field(default=None)
 
     def episode(self, i: int) -> TensorDict:
         """The steps ``[T]`` of episode ``i`` (the one reset with ``seeds[i]``)."""
         return self.episodes[self.episodes["episode"] == i]
 
     def summary(self) -> dict[str, Any]:
-        """Mean, median, std and min return, median ms per step, the list of returns, each
+        """Mean, median, std and min return, median ms per step (a call's latency) and per
+        env-step (a call's time over the envs it acted for), the list of returns, each
         episode's length and the success rate under the task's :meth:`~Task.success` rule."""
         lat = np.concatenate(self.latencies_ms) if self.latencies_ms else np.zeros(0)
+        envs = np.concatenate(self.envs_per_call) if self.envs_per_call else np.ones_like(lat)
         task, episodes = get_task(self.env_id), [self.episode(i) for i in range(len(self.seeds))]
         out: dict[str, Any] = {
             "mean": float(np.mean(self.returns)),
@@ -63,6 +69,7 @@ class ClosedLoopResult:
             "std": float(np.std(self.returns)),
             "min": float(np.min(self.returns)),
             "ms_per_step": float(np.median(lat)) if lat.size else float("nan"),
+            "ms_per_env_step": float(np.median(lat / envs)) if lat.size else float("nan"),
             "returns": [float(r) for r in self.returns],
             "episode_steps": [int(ep.batch_size[0]) for ep in episodes],
             "success_rate": float(np.mean([task.success(ep) for ep in episodes])),
@@ -110,7 +117,7 @@ def run_closed_loop(
     ep = episodes["episode"].numpy()
     reward = episodes["next", "reward"].reshape(-1).double().numpy()
     returns = np.bincount(ep, weights=reward, minlength=len(episode_seeds))
-    lat = np.asarray(timing["ms"])
+    lat, envs = np.asarray(timing["ms"]), np.asarray(timing["envs"])
     latencies = [lat[ep == i] for i in range(len(episode_seeds))]
     failures = timing.get("failures")
     return ClosedLoopResult(
@@ -120,4 +127,5 @@ def run_closed_loop(
         latencies_ms=latencies,
         episodes=episodes,
         failures=None if failures is None else np.asarray(failures, dtype=np.int64),
+        envs_per_call=[envs[ep == i] for i in range(len(episode_seeds))],
     )

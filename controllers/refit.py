@@ -84,16 +84,20 @@ def plan_collect_refit(
     val_data: EpisodeStore | None = None,
     max_steps: int | None = None,
     progress: bool = False,
+    num_envs: int = 1,
 ) -> list[dict]:
     """One round per entry of ``seeds``: run ``policy`` (which plans through ``model``) on the
-    real env from those reset seeds, then :func:`refit` on the new episodes.
+    real env from those reset seeds, ``num_envs`` at once (one batched plan for all), then
+    :func:`refit` on the new episodes.
 
     Returns one record per round: its seeds, the returns of its episodes (before the refit)
     and the best validation loss after it.
     """
     rounds = []
     for r, round_seeds in enumerate(seeds):
-        res = run_closed_loop(env_id, policy, list(round_seeds), max_steps, progress=progress)
+        res = run_closed_loop(
+            env_id, policy, list(round_seeds), max_steps, progress=progress, num_envs=num_envs
+        )
         history = refit(model, store, res.episodes, cfg, share, val_data)
         rounds.append(
             {

@@ -142,6 +142,8 @@ def _loop(
     truncated[ends] = ~term[ends]  # the time limit, or the env's own truncation
     if timing is not None:
         timing.setdefault("ms", []).extend(float(x) for row in lat for x in row)
+        # The envs each call planned for, to turn a call's time into a per-env cost.
+        timing.setdefault("envs", []).extend(k for row in lat for _ in row)
     return {
         "observation": np.concatenate([np.stack(x) for x in rec["obs"]]),
         "action": np.concatenate([np.stack(x) for x in rec["act"]]).astype(np.float32),
@@ -314,7 +316,8 @@ def rollout(
             ``num_envs`` is (up to float rounding in a batched policy).
         max_steps: steps per episode at most (default: the env's time limit).
         progress: a tqdm bar over episodes.
-        timing: a dict that receives ``"ms"``, the wall time of each policy call per step.
+        timing: a dict that receives ``"ms"``, the wall time of each policy call per step,
+            and ``"envs"``, how many envs that call acted for.
 
     Returns:
         Steps ``[S]`` in TorchRL's keys (see :mod:`tdm_mbrl.data`); ``"episode"`` is the index

@@ -71,6 +71,8 @@ class Args:
     """CasADi NMPC horizon"""
     max_steps: int | None = None
     """steps per closed-loop episode (default: the env's 200)"""
+    num_envs: int = 50
+    """real envs run at once; the MPPI planners plan for all of them in one batched pass"""
     gif: bool = True
     """write a GIF of one learned-model swing-up"""
     threads: int = 2
@@ -194,19 +196,24 @@ def main(args: Args) -> dict:
     }
     results, summary = {}, {}
     for name, controller in controllers.items():
-        res = run_closed_loop(ENV_ID, controller, seeds, max_steps=args.max_steps)
+        res = run_closed_loop(
+            ENV_ID, controller, seeds, max_steps=args.max_steps, num_envs=args.num_envs
+        )
         results[name] = res
         summary[name] = res.summary()
         summary[name].setdefault("failures", 0)
 
     print(f"\nclosed-loop return on {ENV_ID}, seeds {args.seeds} ({len(seeds)} episodes)")
+    # ms/step: one call's latency (for all the envs it planned for at once); ms/env-step: that
+    # call's time per env, what a step of one episode costs.
     print(
-        f"{'controller':<14}{'mean ± std':>20}{'median':>10}{'worst':>10}{'ms/step':>10}{'failures':>10}"
+        f"{'controller':<14}{'mean ± std':>20}{'median':>10}{'worst':>10}{'ms/step':>10}"
+        f"{'ms/env-step':>13}{'failures':>10}"
     )
     for name, s in summary.items():
         print(
             f"{name:<14}{s['mean']:>11.1f} ± {s['std']:<6.1f}{s['median']:>10.1f}{s['min']:>10.1f}"
-            f"{s['ms_per_step']:>10.1f}{s['failures']:>10d}"
+            f"{s['ms_per_step']:>10.1f}{s['ms_per_env_step']:>13.2f}{s['failures']:>10d}"
         )
     ratio = summary["mppi_learned"]["mean"] / summary["mppi_exact"]["mean"]
     print(f"learned / exact MPPI mean return: {ratio:.3f} (returns are negative: <= 1 is better)")

@@ -108,6 +108,8 @@ class Args:
     """HalfCheetah plan-collect-refit rounds (default: per system)"""
     closed_loop: bool = True
     """run the MPC experiments"""
+    num_envs: int = 10
+    """real envs per closed loop, planned in one batched pass"""
     batch_tokens: int = 1024
     """transitions per optimizer step: batch_tokens / context_length transformer windows, or
     batch_tokens single transitions for each MLP"""
@@ -278,12 +280,17 @@ def closed_loop(args, s, task, model, cfg, train_view, val_view, fig_dir):
         rounds = plan_collect_refit(
             model, train_view.to_memory(), policy, env_id, seeds, fine, share=0.5,
             val_data=val_view, max_steps=s.max_steps, progress=args.progress,
+            num_envs=args.num_envs,
         )  # fmt: skip
     seconds["refit"], t0 = time.perf_counter() - t0, time.perf_counter()
-    learned = run_closed_loop(env_id, policy, s.seeds, s.max_steps, progress=args.progress)
+    learned = run_closed_loop(
+        env_id, policy, s.seeds, s.max_steps, progress=args.progress, num_envs=args.num_envs
+    )
     seconds["learned_episodes"] = time.perf_counter() - t0
     rand = RandomPolicy(task, seed=args.seed)
-    random = run_closed_loop(env_id, rand, s.seeds, s.max_steps, progress=False)
+    random = run_closed_loop(
+        env_id, rand, s.seeds, s.max_steps, progress=False, num_envs=args.num_envs
+    )
     out = {
         "settings": dataclasses.asdict(s),
         "success": task.success_rule,

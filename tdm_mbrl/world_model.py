@@ -258,6 +258,9 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
     out_keys = [("next", "observation")]
     #: Candidates :meth:`imagine` decodes per pass; None: about 1000 on a CPU, all on a GPU.
     imagine_rows: int | None = None
+    #: Decode imagined steps of the ``"step"`` layout with folded weights (the fast path);
+    #: False runs the generic per-block decode, which gives the same values more slowly.
+    fold_decode: bool = True
 
     def __init__(self, config: WorldModelConfig, normalizer: Normalizer | None = None) -> None:
         super().__init__()
@@ -512,7 +515,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
                 x = block.decode(x, rope, (kb, vb), 0, pre_bias)
                 kc.view(b, n, *kc.shape[1:])[:, :, :, :prefix_tokens] = kb[:, None]
                 vc.view(b, n, *vc.shape[1:])[:, :, :, :prefix_tokens] = vb[:, None]
-        if tps == 1 and not (self.training and cfg.dropout > 0):
+        if tps == 1 and self.fold_decode and not (self.training and cfg.dropout > 0):
             return self._decode_folded(obs[:, -1], last_pos, actions, caches, bias, prefix_tokens)
         # Positions of all imagined steps at once, one row per candidate.
         step_p = _imagined_positions(last_pos, h).repeat_interleave(n, dim=0)  # (M, H)

@@ -1,0 +1,183 @@
+"""Latency of one MPPI control step through a transformer world model, against the FLOP bound.
+
+For the example's 2x64 model and the paper-size 3x128 model, at the example's planner settings
+(N=200 candidates, H=20 steps, real context 8, one env), this times ``MPPI.act`` on a real
+Pendulum-v1 closed loop and sets it against the arithmetic the step needs:
+
+- ``gflop_per_step``: the model's floating-point operations per control step (every linear
+  layer and the attention over the fixed-size KV cache, for every imagined token of every
+  candidate, plus the encoding of the real history; a multiply-add counts 2);
+- ``achieved_flops``: ``gflop_per_step`` over the median step time, in GFLOP/s;
+- ``matmul_flops``: a torch matmul of the planner's own largest linear-layer shape
+  ``(N, D) @ (D, 4D)``, timed in the same run, in GFLOP/s;
+- ``ratio``: ``achieved_flops / matmul_flops``.
+
+It also times the same step on ``--num-envs`` envs at once (``ms_per_env_step_batched``, the
+per-env cost of one batched call), the generic per-block decode that the folded decode
+replaced (``ms_per_step_generic``), and, with ``--compile``, the folded decode under
+``torch.compile`` (with its compile time). Weights are random: the time does not depend on
+them.
+
+    python benchmarks/plan_latency.py                     # both models, ~2 minutes on 2 cores
+    python benchmarks/plan_latency.py --steps 3 --models 2x64 --num-envs 2  # smoke run
+
+Last stdout line: JSON ``{"threads", "device", "settings", "models": {name: {...}}}``.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from tdm_mbrl import TransformerWorldModel, WorldModelConfig
+from tdm_mbrl.args import parse_args
+from tdm_mbrl.controllers import MPPI
+from tdm_mbrl.envs import ModelBasedEnv, get_task
+
+ENV_ID = "Pendulum-v1"
+MODELS = {  # name: (n_layer, n_embd, context_length)
+    "2x64": (2, 64, 32),  # examples/mppi_pendulum.py
+    "3x128": (3, 128, 48),  # the paper's size (WorldModelConfig defaults)
+}
+
+
+@dataclass
+class Args:
+    models: str = ",".join(MODELS)
+    """comma-separated subset of 2x64, 3x128"""
+    num_samples: int = 200
+    """MPPI candidates N"""
+    horizon: int = 20
+    """planning horizon H"""
+    real_context: int = 8
+    """real steps of history the planner conditions on"""
+    steps: int = 40
+    """timed control steps per measurement (after 5 untimed ones)"""
+    num_envs: int = 50
+    """envs planned at once for the batched measurement (0: skip it)"""
+    compile: bool = False
+    """also time the folded decode under torch.compile (inductor), with its compile time"""
+    threads: int = 2
+    """torch.set_num_threads"""
+    device: str = "cpu"
+    """torch device"""
+    seed: int = 0
+    """seed of the random weights and of the closed loop's reset"""
+
+
+def model_flops(cfg: WorldModelConfig, n: int, h: int, real: int) -> float:
+    """FLOPs of one ``imagine`` call of N candidates, H steps, from ``real`` real steps."""
+    d, o, a = cfg.n_embd, cfg.obs_dim, cfg.action_dim
+    linear = 2 * (3 * d * d + d * d + 2 * cfg.mlp_ratio * d * d)  # per token per layer
+    prefix = real - 1  # real (x, u) tokens before the current step
+    slots = prefix + h  # the fixed-size cache every imagined query attends over
+    imagined = n * h * (cfg.n_layer * (linear + 4 * slots * d) + 2 * (o + a) * d + 2 * d * o)
+    encoded = prefix * (cfg.n_layer * (linear + 4 * prefix * d) + 2 * (o + a) * d)
+    return float(imagined + encoded)
+
+
+def matmul_flops(n: int, d: int, ratio: int, device: torch.device) -> float:
+    """GFLOP/s of a ``(n, d) @ (d, ratio * d)`` fp32 matmul, median of 200 runs."""
+    x, w = torch.randn(n, d, device=device), torch.randn(d, ratio * d, device=device)
+    for _ in range(20):
+        x @ w
+    times = []
+    for _ in range(200):
+        t0 = time.perf_counter()
+        x @ w
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return 2 * n * d * ratio * d / statistics.median(times) / 1e9
+
+
+def step_times(policy: MPPI, num_envs: int, steps: int, seed: int) -> list[float]:
+    """ms of each ``policy.act`` call on ``num_envs`` real Pendulum-v1 envs, run closed loop."""
+    task = get_task(ENV_ID)
+    envs = [task.make_env() for _ in range(num_envs)]
+    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
+    policy.reset()
+    times = []
+    for t in range(steps + 5):
+        t0 = time.perf_counter()
+        actions = policy.act(obs)
+        if policy.env.device.type == "cuda":
+            torch.cuda.synchronize()
+        if t >= 5:  # the first calls allocate and fold
+            times.append((time.perf_counter() - t0) * 1e3)
+        obs = np.stack([e.step(a)[0] for e, a in zip(envs, actions, strict=True)])
+        obs = obs.astype(np.float32)
+    return times
+
+
+def measure(name: str, args: Args, device: torch.device) -> dict[str, Any]:
+    n_layer, n_embd, context = MODELS[name]
+    cfg = WorldModelConfig(
+        obs_dim=3, action_dim=1, context_length=context, n_layer=n_layer, n_embd=n_embd
+    )
+    torch.manual_seed(args.seed)
+    model = TransformerWorldModel(cfg).to(device).eval()
+    env = ModelBasedEnv(model, ENV_ID, device=device, real_context=args.real_context)
+    policy = MPPI(env, horizon=args.horizon, num_samples=args.num_samples, noise_sigma=2.0)
+    ms = statistics.median(step_times(policy, 1, args.steps, args.seed))
+    gflop = model_flops(cfg, args.num_samples, args.horizon, args.real_context) / 1e9
+    mm = matmul_flops(args.num_samples, n_embd, cfg.mlp_ratio, device)
+    out: dict[str, Any] = {
+        "params": model.num_params(),
+        "ms_per_step": ms,
+        "gflop_per_step": gflop,
+        "achieved_flops": gflop / (ms / 1e3),
+        "matmul_flops": mm,
+        "ratio": gflop / (ms / 1e3) / mm,
+    }
+    model.fold_decode = False
+    out["ms_per_step_generic"] = statistics.median(step_times(policy, 1, args.steps, args.seed))
+    model.fold_decode = True
+    if args.num_envs > 0:
+        steps = max(3, args.steps // 4)
+        batched = statistics.median(step_times(policy, args.num_envs, steps, args.seed))
+        out["num_envs"] = args.num_envs
+        out["ms_per_call_batched"] = batched
+        out["ms_per_env_step_batched"] = batched / args.num_envs
+        out["ratio_batched"] = gflop / (batched / args.num_envs / 1e3) / mm
+    if args.compile:
+        eager = model._decode_folded
+        model._decode_folded = torch.compile(eager, dynamic=False)
+        t0 = time.perf_counter()
+        policy.reset()
+        policy.act(np.array([-1.0, 0.0, 0.0], dtype=np.float32))  # compiles
+        out["compile_s"] = time.perf_counter() - t0
+        out["ms_per_step_compiled"] = statistics.median(
+            step_times(policy, 1, args.steps, args.seed)
+        )
+        model._decode_folded = eager
+    return out
+
+
+def main(args: Args) -> dict[str, Any]:
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    names = [n.strip() for n in args.models.split(",") if n.strip()]
+    unknown = sorted(set(names) - set(MODELS))
+    if unknown:
+        raise ValueError(f"unknown models {unknown}; known: {', '.join(MODELS)}")
+    result: dict[str, Any] = {
+        "threads": torch.get_num_threads(),
+        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        "settings": asdict(args),
+        "models": {},
+    }
+    for name in names:
+        result["models"][name] = measure(name, args, device)
+        print(name, json.dumps(result["models"][name]), flush=True)
+    return result
+
+
+if __name__ == "__main__":
+    print(json.dumps(main(parse_args(Args))))

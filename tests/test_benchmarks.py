@@ -1,0 +1,50 @@
+"""Smoke runs of the planning benchmarks, in-process at tiny budgets."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_benchmark(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses resolve their module's annotations through it
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_closed_loop_batched_against_serial(tmp_path):
+    bench = load_benchmark("closed_loop")
+    args = bench.Args(
+        seeds="0-2",
+        controllers="mppi_learned,cem_exact,random",
+        max_steps=8,
+        train_trajectories=6,
+        train_steps=3,
+        num_envs=2,
+        serial_seeds=2,
+        out_dir=str(tmp_path),
+        progress=False,
+    )
+    report = bench.main(args)
+    assert report["num_envs"] == 2 and report["wall_s"] > 0
+    for summary in report["controllers"].values():
+        assert len(summary["returns"]) == 3
+        assert summary["episodes_per_s"] > 0 and summary["speedup"] > 0
+        assert summary["serial_seeds"] == [0, 1]
+        assert summary["serial_max_abs_diff"] < 1e-2  # the same episodes, batched or not
+
+
+def test_plan_latency_reports_the_flop_ratio():
+    bench = load_benchmark("plan_latency")
+    report = bench.main(bench.Args(models="2x64", steps=2, num_envs=2, horizon=5, num_samples=8))
+    one = report["models"]["2x64"]
+    assert one["params"] == 100611
+    # FLOPs per step: close to 2 * linear params * tokens, plus attention.
+    assert 2 * 98304 * 8 * 5 < one["gflop_per_step"] * 1e9 < 2 * 100611 * 8 * 5 * 1.5
+    assert one["achieved_flops"] > 0 and 0 < one["ratio"] < 1
+    assert one["ms_per_env_step_batched"] > 0 and one["ms_per_step_generic"] > 0
