@@ -21,7 +21,8 @@ a time in the same run, for ``"speedup"`` (batched episodes per second over seri
 Last stdout line: JSON ``{"env", "seeds", "threads", "num_envs", "wall_s", "settings",
 "controllers": {name: {"mean", "median", "std", "min", "ms_per_step", "returns",
 "episodes_per_s", "wall_s", ["serial_episodes_per_s", "speedup", "serial_max_abs_diff"]}}}``;
-``ms_per_step`` is the time of one call for all the envs.
+``ms_per_step`` is the time of one call for all the envs. ``"paired_learned_minus_exact"``
+gives, per planner, the mean paired return difference with a 95 % bootstrap interval.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.controllers import RandomPolicy, make_planner, run_closed_loop
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings, SamplingSettings
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect, get_task
+from tdm_mbrl.evaluate import paired_difference
 
 CONTROLLERS = ("mppi_exact", "mppi_learned", "cem_exact", "cem_learned", "random")
 
@@ -193,6 +195,14 @@ def main(args: Args) -> dict[str, Any]:
     for name in names:
         result["controllers"][name] = run_controller(name, args, learned, seeds)
     result["wall_s"] = time.perf_counter() - start
+    # Learned against exact dynamics, seed by seed (the same starts): a bootstrap interval on
+    # the mean paired difference of returns (positive: the learned model did better).
+    ctl = result["controllers"]
+    result["paired_learned_minus_exact"] = {
+        p: paired_difference(ctl[f"{p}_learned"]["returns"], ctl[f"{p}_exact"]["returns"])
+        for p in ("mppi", "cem")
+        if f"{p}_learned" in ctl and f"{p}_exact" in ctl and len(seeds) > 1
+    }
     return result
 
 

@@ -18,7 +18,6 @@ from dataclasses import asdict, dataclass
 import torch
 
 from tdm_mbrl.args import config_from, parse_args
-from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 
@@ -72,13 +71,13 @@ def main(args: Args) -> dict:
     actions = torch.randn(args.num_samples, args.horizon, 1, device=device)
     with torch.no_grad():
         fast = model.imagine(obs, act, actions)
-        slow = DynamicsModel.imagine(model, obs, act, actions)
+        slow = model.imagine(obs, act, actions, reference=True)
     max_diff = (fast - slow).abs().max().item()
     if max_diff > 1e-3:
         raise AssertionError(f"cached and re-encoded rollouts differ by {max_diff}")
     cache_ms = timed(lambda: model.imagine(obs, act, actions), args.repeats, device)
     recompute_ms = timed(
-        lambda: DynamicsModel.imagine(model, obs, act, actions), args.repeats, device
+        lambda: model.imagine(obs, act, actions, reference=True), args.repeats, device
     )
     result = {
         "cache_ms": cache_ms,

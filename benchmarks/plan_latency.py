@@ -147,16 +147,18 @@ def measure(name: str, args: Args, device: torch.device) -> dict[str, Any]:
         out["ms_per_env_step_batched"] = batched / args.num_envs
         out["ratio_batched"] = gflop / (batched / args.num_envs / 1e3) / mm
     if args.compile:
-        eager = model._decode_folded
-        model._decode_folded = torch.compile(eager, dynamic=False)
+        torch._dynamo.reset()  # a fresh cache: each model gets its own compiled variants
+        eager = model._decode_steps
+        # One variant per cache size: the first real_context steps of an episode have
+        # shorter histories, so compile_s counts several compilations.
+        model._decode_steps = torch.compile(eager, dynamic=False)
         t0 = time.perf_counter()
-        policy.reset()
-        policy.act(np.array([-1.0, 0.0, 0.0], dtype=np.float32))  # compiles
+        step_times(policy, 1, args.real_context, args.seed)  # compiles every variant
         out["compile_s"] = time.perf_counter() - t0
         out["ms_per_step_compiled"] = statistics.median(
             step_times(policy, 1, args.steps, args.seed)
         )
-        model._decode_folded = eager
+        model._decode_steps = eager
     return out
 
 

@@ -15,7 +15,9 @@ class CEM(PlanningPolicy):
     """Cross-entropy-method planning through a :class:`ModelBasedEnv`.
 
     A TensorDict policy (reads ``"observation"``, writes ``"action"``) with warm start, action
-    bounds from the env's task and a seeded generator. The defaults are tuned on Pendulum-v1
+    bounds from the env's task and a seeded generator, for one env or a batch of ``K`` envs
+    planned in one pass (``act`` on ``(K, O)`` observations; one warm start and one generator
+    per env). The defaults are tuned on Pendulum-v1
     with exact dynamics.
 
     Args:

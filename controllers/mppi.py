@@ -15,7 +15,9 @@ class MPPI(PlanningPolicy):
     """Model Predictive Path Integral control through a :class:`ModelBasedEnv`.
 
     A TensorDict policy (reads ``"observation"``, writes ``"action"``) with warm start, action
-    bounds from the env's task and a seeded generator. The defaults are tuned on Pendulum-v1
+    bounds from the env's task and a seeded generator, for one env or a batch of ``K`` envs
+    planned in one pass (``act`` on ``(K, O)`` observations; one warm start and one generator
+    per env). The defaults are tuned on Pendulum-v1
     with exact dynamics (the temperature is in units of the imagined return, so tasks with a
     different reward scale need their own).
 
@@ -36,6 +38,9 @@ class MPPI(PlanningPolicy):
         >>> mppi.reset()
         >>> mppi.act(np.array([-1.0, 0.0, 0.0], dtype=np.float32)).shape
         (1,)
+        >>> mppi.reset()  # four envs from here on, planned together
+        >>> mppi.act(np.zeros((4, 3), dtype=np.float32)).shape
+        (4, 1)
     """
 
     def __init__(self, env: ModelBasedEnv, **settings: Any) -> None:

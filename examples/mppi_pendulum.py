@@ -29,6 +29,7 @@ from tdm_mbrl.args import config_from, parse_args, parse_seeds
 from tdm_mbrl.controllers import MPPI, CasadiPendulumMPC, RandomPolicy, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
+from tdm_mbrl.evaluate import paired_difference
 
 ENV_ID = "Pendulum-v1"
 
@@ -215,8 +216,19 @@ def main(args: Args) -> dict:
             f"{name:<14}{s['mean']:>11.1f} ± {s['std']:<6.1f}{s['median']:>10.1f}{s['min']:>10.1f}"
             f"{s['ms_per_step']:>10.1f}{s['ms_per_env_step']:>13.2f}{s['failures']:>10d}"
         )
-    ratio = summary["mppi_learned"]["mean"] / summary["mppi_exact"]["mean"]
-    print(f"learned / exact MPPI mean return: {ratio:.3f} (returns are negative: <= 1 is better)")
+    # Returns are negative: exact / learned >= 1 means the learned model did at least as well.
+    ratio = summary["mppi_exact"]["mean"] / summary["mppi_learned"]["mean"]
+    paired = None
+    if len(seeds) > 1:
+        paired = paired_difference(
+            summary["mppi_learned"]["returns"], summary["mppi_exact"]["returns"]
+        )
+        print(
+            f"learned - exact MPPI return, paired over the {len(seeds)} starts: "
+            f"{paired['mean']:+.1f} (95 % bootstrap CI {paired['low']:+.1f} to "
+            f"{paired['high']:+.1f})"
+        )
+    print(f"exact / learned MPPI mean return: {ratio:.3f} (>= 1: learned at least as good)")
 
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
@@ -234,6 +246,7 @@ def main(args: Args) -> dict:
         "args": dataclasses.asdict(args),
         "model": {"params": model.num_params(), "reused": info["reused"]},
         "controllers": summary,
+        "paired_learned_minus_exact": paired,
     }
     path = out / "results.json"
     path.write_text(json.dumps(report, indent=1))

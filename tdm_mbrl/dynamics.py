@@ -215,6 +215,8 @@ class DynamicsModel(nn.Module):
         action: Tensor,
         actions: Tensor,
         mask: Tensor | None = None,
+        *,
+        reference: bool = False,
     ) -> Tensor:
         """Roll candidate action sequences ``H`` steps from real histories.
 
@@ -225,6 +227,8 @@ class DynamicsModel(nn.Module):
                 history (``B == 1``) or one history each (``B == N``); or ``(B, N, H, A)``,
                 ``N`` candidates for each of ``B`` histories (B envs planned at once).
             mask: ``(B, T)`` bool, True for real steps (left padding at episode start).
+            reference: use the generic re-encoding rollout of this base class even where
+                the model has a faster path (to check the fast path, or time it).
         Returns:
             the predicted observations x_{t+1}..x_{t+H}, ``(N, H, O)`` or ``(B, N, H, O)``
             like ``actions``.
@@ -236,11 +240,12 @@ class DynamicsModel(nn.Module):
         b, t, _ = obs.shape
         if mask is None:
             mask = torch.ones(b, t, dtype=torch.bool, device=obs.device)
+        rollout = (lambda *x: DynamicsModel._imagine(self, *x)) if reference else self._imagine
         if actions.dim() == 4:
-            return self._imagine(obs, action, actions, mask)  # (B, N, H, O)
+            return rollout(obs, action, actions, mask)  # (B, N, H, O)
         n, h, a = actions.shape
         grouped = actions.view(b, n // b, h, a)  # B == 1: one group of N; B == N: N of one
-        return self._imagine(obs, action, grouped, mask).reshape(n, h, self.obs_dim)
+        return rollout(obs, action, grouped, mask).reshape(n, h, self.obs_dim)
 
     def _imagine(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
         """The rollout of :meth:`imagine` for ``(B, N, H, A)`` candidates: ``(B, N, H, O)``.

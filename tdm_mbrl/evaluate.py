@@ -173,6 +173,26 @@ def mean_ci95(values: Sequence[float]) -> tuple[float, float]:
     return float(x.mean()), float(t * x.std(ddof=1) / np.sqrt(x.size))
 
 
+def paired_difference(
+    a: Sequence[float], b: Sequence[float], resamples: int = 10_000, seed: int = 0
+) -> dict[str, float]:
+    """Mean of the paired differences ``a[i] - b[i]`` (e.g. two controllers' returns on the
+    same seeded starts) with a 95 % percentile-bootstrap interval over the pairs.
+
+    Example:
+        >>> d = paired_difference([-140.0, -120.0, -160.0], [-141.0, -121.5, -160.5])
+        >>> d["mean"], d["low"] <= d["mean"] <= d["high"]
+        (1.0, True)
+    """
+    x = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    if x.ndim != 1 or x.size < 2:
+        raise ValueError(f"paired_difference needs two equal-length lists of >= 2, got {x.shape}")
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, size=(resamples, x.size))].mean(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return {"mean": float(x.mean()), "low": float(low), "high": float(high), "n": int(x.size)}
+
+
 def median_trajectory(
     models: Mapping[str, DynamicsModel], test_td: TensorDictBase, per_traj: Sequence[float]
 ) -> tuple[int, np.ndarray, dict[str, np.ndarray]]:

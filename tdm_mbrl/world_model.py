@@ -631,7 +631,6 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         """
         b, n, h, _ = actions.shape
         m, d = b * n, self.config.n_embd
-        nh = self.config.n_head
         # Rotary positions are shared (rebased), so the first imagined one says them all.
         first = int(_imagined_positions(last_pos[:1], 1)[0, 0]) if self.rotary is not None else 0
         f = self._folded(first, h)
@@ -644,6 +643,22 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         # Additive mask of each imagined query: (B, H, S); one row for all when B == 1.
         bias_q = bias[:, 0, prefix_tokens:]
         cur = x_t.repeat_interleave(n, dim=0)  # (M, O)
+        return self._decode_steps(f, tok_u, cur, caches, bias_q, prefix_tokens, b)
+
+    def _decode_steps(
+        self,
+        f: _Folded,
+        tok_u: Tensor,
+        cur: Tensor,
+        caches: list,
+        bias_q: Tensor,
+        prefix_tokens: int,
+        b: int,
+    ) -> Tensor:
+        """The decode loop of :meth:`_decode_folded`: only tensor ops, no host sync (the
+        piece ``torch.compile`` can take whole)."""
+        h, m, d = tok_u.shape
+        n, nh = m // b, self.config.n_head
         preds = []
         for k in range(h):
             slot = prefix_tokens + k

@@ -120,7 +120,7 @@ def test_kv_cache_imagination_equals_reencoding(layout, pos, t, h):
     model = trained_like_model(layout, pos)
     obs, act, actions, mask = history(t, h, seed=t * 100 + h)
     fast = model.imagine(obs, act, actions, mask)
-    slow = DynamicsModel.imagine(model, obs, act, actions, mask)
+    slow = model.imagine(obs, act, actions, mask, reference=True)
     assert fast.shape == (6, h, 3)
     torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-5)
     # The comparison is not trivial: the rollouts move far from the current state.
@@ -133,7 +133,7 @@ def test_kv_cache_equality_check_catches_shifted_positions(layout, pos, monkeypa
     # cached rollout must differ clearly from re-encoding, so the test above would fail.
     model = trained_like_model(layout, pos)
     obs, act, actions, mask = history(3, 5, seed=7)  # fits the window: all steps cached
-    slow = DynamicsModel.imagine(model, obs, act, actions, mask)
+    slow = model.imagine(obs, act, actions, mask, reference=True)
     torch.testing.assert_close(model.imagine(obs, act, actions, mask), slow, atol=1e-5, rtol=1e-5)
     correct = wm._imagined_positions
     monkeypatch.setattr(wm, "_imagined_positions", lambda last, h: correct(last, h) + 1)
@@ -155,7 +155,7 @@ def test_batched_imagine_equals_one_history_at_a_time(layout, pos, t, h):
     actions = torch.randn(b, n, h, 2, generator=g)
     batched = model.imagine(obs, act, actions, mask)
     assert batched.shape == (b, n, h, 3)
-    slow = DynamicsModel.imagine(model, obs, act, actions, mask)
+    slow = model.imagine(obs, act, actions, mask, reference=True)
     torch.testing.assert_close(batched, slow, atol=1e-5, rtol=1e-5)
     for i in range(b):
         one = model.imagine(obs[i : i + 1], act[i : i + 1], actions[i], mask[i : i + 1])
