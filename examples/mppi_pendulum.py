@@ -7,7 +7,7 @@
    NMPC on the analytic dynamics, and random actions,
 4. prints a table, writes results.json, plots and a GIF of one learned-model swing-up.
 
-    python examples/mppi_pendulum.py            # defaults: under 10 minutes on 2 CPU cores
+    python examples/mppi_pendulum.py            # defaults: about 4 minutes on 2 CPU cores
     python examples/mppi_pendulum.py --quick    # smoke run, well under a minute
 """
 
