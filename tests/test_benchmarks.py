@@ -2,23 +2,9 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def load_benchmark(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses resolve their module's annotations through it
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_closed_loop_batched_against_serial(tmp_path):
-    bench = load_benchmark("closed_loop")
+def test_closed_loop_batched_against_serial(tmp_path, load_script):
+    bench = load_script("benchmarks", "closed_loop")
     args = bench.Args(
         seeds="0-2",
         controllers="mppi_learned,cem_exact,random",
@@ -39,8 +25,8 @@ def test_closed_loop_batched_against_serial(tmp_path):
         assert summary["serial_max_abs_diff"] < 1e-2  # the same episodes, batched or not
 
 
-def test_plan_latency_reports_the_flop_ratio():
-    bench = load_benchmark("plan_latency")
+def test_plan_latency_reports_the_flop_ratio(load_script):
+    bench = load_script("benchmarks", "plan_latency")
     report = bench.main(bench.Args(models="2x64", steps=2, num_envs=2, horizon=5, num_samples=8))
     one = report["models"]["2x64"]
     assert one["params"] == 100611

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
@@ -14,16 +12,8 @@ from tdm_mbrl.__main__ import main as cli
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def load_example(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses resolve their module's annotations through it
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_mppi_pendulum_quick(tmp_path, capsys):
-    example = load_example("mppi_pendulum")
+def test_mppi_pendulum_quick(tmp_path, capsys, load_script):
+    example = load_script("examples", "mppi_pendulum")
     out = tmp_path / "out"
     report = example.main(example.Args(quick=True, out_dir=str(out)))
     assert set(report["controllers"]) == {"mppi_learned", "mppi_exact", "casadi", "random"}
