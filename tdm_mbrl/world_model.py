@@ -558,9 +558,12 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         """The folded decoder of imagined steps at positions ``first_pos .. first_pos + h - 1``
         (cached until a weight or statistic changes, e.g. by an optimizer step)."""
         tensors = [*self.parameters(), *self.normalizer.buffers()]
-        key = (first_pos, h, tuple((t.data_ptr(), t._version) for t in tensors))
+        try:
+            key = (first_pos, h, tuple((t.data_ptr(), t._version) for t in tensors))
+        except RuntimeError:  # inference-mode tensors keep no version counter: never cache
+            key = None
         cached = getattr(self, "_folded_cache", None)
-        if cached is not None and cached[0] == key:
+        if key is not None and cached is not None and cached[0] == key:
             return cached[1]
         with torch.no_grad():
             folded = self._fold(first_pos, h)

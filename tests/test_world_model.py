@@ -174,6 +174,23 @@ def test_imagine_in_passes_equals_one_pass(rows, monkeypatch):
     torch.testing.assert_close(model.imagine(obs, act, actions), whole, atol=1e-6, rtol=1e-6)
 
 
+def test_folded_decode_follows_weight_updates_and_inference_mode():
+    # The folded weights are cached; an optimizer step (in place) must refresh them.
+    model = trained_like_model("step", "rope")
+    obs, act, actions, mask = history(4, 5, seed=3)
+    before = model.imagine(obs, act, actions, mask)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.mul_(1.1)
+    after = model.imagine(obs, act, actions, mask)
+    torch.testing.assert_close(after, model.imagine(obs, act, actions, mask, reference=True))
+    assert float((after - before).abs().max()) > 1e-3
+    with torch.inference_mode():  # weights made here keep no version counter
+        fresh = TransformerWorldModel(model.config)
+        fresh.load_state_dict(model.state_dict())
+        torch.testing.assert_close(fresh.imagine(obs, act, actions, mask), after)
+
+
 def test_batched_imagine_refuses_a_history_count_that_does_not_match():
     model = small_model()
     with pytest.raises(ValueError, match="one history per batch element"):
