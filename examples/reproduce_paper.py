@@ -122,7 +122,7 @@ class Args:
     n_embd: int = 128
     """embedding width"""
     ensemble_members: int = 5
-    """MLPs in the PETS-style ensemble"""
+    """MLPs in the deterministic bootstrap ensemble"""
     mlp_hidden: int = 200
     """width of each ensemble member (PETS: 200)"""
     mlp_layers: int = 4

@@ -37,7 +37,8 @@ def _real_steps(td: TensorDictBase | EpisodeStore, key: Any = "observation") -> 
 class ConstantModel(DynamicsModel):
     """Always predicts the same observation (the dataset mean): the "knows nothing" control.
 
-    On Pendulum-v1 random-policy data it scores about 4.45 on the paper's per-trajectory MSE.
+    On Pendulum-v1 random-policy data its median per-trajectory MSE (the paper's metric) is
+    5.2.
 
     Example:
         >>> import torch
@@ -165,7 +166,9 @@ class MLPDynamics(DynamicsModel):
 
 
 class MLPEnsemble(DynamicsModel):
-    """PETS-style ensemble of :class:`MLPDynamics`: predicts the mean of its members.
+    """A deterministic bootstrap ensemble of :class:`MLPDynamics`: predicts the mean of its
+    members. (Not PETS's probabilistic ensemble: no Gaussian likelihood, no trajectory
+    sampling.)
 
     Members are trained separately by :meth:`fit` (``train_world_model`` on a bootstrap
     resample of the trajectories, each with its own seed).

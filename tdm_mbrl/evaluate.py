@@ -5,9 +5,10 @@ transformer uses its KV cache). Two protocols:
 
 * :func:`paper_protocol`, the TransDynaMo paper's metric: from x_0 of each test trajectory,
   roll the whole episode out open loop (200 steps on Pendulum-v1) and take the MSE over the
-  predicted x_1..x_T in raw observation units, averaged over time and observation dims. It
-  barely separates a good model from a constant one (the dataset mean scores about 4.45 on
-  Pendulum), so it is reported for comparison only.
+  predicted x_1..x_T in raw observation units, averaged over time and observation dims. The
+  paper's threshold on it does not separate a model from no model (the dataset-mean constant
+  has a median of 5.2 on Pendulum-v1, about the paper's "half below 5"), so it is reported
+  for comparison, next to the constant's score.
 * :func:`horizon_errors`: from many start points inside the episodes, with the real history of
   the last ``model.context_length`` steps, the MSE at 1, 10, 30... steps ahead, and the
   horizon at which the normalized error crosses a threshold ("valid horizon").
