@@ -9,14 +9,19 @@ import pkgutil
 import pytest
 
 import tdm_mbrl
+import tdm_mbrl.controllers
+import tdm_mbrl.envs
 
 
 def library_modules() -> list[str]:
-    names = []
-    for info in pkgutil.walk_packages(tdm_mbrl.__path__, prefix="tdm_mbrl."):
-        if info.name != "tdm_mbrl.__main__":
-            names.append(info.name)
-    return sorted(names)
+    # envs/ and controllers/ are installed inside the namespace from folders of their own, so
+    # each package is walked by itself.
+    names = set()
+    for package in (tdm_mbrl, tdm_mbrl.envs, tdm_mbrl.controllers):
+        names.add(package.__name__)
+        for info in pkgutil.walk_packages(package.__path__, prefix=package.__name__ + "."):
+            names.add(info.name)
+    return sorted(names - {"tdm_mbrl.__main__"})
 
 
 @pytest.mark.parametrize("name", library_modules())
