@@ -629,13 +629,15 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         """Imagined steps of the ``"step"`` layout on the filled cache, with folded weights.
 
         ``x_t`` ``(B, O)`` current observations, ``last_pos`` ``(B, 1)`` their positions
-        (rebased to one shared value under rotary positions), ``actions`` ``(B, N, H, A)``.
-        Equals the generic decode loop to float rounding.
+        (under rotary positions rebased to ``T - 1`` for every history, ``T = prefix + 1``
+        steps), ``actions`` ``(B, N, H, A)``. Equals the generic decode loop to float rounding.
         """
         b, n, h, _ = actions.shape
         m, d = b * n, self.config.n_embd
-        # Rotary positions are shared (rebased), so the first imagined one says them all.
-        first = int(_imagined_positions(last_pos[:1], 1)[0, 0]) if self.rotary is not None else 0
+        # Every rebased x_t sits at T - 1, known on the host: the first imagined rotary
+        # position says them all, with no device sync.
+        t_last = torch.full((1, 1), prefix_tokens)
+        first = int(_imagined_positions(t_last, 1)[0, 0]) if self.rotary is not None else 0
         f = self._folded(first, h)
         # The action part of every imagined token at once: (H, M, D), plus learned positions.
         acts = actions.reshape(m, h, -1).transpose(0, 1)  # (H, M, A)
