@@ -126,9 +126,7 @@ def train_default_model(args: Args) -> tuple[TransformerWorldModel, str]:
     cfg = config_from(
         TrainConfig,
         args,
-        steps=args.train_steps,
-        warmup_steps=min(100, args.train_steps // 10),
-        val_every=max(1, args.train_steps // 10),
+        **TrainConfig.schedule(args.train_steps),
         seed=args.data_seed,
     )
     torch.manual_seed(args.data_seed)

@@ -173,9 +173,7 @@ def main(args: Args) -> dict:
     train_cfg = config_from(
         TrainConfig,
         args,
-        steps=args.train_steps,
-        warmup_steps=min(100, args.train_steps // 10),
-        val_every=max(1, args.train_steps // 10),
+        **TrainConfig.schedule(args.train_steps),
     )
     torch.manual_seed(args.seed)
     model = TransformerWorldModel(config_from(WorldModelConfig, args, obs_dim=3, action_dim=1))

@@ -47,6 +47,21 @@ class TrainConfig:
     log_dir: str | None = None  # CSV logs (TorchRL CSVLogger) go here
     progress: bool = True
 
+    @staticmethod
+    def schedule(steps: int) -> dict[str, int]:
+        """``steps`` optimizer steps with warm-up (a tenth, at most 100 steps) and validation
+        (ten times a run) scaled to them, as keyword arguments.
+
+        Example:
+            >>> TrainConfig(**TrainConfig.schedule(3000)).val_every
+            300
+        """
+        return {
+            "steps": steps,
+            "warmup_steps": min(100, steps // 10),
+            "val_every": max(1, steps // 10),
+        }
+
     @classmethod
     def paper(cls, **overrides: object) -> TrainConfig:
         """TransDynaMo's published setting: AdamW lr 0.1, weight decay 1e-4, 600 steps of 64."""
