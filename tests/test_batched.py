@@ -157,3 +157,23 @@ def test_is_init_of_one_env_resets_only_that_env():
     fresh = MPPI(ModelBasedEnv(PendulumDynamics(), ENV, context_length=4), horizon=5)
     expected = fresh(td([True, True]))["action"][0]
     np.testing.assert_allclose(policy.last_plan[0, 0].numpy(), expected.numpy(), atol=1e-6)
+
+
+def test_torchrl_batched_env_rollout_with_one_planner():
+    # A TorchRL SerialEnv of two GymEnvs: one MPPI plans both in one pass, and env 0 gets
+    # the actions a planner on env 0 alone gets from the same seeded start.
+    from torchrl.envs import GymEnv, InitTracker, SerialEnv, TransformedEnv
+
+    def planner() -> MPPI:
+        return MPPI(ModelBasedEnv(PendulumDynamics(), ENV), horizon=8, num_samples=32)
+
+    both = TransformedEnv(SerialEnv(2, lambda: GymEnv(ENV)), InitTracker())
+    both.set_seed(0)
+    td = both.rollout(6, policy=planner())
+    one = TransformedEnv(GymEnv(ENV), InitTracker())
+    one.set_seed(0)
+    alone = one.rollout(6, policy=planner())
+    assert td["action"].shape == (2, 6, 1) and bool((td["action"].abs() <= 2.0).all())
+    torch.testing.assert_close(td["observation"][0, 0], alone["observation"][0])
+    torch.testing.assert_close(td["action"][0], alone["action"], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(td["action"][0], td["action"][1])  # two different starts
