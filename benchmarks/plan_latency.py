@@ -20,6 +20,7 @@ them.
 
     python benchmarks/plan_latency.py                     # both models, ~2 minutes on 2 cores
     python benchmarks/plan_latency.py --steps 3 --models 2x64 --num-envs 2  # smoke run
+    python benchmarks/plan_latency.py --sweep 1,2,5,10,25,50 --figure plan_cost.png
 
 Last stdout line: JSON ``{"threads", "device", "settings", "models": {name: {...}}}``.
 """
@@ -35,7 +36,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from tdm_mbrl import TransformerWorldModel, WorldModelConfig
+from tdm_mbrl import TransformerWorldModel, WorldModelConfig, plots
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers import MPPI
 from tdm_mbrl.envs import ModelBasedEnv, get_task
@@ -63,6 +64,10 @@ class Args:
     """envs planned at once for the batched measurement (0: skip it)"""
     compile: bool = False
     """also time the folded decode under torch.compile (inductor), with its compile time"""
+    sweep: str = ""
+    """comma-separated env counts, e.g. 1,2,5,10,25,50: ms per env-step at each"""
+    figure: str | None = None
+    """with --sweep: write the plot of ms per env-step against env count here"""
     threads: int = 2
     """torch.set_num_threads"""
     device: str = "cpu"
@@ -146,6 +151,12 @@ def measure(name: str, args: Args, device: torch.device) -> dict[str, Any]:
         out["ms_per_call_batched"] = batched
         out["ms_per_env_step_batched"] = batched / args.num_envs
         out["ratio_batched"] = gflop / (batched / args.num_envs / 1e3) / mm
+    if args.sweep:
+        steps = max(3, args.steps // 4)
+        out["sweep_ms_per_env_step"] = {
+            b: statistics.median(step_times(policy, b, steps, args.seed)) / b
+            for b in (int(x) for x in args.sweep.split(","))
+        }
     if args.compile:
         torch._dynamo.reset()  # a fresh cache: each model gets its own compiled variants
         eager = model._decode_steps
@@ -178,6 +189,13 @@ def main(args: Args) -> dict[str, Any]:
     for name in names:
         result["models"][name] = measure(name, args, device)
         print(name, json.dumps(result["models"][name]), flush=True)
+    if args.sweep and args.figure:
+        models = result["models"]
+        plots.plot_plan_cost(
+            {n: m["sweep_ms_per_env_step"] for n, m in models.items()},
+            args.figure,
+            bounds={n: m["gflop_per_step"] / m["matmul_flops"] * 1e3 for n, m in models.items()},
+        )
     return result
 
 

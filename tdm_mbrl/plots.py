@@ -315,6 +315,36 @@ def plot_returns(
     return _save(fig, path)
 
 
+def plot_plan_cost(
+    sweeps: Mapping[str, Mapping[int, float]],
+    path: str | Path,
+    bounds: Mapping[str, float] | None = None,
+) -> Path:
+    """Planning cost per env-step against the number of envs planned at once, one line per
+    model (``{name: {num_envs: ms}}``), with each model's arithmetic bound (``{name: ms}``:
+    its FLOPs at matmul speed) as a dashed line of the same colour."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, sweep in sweeps.items():
+        envs = sorted(sweep)
+        (line,) = ax.plot(envs, [sweep[b] for b in envs], "o-", label=name)
+        if bounds and name in bounds:
+            ax.axhline(bounds[name], ls="--", color=line.get_color(), lw=1)
+            ax.annotate(
+                f"{name} at matmul speed", (envs[0], bounds[name]), fontsize=7,
+                va="bottom", color=line.get_color(),
+            )  # fmt: skip
+    ax.set(xscale="log", yscale="log", xlabel="envs planned at once", ylabel="ms per env-step")
+    envs = sorted({b for sweep in sweeps.values() for b in sweep})
+    ax.set_xticks(envs, [str(b) for b in envs])  # the measured env counts, as plain numbers
+    ax.xaxis.set_minor_formatter(plt.NullFormatter())
+    ax.yaxis.set_major_formatter(plt.FormatStrFormatter("%g"))
+    ax.yaxis.set_minor_formatter(plt.FormatStrFormatter("%g"))
+    ax.set_title("one MPPI control step (N=200, H=20) per env")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    return _save(fig, path)
+
+
 def plot_progress(
     task: Any, results: Mapping[str, Any], path: str | Path, title: str | None = None
 ) -> Path:

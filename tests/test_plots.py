@@ -109,3 +109,9 @@ def task_states(episode):
     import torch
 
     return torch.cat([episode["observation"][:1], episode["next", "observation"]])
+
+
+def test_plot_plan_cost(tmp_path):
+    sweeps = {"2x64": {1: 21.0, 10: 14.4, 50: 13.8}, "3x128": {1: 57.8, 50: 53.3}}
+    path = plots.plot_plan_cost(sweeps, tmp_path / "cost.png", bounds={"2x64": 3.1})
+    assert path.stat().st_size > 0
