@@ -77,7 +77,7 @@ class _ActionPolicy(TensorDictModuleBase):
                 f"envs mask has {mask.numel()} entries; the episodes run {self._num_envs} envs"
             )
         if bool(mask.all()):
-            self.reset()
+            self.reset(seeds=self._seeds)  # every env restarts, with the seeds it had
         elif bool(mask.any()):
             self._reset_envs(mask)
 
