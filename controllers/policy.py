@@ -139,7 +139,7 @@ class _ActionPolicy(TensorDictModuleBase):
         is_init = tensordict.get("is_init", None)
         if is_init is not None and bool(is_init.any()):
             if self._num_envs is None or bool(is_init.all()):
-                self.reset()
+                self.reset(seeds=self._seeds)  # keeps the per-env seeds reset() was given
             else:
                 self.reset(envs=is_init.reshape(-1))
         obs = tensordict.get("observation").reshape(-1, self.obs_dim)

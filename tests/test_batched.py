@@ -177,3 +177,17 @@ def test_torchrl_batched_env_rollout_with_one_planner():
     torch.testing.assert_close(td["observation"][0, 0], alone["observation"][0])
     torch.testing.assert_close(td["action"][0], alone["action"], atol=1e-5, rtol=1e-5)
     assert not torch.allclose(td["action"][0], td["action"][1])  # two different starts
+
+
+def test_per_env_seeds_survive_the_is_init_of_a_torchrl_rollout():
+    from torchrl.envs import GymEnv, InitTracker, SerialEnv, TransformedEnv
+
+    env = TransformedEnv(SerialEnv(2, lambda: GymEnv(ENV)), InitTracker())
+    actions = []
+    for seeds in ([5, 6], [5, 6], [7, 8]):
+        policy = MPPI(ModelBasedEnv(PendulumDynamics(), ENV), horizon=6, num_samples=16)
+        policy.reset(seeds=seeds)
+        env.set_seed(0)
+        actions.append(env.rollout(3, policy=policy)["action"])
+    torch.testing.assert_close(actions[0], actions[1])  # the seeds were used, repeatably
+    assert not torch.allclose(actions[0], actions[2])  # and other seeds plan otherwise
