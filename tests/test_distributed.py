@@ -147,7 +147,9 @@ store = EpisodeStore.open(sys.argv[1])
 cfg = TrainConfig(steps=3, batch_size=8, val_every=3, val_windows=16, progress=False)
 train_world_model(model, store, cfg, val_data=store)  # no set-up: the library joins the group
 torch.save(model.state_dict(), f"{sys.argv[2]}/rank{distributed.rank()}.pt")
-print("world", distributed.world_size())
+# One write per rank: two ranks' print() calls share the pipe and can interleave.
+sys.stdout.write(f"world {distributed.world_size()}\\n")
+sys.stdout.flush()
 """
 
 
