@@ -21,7 +21,8 @@ a time in the same run, for ``"speedup"`` (batched episodes per second over seri
 Last stdout line: JSON ``{"env", "seeds", "threads", "num_envs", "wall_s", "settings",
 "controllers": {name: {"mean", "median", "std", "min", "ms_per_step", "returns",
 "episodes_per_s", "wall_s", ["serial_episodes_per_s", "speedup", "serial_max_abs_diff"]}}}``;
-``ms_per_step`` is the time of one call for all the envs. ``"paired_learned_minus_exact"``
+``ms_per_step`` is the time of one call for all the envs; a controller's ``wall_s`` is its
+batched run alone, the top-level ``wall_s`` includes the serial checks. ``"paired_learned_minus_exact"``
 gives, per planner, the mean paired return difference with a 95 % bootstrap interval.
 """
 

@@ -159,7 +159,7 @@ class _SamplingOptimizer:
         self.initial_action = torch.where(zero_ok, torch.zeros_like(mid), mid)  # (A,)
         self._worst = torch.finfo(torch.float32).min
         self.batch_size: int | None = None
-        self._problems = 0
+        self._mean: Tensor | None = None  # (P, H, A), allocated by resize
         self.resize(batch_size)
 
     def resize(self, batch_size: int | None, seeds: Sequence[int] | None = None) -> None:
@@ -172,8 +172,7 @@ class _SamplingOptimizer:
             raise ValueError(f"batch_size must be None or >= 1, got {batch_size!r}")
         self.batch_size = None if batch_size is None else int(batch_size)
         p = self.batch_size or 1
-        if p != self._problems:
-            self._problems = p
+        if self._mean is None or self._mean.shape[0] != p:
             shape = (p, self.num_samples, self.horizon, self.action_dim)
             self._noise = torch.empty(shape, device=self.device)  # (P, N, H, A)
             self._samples = torch.empty(shape, device=self.device)  # (P, N, H, A)
@@ -181,6 +180,11 @@ class _SamplingOptimizer:
             self._generators = [torch.Generator(device=self.device) for _ in range(p)]
             self._allocate()
         self.reset(seeds=[self.seed] * p if seeds is None else seeds)
+
+    @property
+    def _problems(self) -> int:
+        """P: the problems solved at once (1 for an unbatched optimizer)."""
+        return self.batch_size or 1
 
     def _allocate(self) -> None:
         """Subclass buffers beyond the shared ones; called whenever the batch size changes."""

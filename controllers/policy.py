@@ -246,14 +246,15 @@ class PlanningPolicy(_ActionPolicy):
         return self.optimizer.optimize(lambda actions: self.objective(state, actions))
 
     def _update_state(self, obs: Tensor) -> TensorDictBase:
-        k = obs.shape[0]
-        fresh = self.env.reset(TensorDict({"observation": obs}, batch_size=[k]))
+        def fresh() -> TensorDictBase:  # the state of episodes starting at obs
+            return self.env.reset(TensorDict({"observation": obs}, batch_size=[obs.shape[0]]))
+
         if self._state is None or self._last_action is None:
-            return fresh
+            return fresh()
         state = self.env.observe(self._state, self._last_action, obs)
         if self._fresh is not None:  # envs whose episode restarted since the last call
             state = state.clone()
-            state[self._fresh] = fresh[self._fresh]
+            state[self._fresh] = fresh()[self._fresh]
             self._fresh = None
         return state
 

@@ -440,23 +440,17 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             return torch.cat(
                 [self._imagine_cached(obs[g], action[g], actions[g], mask[g]) for g in parts]
             )
-        return torch.cat(
-            [
+        rollouts = []  # one history at a time, its candidates in slices
+        for g in range(b):
+            one = slice(g, g + 1)
+            slices = [actions[one, c : c + rows] for c in range(0, n, rows)]
+            rollouts.append(
                 torch.cat(
-                    [
-                        self._imagine_cached(
-                            obs[g : g + 1],
-                            action[g : g + 1],
-                            actions[g : g + 1, c : c + rows],
-                            mask[g : g + 1],
-                        )
-                        for c in range(0, n, rows)
-                    ],
+                    [self._imagine_cached(obs[one], action[one], a, mask[one]) for a in slices],
                     dim=1,
                 )
-                for g in range(b)
-            ]
-        )
+            )
+        return torch.cat(rollouts)
 
     def _imagine_cached(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
         b, t, _ = obs.shape
