@@ -33,13 +33,12 @@ import time
 from dataclasses import asdict, dataclass
 from typing import Any
 
-import numpy as np
 import torch
 
 from tdm_mbrl import TransformerWorldModel, WorldModelConfig, plots
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.controllers import MPPI
-from tdm_mbrl.envs import ModelBasedEnv, get_task
+from tdm_mbrl.controllers import MPPI, run_closed_loop
+from tdm_mbrl.envs import ModelBasedEnv
 
 ENV_ID = "Pendulum-v1"
 MODELS = {  # name: (n_layer, n_embd, context_length)
@@ -103,22 +102,17 @@ def matmul_flops(n: int, d: int, ratio: int, device: torch.device) -> float:
 
 
 def step_times(policy: MPPI, num_envs: int, steps: int, seed: int) -> list[float]:
-    """ms of each ``policy.act`` call on ``num_envs`` real Pendulum-v1 envs, run closed loop."""
-    task = get_task(ENV_ID)
-    envs = [task.make_env() for _ in range(num_envs)]
-    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
-    policy.reset()
-    times = []
-    for t in range(steps + 5):
-        t0 = time.perf_counter()
-        actions = policy.act(obs)
-        if policy.env.device.type == "cuda":
-            torch.cuda.synchronize()
-        if t >= 5:  # the first calls allocate and fold
-            times.append((time.perf_counter() - t0) * 1e3)
-        obs = np.stack([e.step(a)[0] for e, a in zip(envs, actions, strict=True)])
-        obs = obs.astype(np.float32)
-    return times
+    """ms of each ``policy.act`` call on ``num_envs`` real Pendulum-v1 envs, run closed loop
+    by the project's real-env loop (the first 5 calls, which allocate and fold, left out)."""
+    res = run_closed_loop(
+        ENV_ID,
+        policy,
+        range(seed, seed + num_envs),
+        max_steps=steps + 5,
+        progress=False,
+        num_envs=num_envs,
+    )
+    return [float(ms) for ms in res.latencies_ms[0][5:]]  # one call acts for every env
 
 
 def measure(name: str, args: Args, device: torch.device) -> dict[str, Any]:
