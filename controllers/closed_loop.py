@@ -14,7 +14,7 @@ import numpy as np
 from tensordict import TensorDict
 
 from tdm_mbrl.envs.real import rollout, seed_list
-from tdm_mbrl.envs.tasks import get_task
+from tdm_mbrl.envs.tasks import Task, get_task
 
 __all__ = ["ClosedLoopResult", "run_closed_loop", "seed_list"]
 
@@ -35,6 +35,7 @@ class ClosedLoopResult:
             with a ``failures`` attribute, such as the CasADi MPC), else ``None``.
         envs_per_call: per episode and step, how many envs the controller's call acted for
             (1 when envs run one at a time), ``(T,)``.
+        task: the :class:`~tdm_mbrl.envs.Task` the episodes ran on (default: ``env_id``'s).
 
     Example:
         >>> from tdm_mbrl.controllers.policy import RandomPolicy
@@ -51,6 +52,7 @@ class ClosedLoopResult:
     episodes: TensorDict
     failures: np.ndarray | None = field(default=None)
     envs_per_call: list[np.ndarray] | None = field(default=None)
+    task: Task | None = field(default=None)
 
     def episode(self, i: int) -> TensorDict:
         """The steps ``[T]`` of episode ``i`` (the one reset with ``seeds[i]``)."""
@@ -62,7 +64,9 @@ class ClosedLoopResult:
         episode's length and the success rate under the task's :meth:`~Task.success` rule."""
         lat = np.concatenate(self.latencies_ms) if self.latencies_ms else np.zeros(0)
         envs = np.concatenate(self.envs_per_call) if self.envs_per_call else np.ones_like(lat)
-        task, episodes = get_task(self.env_id), [self.episode(i) for i in range(len(self.seeds))]
+        task = self.task or get_task(self.env_id)
+        episodes = [self.episode(i) for i in range(len(self.seeds))]
+        success = [task.success(ep) for ep in episodes]
         out: dict[str, Any] = {
             "mean": float(np.mean(self.returns)),
             "median": float(np.median(self.returns)),
@@ -72,7 +76,8 @@ class ClosedLoopResult:
             "ms_per_env_step": float(np.median(lat / envs)) if lat.size else float("nan"),
             "returns": [float(r) for r in self.returns],
             "episode_steps": [int(ep.batch_size[0]) for ep in episodes],
-            "success_rate": float(np.mean([task.success(ep) for ep in episodes])),
+            # None where the task has no success rule (a GymTask).
+            "success_rate": None if None in success else float(np.mean(success)),
         }
         if self.failures is not None:
             out["failures"] = int(np.sum(self.failures))
@@ -80,7 +85,7 @@ class ClosedLoopResult:
 
 
 def run_closed_loop(
-    env_id: str,
+    env_id: str | Task,
     controller: Any,
     seeds: str | int | Iterable[int],
     max_steps: int | None = None,
@@ -100,7 +105,7 @@ def run_closed_loop(
     return are those of the serial run (``num_envs=1``) up to float rounding. Controllers
     that control one env (the CasADi MPC) run their episodes one at a time.
     """
-    task = get_task(env_id)
+    task = get_task(env_id) if isinstance(env_id, str) else env_id
     episode_seeds = seed_list(seeds)
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1 or None, got {max_steps}")
@@ -121,11 +126,12 @@ def run_closed_loop(
     latencies = [lat[ep == i] for i in range(len(episode_seeds))]
     failures = timing.get("failures")
     return ClosedLoopResult(
-        env_id=env_id,
+        env_id=task.env_id,
         seeds=np.asarray(episode_seeds, dtype=np.int64),
         returns=returns,
         latencies_ms=latencies,
         episodes=episodes,
         failures=None if failures is None else np.asarray(failures, dtype=np.int64),
         envs_per_call=[envs[ep == i] for i in range(len(episode_seeds))],
+        task=task,
     )

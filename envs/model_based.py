@@ -26,6 +26,8 @@ OBSERVATION_KEY = "observation"
 HISTORY_KEYS = ("history_observation", "history_action", "history_mask")
 #: What a non-finite prediction does (see :class:`ModelBasedEnv`).
 NONFINITE = ("-inf", "terminate", "raise")
+#: Where the reward comes from (see :class:`ModelBasedEnv`).
+REWARDS = ("auto", "task", "model")
 STATE_KEYS = (OBSERVATION_KEY, *HISTORY_KEYS)
 
 
@@ -41,7 +43,10 @@ class ModelBasedEnv(ModelBasedEnvBase):
 
     A step feeds the model the window ``history + (x_t, u_t)`` (its last
     ``model.context_length`` steps) and keeps the last prediction as x_{t+1}. The reward is
-    ``task.reward_fn(x_t, u_t, x_{t+1})``. What a prediction that is not finite does is
+    ``task.reward_fn(x_t, u_t, x_{t+1})``, or the model's learned reward head where the task
+    has no known reward (a :class:`~tdm_mbrl.envs.tasks.GymTask`) or ``reward="model"`` says
+    so; termination then comes from the model's termination head where it has one.
+    What a prediction that is not finite does is
     ``nonfinite``'s choice: by default it scores ``-inf``, so ranking planners drop that
     candidate instead of crashing. Steps do not track gradients unless ``grad=True``.
 
@@ -66,6 +71,9 @@ class ModelBasedEnv(ModelBasedEnvBase):
             ``"raise"``: a ValueError.
         grad: let :meth:`step` keep gradients through the model (e.g. to backpropagate an
             imagined return); :meth:`imagine`, the planners' path, never does.
+        reward: ``"auto"`` (the task's reward where it is known, else the model's learned
+            one), ``"task"`` or ``"model"`` (the learned reward and, where the model has a
+            termination head, the learned termination).
 
     Example:
         >>> import torch
@@ -89,8 +97,20 @@ class ModelBasedEnv(ModelBasedEnvBase):
         batch_size: Sequence[int] | torch.Size = (),
         nonfinite: str = "-inf",
         grad: bool = False,
+        reward: str = "auto",
     ) -> None:
         task = get_task(task) if isinstance(task, str) else task
+        if reward not in REWARDS:
+            raise ValueError(f"reward must be one of {', '.join(REWARDS)}; got {reward!r}")
+        learned = reward == "model" or (reward == "auto" and not task.known_reward)
+        heads = model.heads
+        if learned and (heads is None or not heads.has_reward):
+            raise ValueError(
+                f"{task.env_id} has no known reward, so the model must learn it, but "
+                f"{type(model).__name__} has no reward head (WorldModelConfig(reward=True))"
+                if not task.known_reward
+                else f"reward='model' needs a model with a reward head; {type(model).__name__} has none"
+            )
         if nonfinite not in NONFINITE:
             raise ValueError(f"nonfinite must be one of {', '.join(NONFINITE)}; got {nonfinite!r}")
         if (model.obs_dim, model.action_dim) != (task.obs_dim, task.action_dim):
@@ -105,6 +125,8 @@ class ModelBasedEnv(ModelBasedEnvBase):
         super().__init__(model, device=device, batch_size=batch)
         self.task = task
         self.nonfinite, self.grad = nonfinite, bool(grad)
+        self.learned_reward = learned
+        self.learned_termination = learned and heads is not None and heads.has_termination
         self.context_length = max(2, context_length or model.context_length)
         # The model never sees more steps than it was built for; the state may keep more.
         self.model_window = max(1, min(self.context_length, model.context_length))
@@ -215,11 +237,20 @@ class ModelBasedEnv(ModelBasedEnvBase):
         )
 
     def _score(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> tuple[Tensor, Tensor]:
-        """Task reward and termination ``(...,)``; non-finite predictions score ``-inf``."""
-        reward = self.task.reward_fn(obs, action, next_obs)
+        """Reward and termination ``(...,)`` (the task's or the learned ones); non-finite
+        predictions score ``-inf``."""
+        model = self.model
+        if self.learned_reward:
+            reward = model.predict_reward(obs, action, next_obs)
+        else:
+            reward = self.task.reward_fn(obs, action, next_obs)
+        if self.learned_termination:
+            terminated = model.predict_terminated(obs, action, next_obs)
+        else:
+            terminated = self.task.termination_fn(obs, action, next_obs)
         bad = ~torch.isfinite(next_obs).all(-1) | torch.isnan(reward)
         reward = reward.masked_fill(bad, -math.inf)
-        return reward, self.task.termination_fn(obs, action, next_obs)
+        return reward, terminated
 
     def _settle(
         self, obs: Tensor, action: Tensor, next_obs: Tensor

@@ -84,8 +84,9 @@ def seed_list(seeds: str | int | Iterable[int]) -> list[int]:
 
 def _make_env(env_id: str, env_kwargs: dict) -> gym.Env:
     # The wrappers gym.make adds (step counting, API checks) cost more than a Pendulum step;
-    # the horizon is enforced by the loop instead.
-    return gym.make(env_id, **env_kwargs).unwrapped
+    # the horizon is enforced by the loop instead. The task may add its own (a one-hot
+    # observation for a Discrete observation space).
+    return get_task(env_id, env_kwargs).make_unwrapped_env()
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -335,9 +336,7 @@ def rollout(
         raise ValueError(f"max_steps and num_envs must be >= 1, got {max_steps} and {num_envs}")
     if hasattr(policy, "act") and not _batched(policy):
         num_envs = 1  # a controller of one env (the CasADi MPC) runs its episodes in turn
-    envs = [
-        _make_env(task.env_id, task.env_kwargs) for _ in range(min(num_envs, len(episode_seeds)))
-    ]
+    envs = [task.make_unwrapped_env() for _ in range(min(num_envs, len(episode_seeds)))]
     info = (task.discrete, *_bounds(task))
     builtin = isinstance(policy, str)
     if builtin and policy not in _BUILTIN_POLICIES:
@@ -620,7 +619,7 @@ def collect(
     if not remaining:
         return EpisodeStore.open(path) if path is not None else store
     info = (task.discrete, *_bounds(task))
-    env = _make_env(task.env_id, task.env_kwargs)
+    env = task.make_unwrapped_env()
     if builtin:
         # Small tasks balance the processes; a trajectory is independent of its task.
         size = max(1, min(_MAX_TASK, math.ceil(remaining / (16 * num_workers))))
@@ -633,7 +632,7 @@ def collect(
             )
     else:
         size, num_procs = min(64, chunk_size, remaining), 0
-        envs = [env] + [_make_env(task.env_id, task.env_kwargs) for _ in range(size - 1)]
+        envs = [env] + [task.make_unwrapped_env() for _ in range(size - 1)]
         act = _policy_act(policy, task)
 
         def run_local(task_range):

@@ -13,6 +13,7 @@ trajectories are scored exactly as the real env would score them.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -85,8 +86,14 @@ class Task:
         """Whether ``next_obs`` ends the episode, bool ``(...,)``. Default: never."""
         return torch.zeros(next_obs.shape[:-1], dtype=torch.bool, device=next_obs.device)
 
-    def success(self, episode: TensorDict) -> bool:
-        """Whether one real episode ``[T]`` (TorchRL keys, see the class doc) succeeded."""
+    #: Whether :meth:`reward_fn` and :meth:`termination_fn` are Gymnasium's exact functions.
+    #: A task built from an env's spaces alone (:class:`GymTask`) knows neither: a model
+    #: learns them (``WorldModelConfig(reward=True, termination=True)``).
+    known_reward: ClassVar[bool] = True
+
+    def success(self, episode: TensorDict) -> bool | None:
+        """Whether one real episode ``[T]`` (TorchRL keys, see the class doc) succeeded;
+        ``None`` where the task has no success rule."""
         raise NotImplementedError
 
     @property
@@ -304,6 +311,111 @@ class HalfCheetahTask(Task):
         return self.forward_reward_weight * x_velocity - ctrl_cost
 
 
+@dataclass(frozen=True, eq=False)
+class GymTask(Task):
+    """Any registered Gymnasium env with a ``Box`` action space and a ``Box`` or ``Discrete``
+    observation space, described from its spaces alone (:func:`get_task` builds it).
+
+    Its reward and termination are unknown (:attr:`known_reward` is False): a world model with
+    reward and termination heads predicts them, and :class:`~tdm_mbrl.envs.ModelBasedEnv`
+    uses those. A ``Discrete(n)`` observation is seen one-hot, ``(n,)``. It has no success
+    rule (:meth:`success` is ``None``).
+
+    Example:
+        >>> task = get_task("InvertedPendulum-v5")
+        >>> task.obs_dim, task.action_dim, task.known_reward, task.max_episode_steps
+        (4, 1, False, 1000)
+    """
+
+    known_reward: ClassVar[bool] = False
+    discrete_obs: bool = False  # gym's observation space is Discrete(obs_dim), seen one-hot
+
+    @property
+    def success_rule(self) -> str:
+        return "none (this env has no known success rule)"
+
+    def success(self, episode: TensorDict) -> bool | None:
+        _visited(episode)  # checks that it is one episode
+        return None
+
+    def reward_fn(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        raise ValueError(
+            f"{self.env_id} has no known reward function; give the world model a reward head "
+            "(WorldModelConfig(reward=True)) and ModelBasedEnv uses it"
+        )
+
+    def termination_fn(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
+        raise ValueError(
+            f"{self.env_id} has no known termination function; give the world model a "
+            "termination head (WorldModelConfig(termination=True)) and ModelBasedEnv uses it"
+        )
+
+    def _one_hot(self, env: gym.Env) -> gym.Env:
+        if not self.discrete_obs:
+            return env
+        eye = np.eye(self.obs_dim, dtype=np.float32)
+        space = gym.spaces.Box(0.0, 1.0, (self.obs_dim,), np.float32)
+        return gym.wrappers.TransformObservation(env, lambda o: eye[int(o)], space)
+
+    def make_env(self, **overrides: Any) -> gym.Env:
+        return self._one_hot(gym.make(self.env_id, **{**self.env_kwargs, **overrides}))
+
+    def make_unwrapped_env(self, **overrides: Any) -> gym.Env:
+        env = gym.make(self.env_id, **{**self.env_kwargs, **overrides}).unwrapped
+        return self._one_hot(env)
+
+
+def _make(env_id: str, env_kwargs: dict[str, Any]) -> gym.Env:
+    """``gym.make``, with its failures as one-line ValueErrors."""
+    try:
+        return gym.make(env_id, **env_kwargs)
+    except gym.error.Error as err:
+        raise ValueError(f"cannot make {env_id!r}: {err}") from None
+    except TypeError as err:  # a keyword argument the env does not take
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ValueError(f"cannot make {env_id!r} with env_kwargs {env_kwargs}: {first}") from None
+
+
+def _from_spaces(env_id: str, env_kwargs: dict[str, Any]) -> GymTask:
+    """A :class:`GymTask` from a registered env's spaces, or a one-line ValueError."""
+    env = _make(env_id, env_kwargs)
+    try:
+        obs_space, act_space = env.observation_space, env.action_space
+        if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
+            raise ValueError(
+                f"{env_id} has action space {act_space}; only 1-D Box action spaces are supported"
+            )
+        if isinstance(obs_space, gym.spaces.Discrete):
+            obs_dim, discrete_obs = int(obs_space.n), True
+        elif isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1:
+            obs_dim, discrete_obs = int(obs_space.shape[0]), False
+        else:
+            raise ValueError(
+                f"{env_id} has observation space {obs_space}; only 1-D Box or Discrete "
+                "observation spaces are supported"
+            )
+        low, high = (np.asarray(b, np.float32) for b in (act_space.low, act_space.high))
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError(f"{env_id} has unbounded actions {act_space}; planners need bounds")
+        steps = (env.spec.max_episode_steps if env.spec else None) or 1000
+        dt = float(getattr(env.unwrapped, "dt", 1.0))
+    finally:
+        env.close()
+    return GymTask(
+        env_id=env_id,
+        obs_dim=obs_dim,
+        action_dim=int(act_space.shape[0]),
+        action_low=torch.from_numpy(low),
+        action_high=torch.from_numpy(high),
+        dt=dt,
+        max_episode_steps=int(steps),
+        horizon=int(steps),
+        obs_names=tuple(f"obs[{i}]" for i in range(obs_dim)),
+        env_kwargs=dict(env_kwargs),
+        discrete_obs=discrete_obs,
+    )
+
+
 def _pendulum() -> Task:
     p = PendulumParams()
     return PendulumTask(
@@ -371,25 +483,45 @@ _TASKS = {"Pendulum-v1": _pendulum, "Acrobot-v1": _acrobot, "HalfCheetah-v5": _h
 KNOWN_ENV_IDS: tuple[str, ...] = tuple(_TASKS)
 
 
-def get_task(env_id: str) -> Task:
-    """The :class:`Task` for a gym id; raises ``ValueError`` listing the known ids otherwise.
+def get_task(env_id: str, env_kwargs: dict[str, Any] | None = None) -> Task:
+    """The :class:`Task` for a gym id.
+
+    The built-in tasks (:data:`KNOWN_ENV_IDS`) know their reward, termination and success;
+    any other registered Gymnasium env with a 1-D ``Box`` action space and a 1-D ``Box`` or
+    ``Discrete`` observation space becomes a :class:`GymTask`, whose reward and termination a
+    model learns. ``env_kwargs`` go to ``gym.make`` (over a built-in task's own). An id that
+    Gymnasium does not know raises a one-line ``ValueError``.
 
     Example:
         >>> get_task("Acrobot-v1").action_dim
         3
+        >>> get_task("Pendulum-v1", {"g": 9.81}).env_kwargs
+        {'g': 9.81}
     """
-    try:
-        factory = _TASKS[env_id]
-    except KeyError:
+    if not isinstance(env_id, str):
+        raise ValueError(f"env id must be a string, got {type(env_id).__name__}")
+    if env_kwargs is not None and not isinstance(env_kwargs, dict):
+        raise ValueError(f"env_kwargs must be a dict, got {type(env_kwargs).__name__}")
+    kwargs = dict(env_kwargs or {})
+    if env_id in _TASKS:
+        task = _TASKS[env_id]()
+        if not kwargs:
+            return task
+        task = dataclasses.replace(task, env_kwargs={**task.env_kwargs, **kwargs})
+        _make(env_id, task.env_kwargs).close()  # refuse kwargs the env does not take, now
+        return task
+    if env_id not in gym.registry:
         raise ValueError(
-            f"unknown env id {env_id!r}; known ids: {', '.join(KNOWN_ENV_IDS)}"
-        ) from None
-    return factory()
+            f"unknown env id {env_id!r}: not a built-in task ({', '.join(KNOWN_ENV_IDS)}) and "
+            "not a registered Gymnasium env"
+        )
+    return _from_spaces(env_id, kwargs)
 
 
 __all__ = [
     "KNOWN_ENV_IDS",
     "AcrobotTask",
+    "GymTask",
     "HalfCheetahTask",
     "PendulumTask",
     "Task",

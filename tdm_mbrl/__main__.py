@@ -33,13 +33,28 @@ def _read_store(path: Path) -> Any:
         ) from None
 
 
+def _env_kwargs(text: str | None) -> dict:
+    """``--env-kwargs`` as a dict: a JSON object, or a one-line ValueError."""
+    if text is None:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"--env-kwargs is not JSON ({err}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"--env-kwargs must be a JSON object, got {text!r}")
+    return value
+
+
 def _collect(args: argparse.Namespace) -> None:
     from tdm_mbrl.envs.real import collect
+    from tdm_mbrl.envs.tasks import get_task
 
+    task = get_task(args.env, _env_kwargs(args.env_kwargs))
     # Resuming a damaged store fails inside collect(), with the store's own one-line error,
     # before anything is written.
     store = collect(
-        args.env,
+        task,
         args.num_trajectories,
         horizon=args.horizon,
         policy=args.policy,
@@ -145,9 +160,14 @@ def _train_model(args: argparse.Namespace) -> dict:
     }
     cfg = dataclasses.replace(base, **given, checkpoint_dir=str(args.out), log_dir=str(args.out))
 
+    from tdm_mbrl.envs.tasks import KNOWN_ENV_IDS
+
     torch.manual_seed(args.seed)
+    env_id = store.meta["identity"].get("env_id")
+    # An env without a built-in task has no known reward or termination: learn them.
+    heads = {"reward": True, "termination": True} if env_id not in KNOWN_ENV_IDS else {}
     model_cfg = config_from(
-        WorldModelConfig, args, obs_dim=store.obs_dim, action_dim=store.action_dim
+        WorldModelConfig, args, obs_dim=store.obs_dim, action_dim=store.action_dim, **heads
     )
     model = TransformerWorldModel(model_cfg)
     last = Path(args.out) / "last.pt"
@@ -181,7 +201,7 @@ def _evaluate(args: argparse.Namespace) -> None:
     import torch
 
     from tdm_mbrl.baselines import ConstantModel, ZeroDeltaModel
-    from tdm_mbrl.evaluate import evaluate_models
+    from tdm_mbrl.evaluate import evaluate_models, head_errors
     from tdm_mbrl.world_model import TransformerWorldModel
 
     model = TransformerWorldModel.load(args.checkpoint, map_location=args.device).eval()
@@ -199,9 +219,13 @@ def _evaluate(args: argparse.Namespace) -> None:
         "constant": ConstantModel.fit(train).to(args.device),
         "zero_delta": ZeroDeltaModel(model.obs_dim, model.action_dim).to(args.device),
     }
+    episodes = test.episodes().to(args.device)
     with torch.no_grad():
-        results = evaluate_models(models, test.episodes().to(args.device), progress=True)
-    print(json.dumps({"checkpoint": str(args.checkpoint), "models": results}))
+        results = evaluate_models(models, episodes, progress=True)
+        out = {"checkpoint": str(args.checkpoint), "models": results}
+        if model.heads is not None:
+            out["heads"] = head_errors(model, test.steps.to(args.device))
+    print(json.dumps(out))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -209,7 +233,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("collect", help="collect trajectories from a Gymnasium env to a folder")
-    p.add_argument("--env", default="Pendulum-v1", help="Pendulum-v1, Acrobot-v1 or HalfCheetah-v5")
+    p.add_argument(
+        "--env",
+        default="Pendulum-v1",
+        help="any Gymnasium id with a Box action space (built-in tasks: Pendulum-v1, "
+        "Acrobot-v1, HalfCheetah-v5; others get learned reward and termination)",
+    )
+    p.add_argument(
+        "--env-kwargs",
+        default=None,
+        help="gym.make keyword arguments as JSON, e.g. '{\"g\": 9.81}'",
+    )
     p.add_argument("--num-trajectories", type=int, default=2000)
     p.add_argument("--horizon", type=int, default=None, help="steps per trajectory (env default)")
     p.add_argument("--policy", default="random", help="random (uniform) or ou (correlated noise)")
@@ -246,6 +280,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-embd", type=int, default=128)
     p.add_argument("--layout", choices=["step", "interleaved"], default="step")
     p.add_argument("--pos", choices=["rope", "learned"], default="rope")
+    p.add_argument(
+        "--reward",
+        action="store_true",
+        help="learn the reward too (on by default for envs "
+        "without a built-in task, with --termination)",
+    )
+    p.add_argument("--termination", action="store_true", help="learn the termination too")
     p.add_argument("--split-seed", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None)

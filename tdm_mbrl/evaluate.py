@@ -363,6 +363,33 @@ def valid_horizon(nmse_by_horizon: Sequence[float] | np.ndarray, threshold: floa
     return int(above[0]) + 1 if above.size else int(err.size) + 1
 
 
+@torch.no_grad()
+def head_errors(model: DynamicsModel, steps: TensorDictBase) -> dict[str, float]:
+    """Errors of a model's learned reward and termination on true transitions ``[S]``.
+
+    Returns ``reward_mse`` next to ``reward_var`` (the MSE of predicting the mean reward),
+    and for a termination head its ``termination_accuracy``, ``termination_recall`` (of the
+    real terminations) and the share of terminal steps, ``terminal_fraction``.
+    """
+    heads = model.heads
+    if heads is None:
+        raise ValueError(f"{type(model).__name__} has no learned reward or termination heads")
+    obs, act, nxt = steps["observation"], steps["action"], steps["next", "observation"]
+    out: dict[str, float] = {}
+    if heads.has_reward:
+        r = steps["next", "reward"].reshape(-1).double()
+        pred = model.predict_reward(obs, act, nxt).reshape(-1).double()
+        out["reward_mse"] = float(((pred - r) ** 2).mean())
+        out["reward_var"] = float(r.var(unbiased=False))
+    if heads.has_termination:
+        term = steps["next", "terminated"].reshape(-1).bool()
+        pred = model.predict_terminated(obs, act, nxt).reshape(-1)
+        out["termination_accuracy"] = float((pred == term).double().mean())
+        out["termination_recall"] = float((pred & term).sum() / term.sum()) if term.any() else 1.0
+        out["terminal_fraction"] = float(term.double().mean())
+    return out
+
+
 def evaluate_models(
     models: Mapping[str, DynamicsModel],
     test_td: TensorDictBase,

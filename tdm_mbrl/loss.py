@@ -52,6 +52,11 @@ class WorldModelLoss(LossModule):
     open-loop rollout over the last ``kstep`` steps of each window, fed the true actions. As in
     every TorchRL loss, the training objective is the sum of the ``loss_*`` entries.
 
+    A model with learned heads (``WorldModelConfig(reward=True, termination=True)``, see
+    :mod:`tdm_mbrl.heads`) also gets ``loss_reward``, the MSE of the standardized reward
+    ``("next", "reward")``, and ``loss_termination``, the binary cross-entropy of
+    ``("next", "terminated")``, both on the true transitions of the window.
+
     Takes windows ``[B, T]`` directly, or the flat ``[B * slice_len]`` batches that a TorchRL
     ``ReplayBuffer`` with a ``SliceSampler(slice_len=...)`` returns. Steps whose mask entry
     (TorchRL's ``("collector", "mask")`` by default) is False do not count. Keys are set with
@@ -76,6 +81,8 @@ class WorldModelLoss(LossModule):
         observation: NestedKey = "observation"
         action: NestedKey = "action"
         next_observation: NestedKey = ("next", "observation")
+        reward: NestedKey = ("next", "reward")
+        terminated: NestedKey = ("next", "terminated")
         mask: NestedKey = ("collector", "mask")
 
     default_keys = _AcceptedKeys
@@ -110,12 +117,23 @@ class WorldModelLoss(LossModule):
 
     @property
     def in_keys(self) -> list[NestedKey]:
-        k = self.tensor_keys
-        return [k.observation, k.action, k.next_observation, k.mask]
+        k, heads = self.tensor_keys, self.world_model.heads
+        keys = [k.observation, k.action, k.next_observation, k.mask]
+        if heads is not None and heads.has_reward:
+            keys.append(k.reward)
+        if heads is not None and heads.has_termination:
+            keys.append(k.terminated)
+        return keys
 
     @property
     def out_keys(self) -> list[str]:
-        return ["loss_world_model"] + (["loss_kstep"] if self.kstep else [])
+        heads = self.world_model.heads
+        out = ["loss_world_model"] + (["loss_kstep"] if self.kstep else [])
+        if heads is not None and heads.has_reward:
+            out.append("loss_reward")
+        if heads is not None and heads.has_termination:
+            out.append("loss_termination")
+        return out
 
     def _windows(self, td: TensorDictBase) -> TensorDictBase:
         if td.batch_dims == 1:
@@ -147,7 +165,35 @@ class WorldModelLoss(LossModule):
         }
         if self.kstep:
             out["loss_kstep"] = self.kstep_weight * self._kstep_loss(obs, action, nxt, mask)
+        if model.heads is not None:
+            out.update(self._head_losses(td, obs, action, nxt, mask))
         return TensorDict(out, batch_size=[])
+
+    def _head_losses(
+        self, td: TensorDictBase, obs: Tensor, action: Tensor, nxt: Tensor, mask: Tensor | None
+    ) -> dict[str, Tensor]:
+        """The reward and termination heads' losses on the window's true transitions."""
+        keys, heads = self.tensor_keys, self.world_model.heads
+        reward, logit = heads(obs, action, nxt, self.world_model.normalizer)  # (B, T, 1)
+        out = {}
+        for name, pred, key in (
+            ("reward", reward, keys.reward),
+            ("termination", logit, keys.terminated),
+        ):
+            if pred is None:
+                continue
+            target = td.get(key, None)
+            if target is None:
+                raise ValueError(f"the model has a {name} head but the batch has no {key!r} entry")
+            target = target.reshape(pred.shape).to(pred.dtype)
+            if name == "reward":
+                err = (pred - heads.norm_reward(target)) ** 2
+            else:
+                err = torch.nn.functional.binary_cross_entropy_with_logits(
+                    pred, target, reduction="none"
+                )
+            out[f"loss_{name}"] = _reduce(err, mask, self.reduction)
+        return out
 
     def _kstep_loss(self, obs: Tensor, action: Tensor, nxt: Tensor, mask: Tensor | None) -> Tensor:
         t = obs.shape[1]

@@ -16,6 +16,7 @@ from tqdm.auto import tqdm
 from tdm_mbrl import distributed
 from tdm_mbrl.data import EpisodeStore, fit_normalizer
 from tdm_mbrl.dynamics import DynamicsModel, load_checkpoint
+from tdm_mbrl.heads import REWARD_KEY, TERMINATED_KEY
 from tdm_mbrl.loss import WorldModelLoss, check_loss
 
 
@@ -100,11 +101,21 @@ def _slice_len(buffer: Any) -> int:
 _TRAIN_KEYS = ("observation", "action", ("next", "observation"))
 
 
+def _train_keys(model: DynamicsModel) -> tuple:
+    """:data:`_TRAIN_KEYS`, plus the reward and termination of a model with learned heads."""
+    heads = model.heads
+    if heads is None:
+        return _TRAIN_KEYS
+    return (
+        _TRAIN_KEYS + (REWARD_KEY,) * heads.has_reward + (TERMINATED_KEY,) * heads.has_termination
+    )
+
+
 class _Windows:
     """Training windows ``[B, L]`` from an :class:`EpisodeStore` or a TorchRL ``ReplayBuffer``."""
 
-    def __init__(self, data: Any, length: int, cfg: TrainConfig) -> None:
-        self.data, self.length, self.cfg = data, length, cfg
+    def __init__(self, data: Any, length: int, cfg: TrainConfig, keys: tuple = _TRAIN_KEYS) -> None:
+        self.data, self.length, self.cfg, self.keys = data, length, cfg, keys
         if isinstance(data, EpisodeStore):
             if data.num_episodes == 0:
                 raise ValueError("the episode store is empty")
@@ -129,7 +140,7 @@ class _Windows:
                 self.length,
                 generator,
                 tag_weights=self.cfg.tag_weights,
-                keys=_TRAIN_KEYS,
+                keys=self.keys,
                 shard=shard,
             )
         # The buffer's own sampler draws (its batch size, in steps); windows follow. Under
@@ -237,14 +248,16 @@ def train_world_model(
                 "normalizer first (Normalizer.fit on a sample) and set fit_normalizer=False"
             )
         model.normalizer.load_state_dict(fit_normalizer(data).state_dict())
+        if model.heads is not None:
+            model.heads.fit_reward(data)
     length = cfg.window or model.context_length
     if length > model.context_length and model.context_length != 1:
         raise ValueError(
             f"window={length} is longer than the model's context_length={model.context_length}"
         )
-    train_windows = _Windows(data, length, cfg)
+    train_windows = _Windows(data, length, cfg, _train_keys(model))
     val_gen = torch.Generator().manual_seed(cfg.seed + 1)
-    val_windows = _Windows(val_data, length, cfg)
+    val_windows = _Windows(val_data, length, cfg, _train_keys(model))
     val_batch = [
         val_windows.sample(min(256, cfg.val_windows), val_gen).to(device)
         for _ in range(max(1, cfg.val_windows // 256))

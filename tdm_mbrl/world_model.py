@@ -27,6 +27,7 @@ from torch import Tensor, nn
 from tdm_mbrl.dynamics import CHECKPOINT_FORMAT as CHECKPOINT_FORMAT  # re-exported
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.dynamics import load_checkpoint as load_checkpoint  # re-exported
+from tdm_mbrl.heads import TransitionHeads
 from tdm_mbrl.normalizer import Normalizer
 
 
@@ -43,6 +44,8 @@ class WorldModelConfig:
     bias: bool = True
     layout: str = "step"  # "step": one token per (x_t, u_t); "interleaved": x_t and u_t tokens
     pos: str = "rope"  # "rope": rotary (relative); "learned": learned position in the window
+    reward: bool = False  # also learn r_t from (x_t, u_t, x_{t+1}) (envs with no known reward)
+    termination: bool = False  # also learn whether x_{t+1} ends the episode
 
     def __post_init__(self) -> None:
         if self.obs_dim < 1 or self.action_dim < 1:
@@ -289,6 +292,10 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         for name, p in self.named_parameters():
             if name.endswith("c_proj.weight"):  # GPT-2's scaled init of residual projections
                 nn.init.normal_(p, mean=0.0, std=0.02 / math.sqrt(2 * config.n_layer))
+        if config.reward or config.termination:  # after the GPT init: an MLP's own init
+            self.transition_heads = TransitionHeads(
+                config.obs_dim, config.action_dim, config.reward, config.termination
+            )
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
@@ -688,7 +695,13 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
     # ------------------------------------------------------------------ checkpoints
     # save / load are DynamicsModel's; the config is the WorldModelConfig.
     def config_dict(self) -> dict:
-        return asdict(self.config)
+        config = asdict(self.config)
+        # Without heads the config (and so every cache key and checkpoint) is what it was
+        # before heads existed.
+        for name in ("reward", "termination"):
+            if not config[name]:
+                del config[name]
+        return config
 
     @classmethod
     def from_config_dict(cls, config: dict) -> TransformerWorldModel:

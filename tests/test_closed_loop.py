@@ -162,7 +162,7 @@ def test_tensordict_only_controller_and_reset_per_episode():
 
 
 def test_bad_arguments_raise():
-    with pytest.raises(ValueError, match="known ids"):
+    with pytest.raises(ValueError, match="not a registered Gymnasium env"):
         run_closed_loop("NoSuchEnv-v0", RandomPolicy(ENV), [0], progress=False)
     with pytest.raises(ValueError, match="max_steps"):
         run_closed_loop(ENV, RandomPolicy(ENV), [0], max_steps=0, progress=False)

@@ -386,7 +386,7 @@ def test_wrong_shapes_give_clear_errors():
         env.observe(state_of(env, pendulum_obs(0.0)), torch.zeros(1), torch.full((3,), math.nan))
     with pytest.raises(ValueError, match="obs_dim"):
         ModelBasedEnv(PendulumDynamics(), "Acrobot-v1")
-    with pytest.raises(ValueError, match="known ids"):
+    with pytest.raises(ValueError, match="not a registered Gymnasium env"):
         ModelBasedEnv(PendulumDynamics(), "Pendulum-v0")
     with pytest.raises(ValueError, match="context_length"):
         ModelBasedEnv(PendulumDynamics(), "Pendulum-v1", context_length=0)

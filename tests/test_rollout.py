@@ -247,6 +247,8 @@ def test_meta_records_identity_and_versions(tmp_path):
 
 def test_unknown_env_and_bad_arguments():
     with pytest.raises(ValueError, match="Pendulum-v1.*Acrobot-v1.*HalfCheetah-v5"):
+        collect("NoSuchEnv-v0", 2)
+    with pytest.raises(ValueError, match="only 1-D Box action spaces"):
         collect("CartPole-v1", 2)
     for kwargs in [dict(n=0), dict(horizon=0), dict(seed=-1), dict(num_workers=0)]:
         with pytest.raises(ValueError):

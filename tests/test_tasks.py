@@ -133,7 +133,7 @@ def test_rewards_are_batched_over_leading_dims():
 
 def test_unknown_id_lists_known_ids():
     with pytest.raises(ValueError, match="Pendulum-v1.*Acrobot-v1.*HalfCheetah-v5"):
-        get_task("CartPole-v1")
+        get_task("NoSuchEnv-v0")
 
 
 def test_discrete_action_conversion_round_trip():

@@ -183,7 +183,7 @@ def test_loss_module_set_keys_round_trip_and_mask_key():
         WorldModelLoss(model)(data)["loss_world_model"], per_step[:, 3:].mean()
     )
     with pytest.raises(ValueError, match="not an accepted tensordict key"):
-        loss_fn.set_keys(reward="r")
+        loss_fn.set_keys(value="v")
     with pytest.raises(ValueError, match="unknown reduction"):
         WorldModelLoss(model, reduction="max")
 
