@@ -315,6 +315,37 @@ def plot_returns(
     return _save(fig, path)
 
 
+def plot_learning_curve(
+    curves: Mapping[str, Mapping[str, ArrayLike]],
+    path: str | Path,
+    anchors: Sequence[Mapping[str, Any]] = (),
+    env_id: str = "",
+) -> Path:
+    """Evaluation return against real env steps, mean with its 95 % CI band per curve.
+
+    ``curves`` maps a label to ``{"steps": (P,), "mean": (P,), "ci95": (P,)}`` (half-widths;
+    NaN draws no band). Each anchor (``{"label", "return", "steps", "env"}``, e.g.
+    :data:`tdm_mbrl.controllers.mbpo.ANCHORS`) is a dashed reference line, labelled with the
+    steps it took and the env version it was measured on.
+    """
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for label, c in curves.items():
+        steps, mean, half = (_np(c[k]).astype(float) for k in ("steps", "mean", "ci95"))
+        (line,) = ax.plot(steps, mean, "o-", ms=4, label=label)
+        ok = np.isfinite(half)
+        if ok.any():
+            ax.fill_between(steps[ok], (mean - half)[ok], (mean + half)[ok], alpha=0.2,
+                            color=line.get_color())  # fmt: skip
+    for i, a in enumerate(anchors):
+        ax.axhline(a["return"], ls="--", lw=1, color=f"C{(i + 3) % 10}",
+                   label=f"{a['label']}: {a['return']:g} at {a['steps'] / 1000:g}k steps ({a['env']})")  # fmt: skip
+    ax.set(xlabel="real env steps", ylabel="evaluation return (held-out starts)")
+    ax.set_title(f"{env_id} learning curve (mean and 95 % CI over training seeds)".strip())
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    return _save(fig, path)
+
+
 def plot_plan_cost(
     sweeps: Mapping[str, Mapping[int, float]],
     path: str | Path,

@@ -1,0 +1,170 @@
+"""PETS-style iteration on a small real-step budget: random data, then plan -> collect -> refit.
+
+For each training seed: ``--random-episodes`` random-action episodes train a
+``TransformerWorldModel``; then ``--rounds`` rounds of
+:func:`~tdm_mbrl.controllers.plan_collect_refit` run batched MPPI through the model on
+``--round-envs`` real envs at once and refit on the new whole episodes. The total real steps
+(random ones included) are reported and must stay within ``--budget``. Learned-model MPPI is
+then scored on held-out reset seeds against MPPI on the exact dynamics with the same settings.
+
+Reset seeds: random data of training seed s uses ``10_000 + 1000 s + i``, planner rounds
+``20_000 + 1000 s + i``; evaluation uses ``--eval-seeds`` (0-49), so no evaluation start is a
+training start. Tune with ``--seeds 1000-1002 --eval-seeds 1000-1049``.
+
+    python benchmarks/pets_loop.py                     # 3 training seeds, 50 held-out starts
+    python benchmarks/pets_loop.py --seeds 0 --eval-seeds 0-1 --random-episodes 2 --rounds 1 \\
+        --round-envs 1 --train-steps 5 --refit-steps 5 --max-steps 20    # smoke run
+
+Last stdout line: JSON ``{"env", "threads", "budget", "real_steps", "exact", "learned":
+{"per_seed", "mean", "ci95"}, "exact_over_learned", "paired_learned_minus_exact", ...}``.
+Returns are negative, so ``exact_over_learned >= 0.98`` means learned within 2 % of exact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
+from tdm_mbrl.args import config_from, parse_args, parse_seeds
+from tdm_mbrl.controllers import MPPI, plan_collect_refit, run_closed_loop
+from tdm_mbrl.controllers.optim import MPPISettings
+from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect
+from tdm_mbrl.evaluate import mean_ci95, paired_difference
+
+ENV_ID = "Pendulum-v1"
+
+
+@dataclass
+class Args:
+    seeds: str = "0-2"
+    """training seeds (data, model init, planner)"""
+    eval_seeds: str = "0-49"
+    """reset seeds of the evaluation episodes"""
+    budget: int = 5000
+    """most real env steps a training seed may use, random ones included"""
+    random_episodes: int = 10
+    """random-action episodes (200 steps) before planning"""
+    rounds: int = 3
+    """plan -> collect -> refit rounds"""
+    round_envs: int = 5
+    """real envs (episodes) per round, planned in one batch"""
+    train_steps: int = 1500
+    """optimizer steps of the first fit"""
+    refit_steps: int = 300
+    """optimizer steps of each refit"""
+    share: float = 0.5
+    """share of on-policy windows in a refit"""
+    context_length: int = 32
+    """model window in steps"""
+    real_context: int = 8
+    """real steps the planner conditions on"""
+    n_layer: int = 2
+    """transformer layers"""
+    n_head: int = 4
+    """attention heads"""
+    n_embd: int = 64
+    """embedding width"""
+    horizon: int = 20
+    """MPPI horizon"""
+    num_samples: int = 200
+    """MPPI candidates"""
+    temperature: float = 0.2
+    """MPPI temperature"""
+    noise_sigma: float = 2.0
+    """MPPI sampling std"""
+    max_steps: int | None = None
+    """steps per episode (default: the env's 200)"""
+    num_envs: int = 50
+    """evaluation envs run at once"""
+    threads: int = 2
+    """torch.set_num_threads"""
+
+
+def main(args: Args) -> dict:
+    torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    eval_seeds = parse_seeds(args.eval_seeds)
+    settings = dataclasses.asdict(config_from(MPPISettings, args))
+    horizon = args.max_steps or 200
+    real_steps = args.random_episodes * horizon + args.rounds * args.round_envs * horizon
+    if real_steps > args.budget:
+        raise SystemExit(
+            f"error: {real_steps} real steps (random {args.random_episodes} + {args.rounds} "
+            f"rounds x {args.round_envs} episodes of {horizon}) exceed --budget {args.budget}"
+        )
+    exact_env = ModelBasedEnv(PendulumDynamics(), ENV_ID)
+    exact = run_closed_loop(
+        ENV_ID, MPPI(exact_env, **settings, seed=0), eval_seeds, args.max_steps,
+        progress=False, num_envs=args.num_envs,
+    )  # fmt: skip
+    runs = []
+    for seed in parse_seeds(args.seeds):
+        torch.manual_seed(seed)
+        store = collect(
+            ENV_ID, args.random_episodes, horizon, seed=10_000 + 1000 * seed, num_workers=1,
+            progress=False,
+        ).to_memory()  # fmt: skip
+        model = TransformerWorldModel(config_from(WorldModelConfig, args, obs_dim=3, action_dim=1))
+        cfg = TrainConfig(**TrainConfig.schedule(args.train_steps), seed=seed, progress=False)
+        train_world_model(model, store, cfg, val_data=store)
+        model.eval()
+        env = ModelBasedEnv(model, ENV_ID, real_context=args.real_context)
+        policy = MPPI(env, **settings, seed=seed)
+        fine = dataclasses.replace(cfg, **TrainConfig.schedule(args.refit_steps), seed=seed + 1)
+        round_seeds = [
+            [20_000 + 1000 * seed + r * args.round_envs + e for e in range(args.round_envs)]
+            for r in range(args.rounds)
+        ]
+        rounds = plan_collect_refit(
+            model, store, policy, ENV_ID, round_seeds, fine, share=args.share, val_data=store,
+            max_steps=args.max_steps, num_envs=args.round_envs,
+        )  # fmt: skip
+        learned = run_closed_loop(
+            ENV_ID, policy, eval_seeds, args.max_steps, progress=False, num_envs=args.num_envs
+        )
+        runs.append(
+            {
+                "seed": seed,
+                "real_steps": int(store.num_steps),
+                "mean": float(np.mean(learned.returns)),
+                "returns": [float(r) for r in learned.returns],
+                "rounds": rounds,
+                "paired_learned_minus_exact": paired_difference(learned.returns, exact.returns),
+            }
+        )
+        print(f"seed {seed}: learned {runs[-1]['mean']:.1f}, exact {np.mean(exact.returns):.1f}")
+    means = [r["mean"] for r in runs]
+    mean, half = mean_ci95(means)
+    exact_mean = float(np.mean(exact.returns))
+    result = {
+        "env": ENV_ID,
+        "threads": torch.get_num_threads(),
+        "budget": args.budget,
+        "real_steps": max(r["real_steps"] for r in runs),
+        "eval_seeds": args.eval_seeds,
+        "exact": {"mean": exact_mean, "returns": [float(r) for r in exact.returns]},
+        "learned": {"per_seed": means, "mean": mean, "ci95": half},
+        # Returns are negative: exact / learned >= 0.98 is "learned within 2 % of exact".
+        "exact_over_learned": exact_mean / mean,
+        "exact_over_learned_per_seed": [exact_mean / m for m in means],
+        # Over every (training seed, evaluation start) pair.
+        "paired_learned_minus_exact": paired_difference(
+            np.concatenate([r["returns"] for r in runs]),
+            np.tile(exact.returns, len(runs)),
+        ),
+        "settings": dataclasses.asdict(args),
+        "runs": runs,
+        "wall_s": time.perf_counter() - t0,
+    }
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main(parse_args(Args, description=__doc__))

@@ -1,0 +1,228 @@
+"""Learning inside the world model: the pieces of an MBPO-style agent, in TorchRL terms.
+
+MBPO (Janner et al., 2019) trains a model-free agent on short model rollouts branched from
+real states. Here the agent is TorchRL's :class:`~torchrl.objectives.SACLoss` with an actor
+and critics from :mod:`torchrl.modules` (:func:`make_sac`); the branches are imagined in a
+batched :class:`~tdm_mbrl.envs.ModelBasedEnv` from replay states *with their real history*
+(:func:`branch_rollouts`), so a transformer world model sees the context it was trained on.
+:class:`EpisodeAssembler` turns a TorchRL collector's batches into whole episodes for the
+:class:`~tdm_mbrl.data.EpisodeStore` the world model trains on. ``examples/mbpo.py`` puts the
+pieces together in one flat loop.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import SACLoss
+
+from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.envs.model_based import ModelBasedEnv
+from tdm_mbrl.envs.tasks import Task, get_task
+
+__all__ = ["ANCHORS", "TRANSITION_KEYS", "EpisodeAssembler", "branch_rollouts", "make_sac"]
+
+#: The keys of a transition an off-policy agent trains on.
+TRANSITION_KEYS = (
+    "observation",
+    "action",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "terminated"),
+    ("next", "done"),
+)
+
+#: Published returns to read a learning curve against, per env: each with the env version it
+#: was measured on, the real env steps it took, and the source.
+ANCHORS: dict[str, list[dict[str, Any]]] = {
+    "Pendulum-v1": [
+        {"label": "SB3 zoo TQC", "return": -151.0, "steps": 20_000, "env": "Pendulum-v1"},
+        {"label": "SB3 zoo SAC/TD3", "return": -157.0, "steps": 20_000, "env": "Pendulum-v1"},
+    ],
+    "HalfCheetah-v5": [
+        {"label": "MBPO (DHMBPO re-run)", "return": 7948.0, "steps": 50_000, "env": "HalfCheetah-v4"},
+        {"label": "MBPO (DHMBPO re-run)", "return": 9563.0, "steps": 100_000, "env": "HalfCheetah-v4"},
+        {"label": "TD-MPC2", "return": 5139.0, "steps": 50_000, "env": "HalfCheetah-v4"},
+        {"label": "SAC", "return": 7000.0, "steps": 100_000, "env": "HalfCheetah-v4"},
+        {"label": "PETS-CEM (mbbl)", "return": 2795.0, "steps": 200_000, "env": "mbbl HalfCheetah"},
+    ],
+}
+
+
+def _check_continuous(task: Task) -> None:
+    if task.discrete or getattr(task, "discrete_obs", False):
+        raise ValueError(
+            f"{task.env_id}: the SAC agent needs a Box action and a Box observation space"
+        )
+
+
+def make_sac(
+    task: Task | str,
+    hidden: int = 256,
+    depth: int = 2,
+    gamma: float = 0.99,
+    alpha_init: float = 1.0,
+    device: torch.device | str | None = None,
+) -> tuple[ProbabilisticActor, ValueOperator, SACLoss]:
+    """A TorchRL SAC agent for ``task``: a tanh-Gaussian actor, two Q critics and the loss.
+
+    The actor reads ``"observation"`` and writes ``"action"`` inside the task's bounds; the
+    critics read ``"observation"`` and ``"action"`` and write ``"state_action_value"``. The
+    loss is :class:`~torchrl.objectives.SACLoss` (two Q networks, a learned temperature, the
+    target critics updated with :class:`~torchrl.objectives.SoftUpdate` by the caller), with a
+    TD(0) value estimator of discount ``gamma``.
+
+    Example:
+        >>> actor, qvalue, loss = make_sac("Pendulum-v1", hidden=32)
+        >>> td = TensorDict({"observation": torch.randn(4, 3)}, [4])
+        >>> actor(td)["action"].shape, sorted(k for k in loss.out_keys if k.startswith("loss"))
+        (torch.Size([4, 1]), ['loss_actor', 'loss_alpha', 'loss_qvalue'])
+    """
+    task = get_task(task) if isinstance(task, str) else task
+    _check_continuous(task)
+    o, a = task.obs_dim, task.action_dim
+    low, high = task.action_low.to(device), task.action_high.to(device)
+    spec = Bounded(low, high, (a,), device=device)
+    net = nn.Sequential(
+        MLP(o, 2 * a, depth=depth, num_cells=hidden, activation_class=nn.ReLU, device=device),
+        NormalParamExtractor(),  # (..., 2A) -> loc, positive scale
+    )
+    actor = ProbabilisticActor(
+        TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": low, "high": high},
+        return_log_prob=False,
+    )
+    qnet = MLP(o + a, 1, depth=depth, num_cells=hidden, activation_class=nn.ReLU, device=device)
+    qvalue = ValueOperator(qnet, in_keys=["observation", "action"])
+    loss = SACLoss(
+        actor,
+        qvalue,
+        num_qvalue_nets=2,
+        loss_function="l2",
+        alpha_init=alpha_init,
+        action_spec=spec,
+    )
+    loss.make_value_estimator(gamma=gamma)
+    return actor, qvalue, loss
+
+
+class EpisodeAssembler:
+    """Whole episodes out of a TorchRL collector's batches, for an :class:`EpisodeStore`.
+
+    A collector's batch of ``frames_per_batch`` steps ends wherever the budget does, often
+    inside an episode. :meth:`add` keeps each unfinished episode's steps until its
+    ``("next", "done")`` comes and returns the finished ones, flat, with an ``"episode"``
+    id per episode (from TorchRL's ``("collector", "traj_ids")``), ready for
+    :meth:`EpisodeStore.extend`.
+
+    Example:
+        >>> steps = lambda ids, done: TensorDict({
+        ...     "observation": torch.zeros(len(ids), 3), "action": torch.zeros(len(ids), 1),
+        ...     ("next", "observation"): torch.zeros(len(ids), 3),
+        ...     ("next", "done"): torch.tensor(done)[:, None],
+        ...     ("collector", "traj_ids"): torch.tensor(ids)}, [len(ids)])
+        >>> asm = EpisodeAssembler()
+        >>> asm.add(steps([0, 0, 0], [False, False, False])).batch_size  # none finished yet
+        torch.Size([0])
+        >>> asm.add(steps([0, 1], [True, False]))["episode"].tolist()
+        [0, 0, 0, 0]
+    """
+
+    def __init__(self) -> None:
+        self._pending: TensorDictBase | None = None
+
+    def add(self, batch: TensorDictBase) -> TensorDictBase:
+        """The episodes that ``batch`` finished, flat ``[S]`` (possibly empty)."""
+        if batch.batch_dims != 1:
+            batch = batch.reshape(-1)  # a collector over several envs: [E, T] -> steps
+        steps = batch if self._pending is None else torch.cat([self._pending, batch])
+        ids = steps.get(("collector", "traj_ids"))
+        done = steps.get(("next", "done")).reshape(-1)
+        finished = torch.unique(ids[done])
+        keep = torch.isin(ids, finished)
+        self._pending = steps[~keep] if bool((~keep).any()) else None
+        out = steps[keep]
+        # Episodes contiguous and in the order they finished, as the store wants them.
+        order = torch.argsort(ids[keep], stable=True)
+        out = out[order]
+        out.set("episode", out.get(("collector", "traj_ids")).clone())
+        return out
+
+    @property
+    def pending_steps(self) -> int:
+        """Steps of unfinished episodes held back."""
+        return 0 if self._pending is None else int(self._pending.batch_size[0])
+
+
+@torch.no_grad()
+def branch_rollouts(
+    env: ModelBasedEnv,
+    store: EpisodeStore,
+    policy: Any,
+    num: int,
+    horizon: int,
+    generator: torch.Generator,
+) -> TensorDict:
+    """``num`` imagined rollouts of ``horizon`` steps under ``policy``, branched from real
+    states of ``store`` with their real history (the model's context window), as flat
+    transitions in :data:`TRANSITION_KEYS`.
+
+    ``env``'s batch must be ``[num]`` (or empty). Each branch starts at a uniformly drawn real
+    step, with the steps before it in its episode as the model's context
+    (:meth:`ModelBasedEnv.state_from_window`). The policy samples (exploration on), and a
+    branch's steps after its first predicted termination are dropped.
+
+    Example:
+        >>> from tdm_mbrl.envs.pendulum import PendulumDynamics
+        >>> from tdm_mbrl.envs.real import rollout
+        >>> store = EpisodeStore.in_memory(3, 1)
+        >>> _ = store.extend(rollout("Pendulum-v1", "random", "0-1", max_steps=20))
+        >>> env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1", context_length=4,
+        ...                     batch_size=[8])
+        >>> actor, _, _ = make_sac("Pendulum-v1", hidden=16)
+        >>> branch_rollouts(env, store, actor, 8, 5, torch.Generator().manual_seed(0)).shape
+        torch.Size([40])
+    """
+    if horizon < 1 or num < 1:
+        raise ValueError(f"num and horizon must be >= 1, got {num} and {horizon}")
+    windows = store.sample_windows(num, env.context_length, generator, keys=("observation", "action"))
+    state = env.state_from_window(windows)
+    with set_exploration_type(ExplorationType.RANDOM):
+        td = env.rollout(
+            horizon, policy, auto_reset=False, tensordict=state, break_when_any_done=False
+        )  # [num, H]
+    done = td.get(("next", "done")).reshape(num, -1)
+    # Steps up to and including a branch's first termination are its episode.
+    alive = (done.to(torch.int64).cumsum(-1) - done.to(torch.int64)) == 0
+    out = td.select(*TRANSITION_KEYS)[alive]
+    return out.to_tensordict() if hasattr(out, "to_tensordict") else out
+
+
+def transitions(batch: TensorDictBase) -> TensorDict:
+    """A collector batch's steps ``[S]`` in :data:`TRANSITION_KEYS` (for a replay buffer)."""
+    return batch.reshape(-1).select(*TRANSITION_KEYS).clone()
+
+
+def action_timer(actor: Any, task: Task, calls: int = 200) -> float:
+    """Median ms of one deterministic action for one observation (the agent's latency)."""
+    import time
+
+    obs = torch.zeros(1, task.obs_dim)
+    times = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(calls):
+            t0 = time.perf_counter()
+            actor(TensorDict({"observation": obs}, [1]))
+            times.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(times))
