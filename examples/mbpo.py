@@ -49,7 +49,7 @@ from tdm_mbrl.controllers.mbpo import (
     make_sac,
     transitions,
 )
-from tdm_mbrl.data import EpisodeStore, write_json
+from tdm_mbrl.data import EpisodeStore, json_safe, write_json
 from tdm_mbrl.envs import ModelBasedEnv, get_task
 from tdm_mbrl.evaluate import mean_ci95
 from tdm_mbrl.plots import plot_learning_curve
@@ -100,13 +100,13 @@ class Args:
     """imagined transitions kept"""
     real_ratio: float = 0.05
     """share of real transitions in each SAC batch"""
-    utd: int = 10
+    utd: int = 5
     """SAC updates per real step"""
     batch_size: int = 256
     """SAC batch"""
-    hidden: int = 256
+    hidden: int = 128
     """actor and critic width"""
-    lr: float = 3e-4
+    lr: float = 1e-3
     """SAC learning rate"""
     gamma: float = 0.99
     """discount"""
@@ -281,7 +281,7 @@ def main(args: Args) -> dict:
     summary["eval_returns"] = [
         {k: e[k] for k in ("steps", "mean", "ci95")} for e in eval_returns
     ]
-    print(json.dumps(summary))
+    print(json.dumps(json_safe(summary)))
     return result
 
 
