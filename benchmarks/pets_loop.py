@@ -100,7 +100,7 @@ def main(args: Args) -> dict:
         )
     exact_env = ModelBasedEnv(PendulumDynamics(), ENV_ID)
     exact = run_closed_loop(
-        ENV_ID, MPPI(exact_env, **settings, seed=0), eval_seeds, args.max_steps,
+        ENV_ID, MPPI(exact_env, **{**settings, "seed": 0}), eval_seeds, args.max_steps,
         progress=False, num_envs=args.num_envs,
     )  # fmt: skip
     runs = []
@@ -115,7 +115,7 @@ def main(args: Args) -> dict:
         train_world_model(model, store, cfg, val_data=store)
         model.eval()
         env = ModelBasedEnv(model, ENV_ID, real_context=args.real_context)
-        policy = MPPI(env, **settings, seed=seed)
+        policy = MPPI(env, **{**settings, "seed": seed})
         fine = dataclasses.replace(cfg, **TrainConfig.schedule(args.refit_steps), seed=seed + 1)
         round_seeds = [
             [20_000 + 1000 * seed + r * args.round_envs + e for e in range(args.round_envs)]

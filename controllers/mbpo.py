@@ -48,8 +48,18 @@ ANCHORS: dict[str, list[dict[str, Any]]] = {
         {"label": "SB3 zoo SAC/TD3", "return": -157.0, "steps": 20_000, "env": "Pendulum-v1"},
     ],
     "HalfCheetah-v5": [
-        {"label": "MBPO (DHMBPO re-run)", "return": 7948.0, "steps": 50_000, "env": "HalfCheetah-v4"},
-        {"label": "MBPO (DHMBPO re-run)", "return": 9563.0, "steps": 100_000, "env": "HalfCheetah-v4"},
+        {
+            "label": "MBPO (DHMBPO re-run)",
+            "return": 7948.0,
+            "steps": 50_000,
+            "env": "HalfCheetah-v4",
+        },
+        {
+            "label": "MBPO (DHMBPO re-run)",
+            "return": 9563.0,
+            "steps": 100_000,
+            "env": "HalfCheetah-v4",
+        },
         {"label": "TD-MPC2", "return": 5139.0, "steps": 50_000, "env": "HalfCheetah-v4"},
         {"label": "SAC", "return": 7000.0, "steps": 100_000, "env": "HalfCheetah-v4"},
         {"label": "PETS-CEM (mbbl)", "return": 2795.0, "steps": 200_000, "env": "mbbl HalfCheetah"},
@@ -196,7 +206,9 @@ def branch_rollouts(
     """
     if horizon < 1 or num < 1:
         raise ValueError(f"num and horizon must be >= 1, got {num} and {horizon}")
-    windows = store.sample_windows(num, env.context_length, generator, keys=("observation", "action"))
+    windows = store.sample_windows(
+        num, env.context_length, generator, keys=("observation", "action")
+    )
     state = env.state_from_window(windows)
     with set_exploration_type(ExplorationType.RANDOM):
         td = env.rollout(

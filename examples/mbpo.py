@@ -256,6 +256,7 @@ def main(args: Args) -> dict:
                 "steps": points,
                 "mean": [e["mean"] for e in eval_returns],
                 "ci95": [e["ci95"] for e in eval_returns],
+                "per_seed": [e["per_seed"] for e in eval_returns],
             }
         },
         out / "learning_curve.png",
@@ -278,9 +279,7 @@ def main(args: Args) -> dict:
     }
     write_json(out / "results.json", result)
     summary = {k: result[k] for k in ("env", "real_steps", "ms_per_action", "wall_s")}
-    summary["eval_returns"] = [
-        {k: e[k] for k in ("steps", "mean", "ci95")} for e in eval_returns
-    ]
+    summary["eval_returns"] = [{k: e[k] for k in ("steps", "mean", "ci95")} for e in eval_returns]
     print(json.dumps(json_safe(summary)))
     return result
 

@@ -324,23 +324,38 @@ def plot_learning_curve(
     """Evaluation return against real env steps, mean with its 95 % CI band per curve.
 
     ``curves`` maps a label to ``{"steps": (P,), "mean": (P,), "ci95": (P,)}`` (half-widths;
-    NaN draws no band). Each anchor (``{"label", "return", "steps", "env"}``, e.g.
+    NaN draws no band) and optionally ``"per_seed": (P, S)``, drawn as thin lines. Each
+    anchor (``{"label", "return", "steps", "env"}``, e.g.
     :data:`tdm_mbrl.controllers.mbpo.ANCHORS`) is a dashed reference line, labelled with the
-    steps it took and the env version it was measured on.
+    steps it took and the env version it was measured on. The axis spans the seeds' returns
+    and the anchors, so a wide interval over few seeds does not flatten the curves.
     """
     fig, ax = plt.subplots(figsize=(7, 4.2))
+    shown: list[float] = []
     for label, c in curves.items():
         steps, mean, half = (_np(c[k]).astype(float) for k in ("steps", "mean", "ci95"))
         (line,) = ax.plot(steps, mean, "o-", ms=4, label=label)
+        color = line.get_color()
         ok = np.isfinite(half)
         if ok.any():
-            ax.fill_between(steps[ok], (mean - half)[ok], (mean + half)[ok], alpha=0.2,
-                            color=line.get_color())  # fmt: skip
+            lo, hi = (mean - half)[ok], (mean + half)[ok]
+            ax.fill_between(steps[ok], lo, hi, alpha=0.2, color=color, label="95 % CI")
+        shown += list(mean)
+        if c.get("per_seed") is not None:
+            per_seed = _np(c["per_seed"]).astype(float)  # (P, S)
+            ax.plot(steps, per_seed, "-", lw=0.8, alpha=0.5, color=color)
+            shown += list(per_seed.ravel())
     for i, a in enumerate(anchors):
         ax.axhline(a["return"], ls="--", lw=1, color=f"C{(i + 3) % 10}",
                    label=f"{a['label']}: {a['return']:g} at {a['steps'] / 1000:g}k steps ({a['env']})")  # fmt: skip
+        shown.append(float(a["return"]))
+    if shown:
+        lo, hi = min(shown), max(shown)
+        pad = 0.08 * (hi - lo or 1.0)
+        ax.set_ylim(lo - pad, hi + pad)
     ax.set(xlabel="real env steps", ylabel="evaluation return (held-out starts)")
-    ax.set_title(f"{env_id} learning curve (mean and 95 % CI over training seeds)".strip())
+    title = f"{env_id} learning curve (mean, 95 % CI over training seeds, thin: each seed)"
+    ax.set_title(title.strip(), fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     return _save(fig, path)

@@ -65,9 +65,7 @@ def test_discrete_observations_are_one_hot():
     assert obs.shape == (21, 5) and bool((obs.sum(-1) == 1).all())
     # The next observation is the cell one step along the ring.
     step = torch.where(td["action"][:, 0] > 0, 1, -1)
-    torch.testing.assert_close(
-        td["next", "observation"].argmax(-1), (obs.argmax(-1) + step) % 5
-    )
+    torch.testing.assert_close(td["next", "observation"].argmax(-1), (obs.argmax(-1) + step) % 5)
 
 
 def test_terminating_episodes_are_stored_whole():
@@ -107,3 +105,13 @@ def test_cli_names_a_bad_env(capsys):
     assert "not a registered Gymnasium env" in capsys.readouterr().err
     assert cli(["collect", "--env-kwargs", "[1]", "--out", "unused"]) == 2
     assert "--env-kwargs must be a JSON object" in capsys.readouterr().err
+
+
+def test_closed_loop_on_a_task_without_a_success_rule():
+    from tdm_mbrl.controllers import RandomPolicy, run_closed_loop
+
+    task = get_task("InvertedPendulum-v5")
+    res = run_closed_loop(task, RandomPolicy(task), "0-2", max_steps=20, progress=False)
+    summary = res.summary()
+    assert summary["success_rate"] is None and res.task is task
+    assert len(summary["returns"]) == 3 and max(summary["episode_steps"]) <= 20

@@ -95,8 +95,9 @@ def test_checkpoint_round_trip_and_unchanged_config_without_heads(tmp_path):
 def test_model_based_env_with_learned_reward_passes_specs():
     task = get_task("InvertedPendulum-v5")  # no built-in task: reward and termination learned
     model = TransformerWorldModel(
-        WorldModelConfig(4, 1, context_length=4, n_layer=1, n_embd=16, n_head=2, reward=True,
-                         termination=True)  # fmt: skip
+        WorldModelConfig(
+            4, 1, context_length=4, n_layer=1, n_embd=16, n_head=2, reward=True, termination=True
+        )  # fmt: skip
     )
     env = ModelBasedEnv(model, task, batch_size=[3])
     assert env.learned_reward and env.learned_termination
