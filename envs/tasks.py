@@ -508,7 +508,14 @@ def get_task(env_id: str, env_kwargs: dict[str, Any] | None = None) -> Task:
         if not kwargs:
             return task
         task = dataclasses.replace(task, env_kwargs={**task.env_kwargs, **kwargs})
-        _make(env_id, task.env_kwargs).close()  # refuse kwargs the env does not take, now
+        env = _make(env_id, task.env_kwargs)  # refuse kwargs the env does not take, now
+        shape = env.observation_space.shape
+        env.close()
+        if shape != (task.obs_dim,):  # the built-in reward reads the observation's layout
+            raise ValueError(
+                f"env_kwargs {kwargs} change {env_id}'s observation to shape {shape}; the "
+                f"built-in task needs ({task.obs_dim},)"
+            )
         return task
     if env_id not in gym.registry:
         raise ValueError(
