@@ -111,6 +111,11 @@ class ModelBasedEnv(ModelBasedEnvBase):
                 if not task.known_reward
                 else f"reward='model' needs a model with a reward head; {type(model).__name__} has none"
             )
+        if not task.known_reward and (heads is None or not heads.has_termination):
+            raise ValueError(
+                f"{task.env_id} has no known termination; the model needs a termination head "
+                "(WorldModelConfig(termination=True))"
+            )
         if nonfinite not in NONFINITE:
             raise ValueError(f"nonfinite must be one of {', '.join(NONFINITE)}; got {nonfinite!r}")
         if (model.obs_dim, model.action_dim) != (task.obs_dim, task.action_dim):

@@ -112,6 +112,11 @@ def test_model_based_env_with_learned_reward_passes_specs():
     no_heads = TransformerWorldModel(WorldModelConfig(4, 1, n_layer=1, n_embd=16, n_head=2))
     with pytest.raises(ValueError, match="no known reward.*no reward head"):
         ModelBasedEnv(no_heads, task)
+    reward_only = TransformerWorldModel(
+        WorldModelConfig(4, 1, n_layer=1, n_embd=16, n_head=2, reward=True)
+    )
+    with pytest.raises(ValueError, match="no known termination; the model needs a termination"):
+        ModelBasedEnv(reward_only, task)
 
 
 def test_reward_model_overrides_a_known_task_reward():
