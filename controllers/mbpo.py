@@ -42,28 +42,22 @@ TRANSITION_KEYS = (
 
 #: Published returns to read a learning curve against, per env: each with the env version it
 #: was measured on, the real env steps it took, and the source.
+_HALF_CHEETAH = [
+    {"label": "MBPO (DHMBPO re-run)", "return": 7948.0, "steps": 50_000, "env": "HalfCheetah-v4"},
+    {"label": "MBPO (DHMBPO re-run)", "return": 9563.0, "steps": 100_000, "env": "HalfCheetah-v4"},
+    {"label": "TD-MPC2", "return": 5139.0, "steps": 50_000, "env": "HalfCheetah-v4"},
+    {"label": "SAC", "return": 7000.0, "steps": 100_000, "env": "HalfCheetah-v4"},
+    {"label": "PETS-CEM (mbbl)", "return": 2795.0, "steps": 200_000, "env": "mbbl HalfCheetah"},
+]
 ANCHORS: dict[str, list[dict[str, Any]]] = {
     "Pendulum-v1": [
         {"label": "SB3 zoo TQC", "return": -151.0, "steps": 20_000, "env": "Pendulum-v1"},
         {"label": "SB3 zoo SAC/TD3", "return": -157.0, "steps": 20_000, "env": "Pendulum-v1"},
     ],
-    "HalfCheetah-v5": [
-        {
-            "label": "MBPO (DHMBPO re-run)",
-            "return": 7948.0,
-            "steps": 50_000,
-            "env": "HalfCheetah-v4",
-        },
-        {
-            "label": "MBPO (DHMBPO re-run)",
-            "return": 9563.0,
-            "steps": 100_000,
-            "env": "HalfCheetah-v4",
-        },
-        {"label": "TD-MPC2", "return": 5139.0, "steps": 50_000, "env": "HalfCheetah-v4"},
-        {"label": "SAC", "return": 7000.0, "steps": 100_000, "env": "HalfCheetah-v4"},
-        {"label": "PETS-CEM (mbbl)", "return": 2795.0, "steps": 200_000, "env": "mbbl HalfCheetah"},
-    ],
+    # v4 and v5 step identically (same observations and rewards from the same seed and
+    # actions); v5's built-in task keeps the x position in the observation.
+    "HalfCheetah-v4": _HALF_CHEETAH,
+    "HalfCheetah-v5": _HALF_CHEETAH,
 }
 
 

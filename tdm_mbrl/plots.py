@@ -357,7 +357,7 @@ def plot_learning_curve(
     title = f"{env_id} learning curve (mean, 95 % CI over training seeds, thin: each seed)"
     ax.set_title(title.strip(), fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="best", framealpha=0.9)
     return _save(fig, path)
 
 
