@@ -489,8 +489,10 @@ def get_task(env_id: str, env_kwargs: dict[str, Any] | None = None) -> Task:
     The built-in tasks (:data:`KNOWN_ENV_IDS`) know their reward, termination and success;
     any other registered Gymnasium env with a 1-D ``Box`` action space and a 1-D ``Box`` or
     ``Discrete`` observation space becomes a :class:`GymTask`, whose reward and termination a
-    model learns. ``env_kwargs`` go to ``gym.make`` (over a built-in task's own). An id that
-    Gymnasium does not know raises a one-line ``ValueError``.
+    model learns. ``env_kwargs`` go to ``gym.make`` (over a built-in task's own); kwargs that
+    change a built-in task's observation layout (HalfCheetah-v5 without its x position) give a
+    :class:`GymTask` instead, since the exact reward reads that layout. An id that Gymnasium
+    does not know raises a one-line ``ValueError``.
 
     Example:
         >>> get_task("Acrobot-v1").action_dim
@@ -511,11 +513,10 @@ def get_task(env_id: str, env_kwargs: dict[str, Any] | None = None) -> Task:
         env = _make(env_id, task.env_kwargs)  # refuse kwargs the env does not take, now
         shape = env.observation_space.shape
         env.close()
-        if shape != (task.obs_dim,):  # the built-in reward reads the observation's layout
-            raise ValueError(
-                f"env_kwargs {kwargs} change {env_id}'s observation to shape {shape}; the "
-                f"built-in task needs ({task.obs_dim},)"
-            )
+        if shape != (task.obs_dim,):
+            # The built-in reward reads the observation's layout; with another layout the
+            # env is not that task any more, and its reward and termination are learned.
+            return _from_spaces(env_id, task.env_kwargs)
         return task
     if env_id not in gym.registry:
         raise ValueError(

@@ -55,8 +55,9 @@ def test_unsupported_and_unknown_envs_are_named():
     with pytest.raises(ValueError, match="cannot make 'Pendulum-v1' with env_kwargs"):
         get_task("Pendulum-v1", {"no_such_argument": 1})
     assert get_task("Pendulum-v1", {"g": 3.0}).make_env().unwrapped.g == 3.0
-    with pytest.raises(ValueError, match="change HalfCheetah-v5's observation to shape"):
-        get_task("HalfCheetah-v5", {"exclude_current_positions_from_observation": True})
+    # Without x in the observation the exact reward cannot be computed: a learned-reward task.
+    no_x = get_task("HalfCheetah-v5", {"exclude_current_positions_from_observation": True})
+    assert isinstance(no_x, GymTask) and no_x.obs_dim == 17 and not no_x.known_reward
 
 
 def test_discrete_observations_are_one_hot():
