@@ -34,7 +34,7 @@ from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train
 from tdm_mbrl.args import config_from, parse_args, parse_seeds
 from tdm_mbrl.controllers import MPPI, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
-from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect
+from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect, get_task
 from tdm_mbrl.evaluate import mean_ci95, paired_difference
 
 ENV_ID = "Pendulum-v1"
@@ -91,7 +91,7 @@ def main(args: Args) -> dict:
     t0 = time.perf_counter()
     eval_seeds = parse_seeds(args.eval_seeds)
     settings = dataclasses.asdict(config_from(MPPISettings, args))
-    horizon = args.max_steps or 200
+    horizon = args.max_steps or get_task(ENV_ID).max_episode_steps
     real_steps = args.random_episodes * horizon + args.rounds * args.round_envs * horizon
     if real_steps > args.budget:
         raise SystemExit(
@@ -109,7 +109,7 @@ def main(args: Args) -> dict:
         store = collect(
             ENV_ID, args.random_episodes, horizon, seed=10_000 + 1000 * seed, num_workers=1,
             progress=False,
-        ).to_memory()  # fmt: skip
+        )  # fmt: skip
         model = TransformerWorldModel(config_from(WorldModelConfig, args, obs_dim=3, action_dim=1))
         cfg = TrainConfig(**TrainConfig.schedule(args.train_steps), seed=seed, progress=False)
         train_world_model(model, store, cfg, val_data=store)

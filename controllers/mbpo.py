@@ -12,6 +12,7 @@ pieces together in one flat loop.
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import Bounded
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss
 
@@ -203,16 +204,19 @@ def branch_rollouts(
     windows = store.sample_windows(
         num, env.context_length, generator, keys=("observation", "action")
     )
-    state = env.state_from_window(windows)
+    td, steps = env.state_from_window(windows), []
+    # env.step and step_mdp rather than env.rollout: a rollout that goes on past a done
+    # resets that branch, drawing a start state from the real env only to drop it below.
     with set_exploration_type(ExplorationType.RANDOM):
-        td = env.rollout(
-            horizon, policy, auto_reset=False, tensordict=state, break_when_any_done=False
-        )  # [num, H]
+        for _ in range(horizon):
+            td = env.step(policy(td))
+            steps.append(td.select(*TRANSITION_KEYS))
+            td = step_mdp(td)
+    td = torch.stack(steps, dim=1)  # [num, H]
     done = td.get(("next", "done")).reshape(num, -1)
     # Steps up to and including a branch's first termination are its episode.
     alive = (done.to(torch.int64).cumsum(-1) - done.to(torch.int64)) == 0
-    out = td.select(*TRANSITION_KEYS)[alive]
-    return out.to_tensordict() if hasattr(out, "to_tensordict") else out
+    return td[alive]
 
 
 def transitions(batch: TensorDictBase) -> TensorDict:
@@ -222,8 +226,6 @@ def transitions(batch: TensorDictBase) -> TensorDict:
 
 def action_timer(actor: Any, task: Task, calls: int = 200) -> float:
     """Median ms of one deterministic action for one observation (the agent's latency)."""
-    import time
-
     obs = torch.zeros(1, task.obs_dim)
     times = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):

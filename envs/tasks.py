@@ -376,9 +376,10 @@ def _make(env_id: str, env_kwargs: dict[str, Any]) -> gym.Env:
         raise ValueError(f"cannot make {env_id!r} with env_kwargs {env_kwargs}: {first}") from None
 
 
-def _from_spaces(env_id: str, env_kwargs: dict[str, Any]) -> GymTask:
-    """A :class:`GymTask` from a registered env's spaces, or a one-line ValueError."""
-    env = _make(env_id, env_kwargs)
+def _from_spaces(env_id: str, env_kwargs: dict[str, Any], env: gym.Env | None = None) -> GymTask:
+    """A :class:`GymTask` from a registered env's spaces (of ``env`` when it is made already,
+    which this closes), or a one-line ValueError."""
+    env = _make(env_id, env_kwargs) if env is None else env
     try:
         obs_space, act_space = env.observation_space, env.action_space
         if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
@@ -511,12 +512,11 @@ def get_task(env_id: str, env_kwargs: dict[str, Any] | None = None) -> Task:
             return task
         task = dataclasses.replace(task, env_kwargs={**task.env_kwargs, **kwargs})
         env = _make(env_id, task.env_kwargs)  # refuse kwargs the env does not take, now
-        shape = env.observation_space.shape
-        env.close()
-        if shape != (task.obs_dim,):
+        if env.observation_space.shape != (task.obs_dim,):
             # The built-in reward reads the observation's layout; with another layout the
             # env is not that task any more, and its reward and termination are learned.
-            return _from_spaces(env_id, task.env_kwargs)
+            return _from_spaces(env_id, task.env_kwargs, env)
+        env.close()
         return task
     if env_id not in gym.registry:
         raise ValueError(

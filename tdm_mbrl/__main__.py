@@ -160,12 +160,15 @@ def _train_model(args: argparse.Namespace) -> dict:
     }
     cfg = dataclasses.replace(base, **given, checkpoint_dir=str(args.out), log_dir=str(args.out))
 
-    from tdm_mbrl.envs.tasks import KNOWN_ENV_IDS
+    from tdm_mbrl.envs.tasks import KNOWN_ENV_IDS, get_task
 
     torch.manual_seed(args.seed)
-    env_id = store.meta["identity"].get("env_id")
-    # An env without a built-in task has no known reward or termination: learn them.
-    heads = {"reward": True, "termination": True} if env_id not in KNOWN_ENV_IDS else {}
+    identity = store.meta["identity"]
+    env_id = identity.get("env_id")
+    # An env without a built-in task (an id registered in another process included) or whose
+    # kwargs change a built-in task's observation has no known reward or termination.
+    known = env_id in KNOWN_ENV_IDS and get_task(env_id, identity.get("env_kwargs")).known_reward
+    heads = {} if known else {"reward": True, "termination": True}
     model_cfg = config_from(
         WorldModelConfig, args, obs_dim=store.obs_dim, action_dim=store.action_dim, **heads
     )

@@ -145,25 +145,23 @@ class DynamicsModel(nn.Module):
         (:class:`~tdm_mbrl.heads.TransitionHeads`, submodule ``transition_heads``), or None."""
         return self._modules.get("transition_heads")
 
+    def _head(self, kind: str) -> Any:
+        """The heads, checked to have a ``kind`` ("reward" or "termination") head."""
+        heads = self.heads
+        if heads is None or not getattr(heads, f"has_{kind}"):
+            raise ValueError(
+                f"{type(self).__name__} has no {kind} head; build it with {kind}=True "
+                f"(WorldModelConfig) or use the task's {kind}"
+            )
+        return heads
+
     def predict_reward(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         """The learned reward of transitions ``(..., O), (..., A), (..., O)`` -> ``(...,)``."""
-        heads = self.heads
-        if heads is None or not heads.has_reward:
-            raise ValueError(
-                f"{type(self).__name__} has no reward head; build it with reward=True "
-                "(WorldModelConfig) or score with the task's reward"
-            )
-        return heads.reward(obs, action, next_obs, self.normalizer)
+        return self._head("reward").reward(obs, action, next_obs, self.normalizer)
 
     def predict_terminated(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         """The learned termination of transitions, bool ``(...,)``."""
-        heads = self.heads
-        if heads is None or not heads.has_termination:
-            raise ValueError(
-                f"{type(self).__name__} has no termination head; build it with "
-                "termination=True (WorldModelConfig) or use the task's termination"
-            )
-        return heads.terminated(obs, action, next_obs, self.normalizer)
+        return self._head("termination").terminated(obs, action, next_obs, self.normalizer)
 
     @property
     def device(self) -> torch.device:

@@ -11,7 +11,6 @@ generic re-encoding, an ensemble). They are trained teacher-forced on real trans
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -92,11 +91,10 @@ class TransitionHeads(nn.Module):
         return (logit > 0).squeeze(-1)
 
     @torch.no_grad()
-    def fit_reward(self, store, episodes: np.ndarray | None = None) -> None:
-        """Set the reward statistics from ``store``'s ``("next", "reward")`` (the training
-        split's episodes, as for the normalizer)."""
-        ids = np.arange(store.num_episodes) if episodes is None else np.asarray(episodes)
-        r = store.subset(ids).steps.get(REWARD_KEY).double()
+    def fit_reward(self, store) -> None:
+        """Set the reward statistics from the ``("next", "reward")`` of ``store`` (an
+        :class:`~tdm_mbrl.data.EpisodeStore` or a view, e.g. the training split)."""
+        r = store._steps(store._rows(), (REWARD_KEY,)).get(REWARD_KEY).double()
         if r.numel() == 0:
             raise ValueError("cannot fit the reward statistics on an empty dataset")
         if not bool(torch.isfinite(r).all()):

@@ -118,3 +118,17 @@ def test_closed_loop_on_a_task_without_a_success_rule():
     summary = res.summary()
     assert summary["success_rate"] is None and res.task is task
     assert len(summary["returns"]) == 3 and max(summary["episode_steps"]) <= 20
+
+
+def test_half_cheetah_v4_steps_like_v5_without_x():
+    # The HalfCheetah learning curve ran on v4 (the anchors' version) as a GymTask: it must
+    # be the same env as v5 with v5's default observation (no x position).
+    v4, v5 = gym.make("HalfCheetah-v4"), gym.make("HalfCheetah-v5")
+    o4, o5 = v4.reset(seed=3)[0], v5.reset(seed=3)[0]
+    np.testing.assert_array_equal(o4, o5)
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        a = rng.uniform(-1, 1, 6).astype(np.float32)
+        (o4, r4, *_), (o5, r5, *_) = v4.step(a), v5.step(a)
+        np.testing.assert_array_equal(o4, o5)
+        assert r4 == r5
