@@ -7,7 +7,9 @@ all land in the same :class:`~tdm_mbrl.data.EpisodeStore`.
 
 :func:`collect` is that loop with a built-in random or Ornstein-Uhlenbeck policy, spread over
 processes, writing a resumable store. Trajectory ``i`` depends only on ``(seed, i)``: its reset
-seed is ``seed + i`` and its action noise comes from ``numpy.random.default_rng([seed, i])``.
+seed is :func:`data_reset_seed` ``(seed, i)`` (from 10^9 up, so no evaluation or tuning start,
+all below 10^9, is ever a training start) and its action noise comes from
+``numpy.random.default_rng([seed, i])``.
 The data is therefore identical for any ``num_workers`` and ``chunk_size`` and across an
 interrupted and resumed collection.
 
@@ -374,6 +376,22 @@ def rollout(
 # ----------------------------------------------------------------------------- collect
 _WORKER_ENV: dict[str, gym.Env] = {}
 
+#: Reset seeds of collected data start here: evaluation starts (0-99 reported, 1000+ for
+#: tuning, 10,000+ for agents' and refit rounds' own episodes) all lie below it.
+DATA_SEED_BASE = 10**9
+#: Reset seeds per data seed: data seeds ``s`` and ``s + 1`` never share a start.
+DATA_SEED_STRIDE = 10**6
+
+
+def data_reset_seed(seed: int, i: int) -> int:
+    """The reset seed of trajectory ``i`` of the data collected with ``seed``.
+
+    Example:
+        >>> data_reset_seed(0, 5), data_reset_seed(2, 0)
+        (1000000005, 1002000000)
+    """
+    return DATA_SEED_BASE + seed * DATA_SEED_STRIDE + i
+
 
 def _run_task(env_id, env_kwargs, info, horizon, policy, seed, start, stop, env=None):
     """Trajectories ``start..stop-1`` under a built-in policy, one after the other."""
@@ -384,7 +402,9 @@ def _run_task(env_id, env_kwargs, info, horizon, policy, seed, start, stop, env=
     parts = []
     for i in range(start, stop):
         seq = _builtin_actions(policy, info, seed, i, horizon)[None]  # (1, T, A)
-        part = _loop([env], [seed + i], horizon, info[0], lambda t, _o, s=seq: s[:, t])
+        part = _loop(
+            [env], [data_reset_seed(seed, i)], horizon, info[0], lambda t, _o, s=seq: s[:, t]
+        )
         part["episode"] = part["episode"] + (i - start)
         parts.append(part)
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
@@ -577,8 +597,9 @@ def collect(
             the argmax of correlated logits), or any policy :func:`rollout` takes (run in this
             process, ``min(64, chunk_size)`` envs in lockstep; recognised on resume by its
             qualified name only).
-        seed: trajectory ``i`` is reset with seed ``seed + i``; its action noise is seeded
-            with ``(seed, i)``.
+        seed: trajectory ``i`` is reset with seed :func:`data_reset_seed` ``(seed, i)``,
+            10^9 and up, so never with an evaluation seed; its action noise is seeded with
+            ``(seed, i)``.
         path: folder of a resumable on-disk store; re-running with the same arguments resumes,
             different arguments raise. Without it the store is in memory.
         num_workers: processes collecting, this one included (built-in policies only).
@@ -597,6 +618,11 @@ def collect(
     num_workers = _check_int("num_workers", num_workers, 1)
     chunk_size = _check_int("chunk_size", chunk_size, 1)
     seed = _check_int("seed", seed, 0)
+    if num_trajectories > DATA_SEED_STRIDE:
+        raise ValueError(
+            f"num_trajectories={num_trajectories} is more than the {DATA_SEED_STRIDE} reset "
+            "seeds one data seed has"
+        )
     _check_fits_in_memory(horizon, task, min(num_workers, num_trajectories))
     builtin = isinstance(policy, str)
     if builtin and policy not in _BUILTIN_POLICIES:
@@ -610,9 +636,12 @@ def collect(
         "horizon": horizon,
         "policy": _policy_name(policy),
         "seed": seed,
+        "reset_seeds": f"{DATA_SEED_BASE} + {DATA_SEED_STRIDE} * seed + i",
         "policy_params": {"theta": OU_THETA, "sigma": OU_SIGMA} if policy == "ou" else {},
         "discrete": task.discrete,
     }
+    if task.invariant_obs:  # read by fit_normalizer: models never see these dims' values
+        identity["invariant_obs"] = list(task.invariant_obs)
     store = _open_or_create(path, task, identity, num_trajectories * horizon, num_trajectories)
     completed = store.num_episodes
     remaining = num_trajectories - completed
@@ -640,7 +669,11 @@ def collect(
                 policy.reset()
             start, stop = task_range
             return _loop(
-                envs[: stop - start], range(seed + start, seed + stop), horizon, task.discrete, act
+                envs[: stop - start],
+                [data_reset_seed(seed, i) for i in range(start, stop)],
+                horizon,
+                task.discrete,
+                act,
             )
 
     bounds = list(range(completed, num_trajectories, size)) + [num_trajectories]

@@ -66,6 +66,9 @@ class Task:
     obs_names: tuple[str, ...]  # (O,) axis labels for plots
     discrete: bool = False  # gym's action space is Discrete(action_dim), seen one-hot here
     env_kwargs: dict[str, Any] = field(default_factory=dict)  # passed to gym.make
+    # Observation dims the dynamics do not depend on (HalfCheetah's x): models see only
+    # their change, never their value (Normalizer.norm_input), so they never extrapolate in it.
+    invariant_obs: tuple[int, ...] = ()
     # Reward of every step after a termination inside an imagined horizon (an ended
     # episode earns nothing more).
     terminal_reward: float = 0.0
@@ -455,7 +458,8 @@ def _half_cheetah() -> Task:
         dt=0.05,  # frame_skip 5 x timestep 0.01
         max_episode_steps=1000,
         horizon=200,
-        # qpos (9) then qvel (9); the x position is kept.
+        invariant_obs=(0,),  # nothing depends on where the cheetah is
+        # qpos (9) then qvel (9); the x position is kept (the exact reward reads its change).
         obs_names=(
             "x",
             "z",

@@ -27,14 +27,14 @@ from typing import Any
 import torch
 
 from tdm_mbrl import plots
-from tdm_mbrl.args import config_from, parse_args
-from tdm_mbrl.baselines import ConstantModel, MLPEnsemble, ZeroDeltaModel
+from tdm_mbrl.args import config_from, parse_args, parse_seeds
+from tdm_mbrl.baselines import ConstantModel, MLPEnsemble, ProbabilisticEnsemble, ZeroDeltaModel
 from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.controllers import RandomPolicy, make_planner, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
-from tdm_mbrl.data import json_safe, write_json
+from tdm_mbrl.data import code_version, json_safe, write_json
 from tdm_mbrl.envs import ModelBasedEnv, collect, get_task
-from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, median_trajectory
+from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, mean_ci95, median_trajectory
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -121,12 +121,25 @@ class Args:
     """attention heads"""
     n_embd: int = 128
     """embedding width"""
+    context_length: int | None = None
+    """transformer context in steps (default: per system)"""
+    dropout: float = 0.0
+    """transformer dropout"""
+    weight_decay: float = 1e-4
+    """AdamW weight decay of every learned model"""
+    kstep: int = 0
+    """k-step open-loop loss length of the transformer (0: off)"""
+    train_seeds: str = "0-2"
+    """training seeds (initial weights, windows, bootstrap draws) of every learned model, on
+    the one dataset and split of --seed; tables give the mean and 95 % CI over them"""
     ensemble_members: int = 5
-    """MLPs in the deterministic bootstrap ensemble"""
+    """members of PETS's probabilistic ensemble (and of the deterministic one)"""
     mlp_hidden: int = 200
     """width of each ensemble member (PETS: 200)"""
     mlp_layers: int = 4
     """hidden layers of each ensemble member (PETS: 4)"""
+    deterministic_ensemble: bool = False
+    """also train the deterministic bootstrap ensemble of MSE-trained MLPs"""
     val_fraction: float = 0.05
     """trajectories held out for validation during training"""
     test_fraction: float = 0.05
@@ -140,7 +153,7 @@ class Args:
     device: str = "cpu"
     """torch device for training, evaluation and planning"""
     seed: int = 0
-    """seed of data, splits, initialization and planners"""
+    """seed of the data, its split, the evaluation's start points and the planners"""
     plots: bool = True
     """write the figures"""
     progress: bool = True
@@ -158,7 +171,7 @@ def budget(args: Args, env_id: str) -> System:
             num_elites=4, iterations=1, seeds="0", max_steps=15,
             refit_rounds=min(s.refit_rounds, 1), refit_steps=5,
         )  # fmt: skip
-    names = ("num_trajectories", "train_steps", "seeds", "refit_rounds")
+    names = ("num_trajectories", "train_steps", "seeds", "refit_rounds", "context_length")
     overrides = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
     return dataclasses.replace(s, **overrides)
 
@@ -179,60 +192,97 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     val, test = args.val_fraction, args.test_fraction
     train_view, val_view, test_view = store.split((1.0 - val - test, val, test), seed=args.seed)
 
-    # 2-3. the transformer(s) and the ensemble, trained or reused from model_dir
+    # 2-4. per training seed: the transformer(s) and the ensembles, trained or reused from
+    # model_dir, then scored open loop on the held-out trajectories (same starts every seed)
     batch = max(1, args.batch_tokens // s.context_length)
     val_every = max(1, min(250, s.train_steps))
     cfg = config_from(TrainConfig, args, steps=s.train_steps, batch_size=batch, val_every=val_every)
     dims = {"obs_dim": store.obs_dim, "action_dim": store.action_dim}
     wm_cfg = config_from(WorldModelConfig, args, **dims, context_length=s.context_length)
-    runs = {"transformer": cfg}
-    if s.loss_comparison:
-        runs["transformer_smooth_l1"] = dataclasses.replace(cfg, loss="smooth_l1")
-    # Same steps and transitions per step: a Markov model sees each window step as one sample.
-    runs["mlp_ensemble"] = dataclasses.replace(cfg, batch_size=batch * s.context_length)
-    models, histories, checkpoints = {}, {}, {}
-    for name, run_cfg in runs.items():
-        torch.manual_seed(args.seed)  # the initial weights are part of the cache key
-        if name == "mlp_ensemble":
-            members, hidden, layers = args.ensemble_members, args.mlp_hidden, args.mlp_layers
-            model = MLPEnsemble(members, hidden=hidden, layers=layers, **dims)
-            extra = {"fit": MLPEnsemble.fit, "method": "bootstrap_ensemble"}
-        else:
-            model, extra = TransformerWorldModel(wm_cfg), {}
-        t0 = time.perf_counter()
-        model, info = train_or_load(
-            model.to(args.device), train_view, run_cfg, model_dir, val_data=val_view, **extra
-        )
-        seconds[f"train_{name}"] = 0.0 if info["reused"] else time.perf_counter() - t0
-        print(f"{name}: {'reused' if info['reused'] else 'trained'} {info['path']}", flush=True)
-        models[name], history = model, info["history"]
-        checkpoints[name] = {"path": info["path"], "reused": info["reused"]}
-        if name == "mlp_ensemble":
-            name, history = "mlp_ensemble (member 0)", history[0] if history else None
-        histories[name] = history
-    models["constant"] = ConstantModel.fit(train_view).to(args.device)
-    models["zero_delta"] = ZeroDeltaModel(store.obs_dim, store.action_dim)
-
-    # 4. open-loop evaluation on the held-out trajectories
-    t0 = time.perf_counter()
+    ens = {"members": args.ensemble_members, "hidden": args.mlp_hidden, "layers": args.mlp_layers}
     test_td = test_view.episodes()
-    results = evaluate_models(
-        models, test_td, num_starts=args.num_starts, valid_horizon_steps=min(100, s.episode_steps),
-        seed=args.seed, details=True, progress=args.progress,
-    )  # fmt: skip
-    seconds["evaluate"] = time.perf_counter() - t0
+    train_seeds = parse_seeds(args.train_seeds)
+    per_seed: list[dict[str, Any]] = []
+    first: dict[str, Any] = {}  # the first training seed's models, histories and results
+    for i, train_seed in enumerate(train_seeds):
+        seed_cfg = dataclasses.replace(cfg, seed=train_seed)
+        runs = {"transformer": seed_cfg}
+        if s.loss_comparison and i == 0:  # Fig. 5, on the first training seed
+            runs["transformer_smooth_l1"] = dataclasses.replace(seed_cfg, loss="smooth_l1")
+        # Same steps and transitions per step: a Markov model sees each window step as one
+        # sample.
+        flat = dataclasses.replace(seed_cfg, batch_size=batch * s.context_length)
+        flat = dataclasses.replace(flat, kstep=0)  # Markov models: one-step loss only
+        runs["pets_ensemble"] = dataclasses.replace(flat, loss="gaussian_nll")
+        if args.deterministic_ensemble:
+            runs["mlp_ensemble"] = flat
+        models, histories, checkpoints = {}, {}, {}
+        for name, run_cfg in runs.items():
+            torch.manual_seed(train_seed)  # the initial weights are part of the cache key
+            extra: dict[str, Any] = {}
+            if name == "pets_ensemble":
+                model = ProbabilisticEnsemble(**ens, **dims)
+                extra = {"fit": ProbabilisticEnsemble.fit, "method": "pets_ensemble"}
+            elif name == "mlp_ensemble":
+                model = MLPEnsemble(**ens, **dims)
+                extra = {"fit": MLPEnsemble.fit, "method": "bootstrap_ensemble"}
+            else:
+                model = TransformerWorldModel(wm_cfg)
+            t0 = time.perf_counter()
+            model, info = train_or_load(
+                model.to(args.device), train_view, run_cfg, model_dir, val_data=val_view, **extra
+            )
+            seconds[f"train_{name}_s{train_seed}"] = (
+                0.0 if info["reused"] else time.perf_counter() - t0
+            )
+            verb = "reused" if info["reused"] else "trained"
+            print(f"{name} (training seed {train_seed}): {verb} {info['path']}", flush=True)
+            models[name], history = model.eval(), info["history"]
+            checkpoints[name] = {"path": info["path"], "reused": info["reused"]}
+            if name.endswith("ensemble"):
+                name, history = f"{name} (member 0)", history[0] if history else None
+            histories[name] = history
+        models["constant"] = ConstantModel.fit(train_view).to(args.device)
+        models["zero_delta"] = ZeroDeltaModel(store.obs_dim, store.action_dim)
+        t0 = time.perf_counter()
+        results = evaluate_models(
+            models, test_td, num_starts=args.num_starts,
+            valid_horizon_steps=min(100, s.episode_steps), seed=args.seed, details=True,
+            progress=args.progress,
+        )  # fmt: skip
+        seconds[f"evaluate_s{train_seed}"] = time.perf_counter() - t0
+        per_seed.append(
+            {
+                "train_seed": train_seed,
+                "models": {
+                    name: {k: r[k] for k in METRIC_KEYS} | {"params": models[name].num_params()}
+                    for name, r in results.items()
+                },
+                "checkpoints": checkpoints,
+            }
+        )
+        if i == 0:
+            first = {"models": models, "histories": histories, "results": results, "runs": runs}
     report: dict[str, Any] = {
         "paper_reported_median": PAPER_MEDIAN[env_id],
         "num_test_trajectories": test_view.num_episodes,
         **{k: getattr(s, k) for k in ("num_trajectories", "episode_steps", "train_steps")},
-        "models": {},
-        "checkpoints": checkpoints,
+        "train_seeds": train_seeds,
+        "models": across_seeds(per_seed),
+        "per_seed": per_seed,
+        "settings": {
+            "data_seed": args.seed,
+            "split": [1.0 - val - test, val, test],
+            "world_model": dataclasses.asdict(wm_cfg),
+            "train": dataclasses.asdict(cfg) | {"seed": "the training seed"},
+            "precision": "bf16 autocast" if cfg.bf16 else "fp32",
+            "ensembles": ens | {"batch_size": batch * s.context_length},
+            "num_starts": args.num_starts,
+        },
     }
-    for name, r in results.items():
-        entry = {k: r[k] for k in METRIC_KEYS} | {"params": models[name].num_params()}
-        report["models"][name] = entry | (
-            {"train_seconds": seconds[f"train_{name}"]} if name in runs else {}
-        )
+    models, histories, results, runs = (
+        first[k] for k in ("models", "histories", "results", "runs")
+    )
 
     # 5. the paper's figures, on the test trajectory with the median transformer error
     figures: list[Path] = []
@@ -252,13 +302,29 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             figures.append(plots.plot_trajectory(true, pair, path, task.obs_names, task.dt, title))
     if args.closed_loop:
         t0 = time.perf_counter()
-        model, views = models["transformer"], (train_view, val_view)
-        report["closed_loop"], cl_figs = closed_loop(args, s, task, model, cfg, *views, fig_dir)
+        # The first training seed's transformer plans (its refit rounds fine-tune it).
+        model, tf_cfg, views = models["transformer"], runs["transformer"], (train_view, val_view)
+        report["closed_loop"], cl_figs = closed_loop(args, s, task, model, tf_cfg, *views, fig_dir)
         seconds["closed_loop"] = time.perf_counter() - t0
         figures += cl_figs
     report["seconds"] = seconds
     report["figures"] = [str(p) for p in figures]
     return report
+
+
+def across_seeds(per_seed: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per model: each metric's mean over the training seeds that ran it, its 95 % CI
+    half-width (``"<metric>_ci95"``, None for one seed) and the per-seed values."""
+    out: dict[str, dict[str, Any]] = {}
+    for name in per_seed[0]["models"] | per_seed[-1]["models"]:
+        runs = [r["models"][name] for r in per_seed if name in r["models"]]
+        entry: dict[str, Any] = {"seeds": len(runs), "params": runs[0]["params"]}
+        for key in METRIC_KEYS:
+            values = [r[key] for r in runs]
+            mean, half = mean_ci95(values)
+            entry |= {key: mean, f"{key}_ci95": half, f"{key}_per_seed": values}
+        out[name] = entry
+    return out
 
 
 def closed_loop(args, s, task, model, cfg, train_view, val_view, fig_dir):
@@ -315,17 +381,25 @@ def closed_loop(args, s, task, model, cfg, train_view, val_view, fig_dir):
 
 
 def tables(report: dict) -> str:
-    """The open-loop and closed-loop tables of ``report`` in Markdown."""
+    """The open-loop and closed-loop tables of ``report`` in Markdown: open-loop cells are the
+    mean over training seeds ± the 95 % CI half-width."""
     fmt = lambda x: "–" if x is None else str(x) if isinstance(x, int) else f"{x:.3g}"  # noqa: E731
     row = lambda *cells: "| " + " | ".join(map(str, cells)) + " |"  # noqa: E731
-    head = ("system", "model", "paper median (reported)", "paper median", "MSE@1", "MSE@10",
-            "MSE@30", "valid horizon")  # fmt: skip
-    lines = [row(*head), row(*["---"] * 8)]
+
+    def cell(m: dict, key: str) -> str:
+        half = m.get(f"{key}_ci95")
+        return fmt(m[key]) + ("" if half is None or not m.get("seeds", 1) > 1 else f" ± {half:.2g}")
+
+    head = ("system", "model", "seeds", "paper median (reported)", "paper median", "MSE@1",
+            "MSE@10", "MSE@30", "valid horizon")  # fmt: skip
+    lines = [row(*head), row(*["---"] * 9)]
     for env_id, r in report["systems"].items():
         for name, m in r["models"].items():
             reported = fmt(r["paper_reported_median"]) if name == "transformer" else ""
-            errors = [fmt(m[k]) for k in ("paper_median", "mse_1", "mse_10", "mse_30")]
-            lines.append(row(env_id, name, reported, *errors, m["valid_horizon"]))
+            keys = ("paper_median", "mse_1", "mse_10", "mse_30", "valid_horizon")
+            lines.append(
+                row(env_id, name, m.get("seeds", 1), reported, *[cell(m, k) for k in keys])
+            )
     head = ("system", "controller", "mean return", "success rate", "ms/step", "episodes")
     lines += ["", row(*head), row(*["---"] * 6)]
     for env_id, r in report["systems"].items():
@@ -354,7 +428,10 @@ def main(args: Args) -> dict[str, Any]:
     for env_id in env_ids:
         print(f"== {env_id}", flush=True)
         report["systems"][env_id] = json_safe(run_system(args, env_id, out))
-        report.update(threads=args.threads, device=args.device, torch=torch.__version__)
+        report.update(
+            threads=args.threads, device=args.device, torch=torch.__version__,
+            code_version=code_version(),
+        )  # fmt: skip
         write_json(results_path, report)
     print(tables(report))
     print(f"results: {results_path}")

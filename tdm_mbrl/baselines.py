@@ -1,4 +1,5 @@
-"""Control models for open-loop evaluation: constant, zero-delta, and Markov MLP dynamics.
+"""Control models for open-loop evaluation: constant, zero-delta, Markov MLP dynamics, a
+deterministic bootstrap ensemble of MLPs and PETS's probabilistic ensemble.
 
 Every class follows the :class:`~tdm_mbrl.dynamics.DynamicsModel` protocol, so the evaluation,
 ``ModelBasedEnv`` and the planners treat them exactly like the transformer, and saves and loads
@@ -151,7 +152,7 @@ class MLPDynamics(DynamicsModel):
         """``(B, T, O)`` normalized delta ``x_{t+1} - x_t`` for every step, independently."""
         self.check_inputs(obs, action)
         n = self.normalizer
-        return self.net(torch.cat([n.norm_obs(obs), n.norm_act(action)], dim=-1))
+        return self.net(torch.cat([n.norm_input(obs), n.norm_act(action)], dim=-1))
 
     def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
         return obs + self.normalizer.denorm_delta(self.predict_delta(obs, action, mask))
@@ -165,10 +166,71 @@ class MLPDynamics(DynamicsModel):
         }
 
 
+class GaussianMLPDynamics(MLPDynamics):
+    """A Markov MLP that predicts a diagonal Gaussian over the normalized delta: PETS's member.
+
+    The network outputs a mean and a log-variance per dimension. The log-variance is kept
+    between learned bounds with PETS's soft clamp, ``max - softplus(max - v)`` and then
+    ``min + softplus(v - min)``, so it can neither explode nor collapse. It is trained by
+    ``train_world_model`` with ``TrainConfig(loss="gaussian_nll")``; ``WorldModelLoss`` adds
+    the bounds' penalty ``loss_var_bounds`` (see :meth:`var_bounds_penalty`).
+
+    Example:
+        >>> import torch
+        >>> m = GaussianMLPDynamics(3, 1, hidden=32, layers=2)
+        >>> mean, logvar = m.predict_delta_dist(torch.randn(4, 16, 3), torch.randn(4, 16, 1))
+        >>> mean.shape, bool((logvar <= m.max_logvar).all())
+        (torch.Size([4, 16, 3]), True)
+    """
+
+    #: PETS's weight of the log-variance bounds' penalty.
+    VAR_BOUNDS_WEIGHT = 0.01
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        hidden: int = 200,
+        layers: int = 4,
+        normalizer: Normalizer | None = None,
+    ) -> None:
+        super().__init__(obs_dim, action_dim, hidden, layers, normalizer)
+        last = self.net[-1]
+        self.net[-1] = nn.Linear(last.in_features, 2 * obs_dim)  # mean and log-variance
+        # Initial bounds of PETS (in normalized units); both are learned.
+        self.max_logvar = nn.Parameter(torch.full((obs_dim,), 0.5))
+        self.min_logvar = nn.Parameter(torch.full((obs_dim,), -10.0))
+
+    def predict_delta_dist(
+        self, obs: Tensor, action: Tensor, mask: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Mean and bounded log-variance ``(B, T, O)`` each, of the normalized delta."""
+        self.check_inputs(obs, action)
+        n = self.normalizer
+        out = self.net(torch.cat([n.norm_input(obs), n.norm_act(action)], dim=-1))
+        mean, logvar = out.chunk(2, dim=-1)  # (B, T, O) each
+        logvar = self.max_logvar - nn.functional.softplus(self.max_logvar - logvar)
+        logvar = self.min_logvar + nn.functional.softplus(logvar - self.min_logvar)
+        return mean, logvar
+
+    def predict_delta(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
+        """The mean of the predicted normalized delta, ``(B, T, O)``."""
+        return self.predict_delta_dist(obs, action, mask)[0]
+
+    def sample_next(self, obs: Tensor, action: Tensor, generator: torch.Generator | None = None):
+        """A draw of x_{t+1} from the predicted Gaussian, same shape as ``obs``."""
+        mean, logvar = self.predict_delta_dist(obs, action)
+        noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        return obs + self.normalizer.denorm_delta(mean + (0.5 * logvar).exp() * noise)
+
+    def var_bounds_penalty(self) -> Tensor:
+        """PETS's regularizer that pulls the log-variance bounds together."""
+        return self.VAR_BOUNDS_WEIGHT * (self.max_logvar.sum() - self.min_logvar.sum())
+
+
 class MLPEnsemble(DynamicsModel):
     """A deterministic bootstrap ensemble of :class:`MLPDynamics`: predicts the mean of its
-    members. (Not PETS's probabilistic ensemble: no Gaussian likelihood, no trajectory
-    sampling.)
+    members. Not PETS's control: see :class:`ProbabilisticEnsemble` for that.
 
     Members are trained separately by :meth:`fit` (``train_world_model`` on a bootstrap
     resample of the trajectories, each with its own seed).
@@ -179,6 +241,8 @@ class MLPEnsemble(DynamicsModel):
         >>> ens.predict_next(torch.randn(2, 4, 3), torch.randn(2, 4, 1)).shape
         torch.Size([2, 4, 3])
     """
+
+    member_class: type[MLPDynamics] = MLPDynamics
 
     def __init__(
         self,
@@ -195,7 +259,7 @@ class MLPEnsemble(DynamicsModel):
         # Each member gets its own copy of the statistics, so it stays a standalone model.
         self.members = nn.ModuleList(
             [
-                MLPDynamics(
+                self.member_class(
                     obs_dim,
                     action_dim,
                     hidden,
@@ -226,7 +290,8 @@ class MLPEnsemble(DynamicsModel):
         ``data`` and ``val_data`` are what ``train_world_model`` takes (an ``EpisodeStore``,
         a view of one, or a replay buffer). Member ``i`` uses seed ``cfg.seed + i`` and, with
         ``bootstrap`` (an ``EpisodeStore`` only), trains on episodes drawn with replacement
-        (seeded the same way). Checkpoint/log folders, if set, get a ``member{i}`` subfolder
+        (seeded the same way), where ``cfg.seed * members + i``: ensembles of different
+        training seeds share no member seed. Checkpoint/log folders, if set, get a ``member{i}`` subfolder
         so members never overwrite each other.
         """
         from tdm_mbrl.data import EpisodeStore
@@ -237,8 +302,9 @@ class MLPEnsemble(DynamicsModel):
                 "bootstrap resamples episodes: pass an EpisodeStore or bootstrap=False"
             )
         histories = []
+        cfg = self._member_config(cfg)
         for i, member in enumerate(self.members):
-            seed = int(getattr(cfg, "seed", 0)) + i
+            seed = int(getattr(cfg, "seed", 0)) * len(self.members) + i
             updates: dict[str, Any] = {"seed": seed}
             for field in ("checkpoint_dir", "log_dir"):
                 value = getattr(cfg, field, None)
@@ -252,6 +318,93 @@ class MLPEnsemble(DynamicsModel):
                 member_data = data.subset(torch.randint(n, (n,), generator=g).numpy())
             histories.append(train_world_model(member, member_data, member_cfg, val_data=val_data))
         return histories
+
+    def _member_config(self, cfg: Any) -> Any:
+        return cfg
+
+
+class ProbabilisticEnsemble(MLPEnsemble):
+    """PETS's probabilistic ensemble (Chua et al., 2018): bootstrapped
+    :class:`GaussianMLPDynamics` members trained on the Gaussian negative log-likelihood,
+    rolled out with trajectory sampling.
+
+    Propagation (``propagation``) decides what :meth:`imagine` returns:
+
+    - ``"ts"`` (planning): TS-infinity. Candidate ``n`` is a particle bound to member
+      ``n % members`` for the whole horizon, and each step is a draw from that member's
+      Gaussian. A planner's candidates are its particles: MPPI's and CEM's weighted averages
+      over candidates average over members and noise too.
+    - ``"mean"`` (open-loop accuracy): every member rolls out its own mean prediction and
+      the rollouts are averaged, an estimate of the expected state free of sampling noise.
+
+    One-step predictions (:meth:`predict_next`) are the members' mean prediction, averaged.
+
+    Example:
+        >>> import torch
+        >>> ens = ProbabilisticEnsemble(members=2, obs_dim=3, action_dim=1, hidden=16, layers=1)
+        >>> ens.propagation = "ts"
+        >>> ens.imagine(torch.zeros(1, 1, 3), torch.zeros(1, 0, 1), torch.zeros(6, 5, 1)).shape
+        torch.Size([6, 5, 3])
+    """
+
+    member_class = GaussianMLPDynamics
+    PROPAGATIONS = ("mean", "ts")
+
+    def __init__(
+        self,
+        members: int = 5,
+        obs_dim: int = 3,
+        action_dim: int = 1,
+        hidden: int = 200,
+        layers: int = 4,
+        normalizer: Normalizer | None = None,
+        propagation: str = "mean",
+    ) -> None:
+        super().__init__(members, obs_dim, action_dim, hidden, layers, normalizer)
+        self.propagation = propagation
+
+    @property
+    def propagation(self) -> str:
+        return self._propagation
+
+    @propagation.setter
+    def propagation(self, value: str) -> None:
+        if value not in self.PROPAGATIONS:
+            raise ValueError(f"propagation must be one of {self.PROPAGATIONS}, got {value!r}")
+        self._propagation = value
+
+    def config_dict(self) -> dict[str, Any]:
+        return super().config_dict() | {"propagation": self.propagation}
+
+    def _member_config(self, cfg: Any) -> Any:
+        if getattr(cfg, "loss", "gaussian_nll") != "gaussian_nll":
+            raise ValueError(
+                f"a ProbabilisticEnsemble trains on loss='gaussian_nll', got loss={cfg.loss!r}"
+            )
+        return cfg
+
+    def _imagine(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
+        b, n, h, _ = actions.shape
+        x0 = obs[:, -1]  # (B, O): Markov members see only the current state
+        if self.propagation == "mean":
+            rollouts = []
+            for member in self.members:
+                x, steps = x0[:, None].expand(b, n, self.obs_dim), []
+                for k in range(h):
+                    x = member.predict_next(x, actions[:, :, k])  # (B, N, O)
+                    steps.append(x)
+                rollouts.append(torch.stack(steps, dim=2))  # (B, N, H, O)
+            return torch.stack(rollouts).mean(0)
+        out = actions.new_empty(b, n, h, self.obs_dim)
+        for e, member in enumerate(self.members):  # particles n = e, e + E, e + 2E, ...
+            acts = actions[:, e :: len(self.members)]  # (B, n_e, H, A)
+            if acts.shape[1] == 0:
+                continue
+            x = x0[:, None].expand(b, acts.shape[1], self.obs_dim)
+            for k in range(h):
+                x = member.sample_next(x, acts[:, :, k])  # (B, n_e, O)
+                out[:, e :: len(self.members), k] = x
+        return out
 
 
 def _copy_normalizer(normalizer: Normalizer) -> Normalizer:

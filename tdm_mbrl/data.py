@@ -108,6 +108,27 @@ def json_safe(x: Any) -> Any:
     return x
 
 
+def code_version() -> str:
+    """The git commit of the project's source (``-dirty`` with uncommitted changes), or the
+    installed package's version outside a git checkout: recorded with every result."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty", "--abbrev=12"],
+            cwd=root, capture_output=True, text=True, timeout=10, check=True,
+        )  # fmt: skip
+        return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            return f"tdm-mbrl {version('tdm-mbrl')}"
+        except PackageNotFoundError:
+            return "unknown"
+
+
 def write_json(path: str | Path, obj: Mapping) -> None:
     """Write ``obj`` as strict JSON (NaN/inf as ``null``) so that readers see either the old
     or the new file, never a partial one."""
@@ -820,7 +841,9 @@ def split_episodes(
 
 def fit_normalizer(store: EpisodeStore, episodes: np.ndarray | None = None, eps: float = 1e-6):
     """A :class:`~tdm_mbrl.normalizer.Normalizer` fitted on ``episodes`` of ``store`` (default:
-    all; pass the training split only). Reads the steps in blocks, so memory stays bounded."""
+    all; pass the training split only). Reads the steps in blocks, so memory stays bounded.
+    The store's ``invariant_obs`` (its task's, recorded by ``collect``) are hidden from the
+    model's input."""
     from tdm_mbrl.normalizer import Normalizer
 
     ids = np.arange(store.num_episodes) if episodes is None else np.asarray(episodes)
@@ -830,7 +853,10 @@ def fit_normalizer(store: EpisodeStore, episodes: np.ndarray | None = None, eps:
         )
     if ids.size == 0:
         raise ValueError("cannot fit a Normalizer on an empty dataset")
-    norm = Normalizer(store.obs_dim, store.action_dim)
+    # Dimensions the dynamics do not depend on, as the task that collected the data says.
+    norm = Normalizer(
+        store.obs_dim, store.action_dim, store.meta["identity"].get("invariant_obs", ())
+    )
     sums: dict[str, list] = {}
     block = 1 << 18
     for rows in store.subset(ids)._row_blocks(block):

@@ -76,8 +76,11 @@ def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:
 
 def _state_dict_mismatch(model: nn.Module, state: dict) -> str:
     """What keeps ``state`` from loading into ``model``, in one line ("" if nothing)."""
+    from tdm_mbrl.normalizer import Normalizer
+
     expected = model.state_dict()
-    missing = [k for k in expected if k not in state]
+    defaulted = Normalizer.DEFAULTED_BUFFERS  # filled in by the normalizer when absent
+    missing = [k for k in expected if k not in state and k.rsplit(".", 1)[-1] not in defaulted]
     unexpected = [k for k in state if k not in expected]
     shapes = [
         f"{k} {tuple(getattr(state[k], 'shape', ()))} vs {tuple(v.shape)}"

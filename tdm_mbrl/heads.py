@@ -66,7 +66,7 @@ class TransitionHeads(nn.Module):
     ) -> tuple[Tensor | None, Tensor | None]:
         """Standardized reward and termination logit, ``(..., 1)`` each (``None`` if absent)."""
         x = torch.cat(
-            [norm.norm_obs(obs), norm.norm_act(action), norm.norm_delta(next_obs - obs)], dim=-1
+            [norm.norm_input(obs), norm.norm_act(action), norm.norm_delta(next_obs - obs)], dim=-1
         )  # (..., 2O + A)
         y = self.out(self.body(x))  # (..., 1 or 2)
         reward = y[..., :1] if self.has_reward else None

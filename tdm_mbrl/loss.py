@@ -12,8 +12,9 @@ from torchrl.objectives import LossModule
 
 from tdm_mbrl.dynamics import DynamicsModel
 
-#: Elementwise losses on normalized deltas: the paper compares MSE with smooth L1 (its Fig. 5).
-LOSS_FUNCTIONS = ("mse", "smooth_l1")
+#: Losses on normalized deltas: the paper compares MSE with smooth L1 (its Fig. 5);
+#: "gaussian_nll" is PETS's likelihood, for models that predict a variance too.
+LOSS_FUNCTIONS = ("mse", "smooth_l1", "gaussian_nll")
 REDUCTIONS = ("mean", "sum", "none")
 
 
@@ -47,7 +48,11 @@ class WorldModelLoss(LossModule):
 
     ``loss_world_model`` is the MSE (or, with ``loss="smooth_l1"``, the smooth L1 loss with
     beta 1) between the predicted and the true normalized delta ``x_{t+1} - x_t`` at every
-    step: the output at step t is scored against x_{t+1}, never x_t. With ``kstep > 0``,
+    step: the output at step t is scored against x_{t+1}, never x_t. With
+    ``loss="gaussian_nll"`` (a model with ``predict_delta_dist``, such as PETS's
+    :class:`~tdm_mbrl.baselines.GaussianMLPDynamics`) it is the Gaussian negative
+    log-likelihood of the true delta, without its constant, and ``loss_var_bounds`` is the
+    model's penalty on its log-variance bounds. With ``kstep > 0``,
     ``loss_kstep`` is ``kstep_weight`` times the normalized-state MSE of a ``kstep``-step
     open-loop rollout over the last ``kstep`` steps of each window, fed the true actions. As in
     every TorchRL loss, the training objective is the sum of the ``loss_*`` entries.
@@ -105,6 +110,11 @@ class WorldModelLoss(LossModule):
             raise ValueError(f"kstep must be >= 0, got {kstep}")
         if kstep and reduction == "none":
             raise ValueError("reduction='none' gives per-step losses; use kstep=0 with it")
+        if loss == "gaussian_nll" and not hasattr(world_model, "predict_delta_dist"):
+            raise ValueError(
+                f"loss='gaussian_nll' needs a model that predicts a variance "
+                f"(predict_delta_dist); {type(world_model).__name__} does not"
+            )
         self.world_model = world_model
         self.slice_len = slice_len
         self.kstep = int(kstep)
@@ -129,6 +139,8 @@ class WorldModelLoss(LossModule):
     def out_keys(self) -> list[str]:
         heads = self.world_model.heads
         out = ["loss_world_model"] + (["loss_kstep"] if self.kstep else [])
+        if self.loss == "gaussian_nll":
+            out.append("loss_var_bounds")
         if heads is not None and heads.has_reward:
             out.append("loss_reward")
         if heads is not None and heads.has_termination:
@@ -158,11 +170,18 @@ class WorldModelLoss(LossModule):
         if mask is not None:
             mask = mask.reshape(td.batch_size).bool()
         model, norm = self.world_model, self.world_model.normalizer
-        pred = model.predict_delta(obs, action, mask)  # (B, T, O)
         target = norm.norm_delta(nxt - obs)
-        out = {
-            "loss_world_model": _reduce(_elementwise(pred, target, self.loss), mask, self.reduction)
-        }
+        if self.loss == "gaussian_nll":
+            mean, logvar = model.predict_delta_dist(obs, action, mask)  # (B, T, O) each
+            err = 0.5 * ((mean - target) ** 2 * torch.exp(-logvar) + logvar)
+            out = {
+                "loss_world_model": _reduce(err, mask, self.reduction),
+                "loss_var_bounds": model.var_bounds_penalty(),
+            }
+        else:
+            pred = model.predict_delta(obs, action, mask)  # (B, T, O)
+            err = _elementwise(pred, target, self.loss)
+            out = {"loss_world_model": _reduce(err, mask, self.reduction)}
         if self.kstep:
             out["loss_kstep"] = self.kstep_weight * self._kstep_loss(obs, action, nxt, mask)
         if model.heads is not None:

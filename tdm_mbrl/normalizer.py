@@ -26,6 +26,11 @@ class Normalizer(nn.Module):
 
     Statistics live in buffers, so they travel with the model's ``state_dict`` and device.
 
+    Models read their inputs through :meth:`norm_input`, which zeroes the dimensions the
+    dynamics cannot depend on (``invariant_obs``: HalfCheetah's absolute x position), so a
+    model never sees them, only predicts their change. The k-step loss and the evaluation
+    still score every dimension, through :meth:`norm_obs`.
+
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -36,18 +41,48 @@ class Normalizer(nn.Module):
         torch.Size([4, 10, 3])
     """
 
-    def __init__(self, obs_dim: int, action_dim: int) -> None:
+    #: Buffers newer than the checkpoint format: a checkpoint without one loads its default.
+    DEFAULTED_BUFFERS = ("obs_keep",)
+
+    def __init__(self, obs_dim: int, action_dim: int, invariant_obs: tuple[int, ...] = ()) -> None:
         super().__init__()
         for name, dim in (("obs", obs_dim), ("act", action_dim), ("delta", obs_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
+        self.register_buffer("obs_keep", torch.ones(obs_dim))  # 0: a dim models never see
+        self.set_invariant(invariant_obs)
+        self._register_load_state_dict_pre_hook(self._default_buffers)
+
+    def set_invariant(self, invariant_obs: tuple[int, ...] | list[int]) -> None:
+        """Hide the absolute value of these observation dimensions from the model's input."""
+        dims = [int(i) for i in invariant_obs]
+        bad = [i for i in dims if not 0 <= i < self.obs_keep.shape[0]]
+        if bad:
+            raise ValueError(
+                f"invariant_obs {bad} out of range for obs_dim {self.obs_keep.shape[0]}"
+            )
+        self.obs_keep.fill_(1.0)
+        self.obs_keep[dims] = 0.0
+
+    @property
+    def invariant_obs(self) -> tuple[int, ...]:
+        return tuple(int(i) for i in (self.obs_keep == 0).nonzero().flatten())
+
+    def _default_buffers(self, state_dict, prefix, *args) -> None:
+        for name in self.DEFAULTED_BUFFERS:
+            state_dict.setdefault(
+                prefix + name,
+                getattr(self, name).new_ones(()).expand_as(getattr(self, name)).clone(),
+            )
 
     @classmethod
-    def fit(cls, td: TensorDictBase, eps: float = 1e-6) -> Normalizer:
+    def fit(
+        cls, td: TensorDictBase, eps: float = 1e-6, invariant_obs: tuple[int, ...] = ()
+    ) -> Normalizer:
         """Fit on a dataset TensorDict ``[N, T]`` (use the training split only)."""
         obs, act, nxt = td["observation"], td["action"], td["next", "observation"]
         mask = td.get(MASK_KEY, None)
-        norm = cls(obs.shape[-1], act.shape[-1])
+        norm = cls(obs.shape[-1], act.shape[-1], invariant_obs)
         for name, x in (("obs", obs), ("act", act), ("delta", nxt - obs)):
             if not torch.isfinite(x).all():
                 raise ValueError(f"cannot fit a Normalizer: {name} data contains NaN or inf")
@@ -58,6 +93,10 @@ class Normalizer(nn.Module):
 
     def norm_obs(self, x: Tensor) -> Tensor:
         return (x - self.obs_mean) / self.obs_std
+
+    def norm_input(self, x: Tensor) -> Tensor:
+        """:meth:`norm_obs` with the invariant dimensions zeroed: what a model reads."""
+        return self.norm_obs(x) * self.obs_keep
 
     def norm_act(self, u: Tensor) -> Tensor:
         return (u - self.act_mean) / self.act_std

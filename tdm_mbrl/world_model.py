@@ -309,7 +309,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
     # ------------------------------------------------------------------ tokens
     def _tokens(self, obs: Tensor, action: Tensor, step_pos: Tensor) -> Tensor:
         """Token embeddings ``(B, T * tokens_per_step, D)`` from raw (obs, action)."""
-        xo = self.normalizer.norm_obs(obs)
+        xo = self.normalizer.norm_input(obs)
         xa = self.normalizer.norm_act(action)
         if self.config.layout == "step":
             tok = self.embed_step(torch.cat([xo, xa], dim=-1))  # (B, T, D)
@@ -502,7 +502,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             x = self._tokens(obs[:, :-1], action, pre_pos)  # (B, 2(T-1) or T-1, D)
             tok_pos = self._token_pos(pre_pos)
             if tps == 2:  # the current state token x_t ends the shared prefix
-                x_t = self.embed_obs(self.normalizer.norm_obs(obs[:, -1:]))
+                x_t = self.embed_obs(self.normalizer.norm_input(obs[:, -1:]))
                 if self.wpe is not None:
                     x_t = x_t + self.wpe(last_pos)
                 x = torch.cat([x, x_t], dim=1)
@@ -534,7 +534,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             if tps == 1:
                 tok = self.embed_step(
                     torch.cat(
-                        [self.normalizer.norm_obs(cur[:, None]), self.normalizer.norm_act(u)], -1
+                        [self.normalizer.norm_input(cur[:, None]), self.normalizer.norm_act(u)], -1
                     )
                 )  # (M, 1, D)
             else:
@@ -546,7 +546,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             cur = cur + self.normalizer.denorm_delta(self.head(self.ln_f(y))[:, 0])  # (M, O)
             preds.append(cur)
             if tps == 2 and k + 1 < h:  # feed the predicted state token x_{t+k+1}
-                tok = self.embed_obs(self.normalizer.norm_obs(cur))[:, None]
+                tok = self.embed_obs(self.normalizer.norm_input(cur))[:, None]
                 if wpe is not None:
                     tok = tok + wpe[:, k + 1 : k + 2]
                 self._decode(

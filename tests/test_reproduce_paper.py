@@ -29,9 +29,10 @@ CLOSED_LOOP_KEYS = {"mean", "returns", "ms_per_step", "success_rate", "episode_s
 
 
 def check_system(system: dict, seeds: int = 1) -> None:
-    assert set(system["models"]) >= {"transformer", "mlp_ensemble", "constant", "zero_delta"}
+    assert set(system["models"]) >= {"transformer", "pets_ensemble", "constant", "zero_delta"}
     for metrics in system["models"].values():
         assert MODEL_KEYS <= set(metrics)
+        assert {f"{k}_ci95" for k in MODEL_KEYS - {"params"}} <= set(metrics)
     for name in ("learned", "random"):
         summary = system["closed_loop"][name]
         assert CLOSED_LOOP_KEYS <= set(summary)
@@ -44,15 +45,29 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
     # --tiny with smaller models, so the whole pipeline runs in seconds on 2 cores.
     small = dict(n_layer=1, n_head=2, n_embd=32, ensemble_members=2, mlp_hidden=32, mlp_layers=1)
     args = rp.Args(
-        tiny=True, envs="Pendulum-v1", out_dir=str(tmp_path), progress=False, num_starts=32, **small
-    )
+        tiny=True, envs="Pendulum-v1", out_dir=str(tmp_path), progress=False, num_starts=32,
+        train_seeds="0-1", **small,
+    )  # fmt: skip
     report = rp.main(args)
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk == json.loads(json.dumps(report))
     system = on_disk["systems"]["Pendulum-v1"]
     check_system(system)
-    assert "transformer_smooth_l1" in system["models"]
-    assert system["models"]["transformer"]["train_seconds"] > 0
+    # Two training seeds: a mean with an interval, from the per-seed values it reports.
+    tf = system["models"]["transformer"]
+    assert tf["seeds"] == 2 and len(tf["mse_1_per_seed"]) == 2
+    assert tf["mse_1"] == pytest.approx(sum(tf["mse_1_per_seed"]) / 2)
+    assert tf["mse_1_ci95"] > 0 and system["train_seeds"] == [0, 1]
+    assert [r["train_seed"] for r in system["per_seed"]] == [0, 1]
+    paths = {r["checkpoints"]["transformer"]["path"] for r in system["per_seed"]}
+    assert len(paths) == 2  # two models, not one reused
+    # Fig. 5's smooth L1 run is on the first seed only: no interval.
+    assert system["models"]["transformer_smooth_l1"]["seeds"] == 1
+    assert system["models"]["transformer_smooth_l1"]["mse_1_ci95"] is None
+    assert system["seconds"]["train_transformer_s0"] > 0
+    settings = system["settings"]
+    assert settings["world_model"]["layout"] == "step" and settings["train"]["lr"] == args.lr
+    assert settings["precision"] == "fp32" and on_disk["code_version"]
     assert system["closed_loop"]["refit_rounds"] == []
     assert system["closed_loop"]["learned"]["episode_steps"] == [15]
     figures = tmp_path / "Pendulum-v1" / "figures"
@@ -93,7 +108,7 @@ def test_tiny_all_systems_then_rerun_one(tmp_path):
     assert set(report["systems"]) == {"Pendulum-v1", "Acrobot-v1", "HalfCheetah-v5"}
     for env_id, system in report["systems"].items():
         check_system(system)
-        assert not any(c["reused"] for c in system["checkpoints"].values())
+        assert not any(c["reused"] for c in system["per_seed"][0]["checkpoints"].values())
         assert (out / env_id / "figures" / "trajectory.png").stat().st_size > 0
     assert len(report["systems"]["HalfCheetah-v5"]["closed_loop"]["refit_rounds"]) == 1
     assert (out / "HalfCheetah-v5" / "figures" / "refit_rounds.png").exists()
@@ -106,8 +121,8 @@ def test_tiny_all_systems_then_rerun_one(tmp_path):
     for env_id in ("Pendulum-v1", "HalfCheetah-v5"):
         assert report2["systems"][env_id] == report["systems"][env_id]
     acrobot, before = report2["systems"]["Acrobot-v1"], report["systems"]["Acrobot-v1"]
-    assert all(c["reused"] for c in acrobot["checkpoints"].values())
-    assert "transformer: reused" in again.stdout and "mlp_ensemble: reused" in again.stdout
-    assert acrobot["seconds"]["train_transformer"] == 0.0
-    for name, metrics in acrobot["models"].items():
-        assert metrics | {"train_seconds": 0} == before["models"][name] | {"train_seconds": 0}
+    assert all(c["reused"] for r in acrobot["per_seed"] for c in r["checkpoints"].values())
+    assert "transformer (training seed 0): reused" in again.stdout
+    assert "pets_ensemble (training seed 2): reused" in again.stdout
+    assert acrobot["seconds"]["train_transformer_s0"] == 0.0
+    assert acrobot["models"] == before["models"]

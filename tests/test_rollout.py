@@ -14,6 +14,7 @@ from tensordict.nn import TensorDictModule
 import tdm_mbrl.envs.real as ro
 from tdm_mbrl.data import EpisodeStore, load_dataset
 from tdm_mbrl.envs import collect, get_task, rollout
+from tdm_mbrl.envs.real import data_reset_seed
 from tdm_mbrl.envs.tasks import KNOWN_ENV_IDS
 
 KEYS = {
@@ -84,7 +85,9 @@ def test_collect_matches_a_plain_gymnasium_loop(env_id, policy, horizon):
     env = get_task(env_id).make_env()
     for i in range(2):
         ep = store.subset([i]).steps
-        obs, _ = env.reset(seed=3 + i)
+        # Data resets lie far above every evaluation seed (0-99, 1000+ for tuning).
+        assert ep["reset_seed"][0].item() == data_reset_seed(3, i) > 10**9
+        obs, _ = env.reset(seed=data_reset_seed(3, i))
         assert np.allclose(ep["observation"][0].numpy(), obs, atol=1e-6)
         for t in range(ep.batch_size[0]):
             action = ep["action"][t].numpy()
