@@ -4,7 +4,8 @@ Every variant runs the same seeded episodes (``env.reset(seed=s)``) through
 ``run_closed_loop``. Besides the return it checks that the plan agrees with the real env: the
 first predicted state against the state Gymnasium actually reaches.
 
-    python benchmarks/casadi_mpc.py --seeds 100 --variants first,stuck,always
+    python benchmarks/casadi_mpc.py --seeds 100 --variants first,stuck,always   # tune: 1000-1099
+    python benchmarks/casadi_mpc.py --seed-start 0 --variants default          # report: 0-99
     python benchmarks/casadi_mpc.py --seeds 2 --max-steps 50    # smoke run
 
 The last stdout line is one JSON object: {"args": ..., "variants": {name: figures}}.
@@ -59,8 +60,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
 class Args:
     seeds: int = 100
     """number of episodes, reset seeds seed_start .. seed_start + seeds - 1"""
-    seed_start: int = 0
-    """first reset seed"""
+    seed_start: int = 1000
+    """first reset seed (tuning seeds from 1000: the reported runs use 0-99)"""
     seed_list: str = ""
     """comma-separated reset seeds; overrides seeds/seed_start when given"""
     variants: str = "default,naive,first"

@@ -17,6 +17,7 @@ Acrobot; on HalfCheetah after plan-collect-refit rounds). Models are reused from
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import time
@@ -32,7 +33,7 @@ from tdm_mbrl.baselines import ConstantModel, MLPEnsemble, ProbabilisticEnsemble
 from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.controllers import RandomPolicy, make_planner, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
-from tdm_mbrl.data import code_version, json_safe, write_json
+from tdm_mbrl.data import EpisodeStore, code_version, json_safe, write_json
 from tdm_mbrl.envs import ModelBasedEnv, collect, get_task
 from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, mean_ci95, median_trajectory
 from tdm_mbrl.train import TrainConfig
@@ -304,7 +305,12 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         t0 = time.perf_counter()
         # The first training seed's transformer plans (its refit rounds fine-tune it).
         model, tf_cfg, views = models["transformer"], runs["transformer"], (train_view, val_view)
-        report["closed_loop"], cl_figs = closed_loop(args, s, task, model, tf_cfg, *views, fig_dir)
+        others = {
+            k: v for k, v in models.items() if k not in ("transformer", "transformer_smooth_l1")
+        }
+        report["closed_loop"], cl_figs = closed_loop(
+            args, s, task, model, tf_cfg, *views, fig_dir, others, test_td
+        )
         seconds["closed_loop"] = time.perf_counter() - t0
         figures += cl_figs
     report["seconds"] = seconds
@@ -327,9 +333,11 @@ def across_seeds(per_seed: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def closed_loop(args, s, task, model, cfg, train_view, val_view, fig_dir):
+def closed_loop(args, s, task, model, cfg, train_view, val_view, fig_dir, others, test_td):
     """6. MPC through the learned transformer on the real env, against random actions, after
-    ``s.refit_rounds`` plan-collect-refit rounds (which fine-tune ``model`` in place)."""
+    ``s.refit_rounds`` plan-collect-refit rounds (which fine-tune ``model`` in place); then
+    every model's open-loop error on the planner's own closed-loop episodes ("on_policy"),
+    next to that on the random-action test set."""
     env_id, plan_task = task.env_id, task
     if s.height_weight:  # Acrobot: the planner sees a shaped reward, the real env scores
         plan_task = dataclasses.replace(task, height_weight=s.height_weight)
@@ -337,7 +345,10 @@ def closed_loop(args, s, task, model, cfg, train_view, val_view, fig_dir):
     settings = config_from(PLANNER_SETTINGS[s.planner], s, seed=args.seed)
     policy = make_planner(s.planner, env, **dataclasses.asdict(settings))
     rounds, seconds, t0 = [], {}, time.perf_counter()
+    scored = {"transformer": model} | others
     if s.refit_rounds:
+        # Kept as trained on random data, to score next to the refit model.
+        scored = {"transformer (random data only)": copy.deepcopy(model).eval()} | others
         n, steps = s.refit_episodes, s.refit_steps
         seeds = [[10_000 + r * n + e for e in range(n)] for r in range(s.refit_rounds)]
         fine = dataclasses.replace(cfg, steps=steps, warmup_steps=min(50, steps), lr=cfg.lr * 0.3,
@@ -357,9 +368,26 @@ def closed_loop(args, s, task, model, cfg, train_view, val_view, fig_dir):
     random = run_closed_loop(
         env_id, rand, s.seeds, s.max_steps, progress=False, num_envs=args.num_envs
     )
+    if s.refit_rounds:
+        scored["transformer (refit on planner data)"] = model.eval()
+    # Open-loop error on the planner's own states, against that on random-action data.
+    t0 = time.perf_counter()
+    on_policy = EpisodeStore.in_memory(task.obs_dim, task.action_dim)
+    on_policy.extend(learned.episodes)
+    horizon = min(100, int(on_policy.lengths.max()))
+    keys = ("mse_1", "mse_10", "mse_30", "valid_horizon")
+    on_policy_scores = {}
+    for name, data in (("planner_episodes", on_policy.episodes()), ("random_test", test_td)):
+        res = evaluate_models(
+            scored, data, num_starts=args.num_starts, valid_horizon_steps=horizon,
+            seed=args.seed, progress=False,
+        )  # fmt: skip
+        on_policy_scores[name] = {m: {k: r[k] for k in keys} for m, r in res.items()}
+    seconds["on_policy_evaluate"] = time.perf_counter() - t0
     out = {
         "settings": dataclasses.asdict(s),
         "success": task.success_rule,
+        "on_policy": on_policy_scores | {"valid_horizon_steps": horizon},
         "learned": learned.summary() | {"planner": policy.settings()},
         "random": random.summary(),
         "refit_rounds": rounds,

@@ -169,9 +169,19 @@ def _train_model(args: argparse.Namespace) -> dict:
     # kwargs change a built-in task's observation has no known reward or termination.
     known = env_id in KNOWN_ENV_IDS and get_task(env_id, identity.get("env_kwargs")).known_reward
     heads = {} if known else {"reward": True, "termination": True}
-    model_cfg = config_from(
-        WorldModelConfig, args, obs_dim=store.obs_dim, action_dim=store.action_dim, **heads
-    )
+    dims = {"obs_dim": store.obs_dim, "action_dim": store.action_dim}
+    if args.preset == "paper":  # the paper's architecture too, with any flag given on top
+        steps = int(store.lengths.max())
+        paper = dataclasses.asdict(WorldModelConfig.paper(**dims, episode_steps=steps))
+        # Flags given explicitly win over the paper's values.
+        given_model = {
+            f.name: getattr(args, f.name)
+            for f in dataclasses.fields(WorldModelConfig)
+            if getattr(args, f.name, None) is not None
+        }
+        model_cfg = WorldModelConfig(**(paper | heads | given_model))
+    else:
+        model_cfg = config_from(WorldModelConfig, args, **dims, **heads)
     model = TransformerWorldModel(model_cfg)
     last = Path(args.out) / "last.pt"
     if args.resume and last.exists():
@@ -268,7 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--preset",
         choices=["default", "paper"],
         default="default",
-        help="paper: TransDynaMo's AdamW lr 0.1, 600 steps of 64",
+        help="paper: TransDynaMo's model (interleaved tokens, env-timestep embedding, whole "
+        "trajectories) and training (AdamW lr 0.1 under a linear warmup, 600 steps of 64)",
     )
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None)

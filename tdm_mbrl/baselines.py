@@ -171,7 +171,8 @@ class GaussianMLPDynamics(MLPDynamics):
 
     The network outputs a mean and a log-variance per dimension. The log-variance is kept
     between learned bounds with PETS's soft clamp, ``max - softplus(max - v)`` and then
-    ``min + softplus(v - min)``, so it can neither explode nor collapse. It is trained by
+    ``min + softplus(v - min)`` (smooth, so it may pass a bound by a hair), so it can neither
+    explode nor collapse. It is trained by
     ``train_world_model`` with ``TrainConfig(loss="gaussian_nll")``; ``WorldModelLoss`` adds
     the bounds' penalty ``loss_var_bounds`` (see :meth:`var_bounds_penalty`).
 
@@ -179,7 +180,7 @@ class GaussianMLPDynamics(MLPDynamics):
         >>> import torch
         >>> m = GaussianMLPDynamics(3, 1, hidden=32, layers=2)
         >>> mean, logvar = m.predict_delta_dist(torch.randn(4, 16, 3), torch.randn(4, 16, 1))
-        >>> mean.shape, bool((logvar <= m.max_logvar).all())
+        >>> mean.shape, bool((logvar < m.max_logvar + 1e-3).all())
         (torch.Size([4, 16, 3]), True)
     """
 

@@ -65,13 +65,26 @@ class TrainConfig:
 
     @classmethod
     def paper(cls, **overrides: object) -> TrainConfig:
-        """TransDynaMo's published setting: AdamW lr 0.1, weight decay 1e-4, 600 steps of 64."""
+        """TransDynaMo's published setting: AdamW at lr 0.1, weight decay 1e-4, 600 steps of
+        64 whole trajectories, and a scheduler stepped every iteration.
+
+        The paper names no scheduler. Its code base is Decision Transformer's, whose
+        ``LambdaLR(lambda s: min((s + 1) / warmup, 1))`` warms up linearly over 10,000 steps
+        and then holds the lr: that is this preset (``min_lr = lr`` holds it). Over 600 steps
+        the lr then climbs from 1e-5 to 6e-3 and never reaches 0.1;
+        ``paper(warmup_steps=0)`` is the constant lr 0.1 that the table alone suggests.
+
+        Example:
+            >>> cfg = TrainConfig.paper()
+            >>> round(lr_at(0, cfg), 6), round(lr_at(599, cfg), 6)
+            (1e-05, 0.006)
+        """
         base = cls(
             steps=600,
             batch_size=64,
             lr=0.1,
             min_lr=0.1,
-            warmup_steps=0,
+            warmup_steps=10_000,
             weight_decay=1e-4,
             betas=(0.9, 0.999),
             grad_clip=0.0,

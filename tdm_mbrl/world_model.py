@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
+from typing import Self
 
 import torch
 import torch.nn.functional as F
@@ -62,6 +63,24 @@ class WorldModelConfig:
             raise ValueError(f"pos must be 'rope' or 'learned', got {self.pos!r}")
         if self.pos == "rope" and (self.n_embd // self.n_head) % 2:
             raise ValueError("rotary embeddings need an even head dimension")
+
+    @classmethod
+    def paper(cls, obs_dim: int, action_dim: int, episode_steps: int, **overrides) -> Self:
+        """TransDynaMo's architecture: GPT-2 blocks (3 layers, 4 heads, 128 wide, dropout
+        0.1) over interleaved x_t and u_t tokens, both with a learned embedding of their env
+        timestep ``embed_t(t)`` added, on whole trajectories (context = episode length).
+
+        Windows of whole episodes start at t = 0, so the learned step position
+        (``pos="learned"``, counted from the window's first real step) is the env timestep.
+
+        Example:
+            >>> cfg = WorldModelConfig.paper(3, 1, episode_steps=200)
+            >>> cfg.layout, cfg.pos, cfg.context_length, cfg.block_size
+            ('interleaved', 'learned', 200, 400)
+        """
+        base = dict(n_layer=3, n_head=4, n_embd=128, dropout=0.1, layout="interleaved")
+        kwargs = base | {"pos": "learned", "context_length": episode_steps} | overrides
+        return cls(obs_dim=obs_dim, action_dim=action_dim, **kwargs)
 
     @property
     def tokens_per_step(self) -> int:

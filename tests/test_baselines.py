@@ -4,9 +4,17 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from tdm_mbrl.baselines import ConstantModel, MLPDynamics, MLPEnsemble, ZeroDeltaModel
+from tdm_mbrl.baselines import (
+    ConstantModel,
+    GaussianMLPDynamics,
+    MLPDynamics,
+    MLPEnsemble,
+    ProbabilisticEnsemble,
+    ZeroDeltaModel,
+)
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.dynamics import DynamicsModel, load_checkpoint
+from tdm_mbrl.loss import WorldModelLoss
 from tdm_mbrl.normalizer import Normalizer
 from tdm_mbrl.train import TrainConfig, train_world_model
 
@@ -187,3 +195,135 @@ def test_ensemble_save_load_roundtrip_and_wrong_kind(tmp_path):
         MLPEnsemble.load(tmp_path / "mlp.pt")
     with pytest.raises(ValueError, match="kind MLPEnsemble, not MLPDynamics"):
         MLPDynamics.load(tmp_path / "ens.pt")
+
+
+def noisy_linear_system(n: int = 48, t: int = 20, sigma: float = 0.05, seed: int = 0):
+    """:func:`linear_system` with additive Gaussian process noise of std ``sigma``."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.tensor([[0.98, 0.1], [-0.1, 0.98]])
+    x = torch.randn(n, 2, generator=g)
+    u = torch.rand(n, t, 1, generator=g) * 2 - 1
+    xs = [x]
+    for k in range(t):
+        x = x @ a.T + u[:, k] * torch.tensor([0.0, 0.2]) + sigma * torch.randn(n, 2, generator=g)
+        xs.append(x)
+    xs = torch.stack(xs, dim=1)
+    return TensorDict(
+        {"observation": xs[:, :-1], "action": u, ("next", "observation"): xs[:, 1:]},
+        batch_size=[n, t],
+    )
+
+
+def test_gaussian_member_learns_the_noise_it_is_trained_on():
+    torch.manual_seed(0)
+    sigma = 0.05
+    store = as_store(noisy_linear_system(sigma=sigma))
+    m = GaussianMLPDynamics(2, 1, hidden=64, layers=2)
+    cfg = TrainConfig(steps=600, batch_size=256, lr=3e-3, loss="gaussian_nll", progress=False)
+    train_world_model(m, store, cfg)
+    td = noisy_linear_system(n=8, sigma=sigma, seed=1)
+    with torch.no_grad():
+        mean, logvar = m.predict_delta_dist(td["observation"], td["action"])
+    std = (0.5 * logvar).exp() * m.normalizer.delta_std  # in the data's units
+    assert 0.7 * sigma < std.mean().item() < 1.4 * sigma
+    # The mean is still the dynamics: its error is about the noise, not the signal.
+    err = m.predict_next(td["observation"], td["action"]) - td["next", "observation"]
+    assert err.pow(2).mean().sqrt().item() < 1.5 * sigma
+
+
+def test_gaussian_log_variance_stays_within_its_bounds():
+    m = GaussianMLPDynamics(2, 1, hidden=8, layers=1)
+    with torch.no_grad():
+        m.net[-1].bias.fill_(1e3)  # a raw log-variance far above the upper bound
+        _, hi = m.predict_delta_dist(torch.zeros(1, 1, 2), torch.zeros(1, 1, 1))
+        m.net[-1].bias.fill_(-1e3)
+        _, lo = m.predict_delta_dist(torch.zeros(1, 1, 2), torch.zeros(1, 1, 1))
+    # PETS's soft clamp: the bounds are reached, and passed by less than 1e-3.
+    assert (hi - m.max_logvar).abs().max() < 1e-3
+    assert (lo - m.min_logvar).abs().max() < 1e-3
+
+
+def test_gaussian_nll_loss_is_the_likelihood_plus_the_bounds_penalty():
+    torch.manual_seed(0)
+    td = linear_system(n=4, t=6)
+    m = GaussianMLPDynamics(2, 1, hidden=8, layers=1)
+    out = WorldModelLoss(m, loss="gaussian_nll")(td)
+    mean, logvar = m.predict_delta_dist(td["observation"], td["action"])
+    target = m.normalizer.norm_delta(td["next", "observation"] - td["observation"])
+    nll = 0.5 * ((mean - target) ** 2 * (-logvar).exp() + logvar)
+    torch.testing.assert_close(out["loss_world_model"], nll.mean())
+    penalty = 0.01 * (m.max_logvar.sum() - m.min_logvar.sum())
+    torch.testing.assert_close(out["loss_var_bounds"], penalty)
+    with pytest.raises(ValueError, match="predict_delta_dist"):
+        WorldModelLoss(MLPDynamics(2, 1, hidden=8, layers=1), loss="gaussian_nll")
+
+
+def test_pets_propagation_mean_and_trajectory_sampling():
+    torch.manual_seed(0)
+    ens = ProbabilisticEnsemble(members=3, obs_dim=2, action_dim=1, hidden=8, layers=1)
+    for member in ens.members:  # near-deterministic members: noise std ~ e^-10
+        with torch.no_grad():
+            member.min_logvar.fill_(-20.0)
+            member.max_logvar.fill_(-19.9)
+    obs, act = torch.randn(2, 1, 2), torch.zeros(2, 0, 1)
+    cands = torch.rand(2, 7, 5, 1) * 2 - 1  # (B, N, H, A)
+
+    def mean_rollout(member, x, actions):  # member's own mean rollout, (B, N, H, O)
+        x, out = x[:, None].expand(-1, actions.shape[1], -1), []
+        for k in range(actions.shape[2]):
+            x = member.predict_next(x, actions[:, :, k])
+            out.append(x)
+        return torch.stack(out, dim=2)
+
+    own = torch.stack([mean_rollout(m, obs[:, -1], cands) for m in ens.members])  # (E, B, N, H, O)
+    torch.testing.assert_close(ens.imagine(obs, act, cands), own.mean(0))
+    ens.propagation = "ts"
+    ts = ens.imagine(obs, act, cands)
+    for n in range(7):  # particle n follows member n % 3 for the whole horizon
+        torch.testing.assert_close(ts[:, n], own[n % 3, :, n], atol=1e-3, rtol=0)
+    # With the learned spread, particles of one member and one action sequence differ.
+    ens.members[0].max_logvar.data.fill_(0.0)
+    ens.members[0].min_logvar.data.fill_(-0.1)
+    same = cands[:, :1].expand(-1, 6, -1, -1)
+    draws = ens.imagine(obs, act, same)[:, 0::3]
+    assert not torch.allclose(draws[:, 0], draws[:, 1])
+    with pytest.raises(ValueError, match="propagation"):
+        ens.propagation = "expectation"
+
+
+def test_pets_ensemble_fits_on_the_likelihood_and_round_trips(tmp_path):
+    torch.manual_seed(0)
+    store = as_store(noisy_linear_system(n=12))
+    ens = ProbabilisticEnsemble(members=2, obs_dim=2, action_dim=1, hidden=16, layers=1)
+    with pytest.raises(ValueError, match="gaussian_nll"):
+        ens.fit(store, TrainConfig(steps=2, progress=False))
+    cfg = TrainConfig(steps=20, batch_size=32, val_every=20, loss="gaussian_nll", progress=False)
+    ens.fit(store, cfg)
+    ens.propagation = "ts"
+    ens.save(tmp_path / "pets.pt")
+    back = DynamicsModel.load(tmp_path / "pets.pt")
+    assert type(back) is ProbabilisticEnsemble and back.propagation == "ts"
+    assert isinstance(back.members[0], GaussianMLPDynamics)
+    td = linear_system(n=2)
+    torch.testing.assert_close(
+        back.predict_next(td["observation"], td["action"]),
+        ens.predict_next(td["observation"], td["action"]),
+    )
+
+
+def test_ensembles_of_two_training_seeds_share_no_member_seed(monkeypatch):
+    import tdm_mbrl.train
+
+    seeds = []
+
+    def record(model, data, cfg, val_data=None):
+        seeds.append(cfg.seed)
+        return {}
+
+    monkeypatch.setattr(tdm_mbrl.train, "train_world_model", record)
+    store = as_store(linear_system(n=12))
+    for seed in (0, 1):
+        ens = MLPEnsemble(members=3, obs_dim=2, action_dim=1, hidden=8, layers=1)
+        ens.fit(store, TrainConfig(steps=1, seed=seed, progress=False))
+    # Member i of training seed s trains (and draws its bootstrap) with s * members + i.
+    assert seeds == [0, 1, 2, 3, 4, 5]

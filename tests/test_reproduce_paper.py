@@ -69,6 +69,11 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
     assert settings["world_model"]["layout"] == "step" and settings["train"]["lr"] == args.lr
     assert settings["precision"] == "fp32" and on_disk["code_version"]
     assert system["closed_loop"]["refit_rounds"] == []
+    # Every model is also scored on the planner's own closed-loop episodes.
+    on_policy = system["closed_loop"]["on_policy"]
+    for data in ("planner_episodes", "random_test"):
+        assert set(on_policy[data]) == {"transformer", "pets_ensemble", "constant", "zero_delta"}
+        assert on_policy[data]["transformer"]["mse_1"] > 0
     assert system["closed_loop"]["learned"]["episode_steps"] == [15]
     figures = tmp_path / "Pendulum-v1" / "figures"
     for name in (

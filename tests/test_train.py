@@ -254,6 +254,10 @@ def test_schedule_and_paper_preset():
     assert lr_at(100, cfg) == pytest.approx(1e-5)
     paper = TrainConfig.paper()
     assert (paper.lr, paper.steps, paper.batch_size, paper.weight_decay) == (0.1, 600, 64, 1e-4)
+    # Decision Transformer's scheduler: linear warmup over 10,000 steps, then constant.
+    assert lr_at(0, paper) == pytest.approx(1e-5) and lr_at(599, paper) == pytest.approx(6e-3)
+    assert lr_at(20_000, TrainConfig.paper(steps=30_000)) == pytest.approx(0.1)
+    assert lr_at(0, TrainConfig.paper(warmup_steps=0)) == pytest.approx(0.1)
 
 
 def test_smooth_l1_loss_option():
