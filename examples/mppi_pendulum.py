@@ -221,12 +221,13 @@ def main(args: Args) -> dict:
         paired = paired_difference(
             summary["mppi_learned"]["returns"], summary["mppi_exact"]["returns"]
         )
+        same = paired["low"] <= 0.0 <= paired["high"]
         print(
             f"learned - exact MPPI return, paired over the {len(seeds)} starts: "
             f"{paired['mean']:+.1f} (95 % bootstrap CI {paired['low']:+.1f} to "
-            f"{paired['high']:+.1f})"
+            f"{paired['high']:+.1f}; {'includes 0: not distinguishable' if same else 'excludes 0'})"
         )
-    print(f"exact / learned MPPI mean return: {ratio:.3f} (>= 1: learned at least as good)")
+    print(f"exact / learned MPPI mean return: {ratio:.3f} (>= 0.98: learned within 2 % of exact)")
 
     figures = out / "figures"
     figures.mkdir(exist_ok=True)

@@ -327,3 +327,17 @@ def test_ensembles_of_two_training_seeds_share_no_member_seed(monkeypatch):
         ens.fit(store, TrainConfig(steps=1, seed=seed, progress=False))
     # Member i of training seed s trains (and draws its bootstrap) with s * members + i.
     assert seeds == [0, 1, 2, 3, 4, 5]
+
+
+def test_mppi_plans_through_pets_with_trajectory_sampling():
+    from tdm_mbrl.controllers import MPPI, run_closed_loop
+    from tdm_mbrl.envs import ModelBasedEnv
+
+    torch.manual_seed(0)
+    ens = ProbabilisticEnsemble(members=3, obs_dim=3, action_dim=1, hidden=16, layers=1)
+    ens.propagation = "ts"
+    env = ModelBasedEnv(ens.eval(), "Pendulum-v1", batch_size=[2])
+    policy = MPPI(env, horizon=4, num_samples=12)
+    res = run_closed_loop("Pendulum-v1", policy, [0, 1], max_steps=5, num_envs=2, progress=False)
+    actions = res.episodes["action"]
+    assert actions.shape == (10, 1) and bool((actions.abs() <= 2.0).all())
