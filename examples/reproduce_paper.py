@@ -435,6 +435,16 @@ def tables(report: dict) -> str:
             c = r["closed_loop"][name]
             cells = f"{c['mean']:.1f}", f"{c['success_rate']:.2f}", fmt(c["ms_per_step"])
             lines.append(row(env_id, name, *cells, len(c["returns"])))
+    # On-policy: the same metric on the planner's closed-loop episodes, then on random data.
+    head = ("system", "model", "MSE@1 planner / random", "MSE@10 planner / random",
+            "MSE@30 planner / random", "valid horizon planner / random")  # fmt: skip
+    lines += ["", row(*head), row(*["---"] * 6)]
+    for env_id, r in report["systems"].items():
+        scores = r.get("closed_loop", {}).get("on_policy")
+        for name in scores["planner_episodes"] if scores else ():
+            on, off = scores["planner_episodes"][name], scores["random_test"][name]
+            keys = ("mse_1", "mse_10", "mse_30", "valid_horizon")
+            lines.append(row(env_id, name, *[f"{fmt(on[k])} / {fmt(off[k])}" for k in keys]))
     return "\n".join(lines)
 
 

@@ -90,6 +90,9 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
     assert set(system["figures"]) >= {str(figures / "trajectory.png")}
     out = capsys.readouterr().out
     assert "| Pendulum-v1 | transformer |" in out and f"results: {tmp_path / 'results.json'}" in out
+    # The on-policy table puts both errors in one cell: planner episodes / random test set.
+    on, off = on_policy["planner_episodes"]["transformer"], on_policy["random_test"]["transformer"]
+    assert f"| Pendulum-v1 | transformer | {on['mse_1']:.3g} / {off['mse_1']:.3g} |" in out
 
 
 def test_unknown_env_is_a_clear_error(tmp_path):
