@@ -133,6 +133,9 @@ class Args:
     train_seeds: str = "0-2"
     """training seeds (initial weights, windows, bootstrap draws) of every learned model, on
     the one dataset and split of --seed; tables give the mean and 95 % CI over them"""
+    ensemble_seeds: str | None = None
+    """training seeds of the ensembles, a subset of --train-seeds (default: all of them); an
+    ensemble costs its members' training, so on a small machine it may get fewer seeds"""
     ensemble_members: int = 5
     """members of PETS's probabilistic ensemble (and of the deterministic one)"""
     mlp_hidden: int = 200
@@ -203,6 +206,9 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     ens = {"members": args.ensemble_members, "hidden": args.mlp_hidden, "layers": args.mlp_layers}
     test_td = test_view.episodes()
     train_seeds = parse_seeds(args.train_seeds)
+    ensemble_seeds = (
+        train_seeds if args.ensemble_seeds is None else parse_seeds(args.ensemble_seeds)
+    )
     per_seed: list[dict[str, Any]] = []
     first: dict[str, Any] = {}  # the first training seed's models, histories and results
     for i, train_seed in enumerate(train_seeds):
@@ -214,9 +220,10 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         # sample.
         flat = dataclasses.replace(seed_cfg, batch_size=batch * s.context_length)
         flat = dataclasses.replace(flat, kstep=0)  # Markov models: one-step loss only
-        runs["pets_ensemble"] = dataclasses.replace(flat, loss="gaussian_nll")
-        if args.deterministic_ensemble:
-            runs["mlp_ensemble"] = flat
+        if train_seed in ensemble_seeds:
+            runs["pets_ensemble"] = dataclasses.replace(flat, loss="gaussian_nll")
+            if args.deterministic_ensemble:
+                runs["mlp_ensemble"] = flat
         models, histories, checkpoints = {}, {}, {}
         for name, run_cfg in runs.items():
             torch.manual_seed(train_seed)  # the initial weights are part of the cache key
@@ -269,6 +276,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         "num_test_trajectories": test_view.num_episodes,
         **{k: getattr(s, k) for k in ("num_trajectories", "episode_steps", "train_steps")},
         "train_seeds": train_seeds,
+        "ensemble_seeds": ensemble_seeds,
         "models": across_seeds(per_seed),
         "per_seed": per_seed,
         "settings": {
@@ -322,7 +330,8 @@ def across_seeds(per_seed: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per model: each metric's mean over the training seeds that ran it, its 95 % CI
     half-width (``"<metric>_ci95"``, None for one seed) and the per-seed values."""
     out: dict[str, dict[str, Any]] = {}
-    for name in per_seed[0]["models"] | per_seed[-1]["models"]:
+    names = {name: None for r in per_seed for name in r["models"]}  # first-seen order
+    for name in names:
         runs = [r["models"][name] for r in per_seed if name in r["models"]]
         entry: dict[str, Any] = {"seeds": len(runs), "params": runs[0]["params"]}
         for key in METRIC_KEYS:
@@ -453,6 +462,13 @@ def main(args: Args) -> dict[str, Any]:
     for env_id in env_ids or [args.envs]:
         if env_id not in SYSTEMS:
             raise ValueError(f"--envs: unknown env id {env_id!r}; known: {', '.join(SYSTEMS)}")
+    if args.ensemble_seeds is not None and not set(parse_seeds(args.ensemble_seeds)) <= set(
+        parse_seeds(args.train_seeds)
+    ):
+        raise ValueError(
+            f"--ensemble-seeds {args.ensemble_seeds!r} must be a subset of --train-seeds "
+            f"{args.train_seeds!r}"
+        )
     torch.set_num_threads(args.threads)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)

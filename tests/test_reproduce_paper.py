@@ -46,7 +46,7 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
     small = dict(n_layer=1, n_head=2, n_embd=32, ensemble_members=2, mlp_hidden=32, mlp_layers=1)
     args = rp.Args(
         tiny=True, envs="Pendulum-v1", out_dir=str(tmp_path), progress=False, num_starts=32,
-        train_seeds="0-1", **small,
+        train_seeds="0-1", ensemble_seeds="0", **small,
     )  # fmt: skip
     report = rp.main(args)
     on_disk = json.loads((tmp_path / "results.json").read_text())
@@ -64,6 +64,9 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
     # Fig. 5's smooth L1 run is on the first seed only: no interval.
     assert system["models"]["transformer_smooth_l1"]["seeds"] == 1
     assert system["models"]["transformer_smooth_l1"]["mse_1_ci95"] is None
+    # --ensemble-seeds 0: the ensemble trains on the first training seed only.
+    assert system["ensemble_seeds"] == [0] and system["models"]["pets_ensemble"]["seeds"] == 1
+    assert "pets_ensemble" not in system["per_seed"][1]["models"]
     assert system["seconds"]["train_transformer_s0"] > 0
     settings = system["settings"]
     assert settings["world_model"]["layout"] == "step" and settings["train"]["lr"] == args.lr
@@ -93,6 +96,13 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
     # The on-policy table puts both errors in one cell: planner episodes / random test set.
     on, off = on_policy["planner_episodes"]["transformer"], on_policy["random_test"]["transformer"]
     assert f"| Pendulum-v1 | transformer | {on['mse_1']:.3g} / {off['mse_1']:.3g} |" in out
+
+
+def test_ensemble_seeds_outside_the_training_seeds_are_a_clear_error(tmp_path):
+    args = rp.Args(tiny=True, envs="Pendulum-v1", out_dir=str(tmp_path), train_seeds="0-1",
+                   ensemble_seeds="2", progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="--ensemble-seeds '2' must be a subset"):
+        rp.main(args)
 
 
 def test_unknown_env_is_a_clear_error(tmp_path):
