@@ -437,6 +437,8 @@ def tables(report: dict) -> str:
             lines.append(
                 row(env_id, name, m.get("seeds", 1), reported, *[cell(m, k) for k in keys])
             )
+    if not any("closed_loop" in r for r in report["systems"].values()):
+        return "\n".join(lines)
     head = ("system", "controller", "mean return", "success rate", "ms/step", "episodes")
     lines += ["", row(*head), row(*["---"] * 6)]
     for env_id, r in report["systems"].items():
