@@ -625,7 +625,10 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
                 )
             )
         we, be = self.embed_step.weight, self.embed_step.bias  # (D, O + A), (D,)
-        we_o, we_a = we[:, :o] / norm.obs_std, we[:, o:] / norm.act_std
+        # The embedding of norm_input(x) = (x - mean) / std * keep: an invariant dim's column
+        # is zeroed, so the folded decode reads exactly what the reference path reads.
+        we_o = we[:, :o] * (norm.obs_keep / norm.obs_std)
+        we_a = we[:, o:] / norm.act_std
         head_w = self.head.weight * norm.delta_std[:, None]  # (O, D)
         return _Folded(
             embed_obs=we_o.t().contiguous(),
