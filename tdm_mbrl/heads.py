@@ -24,8 +24,8 @@ TERMINATED_KEY = ("next", "terminated")
 class TransitionHeads(nn.Module):
     """An MLP from a normalized transition to the reward and the termination logit.
 
-    Inputs are ``norm_obs(x_t)``, ``norm_act(u_t)`` and ``norm_delta(x_{t+1} - x_t)`` under
-    the dynamics model's :class:`~tdm_mbrl.normalizer.Normalizer` (the delta carries velocity
+    Inputs are ``norm_input(x_t)`` (invariant dims hidden, as the model reads them),
+    ``norm_act(u_t)`` and ``norm_delta(x_{t+1} - x_t)`` under the dynamics model's :class:`~tdm_mbrl.normalizer.Normalizer` (the delta carries velocity
     terms such as HalfCheetah's ``(x' - x) / dt`` at full precision). The reward is predicted
     standardized by its own mean and std (buffers, fitted by :meth:`fit_reward`); termination
     is a logit, True where it is positive.

@@ -388,30 +388,57 @@ def test_planner_actions_within_bounds_and_reproducible(case):
 
 
 # ============================================================================ 4. imagine
+SHAPES = ("shared", "per_candidate", "batched")  # (N, H, A) from B=1 or B=N; (B, N, H, A)
+CONTEXTS = ("short", "full", "sliding")  # history shorter than / filling the window; sliding
+INVARIANT = ("none", "one", "several")  # observation dims hidden from the model's input
+
+
 @st.composite
 def imagine_cases(draw):
+    """A point of the model's configuration space and a history/candidate shape on it."""
     layout = draw(st.sampled_from(["step", "interleaved"]))
     pos = draw(st.sampled_from(["rope", "learned"]))
-    n_embd = draw(st.sampled_from([16, 32]))
+    obs_dim = draw(st.integers(1, 5))
+    kind = draw(st.sampled_from(INVARIANT))
+    dims = st.integers(0, obs_dim - 1)
+    invariant = {
+        "none": (),
+        "one": (draw(dims),),
+        "several": tuple(
+            draw(st.lists(dims, min_size=min(2, obs_dim), max_size=obs_dim, unique=True))
+        ),
+    }[kind]
+    heads = draw(st.sampled_from([(False, False), (True, False), (True, True)]))
     cfg = WorldModelConfig(
-        obs_dim=draw(st.integers(1, 4)),
+        obs_dim=obs_dim,
         action_dim=draw(st.integers(1, 3)),
-        context_length=draw(st.integers(1, 8)),
+        context_length=(length := draw(st.integers(1, 8))),
         n_layer=draw(st.integers(1, 2)),
         n_head=draw(st.sampled_from([1, 2, 4])),
-        n_embd=n_embd,
+        n_embd=draw(st.sampled_from([16, 32])),
         layout=layout,
         pos=pos,
+        reward=heads[0],
+        termination=heads[1],
     )
-    t = draw(st.integers(1, 12))  # may be longer than the window
-    h = draw(st.integers(1, 12))  # may slide the window
+    context = draw(st.sampled_from(CONTEXTS))
+    if context == "short":  # history and imagined steps fit in the window: all on the cache
+        t = draw(st.integers(1, max(1, length - 1)))
+        h = draw(st.integers(1, length - t + 1))
+    elif context == "full":  # the history fills the window, or is longer than it
+        t = draw(st.integers(length, length + 4))
+        h = draw(st.integers(1, 6))
+    else:  # imagined steps slide the window past the block size
+        t = draw(st.integers(1, length))
+        h = draw(st.integers(length - t + 2, length - t + 8))
     n = draw(st.integers(1, 5))
-    b = draw(st.sampled_from([1, n]))  # one shared history or one per candidate
+    shape = draw(st.sampled_from(SHAPES))
+    b = {"shared": 1, "per_candidate": n, "batched": draw(st.integers(2, 3))}[shape]
     pad = draw(st.lists(st.integers(0, t - 1), min_size=b, max_size=b))  # x_t always real
-    return cfg, t, h, n, pad, draw(st.integers(0, 2**31 - 1))
+    return cfg, invariant, t, h, n, shape, pad, draw(st.integers(0, 2**31 - 1))
 
 
-def trained_like(cfg: WorldModelConfig, g: torch.Generator) -> tuple:
+def trained_like(cfg: WorldModelConfig, g: torch.Generator, invariant: tuple = ()) -> tuple:
     """Random model with weights off their init and a fitted, far-from-identity normalizer;
     also the mean and std of its observations and actions, to draw data like its training's."""
     with torch.random.fork_rng(devices=[]):  # the init draws from the global RNG: keep it
@@ -426,7 +453,7 @@ def trained_like(cfg: WorldModelConfig, g: torch.Generator) -> tuple:
     )
     nxt = obs + 0.3 * torch.rand(o, generator=g) * torch.randn(8, 6, o, generator=g)
     td = TensorDict({"observation": obs, "action": act, ("next", "observation"): nxt}, [8, 6])
-    model.normalizer.load_state_dict(Normalizer.fit(td).state_dict())
+    model.normalizer.load_state_dict(Normalizer.fit(td, invariant_obs=invariant).state_dict())
     with torch.no_grad():
         for p in model.parameters():
             p.add_(0.2 * torch.randn(p.shape, generator=g))
@@ -449,22 +476,94 @@ def reencode(model, obs, act, actions, mask) -> torch.Tensor:
     return torch.cat(preds, dim=1)
 
 
+def reencode_any(model, obs, act, actions, mask) -> torch.Tensor:
+    """:func:`reencode` for every candidate shape :meth:`imagine` takes."""
+    if actions.dim() == 4:  # (B, N, H, A): B histories with N candidates each
+        return torch.stack(
+            [
+                reencode(model, *x)
+                for x in zip(obs[:, None], act[:, None], actions, mask[:, None], strict=True)
+            ]
+        )
+    if obs.shape[0] == 1:
+        return reencode(model, obs, act, actions, mask)
+    return torch.cat(
+        [
+            reencode(model, *x)
+            for x in zip(obs[:, None], act[:, None], actions[:, None], mask[:, None], strict=True)
+        ]
+    )
+
+
+#: Examples of the default run; ``pytest -m slow`` runs the same property over many more.
+IMAGINE_EXAMPLES = 100
+PATHS = ("fast", "generic", "reference")  # folded decode, per-block KV decode, re-encoding
+
+
+def imagine_on(model, path: str, *inputs) -> torch.Tensor:
+    model.fold_decode = path == "fast"  # the folded decode serves the "step" layout only
+    try:
+        return model.imagine(*inputs, reference=path == "reference")
+    finally:
+        model.fold_decode = True
+
+
+def head_outputs(model, obs, actions, preds) -> list[torch.Tensor]:
+    """The learned reward and termination of each imagined transition."""
+    heads = getattr(model, "transition_heads", None)
+    if heads is None:
+        return []
+    x_t = obs[:, -1:] if actions.dim() == 3 else obs[:, None, -1:]  # (B, 1, O) or (B, 1, 1, O)
+    x = torch.cat([x_t.expand(*preds.shape[:-2], 1, -1), preds[..., :-1, :]], dim=-2)
+    return [y for y in heads(x, actions, preds, model.normalizer) if y is not None]
+
+
 @given(imagine_cases())
-@settings(max_examples=150, **COMMON)
-def test_kv_cached_imagine_equals_reencoding(case):
-    cfg, t, h, n, pad, seed = case
+@settings(max_examples=IMAGINE_EXAMPLES, **COMMON)
+@example(  # HalfCheetah's case: x (dim 0) invariant, the folded rotary decode, one history
+    (WorldModelConfig(obs_dim=4, action_dim=2, context_length=6, n_layer=2, n_head=2, n_embd=16),
+     (0,), 3, 4, 5, "shared", [0], 7)
+)  # fmt: skip
+def test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims(case):
+    """Across layouts x positions x invariant dims x real context x heads x shapes, the
+    folded decode, the generic KV decode and the library's re-encoding all equal the
+    written-out re-encoding; shifting an invariant dim moves only that dim, by the shift."""
+    cfg, invariant, t, h, n, shape, pad, seed = case
     g = torch.Generator().manual_seed(seed)
-    model, om, os_, am, as_ = trained_like(cfg, g)
+    model, om, os_, am, as_ = trained_like(cfg, g, invariant)
     b = len(pad)
     obs = om + os_ * torch.randn(b, t, cfg.obs_dim, generator=g)
     act = am + as_ * torch.randn(b, t - 1, cfg.action_dim, generator=g)
     mask = torch.arange(t) >= torch.tensor(pad)[:, None]  # left padding per history
-    # Garbage in the padding: it must be invisible to both paths.
+    # Garbage in the padding: it must be invisible to every path.
     obs[~mask] = 1e3
     act[~mask[:, :-1]] = -1e3  # u_j belongs to step j
-    actions = am + as_ * torch.randn(n, h, cfg.action_dim, generator=g)
+    cand_shape = (b, n, h) if shape == "batched" else (n, h)
+    actions = am + as_ * torch.randn(*cand_shape, cfg.action_dim, generator=g)
+    shifted = obs.clone()
+    shifted[..., list(invariant)] += 10.0  # e.g. HalfCheetah 10 m further along x
+    keep = [i for i in range(cfg.obs_dim) if i not in invariant]
     with torch.no_grad():
-        fast = model.imagine(obs, act, actions, mask)
-        slow = reencode(model, obs, act, actions, mask)
-    assert fast.shape == (n, h, cfg.obs_dim)
-    torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-5)
+        truth = reencode_any(model, obs, act, actions, mask)
+        assert truth.shape == (*cand_shape, cfg.obs_dim)
+        for path in PATHS:
+            pred = imagine_on(model, path, obs, act, actions, mask)
+            torch.testing.assert_close(pred, truth, atol=1e-5, rtol=1e-5, msg=path)
+            moved = imagine_on(model, path, shifted, act, actions, mask)
+            torch.testing.assert_close(moved[..., keep], pred[..., keep], atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(
+                moved[..., list(invariant)] - 10.0, pred[..., list(invariant)], atol=1e-4, rtol=0
+            )
+            for before, after in zip(
+                head_outputs(model, obs, actions, pred),
+                head_outputs(model, shifted, actions, moved),
+                strict=True,
+            ):
+                torch.testing.assert_close(after, before, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.slow
+@given(imagine_cases())
+@settings(max_examples=1500, **COMMON)
+def test_every_imagine_path_equals_reencoding_many_examples(case):
+    test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims.hypothesis.inner_test(case)

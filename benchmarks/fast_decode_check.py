@@ -1,0 +1,95 @@
+"""The fast (folded) decode against the reference re-encoding on a trained model, with the
+invariant observation dims (HalfCheetah's absolute x) shifted far outside the training data.
+
+For each shift, every test history of ``--context`` real steps is rolled one step ahead
+(``--horizon`` steps in all) with its true next actions, through ``imagine`` (the folded decode
+of the ``"step"`` layout) and ``imagine(reference=True)``; the JSON gives their MSE per step.
+A shift of an invariant dim must change neither path's prediction of the other dims.
+
+    python benchmarks/fast_decode_check.py --checkpoint CKPT --data STORE
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from tdm_mbrl.args import parse_args
+from tdm_mbrl.data import EpisodeStore, code_version, json_safe, write_json
+from tdm_mbrl.world_model import TransformerWorldModel
+
+
+@dataclass
+class Args:
+    checkpoint: str = ""
+    """a TransformerWorldModel checkpoint (e.g. HalfCheetah-v5's from reproduce_paper)"""
+    data: str = ""
+    """an episode store of that env; its last --episodes episodes are scored"""
+    episodes: int = 50
+    """episodes to take histories from"""
+    context: int = 8
+    """real steps in each history"""
+    horizon: int = 5
+    """imagined steps per history"""
+    shifts: str = "0,3,10"
+    """added to every invariant dim (metres along x for HalfCheetah)"""
+    threads: int = 1
+    """torch.set_num_threads"""
+    out: str = "benchmarks/results/fast_decode/halfcheetah.json"
+    """the result JSON ('' for none)"""
+
+
+def main(args: Args) -> dict:
+    torch.set_num_threads(args.threads)
+    model = TransformerWorldModel.load(args.checkpoint).eval()
+    inv = list(model.normalizer.invariant_obs)
+    store = EpisodeStore.open(args.data)
+    ids = list(range(max(0, store.num_episodes - args.episodes), store.num_episodes))
+    td = store.episodes(ids)
+    c, h = args.context, args.horizon
+    obs = td["observation"][:, :c]  # (E, C, O)
+    act = td["action"][:, : c - 1]
+    actions = td["action"][:, None, c - 1 : c - 1 + h]  # (E, 1, H, A): the true next actions
+    rows = {}
+    base = None
+    for shift in [float(s) for s in args.shifts.split(",")]:
+        x = obs.clone()
+        x[..., inv] += shift
+        fast = model.imagine(x, act, actions)[:, 0]  # (E, H, O)
+        ref = model.imagine(x, act, actions, reference=True)[:, 0]
+        if base is None:
+            base = ref
+        keep = [i for i in range(model.obs_dim) if i not in inv]
+        rows[str(shift)] = {
+            "fast_vs_reference_mse_per_step": ((fast - ref) ** 2).mean((0, 2)).tolist(),
+            "fast_vs_reference_max_abs": float((fast - ref).abs().max()),
+            "reference_moved_by_shift_max_abs": float((ref - base)[..., keep].abs().max()),
+            "fast_moved_by_shift_max_abs": float((fast - base)[..., keep].abs().max()),
+        }
+    result = {
+        "benchmark": "fast_decode_check",
+        "checkpoint": args.checkpoint,
+        "layout": model.config.layout,
+        "pos": model.config.pos,
+        "invariant_obs": inv,
+        "histories": len(ids),
+        "context": c,
+        "horizon": h,
+        "shifts": rows,
+        "threads": torch.get_num_threads(),
+        "code_version": code_version(),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        write_json(args.out, json_safe(result))
+    print(json.dumps(json_safe(result)))
+    return result
+
+
+if __name__ == "__main__":
+    main(parse_args(Args, description=__doc__.splitlines()[0]))
