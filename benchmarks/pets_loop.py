@@ -7,9 +7,11 @@ For each training seed: ``--random-episodes`` random-action episodes train a
 (random ones included) are reported and must stay within ``--budget``. Learned-model MPPI is
 then scored on held-out reset seeds against MPPI on the exact dynamics with the same settings.
 
-Reset seeds: random data of training seed s uses ``10_000 + 1000 s + i``, planner rounds
-``20_000 + 1000 s + i``; evaluation uses ``--eval-seeds`` (0-49), so no evaluation start is a
-training start. Tune with ``--seeds 1000-1002 --eval-seeds 1000-1049``.
+Reset seeds: random data of training seed s is collected with ``collect(seed=10_000 + 1000 s)``,
+so trajectory i resets with ``data_reset_seed(10_000 + 1000 s, i)`` (10^9 and up); planner
+round r of seed s resets env e with ``20_000 + 1000 s + r * round_envs + e``; evaluation uses
+``--eval-seeds`` (0-49), so no evaluation start is a training start. Tune with
+``--seeds 1000-1002 --eval-seeds 1000-1049``.
 
     python benchmarks/pets_loop.py                     # 3 training seeds, 50 held-out starts
     python benchmarks/pets_loop.py --seeds 0 --eval-seeds 0-1 --random-episodes 2 --rounds 1 \\
