@@ -13,7 +13,11 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from tdm_mbrl.train import TrainConfig
+    from tdm_mbrl.world_model import WorldModelConfig
 
 
 def _read_store(path: Path) -> Any:
@@ -142,49 +146,94 @@ def _train(args: argparse.Namespace) -> None:
         distributed.cleanup()
 
 
+PRESETS = ("default", "paper")
+"""``train --preset``'s choices; :func:`_preset` builds each from the library's classmethods."""
+
+
+def _preset(
+    name: str, obs_dim: int, action_dim: int, episode_steps: int
+) -> tuple[WorldModelConfig, TrainConfig]:
+    """The library's ``(WorldModelConfig, TrainConfig)`` of the preset ``name``."""
+    from tdm_mbrl.train import TrainConfig
+    from tdm_mbrl.world_model import WorldModelConfig
+
+    if name == "default":
+        return WorldModelConfig(obs_dim, action_dim), TrainConfig()
+    if name == "paper":
+        model = WorldModelConfig.paper(obs_dim, action_dim, episode_steps=episode_steps)
+        return model, TrainConfig.paper()
+    raise ValueError(f"unknown preset {name!r}: one of {', '.join(PRESETS)}")
+
+
+def _known_reward(identity: dict) -> bool:
+    """Whether the store's env has a known reward and termination. An env without a built-in
+    task (an id registered in another process included) or whose kwargs change a built-in
+    task's observation has neither."""
+    from tdm_mbrl.envs.tasks import KNOWN_ENV_IDS, get_task
+
+    env_id = identity.get("env_id")
+    return env_id in KNOWN_ENV_IDS and get_task(env_id, identity.get("env_kwargs")).known_reward
+
+
+def train_configs(
+    args: argparse.Namespace,
+    *,
+    obs_dim: int,
+    action_dim: int,
+    episode_steps: int,
+    known_reward: bool,
+) -> tuple[WorldModelConfig, TrainConfig]:
+    """The ``(WorldModelConfig, TrainConfig)`` that ``train`` builds from its parsed ``args``
+    and the facts of the data.
+
+    The preset (``--preset``, ``default`` when not given) is the base. An env without a known
+    reward turns the reward and termination heads on over it. Then every flag the user gave
+    (a parsed value that is not ``None``: the parser's defaults are all ``None``) wins.
+
+    Example:
+        >>> args = build_parser().parse_args(["train", "--data", "d", "--out", "o",
+        ...                                   "--preset", "paper", "--n-layer", "2"])
+        >>> model, train = train_configs(args, obs_dim=3, action_dim=1, episode_steps=200,
+        ...                              known_reward=True)
+        >>> model.layout, model.pos, model.context_length, model.n_layer, train.lr
+        ('interleaved', 'learned', 200, 2, 0.1)
+    """
+    model, train = _preset(args.preset or "default", obs_dim, action_dim, episode_steps)
+
+    def given(config: Any) -> dict:
+        return {
+            f.name: getattr(args, f.name)
+            for f in dataclasses.fields(config)
+            if getattr(args, f.name, None) is not None
+        }
+
+    heads = {} if known_reward else {"reward": True, "termination": True}
+    model = dataclasses.replace(model, **(heads | given(model)))
+    out = {"checkpoint_dir": str(args.out), "log_dir": str(args.out)}
+    train = dataclasses.replace(train, **(given(train) | out))
+    return model, train
+
+
 def _train_model(args: argparse.Namespace) -> dict:
     import torch
 
-    from tdm_mbrl.args import config_from
     from tdm_mbrl.cache import train_or_load
-    from tdm_mbrl.train import TrainConfig
-    from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+    from tdm_mbrl.world_model import TransformerWorldModel
 
     store = _read_store(args.data)
     train, val, _ = store.split(seed=args.split_seed)
-    base = TrainConfig.paper() if args.preset == "paper" else TrainConfig()
-    given = {
-        f.name: getattr(args, f.name)
-        for f in dataclasses.fields(TrainConfig)
-        if getattr(args, f.name, None) is not None
-    }
-    cfg = dataclasses.replace(base, **given, checkpoint_dir=str(args.out), log_dir=str(args.out))
-
-    from tdm_mbrl.envs.tasks import KNOWN_ENV_IDS, get_task
-
-    torch.manual_seed(args.seed)
     identity = store.meta["identity"]
-    env_id = identity.get("env_id")
-    # An env without a built-in task (an id registered in another process included) or whose
-    # kwargs change a built-in task's observation has no known reward or termination.
-    known = env_id in KNOWN_ENV_IDS and get_task(env_id, identity.get("env_kwargs")).known_reward
-    heads = {} if known else {"reward": True, "termination": True}
-    dims = {"obs_dim": store.obs_dim, "action_dim": store.action_dim}
-    if args.preset == "paper":  # the paper's architecture too, with any flag given on top
-        steps = int(store.lengths.max())
-        paper = dataclasses.asdict(WorldModelConfig.paper(**dims, episode_steps=steps))
-        # Flags given explicitly win over the paper's values.
-        given_model = {
-            f.name: getattr(args, f.name)
-            for f in dataclasses.fields(WorldModelConfig)
-            if getattr(args, f.name, None) is not None
-        }
-        model_cfg = WorldModelConfig(**(paper | heads | given_model))
-    else:
-        model_cfg = config_from(WorldModelConfig, args, **dims, **heads)
+    model_cfg, cfg = train_configs(
+        args,
+        obs_dim=store.obs_dim,
+        action_dim=store.action_dim,
+        episode_steps=int(store.lengths.max()),
+        known_reward=_known_reward(identity),
+    )
+    torch.manual_seed(cfg.seed)
     model = TransformerWorldModel(model_cfg)
     last = Path(args.out) / "last.pt"
-    if args.resume and last.exists():
+    if cfg.resume and last.exists():
         _check_resumable(last, model)
     model, info = train_or_load(
         model,
@@ -193,7 +242,7 @@ def _train_model(args: argparse.Namespace) -> dict:
         args.out,
         val_data=val,
         split_seed=args.split_seed,
-        env_id=store.meta["identity"].get("env_id"),
+        env_id=identity.get("env_id"),
     )
     history = info["history"] or {}
     return {
@@ -241,6 +290,29 @@ def _evaluate(args: argparse.Namespace) -> None:
     print(json.dumps(out))
 
 
+class _PresetDefaults(argparse.HelpFormatter):
+    """``train --help``: a flag that sets a field of ``WorldModelConfig`` or ``TrainConfig``
+    shows that field's default, read from the dataclass (the one place it is written) only when
+    the help is printed, so parsing stays free of the slow imports."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        from tdm_mbrl.train import TrainConfig
+        from tdm_mbrl.world_model import WorldModelConfig
+
+        text = action.help or ""
+        for cls in (WorldModelConfig, TrainConfig):
+            field = {f.name: f for f in dataclasses.fields(cls)}.get(action.dest)
+            if field is None:
+                continue
+            default = field.default
+            if default is dataclasses.MISSING or default is None:
+                return text
+            if isinstance(default, bool):
+                default = "on" if default else "off"
+            return f"{text} (default: {default}, or the preset's)".lstrip()
+        return text
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m tdm_mbrl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -271,41 +343,71 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=_collect)
 
-    p = sub.add_parser("train", help="train a TransformerWorldModel on a collected dataset")
+    p = sub.add_parser(
+        "train",
+        help="train a TransformerWorldModel on a collected dataset",
+        description="The preset is the base; only the flags given override it.",
+        formatter_class=_PresetDefaults,
+    )
     p.add_argument("--data", type=Path, required=True, help="dataset folder from `collect`")
     p.add_argument("--out", type=Path, required=True, help="checkpoint folder (cache, last.pt)")
     p.add_argument(
         "--preset",
-        choices=["default", "paper"],
-        default="default",
-        help="paper: TransDynaMo's model (interleaved tokens, env-timestep embedding, whole "
-        "trajectories) and training (AdamW lr 0.1 under a linear warmup, 600 steps of 64)",
+        choices=PRESETS,
+        default=None,
+        help="the model and training settings the flags below change (default: default, the "
+        "library's defaults); paper: TransDynaMo's model (interleaved tokens, env-timestep "
+        "embedding, whole trajectories) and training (AdamW lr 0.1 under a linear warmup, "
+        "600 steps of 64)",
     )
-    p.add_argument("--steps", type=int, default=None)
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--lr", type=float, default=None)
-    p.add_argument("--kstep", type=int, default=0, help="k-step open-loop loss length (0: off)")
+    # Every default is None ("not given"): the preset's value stands unless a flag is typed.
+    # The help shows the library's default, read from the dataclasses when it is printed.
+    p.add_argument("--steps", type=int, default=None, help="optimizer steps")
+    p.add_argument("--batch-size", type=int, default=None, help="windows per step")
+    p.add_argument("--lr", type=float, default=None, help="peak learning rate")
+    p.add_argument(
+        "--kstep", type=int, default=None, help="k-step open-loop loss length, 0 for none"
+    )
     p.add_argument(
         "--val-every", type=int, default=None, help="validate and write last.pt every N steps"
     )
-    p.add_argument("--context-length", type=int, default=48)
-    p.add_argument("--n-layer", type=int, default=3)
-    p.add_argument("--n-head", type=int, default=4)
-    p.add_argument("--n-embd", type=int, default=128)
-    p.add_argument("--layout", choices=["step", "interleaved"], default="step")
-    p.add_argument("--pos", choices=["rope", "learned"], default="rope")
+    p.add_argument(
+        "--context-length", type=int, default=None, help="steps of history a prediction sees"
+    )
+    p.add_argument("--n-layer", type=int, default=None, help="transformer blocks")
+    p.add_argument("--n-head", type=int, default=None, help="attention heads")
+    p.add_argument("--n-embd", type=int, default=None, help="embedding width")
+    p.add_argument(
+        "--layout",
+        choices=["step", "interleaved"],
+        default=None,
+        help="step: one token per (x_t, u_t); interleaved: x_t and u_t tokens",
+    )
+    p.add_argument(
+        "--pos",
+        choices=["rope", "learned"],
+        default=None,
+        help="rope: rotary (relative); learned: learned position in the window",
+    )
     p.add_argument(
         "--reward",
-        action="store_true",
-        help="learn the reward too (on by default for envs "
-        "without a built-in task, with --termination)",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="learn the reward too; on, with --termination, for an env without a known reward",
     )
-    p.add_argument("--termination", action="store_true", help="learn the termination too")
-    p.add_argument("--split-seed", type=int, default=0)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default=None)
-    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
-    p.add_argument("--resume", action="store_true", help="continue from --out/last.pt")
+    p.add_argument(
+        "--termination",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="learn the termination too",
+    )
+    p.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test split")
+    p.add_argument("--seed", type=int, default=None, help="seed of the weights and sampling")
+    p.add_argument("--device", default=None, help="torch device (default: the model's)")
+    p.add_argument("--bf16", action="store_true", default=None, help="bfloat16 autocast")
+    p.add_argument(
+        "--resume", action="store_true", default=None, help="continue from --out/last.pt"
+    )
     p.set_defaults(func=_train)
 
     p = sub.add_parser("evaluate", help="open-loop metrics of a checkpoint and the controls")

@@ -3,7 +3,9 @@ with no traceback, no JSON result and no file written or changed."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -12,10 +14,12 @@ from pathlib import Path
 import pytest
 import torch
 
+from tdm_mbrl.__main__ import PRESETS, build_parser, train_configs
 from tdm_mbrl.__main__ import main as cli
 from tdm_mbrl.baselines import MLPDynamics
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import collect, rollout
+from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -225,8 +229,6 @@ def _snapshot(root: Path) -> dict[str, bytes]:
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_user_error_is_one_line_and_exit_2(case, files, tmp_path, capsys):
-    import re
-
     template, pattern = CASES[case]
     new = tmp_path / "new"
     argv = [a.format(new=new, **{k: str(v) for k, v in files.items()}) for a in template]
@@ -277,3 +279,177 @@ def test_user_error_from_the_real_command_line(tmp_path):
         f"error: no episode store at {tmp_path / 'nowhere'}: the folder does not exist"
     ]
     assert not (tmp_path / "out").exists()
+
+
+# --- train --preset: the preset is the base, and only the flags given override it -------------
+
+# Each preset the CLI offers, as the library writes it (the classmethods), for (obs_dim,
+# action_dim, episode_steps). The CLI's own table is not used: these are what it must equal.
+LIBRARY_PRESETS = {
+    "default": lambda o, a, steps: (WorldModelConfig(o, a), TrainConfig()),
+    "paper": lambda o, a, steps: (
+        WorldModelConfig.paper(o, a, episode_steps=steps),
+        TrainConfig.paper(),
+    ),
+}
+HEADS = {"reward": True, "termination": True}  # an env without a known reward learns both
+
+# argv pieces, and the model and training fields they set
+FLAGS = {
+    "no flags": ([], {}, {}),
+    "model and training flags": (
+        ["--layout", "step", "--pos", "rope", "--context-length", "7", "--n-embd", "32"]
+        + ["--reward", "--lr", "0.01", "--steps", "5", "--kstep", "2", "--seed", "3"],
+        {"layout": "step", "pos": "rope", "context_length": 7, "n_embd": 32, "reward": True},
+        {"lr": 0.01, "steps": 5, "kstep": 2, "seed": 3},
+    ),
+    "heads off": (
+        ["--no-reward", "--no-termination", "--bf16"],
+        {"reward": False, "termination": False},
+        {"bf16": True},
+    ),
+}
+
+
+def _train_args(*argv: str):
+    return build_parser().parse_args(["train", "--data", "d", "--out", "o", *argv])
+
+
+def test_the_tests_cover_every_preset_the_cli_offers(capsys):
+    with pytest.raises(SystemExit):
+        cli(["train", "--help"])
+    text = capsys.readouterr().out
+    offered = re.search(r"--preset \{([^}]*)\}", text).group(1).split(",")
+    assert offered == list(PRESETS) and set(LIBRARY_PRESETS) == set(PRESETS)
+    # --help shows the library's defaults, and that a preset may change them
+    assert "(default: 48, or the preset's)" in " ".join(text.split())
+    assert "(default: 3000, or the preset's)" in " ".join(text.split())
+
+
+@pytest.mark.parametrize("known_reward", [True, False], ids=["known reward", "learned reward"])
+@pytest.mark.parametrize("flags", list(FLAGS))
+@pytest.mark.parametrize("preset", [None, *PRESETS], ids=lambda p: f"preset {p}")
+def test_train_configs_are_the_preset_plus_the_given_flags(preset, flags, known_reward):
+    argv, model_flags, train_flags = FLAGS[flags]
+    args = _train_args(*(["--preset", preset] if preset else []), *argv)
+    model, train = train_configs(
+        args, obs_dim=3, action_dim=1, episode_steps=30, known_reward=known_reward
+    )
+    lib_model, lib_train = LIBRARY_PRESETS[preset or "default"](3, 1, 30)
+    heads = {} if known_reward else HEADS
+    assert model == dataclasses.replace(lib_model, **(heads | model_flags))
+    out = {"checkpoint_dir": "o", "log_dir": "o"}
+    assert train == dataclasses.replace(lib_train, **train_flags, **out)
+
+
+def test_paper_preset_is_the_papers_model_and_training():
+    model, train = train_configs(
+        _train_args("--preset", "paper"),
+        obs_dim=3,
+        action_dim=1,
+        episode_steps=200,
+        known_reward=True,
+    )
+    assert (model.layout, model.pos, model.context_length) == ("interleaved", "learned", 200)
+    assert (model.n_layer, model.n_head, model.n_embd, model.dropout) == (3, 4, 128, 0.1)
+    assert (model.reward, model.termination) == (False, False)
+    assert (train.steps, train.batch_size, train.lr, train.warmup_steps) == (600, 64, 0.1, 10_000)
+
+
+@pytest.mark.parametrize("preset", [None, *PRESETS], ids=lambda p: f"preset {p}")
+def test_heads_stay_on_for_an_env_without_a_known_reward(preset):
+    args = _train_args(*(["--preset", preset] if preset else []))
+    model, _ = train_configs(args, obs_dim=4, action_dim=1, episode_steps=5, known_reward=False)
+    assert (model.reward, model.termination) == (True, True)
+    # only a flag typed turns one off
+    args = _train_args(*(["--preset", preset] if preset else []), "--no-termination")
+    model, _ = train_configs(args, obs_dim=4, action_dim=1, episode_steps=5, known_reward=False)
+    assert (model.reward, model.termination) == (True, False)
+
+
+@pytest.fixture(scope="module")
+def pendulum_v5(tmp_path_factory) -> Path:
+    """An InvertedPendulum-v5 store: a GymTask, whose reward and termination are unknown."""
+    path = tmp_path_factory.mktemp("cli_v5") / "store"
+    collect("InvertedPendulum-v5", 3, horizon=5, num_workers=1, progress=False, path=path)
+    return path
+
+
+@pytest.fixture
+def built(monkeypatch) -> list:
+    """What the real ``train`` command hands to training, with the training itself skipped."""
+    import tdm_mbrl.cache
+
+    seen = []
+
+    def fake_train_or_load(model, data, cfg, cache_dir, **kwargs):
+        seen.append((model.config, cfg))
+        return model, {"path": str(cache_dir), "reused": False, "history": {}}
+
+    monkeypatch.setattr(tdm_mbrl.cache, "train_or_load", fake_train_or_load)
+    return seen
+
+
+@pytest.mark.parametrize(
+    "env, argv, expected",
+    [
+        (
+            "Pendulum-v1",
+            ["--preset", "paper"],
+            dict(
+                layout="interleaved",
+                pos="learned",
+                context_length=30,
+                reward=False,
+                termination=False,
+            ),
+        ),
+        (
+            "Pendulum-v1",
+            ["--preset", "paper", "--context-length", "8", "--reward"],
+            dict(
+                layout="interleaved",
+                pos="learned",
+                context_length=8,
+                reward=True,
+                termination=False,
+            ),
+        ),
+        (
+            "InvertedPendulum-v5",
+            ["--preset", "paper"],
+            dict(
+                layout="interleaved", pos="learned", context_length=5, reward=True, termination=True
+            ),
+        ),
+        (
+            "InvertedPendulum-v5",
+            [],
+            dict(layout="step", pos="rope", context_length=48, reward=True, termination=True),
+        ),
+    ],
+    ids=["paper", "paper with flags", "paper, learned reward", "no preset, learned reward"],
+)
+def test_train_command_builds_the_preset(env, argv, expected, files, pendulum_v5, built, tmp_path):
+    data = files["store"] if env == "Pendulum-v1" else pendulum_v5
+    code = cli(["train", "--data", str(data), "--out", str(tmp_path / "out"), *argv])
+    assert code == 0
+    ((model, train),) = built
+    assert {k: getattr(model, k) for k in expected} == expected
+    assert train.steps == (600 if "paper" in argv else TrainConfig().steps)
+
+
+def test_train_paper_preset_end_to_end(files, tmp_path, capsys):
+    """One real (tiny) run: the checkpoint holds the paper's model."""
+    out = tmp_path / "out"
+    argv = ["--preset", "paper", "--steps", "1", "--batch-size", "4", "--n-layer", "1"]
+    argv += ["--n-embd", "16"]
+    assert cli(["train", "--data", str(files["store"]), "--out", str(out), *argv]) == 0
+    result = json.loads(capsys.readouterr().out)
+    cfg = TransformerWorldModel.load(result["checkpoint"]).config
+    assert (cfg.layout, cfg.pos, cfg.context_length, cfg.n_layer) == (
+        "interleaved",
+        "learned",
+        30,
+        1,
+    )
