@@ -3,10 +3,22 @@
 ``torchrun --nproc-per-node N -m tdm_mbrl train ...`` starts N processes with ``RANK``,
 ``WORLD_SIZE``, ``LOCAL_RANK`` and ``MASTER_ADDR``/``MASTER_PORT`` in their environment.
 :func:`init_from_env` joins them in one process group (gloo on CPU, nccl on CUDA), and
-:func:`~tdm_mbrl.train.train_world_model` then trains with ``DistributedDataParallel``: every
-rank draws the same global batch of window positions from the shared episode store and reads
-only its own share of it, so N ranks take the same steps as one process with the same global
-batch. Rank 0 alone logs and writes checkpoints, in the ordinary single-model format.
+:func:`~tdm_mbrl.train.train_world_model` then trains with ``DistributedDataParallel``. The
+batch size is the global batch: every rank draws the same global batch from the same
+generator state and keeps its own contiguous share (rank r of W: windows r*B/W to
+(r+1)*B/W). From an episode store a rank reads only its share's windows; from a TorchRL
+replay buffer every rank's sampler draws the same steps (driven by the training generator,
+not the global RNG) and the rank keeps its share. Either way the ranks' windows together are
+the one-process batch of that step, and DDP averages the ranks' gradients.
+
+That makes N ranks take exactly the steps of one process (up to floating-point summation
+order) when no step of a window is masked and the model has no dropout: every rank's loss is
+then a mean over the same number of steps, so the average of the ranks' means is the global
+mean. With padded windows (episodes shorter than the window, or False entries in the mask)
+it is only close: a rank's loss is the mean over its own real steps, the ranks hold different
+numbers of them, and the mean of per-rank means is not the mean over all real steps of the
+batch. Dropout, too, is drawn per rank. Rank 0 alone logs and writes checkpoints, in the
+ordinary single-model format.
 
 Example (one process, no ``torchrun``: nothing to join)::
 

@@ -1,10 +1,17 @@
 """Training loop for world models on an episode store or a TorchRL replay buffer: AdamW,
-warmup + cosine decay, validation, resumable checkpoints in the one checkpoint format."""
+warmup + cosine decay, validation, resumable checkpoints in the one checkpoint format.
+
+Under ``torchrun`` the loop is data-parallel (:mod:`tdm_mbrl.distributed`): on both data paths
+every rank draws the same global batch and keeps its own contiguous share of it, so the union
+of the ranks' windows is the one-process batch of that step. Where that makes a step equal to
+the one-process step, and where only close, is said in :func:`train_world_model`.
+"""
 
 from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -147,6 +154,10 @@ class _Windows:
     def sample(
         self, batch_size: int, generator: torch.Generator, shard: tuple[int, int] | None = None
     ) -> TensorDictBase:
+        """``batch_size`` windows ``[B, L]`` drawn with ``generator``; with ``shard=(rank,
+        world)`` the same ``batch_size`` windows are drawn and only this rank's contiguous
+        ``batch_size // world`` of them are returned (rank r takes windows r*B/W to
+        (r+1)*B/W), so the ranks together hold the batch that one process draws."""
         if isinstance(self.data, EpisodeStore):
             return self.data.sample_windows(
                 batch_size,
@@ -156,9 +167,51 @@ class _Windows:
                 keys=self.keys,
                 shard=shard,
             )
-        # The buffer's own sampler draws (its batch size, in steps); windows follow. Under
-        # DDP each rank's buffer samples on its own.
-        return self.data.sample().reshape(-1, self.length)
+        part = slice(None) if shard is None else _share(batch_size, *shard)
+        steps = _draw(self.data, batch_size * self.length, generator)
+        if steps.numel() != batch_size * self.length:
+            raise ValueError(
+                f"the ReplayBuffer gave {steps.numel()} steps for {batch_size} windows of "
+                f"{self.length}: its SliceSampler must return whole windows "
+                "(strict_length=True, or pad_output=True)"
+            )
+        # Every rank reads the whole global batch from storage (buffer.sample does, and the
+        # SliceSampler reads it too for its info); only its share goes on to the model.
+        return steps.reshape(batch_size, self.length)[part]
+
+
+def _share(batch_size: int, rank: int, world: int) -> slice:
+    """Rank ``rank``'s contiguous share of a global batch of ``batch_size`` windows, the split
+    :meth:`EpisodeStore.sample_windows` makes with ``shard``."""
+    if batch_size % world or not 0 <= rank < world:
+        raise ValueError(f"batch_size {batch_size} does not split into {world} shards")
+    return slice(rank * batch_size // world, (rank + 1) * batch_size // world)
+
+
+def _draw(buffer: Any, steps: int, generator: torch.Generator) -> TensorDictBase:
+    """``steps`` steps from a TorchRL replay buffer (``buffer.sample(steps)``, with its sampler,
+    storage, collate and transforms), its randomness taken from ``generator``.
+
+    TorchRL's ``set_rng`` hands the buffer a generator seeded from ``generator`` for this one
+    draw, on the storage's device (the SliceSampler draws where its storage lives), and the
+    buffer's own generator is put back afterwards. So the draw depends only on ``generator``:
+    identical on every rank that holds the same generator state, unaffected by other users of
+    the global RNG (dropout), and resumed with ``generator``'s saved state. The buffer's own
+    batch size is not used: the caller says how many steps it draws.
+    """
+    device = getattr(buffer.storage, "device", None)
+    device = device if isinstance(device, torch.device) else torch.device("cpu")
+    seed = int(torch.randint(2**62, (), generator=generator))
+    own = getattr(buffer, "_rng", None)  # TorchRL has set_rng but no public getter
+    buffer.set_rng(torch.Generator(device).manual_seed(seed))
+    try:
+        with warnings.catch_warnings():
+            # TorchRL warns once when the size asked differs from the buffer's own batch
+            # size; here the loop sets it on purpose (training and validation batches).
+            warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
+            return buffer.sample(steps)
+    finally:
+        buffer.set_rng(own)
 
 
 #: TrainConfig fields a resumed run may change: the step budget (to train on) and where and
@@ -193,7 +246,11 @@ def train_world_model(
             ``configure_optimizers`` (the transformer, the MLP baseline).
         data: an :class:`~tdm_mbrl.data.EpisodeStore` (or a view of one, e.g. the training
             split), or a TorchRL ``ReplayBuffer`` with a ``SliceSampler(slice_len=window)``
-            whose batch size is ``batch_size * window`` steps.
+            that returns whole windows (``strict_length=True``). Each step draws
+            ``batch_size * window`` steps from it (``buffer.sample(n)``: its sampler,
+            storage, collate and transforms; its own batch size is not used), the sampler's
+            randomness coming from the training generator (seeded by ``cfg.seed``, saved in
+            checkpoints) rather than the buffer's own generator.
         cfg: the :class:`TrainConfig`.
         val_data: held-out episodes (a store or view). Default: for a store, ``val_fraction``
             of its episodes are held out; for a replay buffer, validation windows are drawn
@@ -210,11 +267,30 @@ def train_world_model(
 
     Under ``torchrun`` (``WORLD_SIZE`` > 1; the process group is joined here with
     :func:`tdm_mbrl.distributed.init_from_env` unless the caller did) the loss is wrapped in
-    ``DistributedDataParallel``. ``batch_size`` is the global batch: every
-    rank draws the same window positions from the store and reads its own
-    ``batch_size / world_size`` of them, so N ranks take the steps of one process (exactly
-    where windows are unpadded; a rank's loss is the mean over its own real steps). Rank 0
-    alone shows progress, logs and writes checkpoints; every rank returns the same weights.
+    ``DistributedDataParallel``. ``batch_size`` is the global batch, and it must split evenly
+    over the W ranks. Every rank draws the same global batch from the same generator state and
+    keeps its own contiguous ``batch_size / W`` windows (rank r: windows r*B/W to
+    (r+1)*B/W), so the ranks' windows together are the one-process batch of that step: from a
+    store, every rank draws the same window positions and reads only its own; from a replay
+    buffer, every rank's sampler draws the same ``batch_size * window`` steps (the training
+    generator, not the global RNG, drives it) and the rank keeps its share. DDP then averages
+    the ranks' gradients, and the logged loss is the average of the ranks' losses.
+
+    - Exact (the one-process run, up to floating-point summation order): when no step of a
+      window is masked (store episodes at least ``window`` steps long; a SliceSampler with
+      ``strict_length=True`` and no mask entry in the data) and the model has no dropout.
+      Then every rank's loss is a mean over the same number of steps, B/W windows times L, so
+      the average of the ranks' means is the global mean and the averaged gradient is the
+      one-process gradient.
+    - Close, not equal: with padded windows (store episodes shorter than ``window``, or a
+      ``("collector", "mask")`` with False entries) a rank's loss is the mean over its own
+      ``n_r`` real steps, and ``n_r`` differs between ranks: the average of the ranks'
+      means weighs a real step by ``1 / (W n_r)`` where the global mean weighs it by
+      ``1 / sum(n_r)``. With dropout each rank draws masks for its own windows, so they are
+      not the masks one process draws for the whole batch.
+
+    Rank 0 alone shows progress, logs and writes checkpoints; every rank returns the same
+    weights.
     """
     cfg = cfg or TrainConfig()
     check_loss(cfg.loss)

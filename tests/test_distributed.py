@@ -1,5 +1,6 @@
-"""Data-parallel training: 2 gloo ranks take the same steps as one process with the same
-global batch, hold identical weights, save the ordinary checkpoint and resume."""
+"""Data-parallel training: 2 gloo ranks, from an episode store or from a TorchRL replay
+buffer, split one global batch between them, take the same steps as one process with that
+batch, hold identical weights, save the ordinary checkpoint and resume."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.data import EpisodeStore, fit_normalizer
 from tdm_mbrl.envs import collect
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
@@ -40,7 +41,38 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _rank_main(rank: int, world: int, port: int, store: str, out: str, runs: list) -> None:
+def _train(store: str, source: str, **overrides) -> tuple[TransformerWorldModel, dict, list]:
+    """Train :func:`tiny_model` for ``CFG`` (with ``overrides``) on the store at ``store`` or on
+    a TorchRL replay buffer over it. Also returns, for every training step, the first
+    observation of each window the model was fed, in batch order: which windows it trained on."""
+    store_data = EpisodeStore.open(store)
+    model = tiny_model()
+    cfg = dataclasses.replace(CFG, **overrides)
+    if source == "store":
+        data, val_data = store_data, store_data
+    else:  # validation windows come from the buffer too
+        model.normalizer.load_state_dict(fit_normalizer(store_data).state_dict())
+        cfg = dataclasses.replace(cfg, fit_normalizer=False)
+        # 20-step episodes and strict 8-step slices; its own batch size is not the one drawn.
+        data = store_data.replay_buffer(slice_len=8, batch_size=64, strict_length=True)
+        val_data = None
+    windows = []
+    predict = model.predict_delta
+
+    def recording(obs, *args, **kwargs):
+        if torch.is_grad_enabled():  # a training step, not validation
+            windows.append(obs[:, 0].detach().clone())
+        return predict(obs, *args, **kwargs)
+
+    model.predict_delta = recording
+    history = train_world_model(model, data, cfg, val_data=val_data)
+    del model.predict_delta
+    return model, history, windows
+
+
+def _rank_main(
+    rank: int, world: int, port: int, store: str, source: str, out: str, runs: list
+) -> None:
     os.environ.update(
         RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
     )
@@ -49,12 +81,10 @@ def _rank_main(rank: int, world: int, port: int, store: str, out: str, runs: lis
     torch.set_num_threads(1)
     assert distributed.init_from_env(backend="gloo")
     try:
-        data = EpisodeStore.open(store)
         for i, overrides in enumerate(runs):
-            model = tiny_model()
-            cfg = dataclasses.replace(CFG, **overrides)
-            history = train_world_model(model, data, cfg, val_data=data)
+            model, history, windows = _train(store, source, **overrides)
             torch.save(model.state_dict(), Path(out) / f"run{i}_rank{rank}.pt")
+            torch.save(windows, Path(out) / f"run{i}_rank{rank}_windows.pt")
             (Path(out) / f"run{i}_rank{rank}.json").write_text(json.dumps(history["train_loss"]))
     finally:
         distributed.cleanup()
@@ -68,20 +98,26 @@ def store_path(tmp_path_factory) -> Path:
     return path
 
 
-def test_two_gloo_ranks_equal_one_process_and_resume(store_path, tmp_path):
+@pytest.mark.parametrize("source", ["store", "replay_buffer"])
+def test_two_gloo_ranks_equal_one_process_and_resume(store_path, tmp_path, source):
     ckpt = tmp_path / "ckpt"
     runs = [
         {},  # uninterrupted, 6 steps
         {"steps": 3, "checkpoint_dir": str(ckpt)},  # "killed" after its checkpoint at step 3
         {"checkpoint_dir": str(ckpt), "resume": True},  # resumed to step 6
     ]
-    args = (2, _free_port(), str(store_path), str(tmp_path), runs)
+    args = (2, _free_port(), str(store_path), source, str(tmp_path), runs)
     mp.start_processes(_rank_main, args=args, nprocs=2, start_method="spawn", join=True)
 
     torch.set_num_threads(1)
-    single = tiny_model()
-    data = EpisodeStore.open(store_path)
-    single_loss = train_world_model(single, data, CFG, val_data=data)
+    single, single_loss, single_windows = _train(str(store_path), source)
+    # Each step the ranks trained on disjoint halves of the global batch, rank 0 on the first:
+    # together, in rank order, exactly the windows the one process trained on.
+    shares = [torch.load(tmp_path / f"run0_rank{r}_windows.pt") for r in range(2)]
+    assert len(shares[0]) == len(shares[1]) == len(single_windows) == CFG.steps
+    for step, (a, b, whole) in enumerate(zip(*shares, single_windows, strict=True)):
+        assert len(a) == len(b) == CFG.batch_size // 2, f"step {step}: {len(a)}, {len(b)} windows"
+        assert torch.equal(torch.cat([a, b]), whole), f"step {step}: not the one-process batch"
     ranks = [torch.load(tmp_path / f"run0_rank{r}.pt", weights_only=True) for r in range(2)]
     for name, value in single.state_dict().items():
         assert torch.equal(ranks[0][name], ranks[1][name]), name  # ranks hold one model
@@ -137,7 +173,7 @@ def test_torchrun_cli_trains_with_two_ranks(store_path, tmp_path):
 LIBRARY_SCRIPT = """
 import sys, torch
 from tdm_mbrl import distributed
-from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.data import EpisodeStore, fit_normalizer
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
