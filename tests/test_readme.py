@@ -1,0 +1,50 @@
+"""README.md: short, and its quick start runs as written."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+MAX_LINES = 250
+
+
+def python_blocks(text: str) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", text, flags=re.S)
+
+
+def quick_start() -> str:
+    section = README.split("## Quick start", 1)[1].split("\n## ", 1)[0]
+    (block,) = python_blocks(section)
+    return block
+
+
+def test_readme_is_short():
+    assert len(README.splitlines()) <= MAX_LINES
+
+
+def test_quick_start_runs_and_reruns_from_the_cache(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one thread: the test machine may be shared
+    try:
+        outputs = []
+        for _ in range(2):
+            out = io.StringIO()
+            with contextlib.redirect_stdout(out):
+                exec(compile(quick_start(), "README.md", "exec"), {"__name__": "__main__"})
+            outputs.append(out.getvalue())
+    finally:
+        torch.set_num_threads(threads)
+    assert outputs[0].startswith("trained") and outputs[1].startswith("loaded"), outputs
+    assert outputs[0].splitlines()[-1] == outputs[1].splitlines()[-1]  # the same returns
+
+
+def test_api_block_imports():
+    blocks = python_blocks(README.split("## The API in a page", 1)[1].split("\n## ", 1)[0])
+    exec(compile(blocks[0], "README.md", "exec"), {})

@@ -1,0 +1,100 @@
+"""benchmarks/report.py: the generated pages are up to date, and its rules hold."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def report():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("report", ROOT / "benchmarks" / "report.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["report"] = module  # dataclasses resolve their module's annotations through it
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_pages_are_up_to_date(report):
+    stale = report.out_of_date(report.render_pages())
+    assert stale is None, f"{stale} is out of date: run python benchmarks/report.py"
+
+
+def test_check_names_the_page_out_of_date(report, tmp_path, monkeypatch, capsys):
+    pages = report.render_pages()
+    for rel, text in pages.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    assert report.out_of_date(pages, tmp_path) is None
+    (tmp_path / "docs" / "results.md").write_text(pages["docs/results.md"] + "edited\n")
+    assert report.out_of_date(pages, tmp_path) == "docs/results.md"
+
+    monkeypatch.setattr(report, "out_of_date", lambda pages: "docs/results.md")
+    assert report.main(["--check"]) == 1
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1 and out[0].startswith("docs/results.md is out of date")
+
+
+def test_every_result_json_is_rendered(report):
+    pages = report.render_pages()
+    text = "\n".join(pages[rel] for rel in report.DOCS.values())
+    for rel in report.result_files():
+        assert f"{report.RESULTS}/{rel}" in text or f"`{rel}`" in text, rel
+
+
+def test_sections_measure_files_that_exist(report):
+    for section in report.SECTIONS:
+        for path in section.measures:
+            assert (ROOT / path).exists(), f"{section.title}: {path}"
+
+
+def test_staleness_rules(report):
+    assert report.freshness(None, ("envs/",)) == (False, "no recorded code version")
+    fresh, why = report.freshness("0123456789ab-dirty", ("envs/",))
+    assert fresh is False and "-dirty" in why
+    fresh, why = report.freshness("tdm-mbrl 0.1.0", ("envs/",))
+    assert fresh is None and "names no commit" in why
+    assert report.code_version({"provenance": {"code_version": "abc"}}) == "abc"
+    assert report.code_version({"code_version": "def"}) == "def"
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    if head.returncode != 0:
+        pytest.skip("no git checkout")
+    fresh, why = report.freshness(head.stdout.strip()[:12], ("envs/",))
+    assert fresh is True, why
+
+
+def test_claim_wording(report):
+    assert "not distinguishable" in report.verdict(-0.2, 7.7)
+    assert "excludes 0" in report.verdict(0.1, 2.0)
+    assert "within 2 % of exact" in report.ratio_claim(0.99)
+    assert "within 2 %" not in report.ratio_claim(0.97)
+    # A single value inside an interval is not distinguishable from it.
+    assert "inside" in report.in_interval(5139.0, 5254.0, 3129.0)
+    assert report.in_interval(1.0, 5.0, None) == "no interval (one seed)"
+
+
+def test_unknown_family_is_shown_as_key_values(report):
+    page = report.Page("docs/results.md", set())
+    lines = report.render_generic(
+        {"new/thing.json": {"benchmark": "nope", "a": 1.23456, "b": {"c": [1, 2]}}}, page
+    )
+    text = "\n".join(lines)
+    assert "`a` | 1.23" in text and "`b.c` | 1, 2" in text and "not recorded" in text
+
+
+def test_check_runs_without_torch():
+    code = (
+        "import runpy, sys; sys.argv = ['report.py', '--check']\n"
+        "try:\n    runpy.run_path('benchmarks/report.py', run_name='__main__')\n"
+        "except SystemExit:\n    pass\n"
+        "assert 'torch' not in sys.modules, 'report.py imported torch'\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr
