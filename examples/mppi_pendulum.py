@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,8 +27,10 @@ from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, colle
 from tdm_mbrl.args import config_from, parse_args, parse_seeds
 from tdm_mbrl.controllers import MPPI, CasadiPendulumMPC, RandomPolicy, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
+from tdm_mbrl.data import write_json
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
 from tdm_mbrl.evaluate import paired_difference
+from tdm_mbrl.provenance import provenance
 
 ENV_ID = "Pendulum-v1"
 
@@ -246,9 +247,14 @@ def main(args: Args) -> dict:
         "model": {"params": model.num_params(), "reused": info["reused"]},
         "controllers": summary,
         "paired_learned_minus_exact": paired,
+        "provenance": provenance(
+            {"args": args, "model": model.config, "train": train_cfg, "planner": planner},
+            device=args.device,
+            quick=args.quick,
+        ),
     }
     path = out / "results.json"
-    path.write_text(json.dumps(report, indent=1))
+    write_json(path, report)
     print(f"results: {path.resolve()}\nfigures: {figures.resolve()}")
     return report
 

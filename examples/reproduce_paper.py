@@ -36,6 +36,7 @@ from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
 from tdm_mbrl.data import EpisodeStore, code_version, json_safe, write_json
 from tdm_mbrl.envs import ModelBasedEnv, collect, get_task
 from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, mean_ci95, median_trajectory
+from tdm_mbrl.provenance import provenance
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -323,6 +324,9 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         figures += cl_figs
     report["seconds"] = seconds
     report["figures"] = [str(p) for p in figures]
+    report["provenance"] = provenance(
+        {"args": args, "system": s}, device=args.device, quick=args.tiny
+    )  # per system: the systems of one results.json may come from different runs
     return report
 
 
