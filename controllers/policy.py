@@ -155,9 +155,13 @@ class PlanningPolicy(_ActionPolicy):
     ``env.observe(state, last_action, observation)``), maximizes the sum of imagined rewards
     ``env.imagine(state, actions)[("next", "reward")]`` over ``(K, N, H, A)`` candidate
     sequences, ``N`` for each of the ``K`` envs it controls, in one batched pass, and returns
-    the first action of each env's plan. Every env has its own warm start and its own seeded
-    generator, so env ``k`` of a batched run gets exactly the actions of a run on that env
-    alone with the same seed (up to float rounding). On a discrete task the optimizer searches
+    the first action of each env's plan. Where the env's model samples (PETS's ensemble with
+    trajectory sampling, ``env.particles``), a candidate's score is the mean of that sum over
+    its particles. Every env has its own warm start and its own seeded generators, the
+    optimizer's for the candidates and the policy's for the model's noise (seeded from the
+    same per-env seed, on a stream of its own), so env ``k`` of a batched run gets exactly
+    the actions of a run on that env alone with the same seed (up to float rounding), and
+    the global torch seed changes nothing. On a discrete task the optimizer searches
     the continuous relaxation ``[0, 1]^A`` and every candidate step is scored as the one-hot
     of its argmax. Use :class:`MPPI` or :class:`CEM` rather than this class directly.
 
@@ -198,6 +202,9 @@ class PlanningPolicy(_ActionPolicy):
         self._last_action: Tensor | None = None
         self._fresh: Tensor | None = None  # (K,) envs whose episode restarts at the next call
         self.last_plan: Tensor | None = None
+        # One generator per env for the model's sampling noise, and the seed of each env.
+        self._noise_generators: list[torch.Generator] = []
+        self._noise_seeds: list[int] = []
 
     @property
     def seed(self) -> int:
@@ -218,32 +225,58 @@ class PlanningPolicy(_ActionPolicy):
 
     def _start(self, num_envs: int, seeds: list[int]) -> None:
         self.optimizer.resize(num_envs, seeds=seeds)
+        self._seed_noise(seeds)
+
+    def _seed_noise(self, seeds: list[int]) -> None:
+        """One fresh model-noise generator per env, from the envs' planner seeds."""
+        self._noise_seeds = [noise_seed(s) for s in seeds]
+        self._noise_generators = [
+            torch.Generator(device=self._device).manual_seed(s) for s in self._noise_seeds
+        ]
 
     def _reset_envs(self, mask: Tensor) -> None:
         self.optimizer.reset(envs=mask)
+        for k in mask.nonzero().flatten().tolist():
+            self._noise_generators[k].manual_seed(self._noise_seeds[k])
         self._fresh = mask if self._fresh is None else self._fresh | mask
 
     def settings(self) -> dict[str, Any]:
         """The optimizer's settings, for reports and benchmark JSON."""
         return self.optimizer.settings()
 
-    def objective(self, state: TensorDictBase, actions: Tensor) -> Tensor:
+    def objective(
+        self,
+        state: TensorDictBase,
+        actions: Tensor,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
+    ) -> Tensor:
         """Imagined return of each candidate from ``state``: ``(N, H, A)`` candidates from a
         state of batch ``[]``, ``[1]`` or ``[N]`` give ``(N,)``; ``(K, N, H, A)`` from a state
-        of batch ``[K]`` give ``(K, N)``."""
+        of batch ``[K]`` give ``(K, N)``.
+
+        Where the env's model samples, the return is the mean over the candidate's
+        :attr:`~tdm_mbrl.envs.ModelBasedEnv.particles` of each particle's own return, the
+        model's noise drawn from ``generator`` (see :meth:`ModelBasedEnv.imagine`; :meth:`plan`
+        passes the policy's per-env generators)."""
         # The env makes termination absorbing (later steps earn task.terminal_reward) and scores
-        # non-finite predictions -inf, so the plain sum is the imagined return.
+        # non-finite predictions -inf, so the plain sum is the imagined return of a trajectory.
         # Discrete tasks: relaxed candidates are scored by the one-hot action they stand for, so
         # the model only ever sees the one-hots it was trained on.
-        actions = self._postprocess(actions)
-        reward = self.env.imagine(state, actions).get(("next", "reward"))  # (..., H, 1)
-        return reward.sum(dim=(-2, -1))
+        imagined = self.env.imagine(state, self._postprocess(actions), generator=generator)
+        returns = imagined.get(("next", "reward")).sum(dim=(-2, -1))  # (*lead) or (*lead, P)
+        # One score per candidate: the mean over its particles (a deterministic model has one).
+        return returns.reshape(*actions.shape[:-2], -1).mean(dim=-1)
 
     @torch.no_grad()
     def plan(self, state: TensorDictBase) -> Tensor:
         """Optimize from a model-based-env state of batch ``[K]`` and return the ``(K, H, A)``
-        plans (the optimizer must have ``batch_size == K``)."""
-        return self.optimizer.optimize(lambda actions: self.objective(state, actions))
+        plans (the optimizer must have ``batch_size == K``); the model's noise, if it samples,
+        comes from env ``k``'s generator."""
+        k = state.batch_size[0] if state.batch_dims else 1
+        if len(self._noise_generators) != k:  # planned without act(): the policy's seed
+            self._seed_noise([self.seed] * k)
+        generators = self._noise_generators
+        return self.optimizer.optimize(lambda actions: self.objective(state, actions, generators))
 
     def _update_state(self, obs: Tensor) -> TensorDictBase:
         def fresh() -> TensorDictBase:  # the state of episodes starting at obs
@@ -319,6 +352,18 @@ class RandomPolicy(_ActionPolicy):
 
     def _act(self, obs: Tensor) -> Tensor:
         return torch.stack([self._draw(g) for g in self._generators])  # (K, A)
+
+
+def noise_seed(seed: int) -> int:
+    """The seed of an env's model-noise generator, derived from its planner seed: a stream of
+    its own, unrelated to the optimizer's (seeded with ``seed`` itself).
+
+    Example:
+        >>> noise_seed(0) == noise_seed(0) != noise_seed(1)
+        True
+    """
+    sequence = np.random.SeedSequence(entropy=int(seed) % 2**64, spawn_key=(1,))
+    return int(sequence.generate_state(1, np.uint64)[0])
 
 
 def make_planner(kind: str, env: ModelBasedEnv, **settings: Any) -> PlanningPolicy:

@@ -413,8 +413,23 @@ class ModelBasedEnv(ModelBasedEnvBase):
         hist = [h.to(self.device) for h in hist]
         return self._state(obs[..., -1, :].to(self.device), tuple(hist), torch.Size(batch))
 
+    @property
+    def particles(self) -> int | None:
+        """``P``, the particles :meth:`imagine` rolls every candidate out with, where the model
+        samples its rollouts (a model whose ``samples`` is True, such as
+        :class:`~tdm_mbrl.baselines.ProbabilisticEnsemble` with ``propagation="ts"``, and
+        which provides ``particles`` and ``imagine_particles``); None where rollouts are
+        deterministic (one trajectory per candidate)."""
+        model = self.model
+        return int(model.particles) if getattr(model, "samples", False) else None
+
     @torch.no_grad()
-    def imagine(self, state: TensorDictBase, actions: Tensor) -> TensorDict:
+    def imagine(
+        self,
+        state: TensorDictBase,
+        actions: Tensor,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
+    ) -> TensorDict:
         """Roll candidate action sequences ``H`` steps from ``state`` with ``model.imagine``.
 
         Args:
@@ -422,12 +437,20 @@ class ModelBasedEnv(ModelBasedEnvBase):
                 all candidates) or ``[N]``; with ``(B, N, H, A)`` actions, batch ``[B]``: ``N``
                 candidates for each of ``B`` envs, planned in one pass.
             actions: the candidates u_t..u_{t+H-1}, ``(N, H, A)`` or ``(B, N, H, A)``.
+            generator: the noise of a model that samples (see :attr:`particles`): one
+                generator per env of the state (a sequence of ``B``, env ``b``'s particles drawn
+                from generator ``b``: a planner's per-env generators), one for all, or None
+                (the global torch RNG). Deterministic models ignore it.
         Returns:
             TensorDict ``[N, H]`` (or ``[B, N, H]``) with ``"observation"``, ``"action"``, and
             ``("next", ...)`` ``"observation"`` ``(..., O)``, ``"reward"``, ``"terminated"``,
             ``"done"`` ``(..., 1)``. Termination is absorbing: from the first terminated step
             on, ``terminated`` stays True and every later step earns ``task.terminal_reward``
             (0 for Acrobot, as in TorchRL's planners which zero rewards after ``done``).
+            Where the model samples, every candidate is rolled out by its :attr:`particles`
+            ``P`` and the TensorDict has a particle dimension before the horizon,
+            ``[N, P, H]`` (or ``[B, N, P, H]``): every particle's own trajectory, rewards and
+            termination.
         """
         actions = torch.as_tensor(actions, device=self.device, dtype=torch.float32)
         a = self.task.action_dim
@@ -453,11 +476,20 @@ class ModelBasedEnv(ModelBasedEnvBase):
         window_obs, window_act, window_mask = self._window(obs, None, hist_obs, hist_act, mask)
         obs_hist, mask_hist = window_obs[:, -w:], window_mask[:, -w:]  # (B, w, O), (B, w)
         act_hist = window_act[:, self.context_length - w :]  # (B, w-1, A)
-        next_obs = self.model.imagine(obs_hist, act_hist, actions, mask_hist)  # (*lead, H, O)
-        # x_t for every candidate: (B, 1, 1, O) -> (B, N, 1, O), or (1 or N, 1, O) -> (N, 1, O)
-        start = obs[:, None, None] if actions.ndim == 4 else obs[:, None]
-        prev_obs = torch.cat([start.expand(*lead, 1, -1), next_obs[..., :-1, :]], dim=-2)
-        reward, terminated = self._score(prev_obs, actions, next_obs)  # (*lead, H)
+        particles = self.particles
+        if particles is None:
+            next_obs = self.model.imagine(obs_hist, act_hist, actions, mask_hist)  # (*lead, H, O)
+        else:  # (*lead, P, H, O): every particle's own trajectory
+            next_obs = self.model.imagine_particles(
+                obs_hist, act_hist, actions, mask_hist, generator=generator
+            )
+            actions = actions.unsqueeze(-3).expand(*lead, particles, h, a)
+        rows = next_obs.shape[:-2]  # (*lead) or (*lead, P)
+        # x_t for every candidate (and particle): (B, 1, .., 1, O), with B == 1 or B == N for
+        # (N, H, A) candidates, broadcast to (*rows, 1, O)
+        start = obs.reshape(obs.shape[0], *[1] * len(rows), -1).expand(*rows, 1, -1)
+        prev_obs = torch.cat([start, next_obs[..., :-1, :]], dim=-2)
+        reward, terminated = self._score(prev_obs, actions, next_obs)  # (*rows, H)
         steps_done = terminated.to(torch.int64).cumsum(dim=-1)
         reward = torch.where(
             steps_done > terminated.to(torch.int64), self.task.terminal_reward, reward
@@ -474,7 +506,7 @@ class ModelBasedEnv(ModelBasedEnvBase):
                     "done": terminated.clone(),
                 },
             },
-            batch_size=[*lead, h],
+            batch_size=[*rows, h],
             device=self.device,
         )
 

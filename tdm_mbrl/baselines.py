@@ -11,6 +11,7 @@ has the same trainable interface as the transformer (``predict_delta``, ``normal
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -218,10 +219,23 @@ class GaussianMLPDynamics(MLPDynamics):
         """The mean of the predicted normalized delta, ``(B, T, O)``."""
         return self.predict_delta_dist(obs, action, mask)[0]
 
-    def sample_next(self, obs: Tensor, action: Tensor, generator: torch.Generator | None = None):
-        """A draw of x_{t+1} from the predicted Gaussian, same shape as ``obs``."""
+    def sample_next(
+        self,
+        obs: Tensor,
+        action: Tensor,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+    ) -> Tensor:
+        """A draw of x_{t+1} from the predicted Gaussian, same shape as ``obs``.
+
+        ``noise`` is the standard normal draw itself (same shape as ``obs``); without it one is
+        drawn from ``generator`` (default: the global torch RNG).
+        """
         mean, logvar = self.predict_delta_dist(obs, action)
-        noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        if noise is None:
+            noise = torch.randn(
+                mean.shape, generator=generator, device=mean.device, dtype=mean.dtype
+            )
         return obs + self.normalizer.denorm_delta(mean + (0.5 * logvar).exp() * noise)
 
     def var_bounds_penalty(self) -> Tensor:
@@ -329,12 +343,16 @@ class ProbabilisticEnsemble(MLPEnsemble):
     :class:`GaussianMLPDynamics` members trained on the Gaussian negative log-likelihood,
     rolled out with trajectory sampling.
 
-    Propagation (``propagation``) decides what :meth:`imagine` returns:
+    Propagation (``propagation``) decides how the model rolls candidates out:
 
-    - ``"ts"`` (planning): TS-infinity. Candidate ``n`` is a particle bound to member
-      ``n % members`` for the whole horizon, and each step is a draw from that member's
-      Gaussian. A planner's candidates are its particles: MPPI's and CEM's weighted averages
-      over candidates average over members and noise too.
+    - ``"ts"`` (planning): TS-infinity, PETS's estimator. :meth:`imagine_particles` rolls
+      every candidate out with ``particles`` particles (P, PETS's and mbrl-lib's 20); particle
+      ``p`` is bound to member ``p % members`` for the whole horizon and each of its steps is a
+      draw from that member's Gaussian. :class:`~tdm_mbrl.envs.ModelBasedEnv` scores each
+      particle's own trajectory and the planners rank a candidate by the mean return of its
+      particles (the model :attr:`samples`). The noise comes from the generator(s) it is
+      given, the planner's one per env. :meth:`imagine` itself gives one particle per row,
+      row ``n`` on member ``n % members``, with noise from the global torch RNG.
     - ``"mean"`` (open-loop accuracy): every member rolls out its own mean prediction and
       the rollouts are averaged, an estimate of the expected state free of sampling noise.
 
@@ -342,10 +360,14 @@ class ProbabilisticEnsemble(MLPEnsemble):
 
     Example:
         >>> import torch
-        >>> ens = ProbabilisticEnsemble(members=2, obs_dim=3, action_dim=1, hidden=16, layers=1)
-        >>> ens.propagation = "ts"
+        >>> ens = ProbabilisticEnsemble(members=2, obs_dim=3, action_dim=1, hidden=16, layers=1,
+        ...                             propagation="ts", particles=4)
         >>> ens.imagine(torch.zeros(1, 1, 3), torch.zeros(1, 0, 1), torch.zeros(6, 5, 1)).shape
         torch.Size([6, 5, 3])
+        >>> g = torch.Generator().manual_seed(0)
+        >>> ens.imagine_particles(torch.zeros(1, 1, 3), torch.zeros(1, 0, 1),
+        ...                       torch.zeros(6, 5, 1), generator=g).shape  # (N, P, H, O)
+        torch.Size([6, 4, 5, 3])
     """
 
     member_class = GaussianMLPDynamics
@@ -360,9 +382,13 @@ class ProbabilisticEnsemble(MLPEnsemble):
         layers: int = 4,
         normalizer: Normalizer | None = None,
         propagation: str = "mean",
+        particles: int = 20,
     ) -> None:
         super().__init__(members, obs_dim, action_dim, hidden, layers, normalizer)
         self.propagation = propagation
+        if isinstance(particles, bool) or int(particles) != particles or particles < 1:
+            raise ValueError(f"particles must be an integer >= 1, got {particles!r}")
+        self.particles = int(particles)  # per candidate, with propagation "ts"
 
     @property
     def propagation(self) -> str:
@@ -374,8 +400,19 @@ class ProbabilisticEnsemble(MLPEnsemble):
             raise ValueError(f"propagation must be one of {self.PROPAGATIONS}, got {value!r}")
         self._propagation = value
 
+    @property
+    def samples(self) -> bool:
+        """True when planning samples particles (``propagation == "ts"``): a
+        :class:`~tdm_mbrl.envs.ModelBasedEnv` then rolls candidates out with
+        :meth:`imagine_particles`."""
+        return self.propagation == "ts"
+
     def config_dict(self) -> dict[str, Any]:
-        return super().config_dict() | {"propagation": self.propagation}
+        # Checkpoints written before ``particles`` existed load with its default.
+        return super().config_dict() | {
+            "propagation": self.propagation,
+            "particles": self.particles,
+        }
 
     def _member_config(self, cfg: Any) -> Any:
         if getattr(cfg, "loss", "gaussian_nll") != "gaussian_nll":
@@ -383,6 +420,55 @@ class ProbabilisticEnsemble(MLPEnsemble):
                 f"a ProbabilisticEnsemble trains on loss='gaussian_nll', got loss={cfg.loss!r}"
             )
         return cfg
+
+    @torch.no_grad()
+    def imagine_particles(
+        self,
+        obs: Tensor,
+        action: Tensor,
+        actions: Tensor,
+        mask: Tensor | None = None,
+        *,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
+    ) -> Tensor:
+        """Roll every candidate out with ``particles`` TS-infinity particles.
+
+        Args:
+            obs, action, actions, mask: as in :meth:`imagine` (the members are Markov: only
+                ``obs[:, -1]`` matters).
+            generator: where the standard normal noise comes from: one generator per history
+                (a sequence of ``B``: history ``b``'s noise, ``(N, P, H, O)``, is drawn from
+                generator ``b``, so it is the same whether ``b`` is rolled out alone or with
+                others), one generator for all, or None (the global torch RNG).
+        Returns:
+            ``(N, P, H, O)`` or ``(B, N, P, H, O)`` like ``actions`` with a particle dimension
+            before the horizon; particle ``p`` follows member ``p % members``.
+        """
+        self.check_history(obs, action, actions)
+        b = obs.shape[0]
+        grouped = actions if actions.dim() == 4 else actions.view(b, -1, *actions.shape[1:])
+        _, n, h, a = grouped.shape  # (B, N, H, A)
+        p = self.particles
+        noise = _standard_normal(b, (n, p, h, self.obs_dim), generator, obs)  # (B, N, P, H, O)
+        out = self._ts_rollout(obs[:, -1], grouped[:, :, None].expand(b, n, p, h, a), noise)
+        return out if actions.dim() == 4 else out.reshape(-1, p, h, self.obs_dim)
+
+    def _ts_rollout(self, x0: Tensor, actions: Tensor, noise: Tensor) -> Tensor:
+        """TS-infinity from ``x0`` ``(B, O)``: ``actions`` ``(B, N, P, H, A)`` and standard normal
+        ``noise`` ``(B, N, P, H, O)`` give ``(B, N, P, H, O)``; particle ``p`` follows member
+        ``p % members`` for the whole horizon."""
+        b, n, p, h, _ = actions.shape
+        e_count = len(self.members)
+        out = actions.new_empty(b, n, p, h, self.obs_dim)
+        for e, member in enumerate(self.members):  # particles p = e, e + E, e + 2E, ...
+            acts, eps = actions[:, :, e::e_count], noise[:, :, e::e_count]  # (B, N, P_e, ...)
+            if acts.shape[2] == 0:
+                continue
+            x = x0[:, None, None].expand(b, n, acts.shape[2], self.obs_dim)
+            for k in range(h):
+                x = member.sample_next(x, acts[..., k, :], noise=eps[..., k, :])  # (B, N, P_e, O)
+                out[:, :, e::e_count, k] = x
+        return out
 
     def _imagine(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
         b, n, h, _ = actions.shape
@@ -396,16 +482,27 @@ class ProbabilisticEnsemble(MLPEnsemble):
                     steps.append(x)
                 rollouts.append(torch.stack(steps, dim=2))  # (B, N, H, O)
             return torch.stack(rollouts).mean(0)
-        out = actions.new_empty(b, n, h, self.obs_dim)
-        for e, member in enumerate(self.members):  # particles n = e, e + E, e + 2E, ...
-            acts = actions[:, e :: len(self.members)]  # (B, n_e, H, A)
-            if acts.shape[1] == 0:
-                continue
-            x = x0[:, None].expand(b, acts.shape[1], self.obs_dim)
-            for k in range(h):
-                x = member.sample_next(x, acts[:, :, k])  # (B, n_e, O)
-                out[:, e :: len(self.members), k] = x
-        return out
+        # One particle per row: the N rows are the particles of one candidate, n on n % E.
+        noise = _standard_normal(b, (n, h, self.obs_dim), None, obs)  # (B, N, H, O)
+        return self._ts_rollout(x0, actions[:, None], noise[:, None])[:, 0]
+
+
+def _standard_normal(
+    b: int,
+    shape: tuple[int, ...],
+    generator: torch.Generator | Sequence[torch.Generator] | None,
+    like: Tensor,
+) -> Tensor:
+    """``(b, *shape)`` standard normal noise on ``like``'s device and dtype: from one generator
+    (or the global RNG, for None) in one draw, or from a sequence of ``b`` generators, entry
+    ``i`` from generator ``i``."""
+    kw = {"device": like.device, "dtype": like.dtype}
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.randn((b, *shape), generator=generator, **kw)
+    generators = list(generator)
+    if len(generators) != b:
+        raise ValueError(f"got {len(generators)} generators for {b} histories; give one each")
+    return torch.stack([torch.randn(shape, generator=g, **kw) for g in generators])
 
 
 def _copy_normalizer(normalizer: Normalizer) -> Normalizer:

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -341,3 +342,131 @@ def test_mppi_plans_through_pets_with_trajectory_sampling():
     res = run_closed_loop("Pendulum-v1", policy, [0, 1], max_steps=5, num_envs=2, progress=False)
     actions = res.episodes["action"]
     assert actions.shape == (10, 1) and bool((actions.abs() <= 2.0).all())
+
+
+@pytest.fixture
+def one_thread():
+    """Planning tests run on one thread (as the planners' benchmarks do): tiny matmuls on two
+    threads of a busy machine are slower, not faster."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def random_pets(members: int = 3) -> ProbabilisticEnsemble:
+    """A random PETS ensemble that plans by trajectory sampling, with a wide spread (noise
+    matters)."""
+    torch.manual_seed(0)
+    ens = ProbabilisticEnsemble(members=members, obs_dim=3, action_dim=1, hidden=16, layers=1)
+    for member in ens.members:
+        with torch.no_grad():
+            member.max_logvar.fill_(0.5)
+            member.min_logvar.fill_(0.4)
+    ens.propagation = "ts"
+    return ens.eval()
+
+
+def pets_mppi(ens: ProbabilisticEnsemble, **settings):
+    from tdm_mbrl.controllers import MPPI
+    from tdm_mbrl.envs import ModelBasedEnv
+
+    return MPPI(ModelBasedEnv(ens, "Pendulum-v1"), horizon=5, num_samples=16, **settings)
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_mppi_through_pets_depends_on_the_planner_seeds_not_the_global_seed():
+    ens = random_pets()
+    obs = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.5]], dtype=np.float32)
+    runs = []
+    for global_seed in (1, 2):
+        torch.manual_seed(global_seed)
+        policy = pets_mppi(ens)
+        policy.reset(seeds=[3, 4])
+        runs.append(np.stack([policy.act(obs) for _ in range(3)]))  # (3 steps, 2 envs, 1)
+    np.testing.assert_array_equal(runs[0], runs[1])
+    # The planner seeds do matter: other seeds plan otherwise.
+    policy = pets_mppi(ens)
+    policy.reset(seeds=[5, 6])
+    assert np.abs(np.stack([policy.act(obs) for _ in range(3)]) - runs[0]).max() > 1e-3
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_batched_mppi_through_pets_gives_each_env_its_own_plan():
+    ens = random_pets()
+    obs = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.5], [0.6, -0.8, -1.0]], dtype=np.float32)
+    batched = pets_mppi(ens)
+    batched.reset(seeds=[7, 8, 9])
+    together = np.stack([batched.act(obs) for _ in range(3)])  # (3 steps, 3 envs, 1)
+    for k, seed in enumerate([7, 8, 9]):
+        torch.manual_seed(100 + k)  # the global stream must not matter either
+        alone = pets_mppi(ens, seed=seed)
+        one = np.stack([alone.act(obs[k]) for _ in range(3)])  # (3 steps, 1)
+        np.testing.assert_allclose(together[:, k], one, atol=1e-5, rtol=0)
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_planner_scores_a_candidate_by_the_mean_return_of_its_particles():
+    # Acrobot: a known reward and a termination, so the absorbing end is per particle.
+    from tdm_mbrl.controllers import MPPI
+    from tdm_mbrl.envs import ModelBasedEnv
+
+    torch.manual_seed(0)
+    ens = ProbabilisticEnsemble(members=2, obs_dim=6, action_dim=3, hidden=8, layers=1,
+                                propagation="ts", particles=4)  # fmt: skip
+    for member in ens.members:  # a wide spread: particles end at different steps
+        with torch.no_grad():
+            member.max_logvar.fill_(1.1)
+            member.min_logvar.fill_(1.0)
+    env = ModelBasedEnv(ens.eval(), "Acrobot-v1")
+    task, n, p, h = env.task, 3, 4, 5
+    x0 = torch.tensor([1.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    state = env.reset(TensorDict({"observation": x0}, []))
+    actions = torch.nn.functional.one_hot(torch.randint(3, (n, h)), 3).float()  # (N, H, A)
+    assert env.particles == p
+    imagined = env.imagine(state, actions, generator=torch.Generator().manual_seed(1))
+    assert imagined.batch_size == (n, p, h)  # every particle's own trajectory
+    # By hand: particle p follows member p % 2 for the whole horizon, drawing its noise in
+    # order (N, P, H, O) from the generator; the reward is scored on its own trajectory and
+    # ends (terminal_reward) after its own termination.
+    noise = torch.randn((n, p, h, 6), generator=torch.Generator().manual_seed(1))
+    returns, ended = torch.zeros(n, p), []
+    with torch.no_grad():
+        for i in range(n):
+            for j in range(p):
+                member, x, done, total = ens.members[j % 2], x0, False, 0.0
+                for k in range(h):
+                    mean, logvar = member.predict_delta_dist(x, actions[i, k])
+                    nxt = x + member.normalizer.denorm_delta(
+                        mean + (0.5 * logvar).exp() * noise[i, j, k]
+                    )
+                    got = imagined["next", "observation"][i, j, k]
+                    torch.testing.assert_close(got, nxt, atol=1e-5, rtol=1e-5)
+                    reward = float(task.reward_fn(x, actions[i, k], nxt))
+                    total += task.terminal_reward if done else reward
+                    done = done or bool(task.termination_fn(x, actions[i, k], nxt))
+                    x = nxt
+                returns[i, j] = total
+                ended.append(done)
+    torch.testing.assert_close(imagined["next", "reward"].sum(dim=(-2, -1)), returns)
+    assert any(ended) and not all(ended)  # some particles terminate, some do not
+    assert bool((returns.std(dim=1) > 0).any())  # the particles of a candidate differ
+    # The planner's objective: one score per candidate, the mean over its particles.
+    policy = MPPI(env, horizon=h, num_samples=n)
+    score = policy.objective(state, actions, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(score, returns.mean(dim=1))
+
+
+def test_pets_checkpoint_keeps_particles_and_an_old_one_loads_with_the_default(tmp_path):
+    ens = ProbabilisticEnsemble(members=2, obs_dim=2, action_dim=1, hidden=8, layers=1,
+                                propagation="ts", particles=7)  # fmt: skip
+    assert ens.config_dict()["particles"] == 7
+    ens.save(tmp_path / "pets.pt")
+    assert DynamicsModel.load(tmp_path / "pets.pt").particles == 7
+    ckpt = load_checkpoint(tmp_path / "pets.pt")
+    del ckpt["config"]["particles"]  # a checkpoint written before particles existed
+    torch.save(ckpt, tmp_path / "old.pt")
+    old = DynamicsModel.load(tmp_path / "old.pt")
+    assert old.particles == 20 and old.propagation == "ts"
+    with pytest.raises(ValueError, match="particles"):
+        ProbabilisticEnsemble(members=2, obs_dim=2, action_dim=1, particles=0)

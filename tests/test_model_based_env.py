@@ -466,3 +466,41 @@ def test_grad_option_keeps_gradients_through_the_model():
         if grad:  # (Pendulum's reward scores the state before the step, so use x_{t+1})
             out["observation"].square().sum().backward()
             assert state["action"].grad.abs().sum() > 0 and model.head.weight.grad is not None
+
+
+def test_imagine_rolls_a_sampling_model_out_by_particles_seeded_per_env():
+    from tdm_mbrl.baselines import ProbabilisticEnsemble
+
+    exact = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1")
+    state = state_of(exact, pendulum_obs(0.3))
+    actions = torch.rand(4, 5, 1) * 4 - 2  # (N, H, A)
+    # A deterministic model has no particles and ignores the generator.
+    assert exact.particles is None
+    plain = exact.imagine(state, actions)
+    seeded = exact.imagine(state, actions, generator=torch.Generator().manual_seed(0))
+    assert plain.batch_size == seeded.batch_size == (4, 5)
+    torch.testing.assert_close(seeded["next", "reward"], plain["next", "reward"], rtol=0, atol=0)
+    ens = ProbabilisticEnsemble(members=2, obs_dim=3, action_dim=1, hidden=8, layers=1,
+                                particles=3).eval()  # fmt: skip
+    env = ModelBasedEnv(ens, "Pendulum-v1")
+    assert env.particles is None and env.imagine(state, actions).batch_size == (4, 5)  # "mean"
+    ens.propagation = "ts"
+    assert env.particles == 3
+    one = env.imagine(state, actions, generator=torch.Generator().manual_seed(0))
+    assert one.batch_size == (4, 3, 5)  # (N, P, H)
+    # Every particle starts at x_t and carries its candidate's actions.
+    assert bool((one["observation"][:, :, 0] == state["observation"]).all())
+    assert bool((one["action"] == actions[:, None]).all())
+    # B envs at once, one generator each: env b gets what it gets alone with its generator.
+    starts = torch.stack([pendulum_obs(0.3), pendulum_obs(2.5, 1.0)])
+    cands = torch.rand(2, 4, 5, 1) * 4 - 2  # (B, N, H, A)
+    gens = [torch.Generator().manual_seed(s) for s in (7, 8)]
+    batched = env.imagine(state_of(env, starts), cands, generator=gens)
+    assert batched.batch_size == (2, 4, 3, 5)  # (B, N, P, H)
+    for b, seed in enumerate((7, 8)):
+        alone = env.imagine(
+            state_of(env, starts[b]), cands[b], generator=torch.Generator().manual_seed(seed)
+        )
+        torch.testing.assert_close(batched[b]["next", "reward"], alone["next", "reward"])
+    with pytest.raises(ValueError, match="3 generators for 2 histories"):
+        env.imagine(state_of(env, starts), cands, generator=gens + gens[:1])
