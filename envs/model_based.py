@@ -18,6 +18,7 @@ from torch import Tensor
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.model_based import ModelBasedEnvBase
 
+from tdm_mbrl.data import MASK_KEY
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.envs.tasks import Task, get_task
 
@@ -60,7 +61,10 @@ class ModelBasedEnv(ModelBasedEnvBase):
             valid; older entries are masked out. Keeping fewer real steps than the model's
             window leaves room for imagined steps, so a plan of ``H`` steps with
             ``real_context + H - 1 <= model.context_length`` never slides the window and runs
-            entirely on the model's KV cache. Defaults to ``context_length``.
+            entirely on the model's KV cache; a plan that does not fit re-encodes the whole
+            window at every step beyond it (16x slower for MPPI's 20 steps on the default
+            context-48 model). ``None`` (the default) keeps plans on the cache: the value is
+            chosen from the planner's horizon at its first plan (see :attr:`real_context`).
         batch_size: the env's batch (e.g. ``(B,)``: B imagined episodes at once, as an RL
             agent's training env); empty by default, which accepts states of any batch.
         nonfinite: what a non-finite prediction in :meth:`step` does (:meth:`imagine`, the
@@ -139,7 +143,8 @@ class ModelBasedEnv(ModelBasedEnvBase):
             raise ValueError(
                 f"real_context must be in [1, context_length={self.context_length}], got {real_context}"
             )
-        self.real_context = real_context or self.context_length
+        self._real_context = real_context  # None: chosen from the plan horizon
+        self._plan_horizon: int | None = None  # the longest plan imagine() was asked for
         obs_dim, act_dim, k = task.obs_dim, task.action_dim, self.context_length - 1
         self.observation_spec = Composite(
             observation=Unbounded((*batch, obs_dim), device=device),
@@ -160,6 +165,42 @@ class ModelBasedEnv(ModelBasedEnvBase):
     @property
     def model(self) -> DynamicsModel:
         return self.world_model
+
+    @property
+    def real_context(self) -> int:
+        """Real steps (the current one included) that :meth:`observe` keeps valid.
+
+        The constructor's ``real_context`` when one was given. Otherwise it is chosen so that
+        plans run on the model's KV cache: after the first :meth:`imagine` of ``H`` steps (a
+        planner's first plan) it is ``model.context_length - H + 1`` (within ``[1,
+        context_length]``; the longest ``H`` asked for counts); before any plan, and for a
+        Markov model (``context_length`` 1, which reads no history), ``context_length``.
+
+        Example:
+            >>> from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+            >>> model = TransformerWorldModel(WorldModelConfig(3, 1, context_length=16))
+            >>> env = ModelBasedEnv(model, "Pendulum-v1")
+            >>> state = env.reset(TensorDict({"observation": torch.zeros(3)}, []))
+            >>> before = env.real_context
+            >>> _ = env.imagine(state, torch.zeros(4, 10, 1))  # a plan of 10 steps
+            >>> before, env.real_context  # 7 real + 10 imagined - 1 = 16 steps: on the cache
+            (16, 7)
+        """
+        if self._real_context is not None:
+            return self._real_context
+        if self._plan_horizon is None or self.model.context_length <= 1:
+            return self.context_length
+        fits = self.model.context_length - self._plan_horizon + 1
+        return max(1, min(self.context_length, fits))
+
+    @real_context.setter
+    def real_context(self, value: int | None) -> None:
+        if value is not None and not 1 <= value <= self.context_length:
+            raise ValueError(
+                f"real_context must be in [1, context_length={self.context_length}] or None, "
+                f"got {value}"
+            )
+        self._real_context = value
 
     # ----------------------------------------------------------------- state handling
     def _context(self, state: TensorDictBase) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -372,7 +413,7 @@ class ModelBasedEnv(ModelBasedEnvBase):
         """The state at the last step of real windows ``[*B, T]`` (e.g. from
         ``EpisodeStore.sample_windows``): ``"observation"`` is that step's x_t and the history
         holds the ``T - 1`` steps before it, with their actions, in the window's mask (TorchRL's
-        ``("collector", "mask")``; all real without one). Histories longer than
+        ``("collector", "mask")``, :data:`~tdm_mbrl.data.MASK_KEY`; all real without one). Histories longer than
         ``context_length - 1`` keep the newest entries; shorter ones are left padded. Pass the
         result to :meth:`reset` (or use it as a state) to imagine from real history, e.g. to
         branch model rollouts from replay-buffer states.
@@ -393,7 +434,7 @@ class ModelBasedEnv(ModelBasedEnvBase):
             window.get(OBSERVATION_KEY), (*batch, t, self.task.obs_dim), "observation"
         )
         act = self._check(window.get("action"), (*batch, t, self.task.action_dim), "action")
-        mask = window.get(("collector", "mask"), None)
+        mask = window.get(MASK_KEY, None)
         mask = torch.ones(*batch, t, dtype=torch.bool) if mask is None else mask.bool()
         if not bool(mask[..., -1].all()):
             raise ValueError("the last step of every window must be real (mask True)")
@@ -472,6 +513,8 @@ class ModelBasedEnv(ModelBasedEnvBase):
                 f"state has batch size {tuple(state.batch_size)}; expected [], [1] or [{lead[0]}]"
             )
         obs, hist_obs, hist_act, mask = self._context(state)  # (B, O), (B, L-1, ...)
+        if self._real_context is None:  # the plan horizon sets real_context (see there)
+            self._plan_horizon = max(self._plan_horizon or 0, h)
         w = self.model_window
         window_obs, window_act, window_mask = self._window(obs, None, hist_obs, hist_act, mask)
         obs_hist, mask_hist = window_obs[:, -w:], window_mask[:, -w:]  # (B, w, O), (B, w)

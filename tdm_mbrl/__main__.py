@@ -1,7 +1,9 @@
 """``python -m tdm_mbrl collect|train|evaluate``: data, training and open-loop evaluation.
 
-Every user error (an unknown env id, a missing or corrupt dataset, a bad checkpoint) ends the
-command with one line on stderr and exit code 2, never a traceback.
+Each command prints its result as one line of JSON on stdout, for scripts, and what a person
+reads (sizes, the checkpoint to use, the table of metrics) on stderr. Every user error (an
+unknown env id, a missing or corrupt dataset, a bad checkpoint) ends the command with one
+line on stderr and exit code 2, never a traceback.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import dataclasses
 import json
 import math
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -50,11 +53,88 @@ def _env_kwargs(text: str | None) -> dict:
     return value
 
 
+def _say(*lines: str) -> None:
+    """What a person reads: to stderr, so that stdout stays the one JSON line."""
+    for line in lines:
+        print(line, file=sys.stderr)
+
+
+def _size(steps: int, obs_dim: int, action_dim: int) -> str:
+    """``steps`` of a store in words, e.g. ``2.0M steps, ~102 MB``."""
+    # float32 x_t, x_{t+1}, u_t and r_t, three bool flags, three int64 ids per step
+    nbytes = steps * (8 * obs_dim + 4 * action_dim + 4 + 3 + 24)
+    if steps >= 1e6:
+        count = f"{steps / 1e6:.1f}M"
+    elif steps >= 1e4:
+        count = f"{steps / 1e3:.0f}k"
+    else:
+        count = str(steps)
+    size = f"{nbytes / 1e6:.0f} MB" if nbytes >= 1e6 else f"{nbytes / 1e3:.0f} kB"
+    return f"{count} steps, ~{size}"
+
+
+def _grow_store(args: argparse.Namespace, task: Any, horizon: int) -> int | None:
+    """Let ``collect`` extend the store at ``--out`` when it was collected with the same
+    arguments but fewer trajectories: raise its target count first (the new trajectories
+    continue the reset-seed sequence; a kill after this resumes with the new count). Returns
+    the episodes already stored (0 for a new or empty folder), or None where ``collect`` will
+    refuse the folder (not a store, or one of another env, horizon, policy or seed), which it
+    does naming why. A damaged store is named here, before anything is written."""
+    from tdm_mbrl.data import EpisodeStore
+
+    out = args.out
+    if not out.exists() or (out.is_dir() and not any(out.iterdir())):
+        return 0
+    if not (out / "meta.json").is_file():
+        return None
+    store = EpisodeStore.open(out)
+    old = store.meta.get("identity", {})
+    same = {
+        "env_id": task.env_id,
+        "env_kwargs": dict(task.env_kwargs),
+        "horizon": horizon,
+        "policy": args.policy,
+        "seed": args.seed,
+    }
+    have = old.get("num_trajectories")
+    if any(old.get(k) != v for k, v in same.items()) or not isinstance(have, int):
+        return None
+    if args.num_trajectories < have and args.num_trajectories >= 1:
+        raise ValueError(
+            f"{args.out} already holds a collection of {have} trajectories: collect can only "
+            f"grow it (--num-trajectories >= {have}); use another --out for a smaller dataset"
+        )
+    from tdm_mbrl.envs.real import DATA_SEED_STRIDE
+
+    # Only a request collect() will take grows the store: it refuses the rest unchanged.
+    if have < args.num_trajectories <= DATA_SEED_STRIDE and min(args.workers, args.chunk_size) >= 1:
+        EpisodeStore.open(args.out, writable=True).grow_collection(args.num_trajectories)
+        _say(f"extending {args.out} from {have} to {args.num_trajectories} trajectories")
+    return store.num_episodes
+
+
 def _collect(args: argparse.Namespace) -> None:
     from tdm_mbrl.envs.real import collect
     from tdm_mbrl.envs.tasks import get_task
 
     task = get_task(args.env, _env_kwargs(args.env_kwargs))
+    horizon = task.horizon if args.horizon is None else args.horizon
+    before = _grow_store(args, task, horizon)
+    valid = (
+        isinstance(horizon, int)
+        and min(horizon, args.num_trajectories, args.workers, args.chunk_size) >= 1
+        and args.seed >= 0
+        and args.policy in ("random", "ou")
+    )
+    # The size of what is to come, unless collect is about to refuse the request.
+    if before is not None and valid and args.num_trajectories > before:
+        new = args.num_trajectories - before
+        more = f" more ({before} stored)" if before else ""
+        _say(
+            f"collect: {new} trajectories{more} x up to {horizon} steps = "
+            f"{_size(new * horizon, task.obs_dim, task.action_dim)} into {args.out} "
+            "(--num-trajectories, --horizon)"
+        )
     # Resuming a damaged store fails inside collect(), with the store's own one-line error,
     # before anything is written.
     store = collect(
@@ -67,11 +147,19 @@ def _collect(args: argparse.Namespace) -> None:
         num_workers=args.workers,
         chunk_size=args.chunk_size,
     )
+    added = store.num_episodes - (before or 0)
     print(
         json.dumps(
-            {"path": str(args.out), "episodes": store.num_episodes, "steps": store.num_steps}
-        )
+            {
+                "path": str(args.out),
+                "episodes": store.num_episodes,
+                "steps": store.num_steps,
+                "added": added,
+            }
+        ),
+        flush=True,
     )
+    _say(f"{store}: {added} trajectories added")
 
 
 def _at_least(args: argparse.Namespace, low: int, *names: str) -> None:
@@ -141,9 +229,40 @@ def _train(args: argparse.Namespace) -> None:
     try:
         result = _train_model(args)
         if distributed.is_main():  # one line of JSON, not one per rank
-            print(json.dumps(result))
+            print(json.dumps(result), flush=True)
+            _say(
+                f"model: {result['checkpoint']}  (the one to use: evaluate --checkpoint "
+                f"{result['checkpoint']}, or TransformerWorldModel.load)",
+                f"  {Path(result['cache']).name} is the same model, the train-or-load cache "
+                "entry; last.pt and best.pt are training checkpoints (--resume)",
+            )
     finally:
         distributed.cleanup()
+
+
+#: The trained model ``train`` leaves in ``--out``: the file to use.
+MODEL_FILE = "model.pt"
+
+
+def _publish(cached: Path, out: Path) -> Path:
+    """``out/model.pt``: the model ``train`` ended with, as a hard link to its cache entry
+    (a copy where the file system has none), replaced atomically."""
+    import os
+
+    from tdm_mbrl.data import remove_orphans
+
+    target = out / MODEL_FILE
+    remove_orphans(out, f".{MODEL_FILE}.")
+    tmp = out / f".{MODEL_FILE}.{os.getpid()}.tmp"
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(cached, tmp)
+    except OSError:
+        import shutil
+
+        shutil.copyfile(cached, tmp)
+    os.replace(tmp, target)
+    return target
 
 
 PRESETS = ("default", "paper")
@@ -217,6 +336,7 @@ def train_configs(
 def _train_model(args: argparse.Namespace) -> dict:
     import torch
 
+    from tdm_mbrl import distributed
     from tdm_mbrl.cache import train_or_load
     from tdm_mbrl.world_model import TransformerWorldModel
 
@@ -245,8 +365,12 @@ def _train_model(args: argparse.Namespace) -> dict:
         env_id=identity.get("env_id"),
     )
     history = info["history"] or {}
+    checkpoint = info["path"]
+    if distributed.is_main():
+        checkpoint = str(_publish(Path(info["path"]), Path(args.out)))
     return {
-        "checkpoint": info["path"],
+        "checkpoint": checkpoint,
+        "cache": info["path"],
         "reused": info["reused"],
         "best_val": history.get("best_val"),
         "seconds": history.get("seconds"),
@@ -259,11 +383,14 @@ def _evaluate(args: argparse.Namespace) -> None:
         raise FileNotFoundError(f"no checkpoint at {args.checkpoint}")
     _check_store_folder(args.data)
     _check_device(args.device)
+    if args.out is not None and args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a folder; give the JSON file to write")
 
     import torch
 
     from tdm_mbrl.baselines import ConstantModel, ZeroDeltaModel
-    from tdm_mbrl.evaluate import evaluate_models, head_errors
+    from tdm_mbrl.data import write_json
+    from tdm_mbrl.evaluate import evaluate_models, format_results, head_errors
     from tdm_mbrl.world_model import TransformerWorldModel
 
     model = TransformerWorldModel.load(args.checkpoint, map_location=args.device).eval()
@@ -284,16 +411,63 @@ def _evaluate(args: argparse.Namespace) -> None:
     episodes = test.episodes().to(args.device)
     with torch.no_grad():
         results = evaluate_models(models, episodes, progress=True)
-        out = {"checkpoint": str(args.checkpoint), "models": results}
+        out = {
+            "checkpoint": str(args.checkpoint),
+            "data": str(args.data),
+            "split_seed": split_seed,
+            "test_episodes": test.num_episodes,
+            "test_steps": test.num_steps,
+            "models": results,
+        }
         if model.heads is not None:
             out["heads"] = head_errors(model, test.steps.to(args.device))
-    print(json.dumps(out))
+    print(json.dumps(out), flush=True)
+    if args.out is not None:
+        from tdm_mbrl.provenance import provenance
+
+        # A result file carries what produced it (a quick machine fingerprint: ~1 s, not 15).
+        config = {"evaluate": {k: str(v) for k, v in vars(args).items() if k not in _NOT_CONFIG}}
+        config["model"] = model.config_dict()
+        out["provenance"] = provenance(config, device=args.device, quick=True)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        write_json(args.out, out)
+    table = format_results(results, test.num_episodes, out.get("heads"))
+    where = f"; written to {args.out}" if args.out is not None else " (--out FILE writes it)"
+    _say(
+        f"{args.checkpoint} on the test split of {args.data} (split seed {split_seed}), "
+        f"open loop; JSON on stdout{where}",
+        table,
+    )
 
 
-class _PresetDefaults(argparse.HelpFormatter):
+#: Parsed attributes that are the parser's plumbing, not settings.
+_NOT_CONFIG = ("func", "subparser")
+
+
+class _Defaults(argparse.HelpFormatter):
+    """Every option's help ends with its default (a flag without one says so itself)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (
+            "default" in text
+            or not action.option_strings
+            or action.required
+            or action.default in (None, argparse.SUPPRESS)
+            or isinstance(action, argparse._HelpAction)
+        ):
+            return text
+        default = action.default
+        if isinstance(default, bool):
+            default = "on" if default else "off"
+        return f"{text} (default: {default})".lstrip()
+
+
+class _PresetDefaults(_Defaults):
     """``train --help``: a flag that sets a field of ``WorldModelConfig`` or ``TrainConfig``
     shows that field's default, read from the dataclass (the one place it is written) only when
-    the help is printed, so parsing stays free of the slow imports."""
+    the help is printed, so parsing stays free of the slow imports; the other flags show their
+    own."""
 
     def _get_help_string(self, action: argparse.Action) -> str:
         from tdm_mbrl.train import TrainConfig
@@ -310,14 +484,28 @@ class _PresetDefaults(argparse.HelpFormatter):
             if isinstance(default, bool):
                 default = "on" if default else "off"
             return f"{text} (default: {default}, or the preset's)".lstrip()
-        return text
+        return super()._get_help_string(action)
+
+
+_SIZES = (
+    "With the env's own horizon the default is large: 400k steps (~24 MB) on Pendulum-v1, "
+    "2M steps (~102 MB) on MountainCarContinuous-v0; collect says the size before it starts. "
+    "For a first try: --num-trajectories 200."
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m tdm_mbrl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("collect", help="collect trajectories from a Gymnasium env to a folder")
+    p = sub.add_parser(
+        "collect",
+        help="collect trajectories from a Gymnasium env to a folder",
+        description="Collect trajectories into an episode store. Re-running with the same "
+        "arguments resumes an interrupted collection; with more --num-trajectories (the rest "
+        "the same) it extends the store, trajectory i keeping its reset seed. " + _SIZES,
+        formatter_class=_Defaults,
+    )
     p.add_argument(
         "--env",
         default="Pendulum-v1",
@@ -327,30 +515,59 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--env-kwargs",
         default=None,
-        help="gym.make keyword arguments as JSON, e.g. '{\"g\": 9.81}'",
+        help="gym.make keyword arguments as JSON, e.g. '{\"g\": 9.81}' (default: none)",
     )
-    p.add_argument("--num-trajectories", type=int, default=2000)
-    p.add_argument("--horizon", type=int, default=None, help="steps per trajectory (env default)")
+    p.add_argument(
+        "--num-trajectories",
+        type=int,
+        default=2000,
+        help="trajectories in the store; more than it holds extends it",
+    )
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help="steps per trajectory at most (default: the env's time limit, e.g. 200 for "
+        "Pendulum-v1, 999 for MountainCarContinuous-v0, 1000 for HalfCheetah-v5)",
+    )
     p.add_argument("--policy", default="random", help="random (uniform) or ou (correlated noise)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="data seed: trajectory i resets with seed 10^9 + 10^6 seed + i",
+    )
     p.add_argument("--workers", type=int, default=2, help="processes, this one included")
-    p.add_argument("--out", type=Path, required=True, help="dataset folder (resumable)")
+    p.add_argument("--out", type=Path, required=True, help="dataset folder (resumable, extendable)")
     p.add_argument(
         "--chunk-size",
         type=int,
         default=1000,
         help="trajectories per commit to disk: an interruption loses at most this many",
     )
-    p.set_defaults(func=_collect)
+    p.set_defaults(func=_collect, subparser=p)
 
     p = sub.add_parser(
         "train",
         help="train a TransformerWorldModel on a collected dataset",
-        description="The preset is the base; only the flags given override it.",
+        description="Train a TransformerWorldModel on the training split of a store. The "
+        "preset is the base; only the flags given override it. The default run is large: a "
+        "3-layer, 128-wide model with a context of 48 steps for 3000 steps of 64 windows "
+        "(~11 min on a 2-core CPU); for a first try: --steps 300 --n-layer 1 --n-embd 64 "
+        "--context-length 16.",
         formatter_class=_PresetDefaults,
     )
     p.add_argument("--data", type=Path, required=True, help="dataset folder from `collect`")
-    p.add_argument("--out", type=Path, required=True, help="checkpoint folder (cache, last.pt)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help=f"checkpoint folder. {MODEL_FILE} is the trained model to use (evaluate "
+        f"--checkpoint OUT/{MODEL_FILE}, TransformerWorldModel.load); "
+        "TransformerWorldModel-<hash>.pt is the same model's train-or-load cache entry (a "
+        "rerun of the same settings loads it); last.pt and best.pt are training checkpoints, "
+        "for --resume",
+    )
     p.add_argument(
         "--preset",
         choices=PRESETS,
@@ -408,21 +625,44 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--resume", action="store_true", default=None, help="continue from --out/last.pt"
     )
-    p.set_defaults(func=_train)
+    p.set_defaults(func=_train, subparser=p)
 
-    p = sub.add_parser("evaluate", help="open-loop metrics of a checkpoint and the controls")
-    p.add_argument("--checkpoint", type=Path, required=True)
-    p.add_argument("--data", type=Path, required=True)
+    p = sub.add_parser(
+        "evaluate",
+        help="open-loop metrics of a checkpoint and the controls",
+        description="Open-loop metrics of a checkpoint on the test split of a store (the "
+        "split its training used), next to a constant and a zero-change model: a table on "
+        "stderr, the JSON on stdout and in --out.",
+        formatter_class=_Defaults,
+    )
+    p.add_argument(
+        "--checkpoint", type=Path, required=True, help=f"the OUT/{MODEL_FILE} of `train`"
+    )
+    p.add_argument("--data", type=Path, required=True, help="dataset folder from `collect`")
     p.add_argument("--split-seed", type=int, default=0, help="used if the checkpoint has none")
-    p.add_argument("--device", default="cpu")
-    p.set_defaults(func=_evaluate)
+    p.add_argument("--device", default="cpu", help="torch device")
+    p.add_argument(
+        "--out", type=Path, default=None, help="also write the JSON to this file (default: none)"
+    )
+    p.set_defaults(func=_evaluate, subparser=p)
     return parser
 
 
+def _show_warning(message: Warning | str, *args: Any, **kwargs: Any) -> None:
+    text = " ".join(str(message).split())
+    print(f"warning: {text.removeprefix('train_world_model: ')}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args, unknown = build_parser().parse_known_args(argv)
+    if unknown:  # with the usage of the command they were given to, not the top level's
+        args.subparser.error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
-        args.func(args)
+        with warnings.catch_warnings():
+            # The library's warnings (a clipped window, an unfitted normalizer) as one line
+            # each, like the errors, without the source line Python adds.
+            warnings.showwarning = _show_warning
+            args.func(args)
     except (ValueError, OSError, FloatingPointError) as err:
         # User errors (bad values, missing or corrupt files, unwritable paths, a diverged
         # run): one line, no traceback. Some messages quote a library's multi-line text.

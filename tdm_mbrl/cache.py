@@ -15,13 +15,16 @@ import hashlib
 import json
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.train import TrainConfig, train_world_model
+
+if TYPE_CHECKING:
+    from torchrl.record.loggers import Logger
 
 __all__ = ["cache_key", "train_or_load"]
 
@@ -76,6 +79,7 @@ def train_or_load(
     cache_dir: str | Path,
     val_data: EpisodeStore | None = None,
     fit: Callable[..., Any] | None = None,
+    logger: Logger | None = None,
     **extra: Any,
 ) -> tuple[DynamicsModel, dict]:
     """``model`` trained on ``data`` with ``cfg``, from ``cache_dir`` if that exact run is there.
@@ -87,6 +91,9 @@ def train_or_load(
         cache_dir: folder of ``<kind>-<hash>.pt`` checkpoints (the one checkpoint format).
         fit: ``fit(model, data, cfg, val_data) -> history`` instead of
             :func:`train_world_model` (e.g. ``MLPEnsemble.fit``); name it in ``extra``.
+        logger: a TorchRL logger for the training run (``logger=`` of
+            :func:`~tdm_mbrl.train.train_world_model`, or of ``fit``); not part of the key, and
+            unused when the model comes from the cache.
         extra: anything else that changes the result (JSON-able), part of the key.
 
     Returns:
@@ -102,11 +109,11 @@ def train_or_load(
         >>> d = tempfile.mkdtemp()
         >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
         <...>
-        >>> m = TransformerWorldModel(WorldModelConfig(obs_dim=3, action_dim=1, n_layer=1, n_embd=16))
+        >>> m = TransformerWorldModel(WorldModelConfig(3, 1, context_length=12, n_layer=1, n_embd=16))
         >>> _, info = train_or_load(m, store, cfg, d)
         >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
         <...>
-        >>> m = TransformerWorldModel(WorldModelConfig(obs_dim=3, action_dim=1, n_layer=1, n_embd=16))
+        >>> m = TransformerWorldModel(WorldModelConfig(3, 1, context_length=12, n_layer=1, n_embd=16))
         >>> train_or_load(m, store, cfg, d)[1]["reused"]
         True
     """
@@ -123,7 +130,8 @@ def train_or_load(
                 "history": history,
                 "key": key,
             }
-    history = (fit or train_world_model)(model, data, cfg, val_data)
+    log = {} if logger is None else {"logger": logger}
+    history = (fit or train_world_model)(model, data, cfg, val_data, **log)
     model.save(path, cache_key=key, history=_jsonable(history))
     return model.eval(), {"reused": False, "path": str(path), "history": history, "key": key}
 

@@ -331,6 +331,49 @@ class EpisodeStore:
             "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         }
 
+    def __repr__(self) -> str:
+        """What the store holds, e.g. ``EpisodeStore(env='Pendulum-v1', episodes=6, steps=180,
+        obs_dim=3, action_dim=1, path='data/pendulum')``; a view says which store it is of."""
+        identity = self.meta.get("identity", {})
+        parts = [f"env={identity.get('env_id')!r}"] if identity.get("env_id") else []
+        parts += [f"episodes={self.num_episodes}", f"steps={self.num_steps}"]
+        wanted = identity.get("num_trajectories")
+        if self._subset is None and wanted is not None and wanted != self.num_episodes:
+            parts.append(f"collecting={wanted}")  # an interrupted or growing collection
+        parts += [f"obs_dim={self.obs_dim}", f"action_dim={self.action_dim}"]
+        where = "in memory" if self.path is None else str(self.path)
+        parts.append(f"path={where!r}" if self._subset is None else f"view_of={where!r}")
+        return f"{type(self).__name__}({', '.join(parts)})"
+
+    def grow_collection(self, num_trajectories: int) -> None:
+        """Raise the number of trajectories the collection that wrote this store aims at
+        (its identity's ``num_trajectories``) to ``num_trajectories``, so that ``collect``
+        with the same arguments and the larger count extends the store instead of refusing
+        it. The stored episodes are untouched; trajectory ``i`` keeps its reset seed, and the
+        new ones continue the sequence. ``meta.json`` is replaced atomically: a collect killed
+        after this resumes with the larger count.
+        """
+        if not self.writable:
+            raise ValueError(
+                f"episode store at {self.path} is open read-only; open(path, writable=True)"
+            )
+        identity = self.meta.setdefault("identity", {})
+        have = identity.get("num_trajectories")
+        if not isinstance(have, int) or isinstance(have, bool):
+            raise ValueError(
+                f"episode store at {self.path} was not written by collect (no num_trajectories)"
+            )
+        if num_trajectories < have:
+            raise ValueError(
+                f"{self.path} is a collection of {have} trajectories; collect can only grow it "
+                f"(got {num_trajectories}); use another path for a smaller dataset"
+            )
+        if num_trajectories == have:
+            return
+        identity["num_trajectories"] = int(num_trajectories)
+        if self.path is not None:
+            write_json(self.path / "meta.json", self.meta)
+
     # ------------------------------------------------------------------ sizes
     @property
     def obs_dim(self) -> int:

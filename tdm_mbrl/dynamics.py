@@ -43,15 +43,21 @@ def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:
         raise ValueError(f"{path} is a folder, not a checkpoint file")
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
+    with open(path, "rb") as f:
+        head = f.read(64)
+    # torch.save writes a zip archive (PK..), or a pickle (0x80) in its legacy format.
+    if not head.startswith((b"PK\x03\x04", b"\x80")):
+        raise ValueError(
+            f"{path} is not a readable checkpoint: {_what_file(head)}, not a torch file; "
+            "give the model.pt that `train` writes (or a file of DynamicsModel.save)"
+        )
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # torch raises several types for truncated or foreign files
-        # Only torch's first line: some of its messages run to a page of advice.
-        reason = next((line.strip() for line in str(err).splitlines() if line.strip()), "")
         raise ValueError(
             f"{path} is not a readable checkpoint (truncated, corrupt or not a torch file): "
-            f"{type(err).__name__}: {reason}"
-        ) from err
+            f"{_torch_reason(err)}"
+        ) from None
     found = ckpt.get("format") if isinstance(ckpt, dict) else None
     if found != CHECKPOINT_FORMAT:
         detail = f"its format is {found!r}" if found is not None else "it has no 'format' entry"
@@ -72,6 +78,31 @@ def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:
                 f"{type(ckpt[key]).__name__}, expected a {kinds.__name__}"
             )
     return ckpt
+
+
+def _what_file(head: bytes) -> str:
+    """What a file that is no torch file looks like, from its first bytes."""
+    if not head:
+        return "it is empty"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return "its bytes are not a torch zip archive or pickle"
+    kind = "a JSON file" if text.lstrip()[:1] in ("{", "[") else "a text file"
+    return f"it is {kind} (it begins {' '.join(text.split())[:40]!r})"
+
+
+def _torch_reason(err: Exception) -> str:
+    """torch's reason for refusing a file, in one short line, without its advice to load
+    with ``weights_only=False`` (which would run any code a foreign file holds)."""
+    text = str(err)
+    if "weights only load failed" in text.lower() or "weights_only" in text:
+        return (
+            "it holds pickled Python objects, which a checkpoint of this project never does "
+            "(a safe load refuses them)"
+        )
+    first = next((line.strip() for line in text.splitlines() if line.strip()), "")
+    return f"{type(err).__name__}: {first}"
 
 
 def _state_dict_mismatch(model: nn.Module, state: dict) -> str:

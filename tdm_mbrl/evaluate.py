@@ -364,18 +364,19 @@ def valid_horizon(nmse_by_horizon: Sequence[float] | np.ndarray, threshold: floa
 
 
 @torch.no_grad()
-def head_errors(model: DynamicsModel, steps: TensorDictBase) -> dict[str, float]:
+def head_errors(model: DynamicsModel, steps: TensorDictBase) -> dict[str, float | None]:
     """Errors of a model's learned reward and termination on true transitions ``[S]``.
 
     Returns ``reward_mse`` next to ``reward_var`` (the MSE of predicting the mean reward),
     and for a termination head its ``termination_accuracy``, ``termination_recall`` (of the
-    real terminations) and the share of terminal steps, ``terminal_fraction``.
+    real terminations; ``None`` where the steps hold no termination to find) and the share of
+    terminal steps, ``terminal_fraction``.
     """
     heads = model.heads
     if heads is None:
         raise ValueError(f"{type(model).__name__} has no learned reward or termination heads")
     obs, act, nxt = steps["observation"], steps["action"], steps["next", "observation"]
-    out: dict[str, float] = {}
+    out: dict[str, float | None] = {}
     if heads.has_reward:
         r = steps["next", "reward"].reshape(-1).double()
         pred = model.predict_reward(obs, act, nxt).reshape(-1).double()
@@ -385,7 +386,8 @@ def head_errors(model: DynamicsModel, steps: TensorDictBase) -> dict[str, float]
         term = steps["next", "terminated"].reshape(-1).bool()
         pred = model.predict_terminated(obs, act, nxt).reshape(-1)
         out["termination_accuracy"] = float((pred == term).double().mean())
-        out["termination_recall"] = float((pred & term).sum() / term.sum()) if term.any() else 1.0
+        recall = float((pred & term).sum() / term.sum()) if term.any() else None
+        out["termination_recall"] = recall  # None: no positive to recall
         out["terminal_fraction"] = float(term.double().mean())
     return out
 
@@ -459,3 +461,81 @@ def evaluate_models(
             res["paper"] = paper
         results[name] = res
     return results
+
+
+#: Test episodes below which :func:`format_results` warns: the paper's median and p90 are
+#: percentiles over test episodes (with fewer than 10, p90 is the worst episode; with one,
+#: median = mean = p90).
+MIN_TEST_EPISODES = 20
+
+#: Column headings of :func:`format_results`, per metric of :data:`METRIC_KEYS`.
+_HEADINGS = {
+    "paper_median": "paper median",
+    "paper_mean": "paper mean",
+    "paper_p90": "paper p90",
+    "paper_frac_below_5": "frac < 5",
+    "valid_horizon": "valid horizon",
+}
+
+
+def _cell(value: Any) -> str:
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "-"
+    if isinstance(value, int) and not isinstance(value, bool):
+        return str(value)
+    return f"{value:.4g}"
+
+
+def format_results(
+    models: Mapping[str, Mapping[str, Any]],
+    test_episodes: int,
+    heads: Mapping[str, Any] | None = None,
+) -> str:
+    """:func:`evaluate_models`'s results (and :func:`head_errors`'), as a table to read.
+
+    Says how many test episodes were scored, and warns when they are fewer than
+    :data:`MIN_TEST_EPISODES`.
+
+    Example:
+        >>> print(format_results({"constant": {"mse_1": 0.5, "valid_horizon": 3}}, 40))
+        40 test episodes
+        model     mse_1  valid horizon
+        constant    0.5              3
+    """
+    word = "episode" if test_episodes == 1 else "episodes"
+    lines = [f"{test_episodes} test {word}"]
+    if test_episodes < MIN_TEST_EPISODES:
+        lines.append(
+            f"warning: only {test_episodes} test {word}: the paper's median and p90 are "
+            f"percentiles over test episodes and need at least {MIN_TEST_EPISODES} (with one, "
+            "median = mean = p90); collect more trajectories (the test split is 5% of them)"
+        )
+    # The metrics in evaluate_models' order (one mse_k per horizon asked for).
+    present = dict.fromkeys(k for m in models.values() for k in m)
+    keys = [k for k in present if k in METRIC_KEYS or k.startswith("mse_")]
+    rows = [["model", *(_HEADINGS.get(k, k) for k in keys)]]
+    rows += [[name, *(_cell(m.get(k)) for k in keys)] for name, m in models.items()]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for r in rows:
+        cells = [r[0].ljust(widths[0])] + [
+            c.rjust(w) for c, w in zip(r[1:], widths[1:], strict=True)
+        ]
+        lines.append("  ".join(cells).rstrip())
+    if heads:
+        if "reward_mse" in heads:
+            lines.append(
+                f"reward head: mse {_cell(heads['reward_mse'])} (the mean reward's: "
+                f"{_cell(heads.get('reward_var'))})"
+            )
+        if "termination_accuracy" in heads:
+            recall = heads.get("termination_recall")
+            lines.append(
+                f"termination head: accuracy {_cell(heads['termination_accuracy'])}, recall "
+                + (
+                    _cell(recall)
+                    if recall is not None
+                    else "- (no terminal step among the test steps to recall)"
+                )
+                + f", terminal fraction {_cell(heads.get('terminal_fraction'))}"
+            )
+    return "\n".join(lines)

@@ -10,6 +10,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives import LossModule
 
+from tdm_mbrl.data import MASK_KEY
 from tdm_mbrl.dynamics import DynamicsModel
 
 #: Losses on normalized deltas: the paper compares MSE with smooth L1 (its Fig. 5);
@@ -64,8 +65,8 @@ class WorldModelLoss(LossModule):
 
     Takes windows ``[B, T]`` directly, or the flat ``[B * slice_len]`` batches that a TorchRL
     ``ReplayBuffer`` with a ``SliceSampler(slice_len=...)`` returns. Steps whose mask entry
-    (TorchRL's ``("collector", "mask")`` by default) is False do not count. Keys are set with
-    :meth:`set_keys`, as in any TorchRL loss.
+    (:data:`~tdm_mbrl.data.MASK_KEY` by default, TorchRL's ``("collector", "mask")``) is False
+    do not count. Keys are set with :meth:`set_keys`, as in any TorchRL loss.
 
     Example:
         >>> import torch
@@ -88,7 +89,7 @@ class WorldModelLoss(LossModule):
         next_observation: NestedKey = ("next", "observation")
         reward: NestedKey = ("next", "reward")
         terminated: NestedKey = ("next", "terminated")
-        mask: NestedKey = ("collector", "mask")
+        mask: NestedKey = MASK_KEY
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys

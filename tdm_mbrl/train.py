@@ -14,17 +14,20 @@ import time
 import warnings
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from tdm_mbrl import distributed
-from tdm_mbrl.data import EpisodeStore, fit_normalizer
+from tdm_mbrl.data import MASK_KEY, EpisodeStore, fit_normalizer
 from tdm_mbrl.dynamics import DynamicsModel, load_checkpoint
 from tdm_mbrl.heads import REWARD_KEY, TERMINATED_KEY
 from tdm_mbrl.loss import WorldModelLoss, check_loss
+
+if TYPE_CHECKING:
+    from torchrl.record.loggers import Logger
 
 
 @dataclass
@@ -52,7 +55,7 @@ class TrainConfig:
     fit_normalizer: bool = True  # fit the model's normalizer on the training split
     keep: str = "last"  # weights the model keeps: "last" step or "best" validation loss
     tag_weights: dict[int, float] | None = None  # sampling weight per episode tag (data mix)
-    log_dir: str | None = None  # CSV logs (TorchRL CSVLogger) go here
+    log_dir: str | None = None  # CSV logs (TorchRL CSVLogger) go here, unless a logger is given
     progress: bool = True
 
     @staticmethod
@@ -214,6 +217,77 @@ def _draw(buffer: Any, steps: int, generator: torch.Generator) -> TensorDictBase
         buffer.set_rng(own)
 
 
+#: Steps a replay buffer's normalizer is fitted on (drawn as training draws them).
+NORMALIZER_FIT_STEPS = 1 << 16
+
+
+def _fit_window_to_episodes(length: int, data: Any, val_data: Any, cfg: TrainConfig) -> int:
+    """``length``, or the longest episode of the training and validation stores where every
+    episode is shorter, with a warning.
+
+    A window longer than every episode holds that whole episode and padding that no loss or
+    attention sees (masked, positions counted from the first real step), so the shorter
+    window trains on the same steps, with the same draws, at a fraction of the cost (a context
+    of 500 on 200-step episodes cost 2.5x the compute). Clipping rather than refusing keeps
+    the model's context as configured (it may plan over longer real histories); the warning
+    says what it then never saw in training.
+    """
+    stores = (data, val_data)
+    if not all(isinstance(d, EpisodeStore) and d.num_episodes for d in stores):
+        return length  # a replay buffer (its SliceSampler fixes the window), or no episodes
+    longest = max(int(d.lengths.max()) for d in stores)
+    if length <= longest:
+        return length
+    what = f"window={cfg.window}" if cfg.window else "the model's context_length"
+    warnings.warn(
+        f"train_world_model: {what} ({length} steps) is longer than every episode (at most "
+        f"{longest} steps); training on windows of {longest} instead, the same steps without "
+        f"the padding, {length / longest:.1f}x less compute. The model never sees more than "
+        f"{longest} steps of history in training: context_length={longest} would say so",
+        stacklevel=3,
+    )
+    return longest
+
+
+def _unfitted(model: DynamicsModel) -> bool:
+    """Whether the model's normalizer still holds its initial identity statistics."""
+    norm = getattr(model, "normalizer", None)
+    if norm is None:
+        return False
+    return all(
+        bool((getattr(norm, f"{name}_mean") == 0).all())
+        and bool((getattr(norm, f"{name}_std") == 1).all())
+        for name in ("obs", "act", "delta")
+    )
+
+
+def _fit_on_buffer(model: DynamicsModel, windows: _Windows, seed: int) -> None:
+    """Fit the model's normalizer (and a reward head's statistics) on about
+    :data:`NORMALIZER_FIT_STEPS` steps drawn from a replay buffer through its sampler and
+    transforms, with a generator of their own (seeded from ``seed``), so that the training
+    generator's draws stay those of a run given a fitted model."""
+    from tdm_mbrl.normalizer import Normalizer
+
+    count = max(1, NORMALIZER_FIT_STEPS // windows.length)
+    sample = windows.sample(count, torch.Generator().manual_seed(seed + 2))
+    for key in ("observation", "action", ("next", "observation")):
+        if key not in sample.keys(include_nested=True):
+            raise ValueError(
+                f"cannot fit the normalizer on the ReplayBuffer: its samples have no {key!r}; "
+                "fit model.normalizer yourself and set fit_normalizer=False"
+            )
+    norm = Normalizer.fit(sample, invariant_obs=model.normalizer.invariant_obs)
+    model.normalizer.load_state_dict(norm.state_dict())
+    heads = model.heads
+    if heads is not None and heads.has_reward:
+        r = sample.get(REWARD_KEY).reshape(-1).double()
+        mask = sample.get(MASK_KEY, None)
+        if mask is not None:
+            r = r[mask.reshape(-1).bool()]
+        heads.reward_mean.copy_(r.mean().reshape(1))
+        heads.reward_std.copy_(r.std(unbiased=False).clamp_min(1e-6).reshape(1))
+
+
 #: TrainConfig fields a resumed run may change: the step budget (to train on) and where and
 #: how it runs. Everything else must match the run that wrote last.pt.
 _RESUME_FREE = ("steps", "resume", "progress", "checkpoint_dir", "log_dir", "device")
@@ -238,6 +312,7 @@ def train_world_model(
     data: EpisodeStore | Any,
     cfg: TrainConfig | None = None,
     val_data: EpisodeStore | Any | None = None,
+    logger: Logger | None = None,
 ) -> dict:
     """Train ``model`` on windows of whole episodes; returns the loss history.
 
@@ -255,9 +330,23 @@ def train_world_model(
         val_data: held-out episodes (a store or view). Default: for a store, ``val_fraction``
             of its episodes are held out; for a replay buffer, validation windows are drawn
             from the same buffer (no held-out data: pass ``val_data`` to have some).
+        logger: any TorchRL logger (``torchrl.record.loggers``: ``CSVLogger``,
+            ``TensorboardLogger``, ``WandbLogger``...), given the config as hyperparameters and
+            the scalars ``train_loss`` (every step) and ``val_loss`` (every ``val_every``) at
+            the optimizer step. Default: a ``CSVLogger`` in ``cfg.log_dir`` when one is set,
+            else no logging.
+
+    The model's normalizer is fitted on the training data (``cfg.fit_normalizer``, the
+    default): on a store, on all of its (training) steps; on a replay buffer, on
+    :data:`NORMALIZER_FIT_STEPS` steps drawn through the buffer as training draws them (with a
+    generator of its own, so the training draws do not change). With ``fit_normalizer=False``
+    the normalizer is used as it is, and a warning says so where it was never fitted
+    (identity statistics: the model would learn raw, unscaled deltas).
 
     Training windows have the model's own ``context_length`` unless ``cfg.window`` says
-    otherwise, so training and evaluation see the same context. A Markov model
+    otherwise, so training and evaluation see the same context; where every episode of a
+    store is shorter, they are as long as its longest episode (the rest would be padding),
+    with a warning. A Markov model
     (``context_length == 1``) may take longer windows: it predicts each step on its own.
     The loss is :class:`~tdm_mbrl.loss.WorldModelLoss` (the sum of its ``loss_*`` entries).
 
@@ -330,21 +419,28 @@ def train_world_model(
     ckpt_dir = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
     last_path = ckpt_dir / "last.pt" if ckpt_dir else None
     resuming = bool(cfg.resume and last_path is not None and last_path.exists())
-    if cfg.fit_normalizer and not resuming:
-        if not isinstance(data, EpisodeStore):
-            raise ValueError(
-                "fit_normalizer needs an EpisodeStore; with a ReplayBuffer fit the model's "
-                "normalizer first (Normalizer.fit on a sample) and set fit_normalizer=False"
-            )
-        model.normalizer.load_state_dict(fit_normalizer(data).state_dict())
-        if model.heads is not None:
-            model.heads.fit_reward(data)
     length = cfg.window or model.context_length
     if length > model.context_length and model.context_length != 1:
         raise ValueError(
             f"window={length} is longer than the model's context_length={model.context_length}"
         )
+    length = _fit_window_to_episodes(length, data, val_data, cfg)
     train_windows = _Windows(data, length, cfg, _train_keys(model))
+    if cfg.fit_normalizer and not resuming:
+        if isinstance(data, EpisodeStore):
+            model.normalizer.load_state_dict(fit_normalizer(data).state_dict())
+            if model.heads is not None:
+                model.heads.fit_reward(data)
+        else:
+            _fit_on_buffer(model, train_windows, cfg.seed)
+    elif not resuming and _unfitted(model):
+        warnings.warn(
+            "train_world_model: the model's normalizer was never fitted (identity statistics) "
+            "and fit_normalizer=False, so the model learns raw, unscaled deltas; fit it first "
+            "(model.normalizer.load_state_dict(Normalizer.fit(steps).state_dict())) or leave "
+            "fit_normalizer=True",
+            stacklevel=2,
+        )
     val_gen = torch.Generator().manual_seed(cfg.seed + 1)
     val_windows = _Windows(val_data, length, cfg, _train_keys(model))
     val_batch = [
@@ -385,11 +481,13 @@ def train_world_model(
         if device.type == "cuda":
             ids = [device.index if device.index is not None else torch.cuda.current_device()]
         step_loss = DistributedDataParallel(loss_fn, device_ids=ids)
-    logger = None
-    if cfg.log_dir and main:
+    if not main:
+        logger = None  # rank 0 alone logs
+    elif logger is None and cfg.log_dir:
         from torchrl.record.loggers import CSVLogger
 
         logger = CSVLogger(exp_name="train", log_dir=cfg.log_dir)
+    if logger is not None:
         logger.log_hparams({k: str(v) for k, v in asdict(cfg).items()})
     if ckpt_dir and main:
         ckpt_dir.mkdir(parents=True, exist_ok=True)

@@ -25,6 +25,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 
+from tdm_mbrl.data import MASK_KEY
 from tdm_mbrl.dynamics import CHECKPOINT_FORMAT as CHECKPOINT_FORMAT  # re-exported
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.dynamics import load_checkpoint as load_checkpoint  # re-exported
@@ -258,9 +259,10 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
     """Causal transformer dynamics model and TensorDict module.
 
     Reads ``in_keys`` (default ``observation``, ``action``, and an optional boolean mask,
-    TorchRL's ``("collector", "mask")``, marking real steps ``[*B, T]``: left padding at an
-    episode's start) shaped ``[*B, T, D]`` and writes ``out_keys[0]`` (default
-    ``("next", "observation")``) for every step, each conditioned on steps ``<= t`` only.
+    :data:`~tdm_mbrl.data.MASK_KEY`, TorchRL's ``("collector", "mask")``, marking real steps
+    ``[*B, T]``: left padding at an episode's start) shaped ``[*B, T, D]`` and writes
+    ``out_keys[0]`` (default ``("next", "observation")``) for every step, each conditioned on
+    steps ``<= t`` only.
     Set other keys with ``model.in_keys = [...]`` / ``model.out_keys = [...]``. A flat batch of
     steps ``[N]`` has no time dimension and is refused: reshape it into windows first.
 
@@ -276,7 +278,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         torch.Size([16, 10, 3])
     """
 
-    in_keys = ["observation", "action", ("collector", "mask")]
+    in_keys = ["observation", "action", MASK_KEY]
     out_keys = [("next", "observation")]
     #: Candidates :meth:`imagine` decodes per pass; None: about 1000 on a CPU, all on a GPU.
     imagine_rows: int | None = None

@@ -3,6 +3,7 @@ with no traceback, no JSON result and no file written or changed."""
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import re
@@ -36,6 +37,8 @@ def files(tmp_path_factory) -> dict[str, Path]:
     TransformerWorldModel(cfg).save(root / "model.pt")
     MLPDynamics(3, 1, hidden=8, layers=1).save(root / "mlp.pt")
     (root / "text.pt").write_text("not a checkpoint\n")
+    (root / "results.json").write_text('{"models": {}}\n')  # what evaluate --out writes
+    torch.save({"model": MLPDynamics(3, 1, hidden=8, layers=1)}, root / "pickled.pt")
     (root / "afile").write_text("x")
     (root / "empty").mkdir()
     (root / "other").mkdir()
@@ -106,6 +109,10 @@ CASES = {
     "collect resumes with other arguments": (
         [*COLLECT, "--out", "{store}"],
         "different arguments .*num_trajectories: 12 on disk vs 3 requested",
+    ),
+    "collect fewer trajectories into a store": (
+        [*COLLECT, "--num-trajectories", "5", "--horizon", "30", "--out", "{store}"],
+        "already holds a collection of 12 trajectories: collect can only grow it",
     ),
     "collect resumes a corrupt store": (
         ["collect", "--num-trajectories", "12", "--horizon", "30", "--out", "{corrupt}"],
@@ -191,6 +198,14 @@ CASES = {
         ["evaluate", "--checkpoint", "{text}", "--data", "{store}"],
         "text.pt is not a readable checkpoint",
     ),
+    "evaluate a JSON file as checkpoint": (
+        ["evaluate", "--checkpoint", "{results}", "--data", "{store}"],
+        "results.json is not a readable checkpoint: it is a JSON file .*not a torch file",
+    ),
+    "evaluate a pickled object": (
+        ["evaluate", "--checkpoint", "{pickled}", "--data", "{store}"],
+        "pickled.pt is not a readable checkpoint .*holds pickled Python objects",
+    ),
     "evaluate folder checkpoint": (
         ["evaluate", "--checkpoint", "{empty}", "--data", "{store}"],
         "is a folder, not a checkpoint",
@@ -242,6 +257,7 @@ def test_user_error_is_one_line_and_exit_2(case, files, tmp_path, capsys):
     assert code == 2, f"exit {code}, stderr {err[-2000:]}"
     assert len(errors) == 1 and lines[-1] == errors[0], err[-2000:]
     assert "Traceback" not in err and re.search(pattern, errors[0]), errors[0]
+    assert "weights_only" not in err  # never torch's advice to load unsafely
     assert out == ""  # no JSON result
     assert not new.exists()  # nothing was created
     assert _snapshot(files["root"]) == before  # nor anything changed
@@ -384,7 +400,9 @@ def built(monkeypatch) -> list:
 
     def fake_train_or_load(model, data, cfg, cache_dir, **kwargs):
         seen.append((model.config, cfg))
-        return model, {"path": str(cache_dir), "reused": False, "history": {}}
+        path = Path(cache_dir) / "TransformerWorldModel-fake.pt"
+        model.save(path)
+        return model, {"path": str(path), "reused": False, "history": {}}
 
     monkeypatch.setattr(tdm_mbrl.cache, "train_or_load", fake_train_or_load)
     return seen
@@ -453,3 +471,114 @@ def test_train_paper_preset_end_to_end(files, tmp_path, capsys):
         30,
         1,
     )
+
+
+# --- what a new user met -----------------------------------------------------------------------
+def _subcommands() -> dict[str, argparse.ArgumentParser]:
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(sub.choices)
+
+
+@pytest.mark.parametrize("command", ["collect", "train", "evaluate"])
+def test_help_shows_every_default(command):
+    parser = _subcommands()[command]
+    formatter = parser._get_formatter()
+    for action in parser._actions:
+        if action.required or isinstance(action, argparse._HelpAction):
+            continue
+        text = formatter._get_help_string(action)
+        assert "default" in text, f"{command} {action.option_strings[0]}: {text!r}"
+
+
+def test_help_says_what_the_large_defaults_cost(capsys):
+    from tdm_mbrl.__main__ import _size
+
+    # what collect prints before it starts, for the sizes its help quotes
+    assert _size(2000 * 200, 3, 1) == "400k steps, ~24 MB"  # Pendulum-v1
+    assert _size(2000 * 999, 2, 1) == "2.0M steps, ~102 MB"  # MountainCarContinuous-v0
+    for command, cost in (
+        ("collect", "2M steps (~102 MB) on MountainCarContinuous-v0"),
+        ("train", "for 3000 steps of 64 windows (~11 min on a 2-core CPU)"),
+    ):
+        with pytest.raises(SystemExit):
+            cli([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert cost in text, text
+        if command == "train":
+            assert "model.pt is the trained model to use" in text
+
+
+def test_a_mistyped_flag_gets_the_commands_own_usage(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli(["collect", "--nmu-trajectories", "5", "--out", "x"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2
+    assert err.startswith("usage: python -m tdm_mbrl collect ")
+    assert "error: unrecognized arguments: --nmu-trajectories 5" in err
+
+
+def test_train_leaves_one_model_to_use_and_says_which(files, tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["train", "--data", str(files["store"]), "--out", str(out), *TINY, "--batch-size", "4"]
+    assert cli(argv) == 0
+    captured = capsys.readouterr()
+    result = json.loads(captured.out.splitlines()[-1])
+    assert result["checkpoint"] == str(out / "model.pt")
+    assert (out / "model.pt").read_bytes() == Path(result["cache"]).read_bytes()
+    assert f"model: {out / 'model.pt'}" in captured.err
+    assert TransformerWorldModel.load(out / "model.pt").num_params() > 0
+    assert cli(argv) == 0  # the cached run: model.pt again
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["reused"]
+    assert sorted(p.name for p in out.glob("*.pt")) == sorted(
+        ["best.pt", "last.pt", "model.pt", Path(result["cache"]).name]
+    )
+
+
+def test_evaluate_prints_a_table_with_the_number_of_test_episodes_and_writes_json(
+    files, tmp_path, capsys
+):
+    report, checkpoint = tmp_path / "eval" / "report.json", tmp_path / "model.pt"
+    # A context that holds the 30-step test episode: the rollouts stay on the KV cache (fast).
+    cfg = WorldModelConfig(obs_dim=3, action_dim=1, context_length=32, n_layer=1, n_embd=16)
+    TransformerWorldModel(cfg).save(checkpoint)
+    argv = ["evaluate", "--checkpoint", str(checkpoint), "--data", str(files["store"])]
+    assert cli([*argv, "--out", str(report)]) == 0
+    captured = capsys.readouterr()
+    printed = json.loads(captured.out.splitlines()[-1])
+    written = json.loads(report.read_text())
+    assert printed["test_episodes"] == 1 and written["test_episodes"] == 1
+    assert set(written["models"]) == {"transformer", "constant", "zero_delta"}
+    assert written["provenance"]["config"]["evaluate"]["checkpoint"] == str(checkpoint)
+    err = captured.err.replace("\r", "\n")
+    assert "1 test episode\n" in err
+    assert "warning: only 1 test episode: the paper's median and p90" in err
+    header = next(line for line in err.splitlines() if line.startswith("model "))
+    assert "paper median" in header and "valid horizon" in header
+
+
+def test_collect_extends_a_store_and_an_interrupted_extension_resumes(
+    tmp_path, monkeypatch, capsys
+):
+    out = tmp_path / "store"
+    base = ["collect", "--horizon", "5", "--workers", "1", "--chunk-size", "1", "--out", str(out)]
+    assert cli([*base, "--num-trajectories", "2"]) == 0
+    commit, calls = EpisodeStore.commit, []
+
+    def dies_on_the_second_commit(self):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # killed once one new trajectory is on disk
+        commit(self)
+
+    monkeypatch.setattr(EpisodeStore, "commit", dies_on_the_second_commit)
+    with pytest.raises(KeyboardInterrupt):
+        cli([*base, "--num-trajectories", "5"])
+    monkeypatch.setattr(EpisodeStore, "commit", commit)
+    assert EpisodeStore.open(out).num_episodes == 3
+    capsys.readouterr()
+    assert cli([*base, "--num-trajectories", "5"]) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["added"] == 2
+    fresh = collect("Pendulum-v1", 5, horizon=5, num_workers=1, progress=False).steps
+    grown = EpisodeStore.open(out).steps
+    for key in fresh.keys(include_nested=True, leaves_only=True):
+        assert torch.equal(grown[key], fresh[key]), key

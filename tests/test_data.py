@@ -234,3 +234,39 @@ def test_row_blocks_cover_the_episodes_in_order_in_bounded_blocks():
     assert np.array_equal(np.concatenate(blocks), view._rows())
     # At most 10 rows, or one episode longer than that alone: [5], [40], [12], [1, 3].
     assert [len(b) for b in blocks] == [5, 40, 12, 4]
+
+
+def test_repr_names_env_episodes_steps_dims_and_path(tmp_path):
+    path = tmp_path / "pendulum"
+    store = collect("Pendulum-v1", 3, horizon=5, num_workers=1, progress=False, path=path)
+    assert repr(store) == (
+        "EpisodeStore(env='Pendulum-v1', episodes=3, steps=15, obs_dim=3, action_dim=1, "
+        f"path='{path}')"
+    )
+    assert repr(store.subset([0, 2])).endswith(
+        f"episodes=2, steps=10, obs_dim=3, action_dim=1, view_of='{path}')"
+    )
+    memory = EpisodeStore.in_memory(2, 1)
+    memory.extend(steps([4, 3]))
+    assert (
+        str(memory)
+        == "EpisodeStore(episodes=2, steps=7, obs_dim=2, action_dim=1, path='in memory')"
+    )
+
+
+def test_a_collection_grows_and_trajectory_i_keeps_its_seed(tmp_path):
+    path = tmp_path / "d"
+    collect("Pendulum-v1", 2, horizon=6, num_workers=1, progress=False, path=path)
+    with pytest.raises(ValueError, match="read-only"):
+        EpisodeStore.open(path).grow_collection(4)
+    store = EpisodeStore.open(path, writable=True)
+    with pytest.raises(ValueError, match="can only grow it"):
+        store.grow_collection(1)
+    store.grow_collection(4)
+    with pytest.raises(ValueError, match="incomplete: 2 of 4"):
+        load_dataset(path)  # until collect, with the new count, adds the rest
+    grown = collect("Pendulum-v1", 4, horizon=6, num_workers=1, progress=False, path=path)
+    fresh = collect("Pendulum-v1", 4, horizon=6, num_workers=1, progress=False)
+    assert grown.num_episodes == 4 and grown.meta["identity"]["num_trajectories"] == 4
+    for key in fresh.steps.keys(include_nested=True, leaves_only=True):
+        assert torch.equal(grown.steps[key], fresh.steps[key]), key

@@ -423,6 +423,34 @@ def test_real_context_leaves_room_for_a_cached_plan():
         ModelBasedEnv(transformer(context_length=12), "Pendulum-v1", real_context=13)
 
 
+def test_default_real_context_keeps_a_planners_plans_on_the_kv_cache(monkeypatch):
+    """The default env leaves room for the plan: after the first plan of H steps, observe()
+    keeps ``context_length - H + 1`` real steps, and no later plan re-encodes the window."""
+    env = ModelBasedEnv(transformer(context_length=12), "Pendulum-v1")
+    assert env.real_context == 12  # nothing planned yet: the whole context
+    n, h = 4, 6
+    env.imagine(state_of(env, pendulum_obs(0.3)), torch.zeros(n, h, 1))  # the first plan
+    assert env.real_context == 12 - h + 1
+    state = partly_filled_state(env, real_steps=10)
+    assert int(state["history_mask"].sum()) == 12 - h  # + the current step: 7 real steps
+    # A given real_context stays as given (the main job's real_context=8), and a Markov
+    # model, which reads no history, keeps its whole (2-step) context.
+    fixed = ModelBasedEnv(transformer(context_length=12), "Pendulum-v1", real_context=8)
+    fixed.imagine(state_of(fixed, pendulum_obs(0.3)), torch.zeros(n, h, 1))
+    markov = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1")
+    markov.imagine(state_of(markov, pendulum_obs(0.3)), torch.zeros(n, h, 1))
+    assert (fixed.real_context, markov.real_context) == (8, 2)
+    with pytest.raises(ValueError, match="real_context must be in"):
+        fixed.real_context = 13
+
+    def re_encode(*args, **kwargs):
+        raise AssertionError("the plan left the KV cache (re-encoding rollout)")
+
+    monkeypatch.setattr(DynamicsModel, "_imagine", re_encode)
+    imagined = env.imagine(state, torch.rand(n, h, 1) * 4 - 2)
+    assert torch.isfinite(imagined["next", "observation"]).all()
+
+
 # ------------------------------------------------------------ as an RL env
 def test_batched_env_passes_specs_and_draws_a_start_per_env():
     env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1", batch_size=(4,))

@@ -279,3 +279,78 @@ def test_smooth_l1_loss_option():
         WorldModelLoss(model, loss="huber")
     with pytest.raises(ValueError, match="unknown loss"):
         train_world_model(model, as_store(td), TrainConfig(steps=1, loss="l2", progress=False))
+
+
+# --- what a new user met -----------------------------------------------------------------------
+def _small(context: int = 8) -> TransformerWorldModel:
+    torch.manual_seed(0)
+    cfg = WorldModelConfig(obs_dim=2, action_dim=1, context_length=context, n_layer=1, n_embd=16)
+    return TransformerWorldModel(cfg)
+
+
+QUICK = dict(steps=2, batch_size=4, warmup_steps=1, val_every=2, val_windows=8, progress=False)
+
+
+def test_a_context_longer_than_every_episode_trains_on_episode_long_windows_and_says_so():
+    """Clipped, with a warning: the padding of a longer window is never seen, so the run is
+    the one with episode-long windows, at a fraction of the cost."""
+    store = as_store(linear_system(6, 10, seed=11))
+    long = _small(context=64)
+    with pytest.warns(UserWarning, match=r"longer than every episode \(at most 10 steps\)"):
+        train_world_model(long, store, TrainConfig(**QUICK))
+    same = _small(context=64)
+    train_world_model(same, store, TrainConfig(**QUICK, window=10))
+    for name, value in long.state_dict().items():
+        assert torch.equal(value, same.state_dict()[name]), name
+
+
+def _buffer(store: EpisodeStore, slice_len: int = 8) -> ReplayBuffer:
+    rb = ReplayBuffer(
+        storage=LazyTensorStorage(store.num_steps),
+        sampler=SliceSampler(slice_len=slice_len, traj_key="episode", strict_length=True),
+    )
+    rb.extend(store.steps.clone())
+    return rb
+
+
+def test_training_on_a_replay_buffer_fits_the_normalizer():
+    from tdm_mbrl.data import fit_normalizer
+
+    store = as_store(linear_system(12, 30, seed=12))
+    model = _small()
+    train_world_model(model, _buffer(store), TrainConfig(**QUICK))  # fit_normalizer: default
+    exact = fit_normalizer(store)  # on every step; the buffer's on windows of its sampler
+    for name in ("obs", "act", "delta"):
+        torch.testing.assert_close(
+            getattr(model.normalizer, f"{name}_std"),
+            getattr(exact, f"{name}_std"),
+            rtol=0.1,
+            atol=0,
+        )
+        mean_err = getattr(model.normalizer, f"{name}_mean") - getattr(exact, f"{name}_mean")
+        assert bool((mean_err.abs() < 0.1 * getattr(exact, f"{name}_std")).all()), name
+
+
+def test_an_unfitted_normalizer_that_is_not_fitted_is_a_warning():
+    store = as_store(linear_system(6, 20, seed=13))
+    cfg = TrainConfig(**QUICK, fit_normalizer=False)
+    with pytest.warns(UserWarning, match="normalizer was never fitted"):
+        train_world_model(_small(), _buffer(store), cfg)
+    with pytest.warns(UserWarning, match="normalizer was never fitted"):
+        train_world_model(_small(), store, cfg)
+
+
+def test_training_logs_to_the_users_torchrl_logger(tmp_path):
+    from torchrl.record.loggers import CSVLogger
+
+    store = as_store(linear_system(6, 20, seed=14))
+    logger = CSVLogger(exp_name="mine", log_dir=str(tmp_path))
+    train_world_model(_small(), store, TrainConfig(**QUICK), logger=logger)
+    scalars = tmp_path / "mine" / "scalars"
+    rows = (scalars / "train_loss.csv").read_text().split()
+    assert [int(r.split(",")[0]) for r in rows] == [1, 2]
+    assert (scalars / "val_loss.csv").read_text().startswith("2,")
+    assert list((tmp_path / "mine" / "texts").iterdir())  # the config, as hyperparameters
+    # Without one, cfg.log_dir still gets TorchRL's CSVLogger.
+    train_world_model(_small(), store, TrainConfig(**QUICK, log_dir=str(tmp_path / "own")))
+    assert (tmp_path / "own" / "train" / "scalars" / "train_loss.csv").exists()
