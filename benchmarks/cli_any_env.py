@@ -9,6 +9,9 @@ over the training seeds.
     python benchmarks/cli_any_env.py                        # Hopper-v5, 3 training seeds
     python benchmarks/cli_any_env.py --env Swimmer-v5 --seeds 0
 
+The model's and the training's settings are the CLI's own flags: ``--train-flags='...'`` passes
+them to ``python -m tdm_mbrl train`` as written (``--seed`` is added for each training seed).
+
 Last stdout line: JSON ``{"env", "seeds", "models": {name: {"mse_1": {"mean", "ci95"},
 ...}}, "heads": {...}, "runs": [...], "wall_s"}``.
 """
@@ -17,14 +20,16 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from tdm_mbrl.args import parse_args, parse_seeds
+from tdm_mbrl.args import parse_args
 from tdm_mbrl.evaluate import mean_ci95
+from tdm_mbrl.seeds import parse_seeds
 
 
 @dataclass
@@ -39,14 +44,8 @@ class Args:
     """steps per trajectory at most (episodes that terminate are shorter)"""
     seeds: str = "0-2"
     """training seeds (model init and windows; the data split is fixed)"""
-    steps: int = 1500
-    """optimizer steps"""
-    context_length: int = 16
-    """model window"""
-    n_layer: int = 2
-    """transformer layers"""
-    n_embd: int = 64
-    """embedding width"""
+    train_flags: str = "--steps 1500 --context-length 16 --n-layer 2 --n-embd 64"
+    """flags of `python -m tdm_mbrl train` for every training seed (its --help lists them); pass them with '=': --train-flags='--steps 100 --n-layer 1'"""
     threads: int = 2
     """torch threads of each command (OMP_NUM_THREADS)"""
 
@@ -75,9 +74,8 @@ def main(args: Args) -> dict:
     runs = []
     for seed in parse_seeds(args.seeds):
         trained = cli("train", "--data", str(data), "--out", str(out / f"model_s{seed}"),
-                      "--steps", str(args.steps), "--context-length", str(args.context_length),
-                      "--n-layer", str(args.n_layer), "--n-embd", str(args.n_embd),
-                      "--seed", str(seed), threads=args.threads)  # fmt: skip
+                      *shlex.split(args.train_flags), "--seed", str(seed),
+                      threads=args.threads)  # fmt: skip
         report = cli("evaluate", "--data", str(data), "--checkpoint", trained["checkpoint"],
                      threads=args.threads)  # fmt: skip
         runs.append({"seed": seed, "train": trained, **report})

@@ -10,7 +10,11 @@ or loaded from the train-or-load cache under ``<out_dir>/models`` when that exac
     python benchmarks/closed_loop.py --seeds 0-99 --num-envs 1        # the same, one env at a time
     python benchmarks/closed_loop.py --checkpoint outputs/closed_loop/models/TransformerWorldModel-<hash>.pt
     python benchmarks/closed_loop.py --seeds 0-1 --max-steps 20 --train-trajectories 8 \\
-        --train-steps 5                                               # smoke run
+        --train.steps 5 --train.warmup-steps 0 --train.val-every 1     # smoke run
+
+Settings are the library's, nested: ``--mppi.*`` (MPPISettings) and ``--cem.*`` (CEMSettings),
+shared by the exact and the learned planner; ``--model.*`` (WorldModelConfig; its dimensions are
+the env's) and ``--train.*`` (TrainConfig) of the default model.
 
 Every controller plans ``--num-envs`` real envs at once (batched MPPI and CEM: one imagined
 pass of ``num_envs x N`` candidates per step); each seed's episode is the one a single env
@@ -28,9 +32,10 @@ gives, per planner, the mean paired return difference with a 95 % bootstrap inte
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,70 +43,43 @@ import numpy as np
 import torch
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig
-from tdm_mbrl.args import config_from, parse_args, parse_seeds
+from tdm_mbrl.args import parse_args
 from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.controllers import RandomPolicy, make_planner, run_closed_loop
-from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings, SamplingSettings
+from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect, get_task
 from tdm_mbrl.evaluate import paired_difference
+from tdm_mbrl.seeds import parse_seeds
 
 CONTROLLERS = ("mppi_exact", "mppi_learned", "cem_exact", "cem_learned", "random")
 
 
 @dataclass
 class Args:
+    """Closed-loop return of MPPI and CEM with exact and learned dynamics, and random actions."""
+
     env: str = "Pendulum-v1"
     """gymnasium id (exact dynamics exist for Pendulum-v1 only)"""
     seeds: str = "0-99"
-    """reset seeds: a range "0-99" or a list "1,5,9"""
+    """reset seeds: a range 0-99 or a list 1,5,9"""
     controllers: str = ",".join(CONTROLLERS)
     """comma-separated subset of mppi_exact, mppi_learned, cem_exact, cem_learned, random"""
     max_steps: int | None = None
-    """steps per episode (default: the env's time limit, 200 for Pendulum-v1)"""
-    horizon: int = 20
-    """planning horizon, MPPI and CEM"""
-    samples: int = 200
-    """MPPI candidate sequences per iteration"""
-    temperature: float = 0.2
-    """MPPI softmax temperature on imagined returns"""
-    noise_sigma: float = 2.0
-    """MPPI sampling std"""
-    iterations: int = 1
-    """MPPI iterations per control step"""
-    cem_samples: int = 100
-    """CEM candidate sequences per iteration"""
-    cem_elites: int = 10
-    """CEM elites per iteration"""
-    cem_iterations: int = 2
-    """CEM iterations per control step"""
-    cem_noise_sigma: float = 1.0
-    """CEM initial std"""
-    cem_momentum: float = 0.1
-    """weight CEM keeps on the previous mean and std"""
-    planner_seed: int = 0
-    """seed of the planners' random generators"""
+    """steps per episode (None: the env's time limit, 200 for Pendulum-v1)"""
     num_envs: int = 50
     """real envs stepped in lockstep, planned in one batched pass"""
     serial_seeds: int = 4
     """with num_envs > 1: the first this many seeds also run one env at a time (0: skip)"""
     checkpoint: str | None = None
-    """TransformerWorldModel checkpoint; default: train one and save it to <out_dir>"""
+    """TransformerWorldModel checkpoint; None: train one and save it to <out_dir>"""
     real_context: int | None = 8
     """real steps the learned model's context keeps (ModelBasedEnv real_context)"""
     train_trajectories: int = 1000
     """random-policy episodes collected to train the default model"""
-    train_steps: int = 3000
-    """optimizer steps for the default model (TrainConfig.steps)"""
-    context_length: int = 32
-    """context length of the default model (>= real_context + horizon - 1 stays on the cache)"""
-    n_layer: int = 2
-    """layers of the default model"""
-    n_head: int = 4
-    """attention heads of the default model"""
-    n_embd: int = 64
-    """embedding width of the default model"""
     data_seed: int = 0
-    """seed for collection, split and training of the default model"""
+    """seed of the collection, the split and the initial weights of the default model"""
+    random_seed: int = 0
+    """seed of the random baseline's actions"""
     out_dir: str = "outputs/closed_loop"
     """where the default model and its data are written"""
     device: str = "cpu"
@@ -110,6 +88,20 @@ class Args:
     """torch.set_num_threads"""
     progress: bool = True
     """tqdm bars on stderr"""
+    mppi: MPPISettings = field(default_factory=lambda: MPPISettings(noise_sigma=2.0))
+    """both MPPI planners (exact and learned)"""
+    cem: CEMSettings = field(default_factory=lambda: CEMSettings(noise_sigma=1.0))
+    """both CEM planners (exact and learned)"""
+    model: WorldModelConfig = field(
+        # The env's dimensions (no flags); model.context_length >= real_context + horizon - 1
+        # keeps plans on the KV cache.
+        default_factory=lambda: WorldModelConfig(
+            obs_dim=3, action_dim=1, context_length=32, n_layer=2, n_embd=64
+        )
+    )
+    """the default model (without --checkpoint)"""
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(**TrainConfig.schedule(3000)))
+    """the default model's training"""
 
 
 def train_default_model(args: Args) -> tuple[TransformerWorldModel, str]:
@@ -124,38 +116,16 @@ def train_default_model(args: Args) -> tuple[TransformerWorldModel, str]:
         progress=args.progress,
     )
     train, val = store.split((0.95, 0.05), seed=args.data_seed)
-    cfg = config_from(
-        TrainConfig,
-        args,
-        **TrainConfig.schedule(args.train_steps),
-        seed=args.data_seed,
-    )
     torch.manual_seed(args.data_seed)
-    config = config_from(WorldModelConfig, args, obs_dim=task.obs_dim, action_dim=task.action_dim)
-    model = TransformerWorldModel(config).to(args.device)
-    model, info = train_or_load(model, train, cfg, out / "models", val_data=val)
+    dims = {"obs_dim": task.obs_dim, "action_dim": task.action_dim}  # the env's, not flags
+    model = TransformerWorldModel(dataclasses.replace(args.model, **dims)).to(args.device)
+    model, info = train_or_load(model, train, args.train, out / "models", val_data=val)
     return model, info["path"]
-
-
-def planner_settings(args: Args) -> dict[str, SamplingSettings]:
-    """The MPPI and CEM settings, shared by the exact and the learned planners."""
-    return {
-        "mppi": config_from(MPPISettings, args, num_samples=args.samples, seed=args.planner_seed),
-        "cem": CEMSettings(
-            horizon=args.horizon,
-            num_samples=args.cem_samples,
-            num_elites=args.cem_elites,
-            noise_sigma=args.cem_noise_sigma,
-            iterations=args.cem_iterations,
-            momentum=args.cem_momentum,
-            seed=args.planner_seed,
-        ),
-    }
 
 
 def make_controller(name: str, args: Args, learned: TransformerWorldModel | None) -> Any:
     if name == "random":
-        return RandomPolicy(args.env, seed=args.planner_seed, device=args.device)
+        return RandomPolicy(args.env, seed=args.random_seed, device=args.device)
     planner, dynamics = name.split("_")
     if dynamics == "exact":
         if args.env != "Pendulum-v1":
@@ -165,7 +135,7 @@ def make_controller(name: str, args: Args, learned: TransformerWorldModel | None
         if learned is None:
             raise ValueError(f"{name} needs a learned model")
         env = ModelBasedEnv(learned, args.env, device=args.device, real_context=args.real_context)
-    return make_planner(planner, env, **asdict(planner_settings(args)[planner]))
+    return make_planner(args.mppi if planner == "mppi" else args.cem, env)
 
 
 def main(args: Args) -> dict[str, Any]:

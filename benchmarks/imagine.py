@@ -4,8 +4,12 @@ Both paths roll the same N candidate action sequences H steps from the same L-st
 history, in the same run, and must agree to float tolerance. Last stdout line: JSON
 ``{"cache_ms": .., "recompute_ms": .., "speedup": .., ...}``.
 
-    python benchmarks/imagine.py --history 4 --horizon 3 --num-samples 8 --n-layer 1 \
-        --n-embd 16 --repeats 1                                       # smoke run
+    python benchmarks/imagine.py --history 4 --horizon 3 --num-samples 8 \
+        --model.context-length 6 --model.n-layer 1 --model.n-embd 16 --repeats 1   # smoke run
+
+The model is a WorldModelConfig, nested (``--model.*``); its window must hold the history and
+every imagined step (``model.context_length >= history + horizon - 1``), so the cache never
+slides.
 """
 
 from __future__ import annotations
@@ -13,30 +17,37 @@ from __future__ import annotations
 import json
 import statistics
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import torch
 
-from tdm_mbrl.args import config_from, parse_args
+from tdm_mbrl.args import parse_args
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 
 @dataclass
 class Args:
+    """KV-cached imagination against re-encoding the window at every imagined step."""
+
     history: int = 32
     """real steps of context L (the current observation included)"""
     horizon: int = 30
     """imagined steps H"""
     num_samples: int = 256
     """candidate action sequences N"""
-    n_layer: int = 3
-    n_embd: int = 128
-    n_head: int = 4
-    layout: str = "step"
     repeats: int = 5
+    """timed calls of each path (after one warm-up call); the figure is their median"""
     threads: int = 2
+    """torch.set_num_threads"""
     device: str = "cpu"
+    """torch device"""
     seed: int = 0
+    """seed of the random weights and inputs"""
+    model: WorldModelConfig = field(
+        # The paper's size; Pendulum-v1's dimensions (no flags); a window of history + horizon - 1
+        default_factory=lambda: WorldModelConfig(obs_dim=3, action_dim=1, context_length=61)
+    )
+    """the transformer (random weights)"""
 
 
 def timed(fn, repeats: int, device: torch.device) -> float:
@@ -58,13 +69,12 @@ def main(args: Args) -> dict:
     torch.manual_seed(args.seed)
     device = torch.device(args.device)
     # The window holds the history and every imagined step, so the cache never has to slide.
-    cfg = config_from(
-        WorldModelConfig,
-        args,
-        obs_dim=3,
-        action_dim=1,
-        context_length=args.history + args.horizon - 1,
-    )
+    cfg, need = args.model, args.history + args.horizon - 1
+    if cfg.context_length < need:
+        raise ValueError(
+            f"model.context_length={cfg.context_length} cannot hold history {args.history} + "
+            f"horizon {args.horizon} - 1 = {need} steps: pass --model.context-length {need}"
+        )
     model = TransformerWorldModel(cfg).to(device).eval()
     obs = torch.randn(1, args.history, 3, device=device)
     act = torch.randn(1, args.history - 1, 1, device=device)

@@ -8,7 +8,13 @@ exact run was done before -> evaluate both, the dataset-mean constant and the ze
 
     python benchmarks/open_loop.py --env Pendulum-v1
     python benchmarks/open_loop.py --env Pendulum-v1 --train-seeds 0-2   # mean and 95 % CI
-    python benchmarks/open_loop.py --num-trajectories 32 --steps 50 --num-starts 64   # smoke
+    python benchmarks/open_loop.py --preset paper     # TransDynaMo's model and training
+    python benchmarks/open_loop.py --num-trajectories 32 --train.steps 50 --num-starts 64  # smoke
+
+Settings are the library's, nested: ``--model.*`` (WorldModelConfig; its dimensions are the
+env's) and ``--train.*`` (TrainConfig, for the transformer and the MLP alike: the MLP gets
+``train.batch_size * model.context_length`` transitions per step and no k-step loss;
+``train.val_fraction`` is also the validation split).
 
 The last stdout line is one JSON object:
 {"env", "threads", "models": {"transformer": {"paper_median", "paper_p90",
@@ -22,57 +28,37 @@ import dataclasses
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from tdm_mbrl import plots
-from tdm_mbrl.args import config_from, parse_args, parse_seeds
+from tdm_mbrl.args import parse_args
 from tdm_mbrl.baselines import ConstantModel, MLPDynamics, ZeroDeltaModel
 from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.data import EpisodeStore, json_safe
 from tdm_mbrl.envs import collect, get_task
 from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, mean_ci95, median_trajectory
+from tdm_mbrl.seeds import parse_seeds
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 
 @dataclass
 class Args:
+    """Open-loop accuracy of the transformer world model against an MLP and two trivial
+    controls."""
+
     env: str = "Pendulum-v1"
     """gymnasium id of the task"""
     num_trajectories: int = 2000
     """random-policy episodes to collect (split by trajectory into train/val/test)"""
     episode_steps: int | None = None
-    """steps per episode (default: the task's time limit, 200 for Pendulum-v1)"""
-    val_fraction: float = 0.05
-    """fraction of trajectories for validation during training"""
+    """steps per episode (None: the task's time limit, 200 for Pendulum-v1)"""
     test_fraction: float = 0.05
-    """fraction of trajectories held out for the evaluation"""
-    steps: int = 15000
-    """optimizer steps, for the transformer and the MLP alike"""
-    batch_size: int = 64
-    """transformer windows per step; the MLP gets batch_size * context_length transitions"""
-    context_length: int = 16
-    """steps of history the transformer sees (train = eval)"""
-    n_layer: int = 3
-    """transformer layers"""
-    n_head: int = 4
-    """attention heads"""
-    n_embd: int = 128
-    """embedding width"""
-    layout: str | None = None
-    """token layout passed to WorldModelConfig ("step" or "interleaved"; default: its own)"""
-    pos: str | None = None
-    """position encoding passed to WorldModelConfig ("rope" or "learned"; default: its own)"""
-    lr: float = 1e-3
-    """peak learning rate (warmup + cosine decay)"""
-    warmup_steps: int = 100
-    """linear warmup steps"""
-    kstep: int = 0
-    """extra k-step open-loop loss for the transformer (the Markov MLP has none)"""
+    """fraction of trajectories held out for the evaluation (validation: train.val_fraction)"""
     mlp_hidden: int = 256
     """MLP width"""
     mlp_layers: int = 3
@@ -88,30 +74,42 @@ class Args:
     collect_workers: int = 2
     """processes for data collection"""
     seed: int = 0
-    """seed for collection, split and the evaluation's start points"""
-    train_seed: int | None = None
-    """seed of the models' initial weights and training windows (default: --seed); the
-    dataset and its split stay those of --seed, so training seeds compare on the same test set"""
+    """seed of the collection, the split and the evaluation's start points; the models' initial weights and windows are train.seed's, so training seeds compare on the same test set"""
     train_seeds: str | None = None
-    """several training seeds, e.g. 0-2: one run each (cached models are reused), and the
-    report adds each metric's per-seed values and mean with its 95 % CI ("across_seeds")"""
+    """several training seeds, e.g. 0-2 (each replaces train.seed): one run each (cached models are reused), and the report adds each metric's per-seed values and mean with its 95 % CI ("across_seeds")"""
     device: str = "cpu"
     """torch device for training and evaluation"""
-    bf16: bool = False
-    """bfloat16 autocast in training"""
     out_dir: str = "outputs/open_loop"
     """folder for plots, the model cache and the cached dataset"""
     data_path: str | None = None
-    """dataset cache (default: <out_dir>/data/<env>_n<N>_s<seed>); reused when present"""
+    """dataset cache (None: <out_dir>/data/<env>_n<N>_s<seed>); reused when present"""
     cache_dir: str | None = None
-    """train-or-load cache (default: <out_dir>/models)"""
+    """train-or-load cache (None: <out_dir>/models)"""
     reuse_checkpoints: bool = True
-    """load a model from the cache when this exact run (model config, initial weights, training
-    config, data) was trained before; --no-reuse-checkpoints trains afresh and saves nothing"""
+    """load a model from the cache when this exact run (model config, initial weights, training config, data) was trained before; --no-reuse-checkpoints trains afresh and saves nothing"""
     plots: bool = True
     """write the PNG figures"""
     progress: bool = True
-    """tqdm bars on stderr"""
+    """tqdm bars on stderr (training's: --train.progress)"""
+    model: WorldModelConfig = field(
+        # the paper's size with a 16-step window; the dimensions are --env's (no flags)
+        default_factory=lambda: WorldModelConfig(obs_dim=3, action_dim=1, context_length=16)
+    )
+    """the transformer"""
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(steps=15000))
+    """the training of the transformer and of the MLP"""
+
+
+def paper() -> Args:
+    """TransDynaMo's model and training (``WorldModelConfig.paper``, ``TrainConfig.paper``) on
+    whole 200-step Pendulum-v1 trajectories."""
+    return Args(
+        model=WorldModelConfig.paper(obs_dim=3, action_dim=1, episode_steps=200),
+        train=TrainConfig.paper(),
+    )
+
+
+PRESETS = {"paper": paper}
 
 
 def load_or_collect(args: Args, out: Path) -> tuple[EpisodeStore, Path, float]:
@@ -170,13 +168,21 @@ def make_plots(
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    args = parse_args(Args, sys.argv[1:] if argv is None else argv, __doc__.splitlines()[0])
+    args = parse_args(
+        Args, sys.argv[1:] if argv is None else argv, __doc__.splitlines()[0], presets=PRESETS
+    )
     if not args.train_seeds:
         report = run(args)
     else:
         seeds = parse_seeds(args.train_seeds)
         runs = [
-            run(dataclasses.replace(args, train_seed=s, plots=args.plots and i == 0))
+            run(
+                dataclasses.replace(
+                    args,
+                    train=dataclasses.replace(args.train, seed=s),
+                    plots=args.plots and i == 0,
+                )
+            )
             for i, s in enumerate(seeds)
         ]
         report = runs[0] | {"train_seeds": seeds, "across_seeds": across_seeds(runs)}
@@ -204,25 +210,25 @@ def run(args: Args) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
 
     store, data_path, collect_s = load_or_collect(args, out)
-    train_frac = 1.0 - args.val_fraction - args.test_fraction
-    train, val, test = store.split(
-        (train_frac, args.val_fraction, args.test_fraction), seed=args.seed
-    )
+    val_fraction = args.train.val_fraction
+    train_frac = 1.0 - val_fraction - args.test_fraction
+    train, val, test = store.split((train_frac, val_fraction, args.test_fraction), seed=args.seed)
     test_td = test.episodes()  # [N, T] padded, with the mask key
     obs_dim, action_dim = store.obs_dim, store.action_dim
     device = torch.device(args.device)
 
     # train_world_model fits each model's normalizer on the training split.
-    train_seed = args.seed if args.train_seed is None else args.train_seed
-    base = config_from(TrainConfig, args, seed=train_seed)
+    base, train_seed = args.train, args.train.seed
     torch.manual_seed(train_seed)
-    transformer = TransformerWorldModel(
-        config_from(WorldModelConfig, args, obs_dim=obs_dim, action_dim=action_dim)
-    )
+    dims = {"obs_dim": obs_dim, "action_dim": action_dim}  # the data's, not flags
+    model_cfg = dataclasses.replace(args.model, **dims)
+    transformer = TransformerWorldModel(model_cfg)
     transformer, tf_info, tf_s = train_cached(transformer.to(device), train, val, base, args, out)
     # Same steps and the same number of transitions per step: the Markov MLP is trained on
     # windows of one step, so it gets batch_size * context_length of them.
-    mlp_cfg = dataclasses.replace(base, batch_size=args.batch_size * args.context_length, kstep=0)
+    mlp_cfg = dataclasses.replace(
+        base, batch_size=base.batch_size * model_cfg.context_length, kstep=0
+    )
     torch.manual_seed(train_seed)
     mlp = MLPDynamics(obs_dim, action_dim, args.mlp_hidden, args.mlp_layers)
     mlp, mlp_info, mlp_s = train_cached(mlp.to(device), train, val, mlp_cfg, args, out)
@@ -266,9 +272,9 @@ def run(args: Args) -> dict[str, Any]:
         "num_trajectories": args.num_trajectories,
         "num_test_trajectories": test.num_episodes,
         "episode_steps": test_td.batch_size[1],
-        "steps": args.steps,
-        "batch_size": args.batch_size,
-        "context_length": args.context_length,
+        "steps": base.steps,
+        "batch_size": base.batch_size,
+        "context_length": model_cfg.context_length,
         "models": summary,
         "seconds": {"collect": collect_s, "evaluate": eval_s},
         "data_path": str(data_path),

@@ -7,15 +7,22 @@ For each training seed: ``--random-episodes`` random-action episodes train a
 (random ones included) are reported and must stay within ``--budget``. Learned-model MPPI is
 then scored on held-out reset seeds against MPPI on the exact dynamics with the same settings.
 
-Reset seeds: random data of training seed s is collected with ``collect(seed=10_000 + 1000 s)``,
-so trajectory i resets with ``data_reset_seed(10_000 + 1000 s, i)`` (10^9 and up); planner
-round r of seed s resets env e with ``20_000 + 1000 s + r * round_envs + e``; evaluation uses
-``--eval-seeds`` (0-49), so no evaluation start is a training start. Tune with
-``--seeds 1000-1002 --eval-seeds 1000-1049``.
+Reset seeds (all from :mod:`tdm_mbrl.seeds`): random data of training seed s is collected
+with ``collect(seed=train_seed_start(s))`` (10_000 + 1000 s), so trajectory i resets with
+``data_reset_seed(10_000 + 1000 s, i)`` (10^9 and up); planner round r of seed s resets env e
+with ``refit_round_seeds`` from ``train_seed_start(s, PLAN_SEED_OFFSET)``
+(20_000 + 1000 s + r * round_envs + e); evaluation uses ``--eval-seeds`` (0-49), so no
+evaluation start is a training start. Tune with ``--seeds 1000-1002 --eval-seeds 1000-1049``.
+
+Settings are the library's, nested: ``--model.*`` (WorldModelConfig), ``--train.*`` and
+``--refit.*`` (TrainConfig of the first fit and of each refit; their seeds are the training
+seed and that seed + 1), ``--planner.*`` (MPPISettings, learned and exact; its seed is the
+training seed, 0 for the exact planner).
 
     python benchmarks/pets_loop.py                     # 3 training seeds, 50 held-out starts
     python benchmarks/pets_loop.py --seeds 0 --eval-seeds 0-1 --random-episodes 2 --rounds 1 \\
-        --round-envs 1 --train-steps 5 --refit-steps 5 --max-steps 20    # smoke run
+        --round-envs 1 --train.steps 5 --train.warmup-steps 0 --train.val-every 1 \\
+        --refit.steps 5 --refit.warmup-steps 0 --refit.val-every 1 --max-steps 20   # smoke run
 
 Last stdout line: JSON ``{"env", "threads", "budget", "real_steps", "exact", "learned":
 {"per_seed", "mean", "ci95"}, "exact_over_learned", "paired_learned_minus_exact", ...}``.
@@ -27,23 +34,26 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
-from tdm_mbrl.args import config_from, parse_args, parse_seeds
+from tdm_mbrl.args import check_dims, parse_args
 from tdm_mbrl.controllers import MPPI, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect, get_task
 from tdm_mbrl.evaluate import mean_ci95, paired_difference
+from tdm_mbrl.seeds import PLAN_SEED_OFFSET, parse_seeds, refit_round_seeds, train_seed_start
 
 ENV_ID = "Pendulum-v1"
 
 
 @dataclass
 class Args:
+    """PETS-style plan -> collect -> refit on a small real-step budget."""
+
     seeds: str = "0-2"
     """training seeds (data, model init, planner)"""
     eval_seeds: str = "0-49"
@@ -56,43 +66,40 @@ class Args:
     """plan -> collect -> refit rounds"""
     round_envs: int = 5
     """real envs (episodes) per round, planned in one batch"""
-    train_steps: int = 1500
-    """optimizer steps of the first fit"""
-    refit_steps: int = 300
-    """optimizer steps of each refit"""
     share: float = 0.5
     """share of on-policy windows in a refit"""
-    context_length: int = 32
-    """model window in steps"""
     real_context: int = 8
     """real steps the planner conditions on"""
-    n_layer: int = 2
-    """transformer layers"""
-    n_head: int = 4
-    """attention heads"""
-    n_embd: int = 64
-    """embedding width"""
-    horizon: int = 20
-    """MPPI horizon"""
-    num_samples: int = 200
-    """MPPI candidates"""
-    temperature: float = 0.2
-    """MPPI temperature"""
-    noise_sigma: float = 2.0
-    """MPPI sampling std"""
     max_steps: int | None = None
-    """steps per episode (default: the env's 200)"""
+    """steps per episode (None: the env's 200)"""
     num_envs: int = 50
     """evaluation envs run at once"""
     threads: int = 2
     """torch.set_num_threads"""
+    model: WorldModelConfig = field(
+        # Pendulum-v1's dimensions (no flags)
+        default_factory=lambda: WorldModelConfig(
+            obs_dim=3, action_dim=1, context_length=32, n_layer=2, n_embd=64
+        )
+    )
+    """the transformer world model"""
+    train: TrainConfig = field(
+        default_factory=lambda: TrainConfig(**TrainConfig.schedule(1500), progress=False)
+    )
+    """the first fit on the random data (seed: the training seed)"""
+    refit: TrainConfig = field(
+        default_factory=lambda: TrainConfig(**TrainConfig.schedule(300), progress=False)
+    )
+    """each refit (seed: the training seed + 1)"""
+    planner: MPPISettings = field(default_factory=lambda: MPPISettings(noise_sigma=2.0))
+    """MPPI through the model and through the exact dynamics (seed: the training seed; 0 for the exact planner)"""
 
 
 def main(args: Args) -> dict:
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     eval_seeds = parse_seeds(args.eval_seeds)
-    settings = dataclasses.asdict(config_from(MPPISettings, args))
+    settings = dataclasses.asdict(args.planner)
     horizon = args.max_steps or get_task(ENV_ID).max_episode_steps
     real_steps = args.random_episodes * horizon + args.rounds * args.round_envs * horizon
     if real_steps > args.budget:
@@ -109,20 +116,19 @@ def main(args: Args) -> dict:
     for seed in parse_seeds(args.seeds):
         torch.manual_seed(seed)
         store = collect(
-            ENV_ID, args.random_episodes, horizon, seed=10_000 + 1000 * seed, num_workers=1,
+            ENV_ID, args.random_episodes, horizon, seed=train_seed_start(seed), num_workers=1,
             progress=False,
         )  # fmt: skip
-        model = TransformerWorldModel(config_from(WorldModelConfig, args, obs_dim=3, action_dim=1))
-        cfg = TrainConfig(**TrainConfig.schedule(args.train_steps), seed=seed, progress=False)
+        model = TransformerWorldModel(check_dims(args.model, store.obs_dim, store.action_dim))
+        cfg = dataclasses.replace(args.train, seed=seed)
         train_world_model(model, store, cfg, val_data=store)
         model.eval()
         env = ModelBasedEnv(model, ENV_ID, real_context=args.real_context)
         policy = MPPI(env, **{**settings, "seed": seed})
-        fine = dataclasses.replace(cfg, **TrainConfig.schedule(args.refit_steps), seed=seed + 1)
-        round_seeds = [
-            [20_000 + 1000 * seed + r * args.round_envs + e for e in range(args.round_envs)]
-            for r in range(args.rounds)
-        ]
+        fine = dataclasses.replace(args.refit, seed=seed + 1)
+        round_seeds = refit_round_seeds(
+            args.rounds, args.round_envs, start=train_seed_start(seed, PLAN_SEED_OFFSET)
+        )
         rounds = plan_collect_refit(
             model, store, policy, ENV_ID, round_seeds, fine, share=args.share, val_data=store,
             max_steps=args.max_steps, num_envs=args.round_envs,

@@ -20,8 +20,11 @@ The default run is cut to fit about 25 minutes of one thread on a small 2-core m
 lists each cut under ``"budget_cuts"``): fewer training steps, fewer MPPI candidates (for both
 planners), fewer evaluation seeds.
 
-    python benchmarks/pets_planning.py            # the default run, writes the JSON below
-    python benchmarks/pets_planning.py --quick    # smoke run (seconds), writes to --out-dir
+    python benchmarks/pets_planning.py                   # the default run, writes the JSON below
+    python benchmarks/pets_planning.py --preset quick    # smoke run (seconds), writes to --out-dir
+
+Settings are the library's, nested: ``--train.*`` (TrainConfig of each member) and
+``--planner.*`` (MPPISettings, for the learned and the exact planner alike).
 
 Last stdout line: the JSON written to ``--results``
 (``benchmarks/results/pets_planning/pendulum.json``).
@@ -32,15 +35,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import tyro
 
 from tdm_mbrl import TrainConfig, collect, train_or_load
-from tdm_mbrl.args import config_from, parse_args, parse_seeds
+from tdm_mbrl.args import parse_args
 from tdm_mbrl.baselines import ProbabilisticEnsemble
 from tdm_mbrl.controllers import MPPI, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
@@ -48,26 +52,23 @@ from tdm_mbrl.data import json_safe, write_json
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
 from tdm_mbrl.evaluate import mean_ci95, paired_difference
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.seeds import parse_seeds
 
 ENV_ID = "Pendulum-v1"
 
 
 @dataclass
 class Args:
+    """MPPI through PETS's probabilistic ensemble on Pendulum-v1."""
+
     out_dir: str = "outputs/pets_planning"
     """data and the ensemble's train-or-load cache go here"""
     results: str = "benchmarks/results/pets_planning/pendulum.json"
-    """where the JSON is written (with --quick: <out-dir>/quick.json)"""
+    """where the JSON is written (with --preset quick: <out-dir>/quick.json)"""
     seeds: str = "0-19"
     """closed-loop reset seeds (cut from 0-49 to fit the budget)"""
     num_trajectories: int = 1000
     """random-action trajectories (200 steps each), as examples/mppi_pendulum.py"""
-    train_steps: int = 500
-    """optimizer steps of each member (cut to fit the budget)"""
-    batch_size: int = 1024
-    """transitions per optimizer step (reproduce_paper's batch_tokens)"""
-    lr: float = 1e-3
-    """peak learning rate"""
     members: int = 5
     """ensemble members (PETS: 5)"""
     hidden: int = 200
@@ -76,20 +77,10 @@ class Args:
     """hidden layers of each member (PETS: 4)"""
     particles: int = 20
     """trajectory-sampling particles per candidate (PETS, mbrl-lib: 20)"""
-    horizon: int = 20
-    """MPPI planning horizon"""
-    num_samples: int = 32
-    """MPPI candidates per iteration, for both planners (cut to fit the budget)"""
-    temperature: float = 0.2
-    """MPPI softmax temperature on imagined returns"""
-    noise_sigma: float = 2.0
-    """MPPI sampling std of the torque"""
-    iterations: int = 1
-    """MPPI iterations per control step"""
     num_envs: int = 20
     """real envs of a closed loop, planned in one batched pass"""
     max_steps: int | None = None
-    """steps per closed-loop episode (default: the env's 200)"""
+    """steps per closed-loop episode (None: the env's 200)"""
     check_steps: int = 10
     """closed-loop steps of the reproducibility and batched-vs-alone checks"""
     check_envs: int = 3
@@ -101,46 +92,66 @@ class Args:
     device: str = "cpu"
     """torch device of the models and planners"""
     seed: int = 0
-    """seed of the data, its split, the ensemble's training and the planners"""
+    """seed of the data, its split and the ensemble's initial weights"""
     progress: bool = True
-    """tqdm bars on stderr"""
-    quick: bool = False
-    """smoke run: tiny data, model, planner and episodes"""
+    """tqdm bars on stderr (training's: --train.progress)"""
+    quick: tyro.conf.Suppress[bool] = False
+    """a smoke run (set by --preset quick)"""
+    train: TrainConfig = field(
+        # steps cut to fit the budget; batch_size: transitions (reproduce_paper's 1024)
+        default_factory=lambda: TrainConfig(
+            **TrainConfig.schedule(500), batch_size=1024, loss="gaussian_nll"
+        )
+    )
+    """each member's training"""
+    planner: MPPISettings = field(
+        # num_samples cut to fit the budget, for both planners
+        default_factory=lambda: MPPISettings(num_samples=32, noise_sigma=2.0)
+    )
+    """MPPI through the ensemble and through the exact dynamics"""
 
 
-QUICK = dict(
-    seeds="0-1",
-    num_trajectories=6,
-    train_steps=3,
-    batch_size=64,
-    members=2,
-    hidden=16,
-    layers=1,
-    particles=4,
-    horizon=5,
-    num_samples=8,
-    num_envs=2,
-    max_steps=20,
-    check_steps=3,
-    check_envs=2,
-    timing_steps=2,
-    progress=False,
-)
+def quick() -> Args:
+    """The smoke run: tiny data, model, planner and episodes."""
+    base = Args()
+    return dataclasses.replace(
+        base,
+        seeds="0-1",
+        num_trajectories=6,
+        members=2,
+        hidden=16,
+        layers=1,
+        particles=4,
+        num_envs=2,
+        max_steps=20,
+        check_steps=3,
+        check_envs=2,
+        timing_steps=2,
+        progress=False,
+        quick=True,
+        train=dataclasses.replace(
+            base.train, **TrainConfig.schedule(3), batch_size=64, progress=False
+        ),
+        planner=dataclasses.replace(base.planner, horizon=5, num_samples=8),
+    )
+
+
+PRESETS = {"quick": quick}
 
 
 def budget_cuts(args: Args) -> list[str]:
     """What the run cut from the main job's settings to fit its compute budget."""
     cuts = []
-    full = MPPISettings()
-    if args.train_steps < 4000:
+    full, planner = MPPISettings(), args.planner
+    if args.train.steps < 4000:
         cuts.append(
-            f"ensemble training: {args.train_steps} steps per member "
+            f"ensemble training: {args.train.steps} steps per member "
             "(examples/reproduce_paper.py trains Pendulum-v1's ensemble for 4000)"
         )
-    if args.num_samples < full.num_samples or args.horizon < full.horizon:
+    if planner.num_samples < full.num_samples or planner.horizon < full.horizon:
         cuts.append(
-            f"MPPI: {args.num_samples} candidates, horizon {args.horizon} for both the learned "
-            f"and the exact planner (MPPISettings: {full.num_samples}, {full.horizon})"
+            f"MPPI: {planner.num_samples} candidates, horizon {planner.horizon} for both the "
+            f"learned and the exact planner (MPPISettings: {full.num_samples}, {full.horizon})"
         )
     if len(parse_seeds(args.seeds)) < 50:
         cuts.append(f"evaluation seeds {args.seeds} (planned: 0-49)")
@@ -160,13 +171,7 @@ def train_ensemble(
         progress=args.progress,
     )
     train, val = store.split((0.95, 0.05), seed=args.seed)
-    cfg = config_from(
-        TrainConfig,
-        args,
-        **TrainConfig.schedule(args.train_steps),
-        loss="gaussian_nll",
-        device=args.device,
-    )
+    cfg = args.train
     torch.manual_seed(args.seed)  # the initial weights are part of the cache key
     model = ProbabilisticEnsemble(
         members=args.members, obs_dim=store.obs_dim, action_dim=store.action_dim,
@@ -197,15 +202,13 @@ def actions_of(result) -> np.ndarray:
 
 
 def main(args: Args) -> dict[str, Any]:
-    if args.quick:
-        args = dataclasses.replace(args, **QUICK)
     torch.set_num_threads(args.threads)
     t_start = time.perf_counter()
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     results = out / "quick.json" if args.quick else Path(args.results)
     seeds = parse_seeds(args.seeds)
-    mppi = config_from(MPPISettings, args)
+    mppi = args.planner
     settings = dataclasses.asdict(mppi)
     report: dict[str, Any] = {
         "env": ENV_ID,
@@ -301,4 +304,4 @@ def main(args: Args) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main(parse_args(Args, description=__doc__))
+    main(parse_args(Args, description=__doc__, presets=PRESETS))

@@ -22,15 +22,19 @@ them.
     python benchmarks/plan_latency.py --steps 3 --models 2x64 --num-envs 2  # smoke run
     python benchmarks/plan_latency.py --sweep 1,2,5,10,25,50 --figure plan_cost.png
 
+The planner's settings are MPPISettings, nested (``--planner.num-samples``, ``--planner.horizon``);
+the two models are :data:`MODELS`.
+
 Last stdout line: JSON ``{"threads", "device", "settings", "models": {name: {...}}}``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import statistics
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import torch
@@ -38,23 +42,23 @@ import torch
 from tdm_mbrl import TransformerWorldModel, WorldModelConfig, plots
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers import MPPI, run_closed_loop
+from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv
 
 ENV_ID = "Pendulum-v1"
-MODELS = {  # name: (n_layer, n_embd, context_length)
-    "2x64": (2, 64, 32),  # examples/mppi_pendulum.py
-    "3x128": (3, 128, 48),  # the paper's size (WorldModelConfig defaults)
+MODELS = {
+    # examples/mppi_pendulum.py's
+    "2x64": WorldModelConfig(obs_dim=3, action_dim=1, context_length=32, n_layer=2, n_embd=64),
+    "3x128": WorldModelConfig(obs_dim=3, action_dim=1),  # the paper's size (the defaults)
 }
 
 
 @dataclass
 class Args:
+    """Latency of one MPPI control step through a transformer world model."""
+
     models: str = ",".join(MODELS)
     """comma-separated subset of 2x64, 3x128"""
-    num_samples: int = 200
-    """MPPI candidates N"""
-    horizon: int = 20
-    """planning horizon H"""
     real_context: int = 8
     """real steps of history the planner conditions on"""
     steps: int = 40
@@ -73,6 +77,8 @@ class Args:
     """torch device"""
     seed: int = 0
     """seed of the random weights and of the closed loop's reset"""
+    planner: MPPISettings = field(default_factory=lambda: MPPISettings(noise_sigma=2.0))
+    """the planner (examples/mppi_pendulum.py's: N=200 candidates, H=20 steps)"""
 
 
 def model_flops(cfg: WorldModelConfig, n: int, h: int, real: int) -> float:
@@ -116,17 +122,14 @@ def step_times(policy: MPPI, num_envs: int, steps: int, seed: int) -> list[float
 
 
 def measure(name: str, args: Args, device: torch.device) -> dict[str, Any]:
-    n_layer, n_embd, context = MODELS[name]
-    cfg = WorldModelConfig(
-        obs_dim=3, action_dim=1, context_length=context, n_layer=n_layer, n_embd=n_embd
-    )
+    cfg, n, h = MODELS[name], args.planner.num_samples, args.planner.horizon
     torch.manual_seed(args.seed)
     model = TransformerWorldModel(cfg).to(device).eval()
     env = ModelBasedEnv(model, ENV_ID, device=device, real_context=args.real_context)
-    policy = MPPI(env, horizon=args.horizon, num_samples=args.num_samples, noise_sigma=2.0)
+    policy = MPPI(env, **dataclasses.asdict(args.planner))
     ms = statistics.median(step_times(policy, 1, args.steps, args.seed))
-    gflop = model_flops(cfg, args.num_samples, args.horizon, args.real_context) / 1e9
-    mm = matmul_flops(args.num_samples, n_embd, cfg.mlp_ratio, device)
+    gflop = model_flops(cfg, n, h, args.real_context) / 1e9
+    mm = matmul_flops(n, cfg.n_embd, cfg.mlp_ratio, device)
     out: dict[str, Any] = {
         "params": model.num_params(),
         "ms_per_step": ms,

@@ -980,14 +980,14 @@ def render_on_policy(rs: Mapping[str, Json], page: Page) -> list[str]:
 
 
 def render_seeds(rs: Mapping[str, Json], page: Page) -> list[str]:
-    real = source_constants("envs/real.py")
+    real = source_constants("tdm_mbrl/seeds.py")
     base, stride = real.get("DATA_SEED_BASE"), real.get("DATA_SEED_STRIDE")
     rows: list[list[str]] = []
     if base is not None and stride is not None:
         rows.append(
             [f"{power_of_ten(base)} + {power_of_ten(stride)} s + i",
              "reset of trajectory i of data seed s in every `collect` "
-             "(`tdm_mbrl.envs.real.data_reset_seed`): never an evaluation start", "`envs/real.py`"]
+             "(`tdm_mbrl.seeds.data_reset_seed`): never an evaluation start", "`tdm_mbrl/seeds.py`"]
         )  # fmt: skip
 
     def row(rel: str, seeds: Callable[[Json], Any], what: str) -> None:
@@ -1160,7 +1160,8 @@ SECTIONS: tuple[Section, ...] = (
         ("examples/mbpo.py", "controllers/mbpo.py", *MODEL, "envs/model_based.py"), render_mbpo,
         ("python examples/mbpo.py --env HalfCheetah-v4 --seeds 0-2 --eval-seeds 0-9 "
          "--real-steps 25000 --init-random-steps 5000 --eval-every 5000 --refit-every 1000 "
-         "--rollout-horizon 1 --first-model-steps 2000 --model-steps 300",),
+         "--rollout-horizon 1 --first-fit.steps 2000 --first-fit.val-every 200 --refit.steps 300 "
+         "--refit.warmup-steps 30 --refit.val-every 30",),
         "HalfCheetah-v4 is the anchors' version; it steps exactly like HalfCheetah-v5 without "
         "its x position (`tests/test_gym_task.py`), and has no built-in task here. Nothing was "
         "tuned.",
@@ -1185,7 +1186,7 @@ SECTIONS: tuple[Section, ...] = (
         render_reproduce_paper,
         ("python examples/reproduce_paper.py --envs Pendulum-v1 --threads 1 --no-closed-loop --ensemble-seeds 0",
          "python examples/reproduce_paper.py --envs Acrobot-v1 --threads 1 --no-closed-loop --ensemble-seeds 0",
-         "python examples/reproduce_paper.py --envs HalfCheetah-v5 --threads 1 --refit-rounds 1 --ensemble-seeds 0"),
+         "python examples/reproduce_paper.py --envs HalfCheetah-v5 --threads 1 --halfcheetah.refit-rounds 1 --ensemble-seeds 0"),
         "The paper-size transformer against PETS's probabilistic ensemble and the constant and "
         "zero-delta floors, per system, on held-out trajectories; cells are the mean ± the "
         "95 % half-width over training seeds (a model with one seed has no interval). Run "
@@ -1198,7 +1199,7 @@ SECTIONS: tuple[Section, ...] = (
         ("benchmarks/train.py", "benchmarks/imagine.py", "benchmarks/collect.py",
          "tdm_mbrl/world_model.py", "tdm_mbrl/loss.py", "envs/real.py"),
         render_speed,
-        ("python benchmarks/train.py --bf16", "python benchmarks/imagine.py",
+        ("python benchmarks/train.py --train.bf16", "python benchmarks/imagine.py",
          "python benchmarks/imagine.py --num-samples 512", "python benchmarks/collect.py"),
         "", EARLIER_RULE,
     ),
@@ -1212,7 +1213,7 @@ SECTIONS: tuple[Section, ...] = (
         "investigations", "Why the transformer trailed the ensembles on Acrobot",
         ("acrobot_investigation/context8_results.json",),
         ("examples/reproduce_paper.py", *MODEL, "tdm_mbrl/baselines.py"), render_acrobot,
-        ("python examples/reproduce_paper.py --envs Acrobot-v1 --seed 1000 --train-seeds 1000 --context-length 8 --no-closed-loop",),
+        ("python examples/reproduce_paper.py --envs Acrobot-v1 --seed 1000 --train-seeds 1000 --acrobot.model.context-length 8 --acrobot.train.batch-size 128 --no-closed-loop",),
         "An earlier table put the bootstrap ensemble of MSE-trained MLPs ahead of the "
         "transformer on Acrobot. The investigation ran on the tuning data, so that nothing "
         "reported was tuned on. Its context-32 run with the deterministic ensemble and the "
@@ -1226,7 +1227,7 @@ SECTIONS: tuple[Section, ...] = (
         "investigations", "On the planner's states", ("reproduce_paper/results.json",),
         ("examples/reproduce_paper.py", *MODEL, "tdm_mbrl/evaluate.py", *PLANNING),
         render_on_policy,
-        ("python examples/reproduce_paper.py --envs HalfCheetah-v5 --threads 1 --refit-rounds 1 --ensemble-seeds 0",),
+        ("python examples/reproduce_paper.py --envs HalfCheetah-v5 --threads 1 --halfcheetah.refit-rounds 1 --ensemble-seeds 0",),
         "Each model's error on the planner's own closed-loop episodes against its error on "
         "the random-action test set, both normalized by the variance of the random training "
         "data. Raw MSE at step k need not grow with k on HalfCheetah: it is dominated by the "

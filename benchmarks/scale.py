@@ -10,7 +10,12 @@ memory that does not grow with it, and data-parallel training with 2 gloo ranks.
    process with 2 threads (both use both cores), same model, global batch and data.
 
     python benchmarks/scale.py                                  # ~10 minutes on 2 cores
-    python benchmarks/scale.py --num-trajectories 2000 --small 200 --steps 20   # smoke
+    python benchmarks/scale.py --num-trajectories 2000 --small 200 --train.steps 20 \\
+        --train.val-every 20 --ddp.steps 20 --ddp.val-every 20   # smoke
+
+Settings are the library's, nested: ``--model.*`` (WorldModelConfig), ``--train.*`` (TrainConfig
+of the RSS and throughput runs) and ``--ddp.*`` (TrainConfig of the DDP runs; its batch_size is
+the global batch).
 
 The last stdout line is one JSON object: {"collect_s", "train_steps_per_s", "peak_rss_mb":
 {"large", "small", "ratio"}, "ddp_speedup", "ddp_tokens_per_s": {"1", "2"}, ...}.
@@ -18,20 +23,19 @@ The last stdout line is one JSON object: {"collect_s", "train_steps_per_s", "pea
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import resource
 import socket
-import subprocess
-import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 import torch.multiprocessing as mp
 
-from tdm_mbrl.args import config_from, parse_args
+from tdm_mbrl.args import parse_args
 from tdm_mbrl.data import EpisodeStore, write_json
 from tdm_mbrl.envs import collect
 from tdm_mbrl.train import TrainConfig, train_world_model
@@ -40,6 +44,8 @@ from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 @dataclass
 class Args:
+    """Paper scale on one machine: 100k trajectories on disk, training memory, DDP."""
+
     env: str = "Pendulum-v1"
     """gymnasium id"""
     num_trajectories: int = 100_000
@@ -48,34 +54,35 @@ class Args:
     """trajectories of the small set (peak-RSS reference)"""
     horizon: int = 200
     """steps per trajectory"""
-    steps: int = 300
-    """training steps per RSS/throughput measurement"""
-    ddp_steps: int = 100
-    """training steps per DDP measurement"""
-    batch_size: int = 64
-    """global windows per step"""
-    context_length: int = 16
-    n_layer: int = 3
-    n_head: int = 4
-    n_embd: int = 128
     threads: int = 2
     """torch threads of the single-process runs (each DDP rank gets threads // 2)"""
     collect_workers: int = 2
+    """processes for data collection"""
     out_dir: str = "outputs/scale"
     """datasets go here"""
-    child: str = ""
-    """internal: train on this store in this process and print one JSON line"""
-
-
-def model_for(args: Args) -> TransformerWorldModel:
-    torch.manual_seed(0)
-    return TransformerWorldModel(config_from(WorldModelConfig, args, obs_dim=3, action_dim=1))
-
-
-def train_cfg(args: Args, steps: int) -> TrainConfig:
-    return TrainConfig(
-        steps=steps, batch_size=args.batch_size, val_every=steps, val_windows=256, progress=False
+    model: WorldModelConfig = field(
+        # the paper's size; the dimensions are --env's (no flags)
+        default_factory=lambda: WorldModelConfig(obs_dim=3, action_dim=1, context_length=16)
     )
+    """the transformer"""
+    train: TrainConfig = field(
+        default_factory=lambda: TrainConfig(
+            steps=300, val_every=300, val_windows=256, progress=False
+        )
+    )
+    """each RSS/throughput measurement's training"""
+    ddp: TrainConfig = field(
+        default_factory=lambda: TrainConfig(
+            steps=100, val_every=100, val_windows=256, progress=False
+        )
+    )
+    """each DDP measurement's training (batch_size: the global batch)"""
+
+
+def model_for(args: Args, store: EpisodeStore) -> TransformerWorldModel:
+    torch.manual_seed(0)
+    dims = {"obs_dim": store.obs_dim, "action_dim": store.action_dim}  # --env's, not flags
+    return TransformerWorldModel(dataclasses.replace(args.model, **dims))
 
 
 def peak_rss_kb() -> int:
@@ -88,41 +95,47 @@ def peak_rss_kb() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # no /proc: an upper bound
 
 
-def train_child(args: Args) -> dict:
-    """One training run in this (fresh) process: throughput and peak RSS."""
+def train_child(args: Args, path: str, out: str) -> None:
+    """One training run in this (fresh, spawned) process: throughput and peak RSS, written
+    to ``out`` as JSON."""
     torch.set_num_threads(args.threads)
-    store = EpisodeStore.open(args.child)
+    store = EpisodeStore.open(path)
     train, val = store.split((0.95, 0.05), seed=0)
-    model = model_for(args)
+    model = model_for(args, store)
     t0 = time.perf_counter()
-    history = train_world_model(model, train, train_cfg(args, args.steps), val_data=val)
+    history = train_world_model(model, train, args.train, val_data=val)
     seconds = time.perf_counter() - t0  # includes fitting the normalizer on every step
     # What reading the windows costs per step, alone: the case for a prefetch thread.
     gen, n = torch.Generator().manual_seed(1), 200
     keys = ("observation", "action", ("next", "observation"))
     t1 = time.perf_counter()
     for _ in range(n):
-        train.sample_windows(args.batch_size, args.context_length, gen, keys=keys)
+        train.sample_windows(args.train.batch_size, args.model.context_length, gen, keys=keys)
     sample_ms = (time.perf_counter() - t1) / n * 1e3
     peak_kb = peak_rss_kb()
-    return {
-        "episodes": store.num_episodes,
-        "steps_per_s": args.steps / history["seconds"],
-        "sample_ms_per_batch": sample_ms,
-        "step_ms": history["seconds"] / args.steps * 1e3,
-        "seconds_with_normalizer_fit": seconds,
-        "peak_rss_mb": peak_kb / 1024,
-    }
+    steps = args.train.steps
+    write_json(
+        Path(out),
+        {
+            "episodes": store.num_episodes,
+            "steps_per_s": steps / history["seconds"],
+            "sample_ms_per_batch": sample_ms,
+            "step_ms": history["seconds"] / steps * 1e3,
+            "seconds_with_normalizer_fit": seconds,
+            "peak_rss_mb": peak_kb / 1024,
+        },
+    )
 
 
 def measure(args: Args, path: Path) -> dict:
-    cmd = [sys.executable, __file__, "--child", str(path), "--steps", str(args.steps)]
-    for name in ("batch_size", "context_length", "n_layer", "n_head", "n_embd", "threads"):
-        cmd += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if proc.returncode:
-        raise RuntimeError(f"training child failed:\n{proc.stderr[-3000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    """:func:`train_child` in a fresh process (spawned: nothing of this one's memory)."""
+    out = Path(args.out_dir) / f"child_{path.name}.json"
+    child = mp.get_context("spawn").Process(target=train_child, args=(args, str(path), str(out)))
+    child.start()
+    child.join()
+    if child.exitcode:
+        raise RuntimeError(f"training child on {path} failed with exit code {child.exitcode}")
+    return json.loads(out.read_text())
 
 
 def _ddp_rank(rank: int, world: int, port: int, args: Args, path: str, out: str) -> None:
@@ -135,9 +148,7 @@ def _ddp_rank(rank: int, world: int, port: int, args: Args, path: str, out: str)
     distributed.init_from_env(backend="gloo")
     try:
         store = EpisodeStore.open(path)
-        history = train_world_model(
-            model_for(args), store, train_cfg(args, args.ddp_steps), val_data=store
-        )
+        history = train_world_model(model_for(args, store), store, args.ddp, val_data=store)
         if rank == 0:
             write_json(Path(out), {"tokens_per_s": history["tokens_per_s"]})
     finally:
@@ -194,11 +205,10 @@ def main(args: Args) -> dict:
         "ddp_tokens_per_s": ddp,
         "ddp_speedup": ddp["2"] / ddp["1"],
         "ddp_compares": f"2 gloo ranks x {max(1, args.threads // 2)} thread against "
-        f"1 process x {args.threads} threads, global batch {args.batch_size}",
+        f"1 process x {args.threads} threads, global batch {args.ddp.batch_size}",
         "args": asdict(args),
     }
 
 
 if __name__ == "__main__":
-    cli = parse_args(Args, description=__doc__.splitlines()[0])
-    print(json.dumps(train_child(cli) if cli.child else main(cli)))
+    print(json.dumps(main(parse_args(Args, description=__doc__.splitlines()[0]))))

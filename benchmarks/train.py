@@ -6,43 +6,47 @@ draws its windows from an in-memory ``EpisodeStore`` and runs ``WorldModelLoss``
 ``train_world_model`` does. Last stdout line: JSON ``{"tokens_per_s": .., "achieved_flops": ..,
 "matmul_flops": .., "ratio": .., ...}``.
 
-    python benchmarks/train.py --batch-size 4 --context-length 8 --n-layer 1 --n-embd 16 \
-        --steps 2                                                     # smoke run
+    python benchmarks/train.py --train.batch-size 4 --model.context-length 8 \
+        --model.n-layer 1 --model.n-embd 16 --train.steps 2           # smoke run
+
+Settings are the library's, nested: ``--model.*`` (WorldModelConfig) and ``--train.*``
+(TrainConfig: ``steps`` timed steps of ``batch_size`` windows with its optimizer settings;
+``--train.bf16`` also times bfloat16 autocast).
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import torch
 from tensordict import TensorDict
 
-from tdm_mbrl.args import config_from, parse_args
+from tdm_mbrl.args import parse_args
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.loss import WorldModelLoss
+from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 
 @dataclass
 class Args:
-    batch_size: int = 64
-    """windows per step"""
-    context_length: int = 48
-    """steps per window"""
-    n_layer: int = 3
-    n_embd: int = 128
-    n_head: int = 4
-    layout: str = "step"
-    """token layout: step or interleaved"""
-    steps: int = 30
-    """timed optimizer steps (after 5 warm-up steps)"""
-    bf16: bool = False
-    """also time bfloat16 autocast"""
+    """Training throughput of the world model against the machine's matmul FLOP/s."""
+
     threads: int = 2
+    """torch.set_num_threads"""
     device: str = "cpu"
+    """torch device"""
     seed: int = 0
+    """seed of the initial weights and of the windows"""
+    # The paper's size (the defaults); Pendulum-v1's dimensions (no flags)
+    model: WorldModelConfig = field(
+        default_factory=lambda: WorldModelConfig(obs_dim=3, action_dim=1)
+    )
+    """the transformer"""
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(steps=30))
+    """steps: timed optimizer steps (after 5 warm-up steps) of batch_size windows; bf16: also time bfloat16 autocast"""
 
 
 def flops_per_token(cfg: WorldModelConfig, n_params: int) -> float:
@@ -54,30 +58,32 @@ def flops_per_token(cfg: WorldModelConfig, n_params: int) -> float:
 def time_training(
     model: TransformerWorldModel, data: EpisodeStore, args: Args, bf16: bool
 ) -> float:
-    device = torch.device(args.device)
+    device, cfg = torch.device(args.device), args.train
     loss_fn = WorldModelLoss(model)
-    opt = model.configure_optimizers(1e-4, 1e-3, (0.9, 0.95), device.type)
+    opt = model.configure_optimizers(cfg.weight_decay, cfg.lr, cfg.betas, device.type)
     gen = torch.Generator().manual_seed(args.seed)
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
+    window = cfg.window or model.context_length
 
     def step() -> None:
-        batch = data.sample_windows(args.batch_size, model.context_length, gen).to(device)
+        batch = data.sample_windows(cfg.batch_size, window, gen).to(device)
         with autocast:
             loss = loss_fn(batch)["loss_world_model"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
 
     for _ in range(5):
         step()
     sync(device)
     t0 = time.perf_counter()
-    for _ in range(args.steps):
+    for _ in range(cfg.steps):
         step()
     sync(device)
     seconds = time.perf_counter() - t0
-    return args.steps * args.batch_size * args.context_length / seconds  # steps of data per second
+    return cfg.steps * cfg.batch_size * window / seconds  # steps of data per second
 
 
 def sync(device: torch.device) -> None:
@@ -104,7 +110,7 @@ def main(args: Args) -> dict:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     device = torch.device(args.device)
-    cfg = config_from(WorldModelConfig, args, obs_dim=3, action_dim=1)
+    cfg = args.model
     model = TransformerWorldModel(cfg).to(device).train()
     n, t = 256, 200  # throughput does not depend on the values, only on the shapes
     data = EpisodeStore.in_memory(obs_dim=3, action_dim=1, capacity=n * t)
@@ -120,7 +126,7 @@ def main(args: Args) -> dict:
         )
     )
     per_token = flops_per_token(cfg, model.num_params())
-    rows = args.batch_size * cfg.block_size
+    rows = args.train.batch_size * cfg.block_size
     result: dict = {
         "threads": args.threads,
         "device": args.device,
@@ -129,7 +135,7 @@ def main(args: Args) -> dict:
         "args": asdict(args),
     }
     variants = [("fp32", False, torch.float32)] + (
-        [("bf16", True, torch.bfloat16)] if args.bf16 else []
+        [("bf16", True, torch.bfloat16)] if args.train.bf16 else []
     )
     for name, bf16, dtype in variants:
         steps_per_s = time_training(model, data, args, bf16)

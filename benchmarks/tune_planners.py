@@ -65,11 +65,16 @@ def rank(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def run(args: Args, planner: str, **settings: float) -> dict[str, Any]:
+    """The exact-dynamics ``planner`` ("mppi" or "cem") of ``benchmarks/closed_loop.py`` with
+    its settings changed by ``settings`` (the grid's names: ``cem_noise_sigma`` is CEM's
+    ``noise_sigma``)."""
     base = closed_loop.Args(
         seeds=args.seeds, controllers=f"{planner}_exact", max_steps=args.max_steps,
         serial_seeds=0, threads=args.threads, progress=False,
     )  # fmt: skip
-    result = closed_loop.main(dataclasses.replace(base, **settings))
+    changes = {k.removeprefix(f"{planner}_"): v for k, v in settings.items()}
+    nested = {planner: dataclasses.replace(getattr(base, planner), **changes)}
+    result = closed_loop.main(dataclasses.replace(base, **nested))
     returns = result["controllers"][f"{planner}_exact"]["returns"]
     mean, half = mean_ci95(returns)
     return settings | {"mean_return": mean, "ci95": half, "returns": returns}
@@ -86,8 +91,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "seeds": args.seeds,
         "threads": torch.get_num_threads(),
         "defaults": {
-            "mppi": {"temperature": d.temperature, "noise_sigma": d.noise_sigma},
-            "cem": {"cem_noise_sigma": d.cem_noise_sigma},
+            "mppi": {"temperature": d.mppi.temperature, "noise_sigma": d.mppi.noise_sigma},
+            "cem": {"cem_noise_sigma": d.cem.noise_sigma},
         },
         "mppi": rank(mppi),
         "cem": rank(cem),

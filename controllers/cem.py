@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
-from tdm_mbrl.controllers.optim import CEMOptimizer
-from tdm_mbrl.controllers.policy import PlanningPolicy
+from torch import Tensor
+
+from tdm_mbrl.controllers.optim import CEMOptimizer, CEMSettings
+from tdm_mbrl.controllers.policy import PlanningPolicy, settings_kwargs
 
 if TYPE_CHECKING:
     from tdm_mbrl.envs.model_based import ModelBasedEnv
+
+_D = CEMSettings  # the one place the defaults are written
 
 
 class CEM(PlanningPolicy):
@@ -22,12 +27,18 @@ class CEM(PlanningPolicy):
 
     Args:
         env: the model-based env that imagines candidate rollouts.
-        settings: keyword arguments of :class:`~tdm_mbrl.controllers.optim.CEMSettings`,
-            where they and their defaults are declared: ``horizon`` (H), ``num_samples``,
-            ``num_elites``, ``noise_sigma`` (initial std, scalar or ``(A,)``; default a
-            quarter of the action range), ``iterations`` (per control step), ``momentum``,
-            ``min_std``, ``return_best`` (act on the best sequence seen instead of the elite
-            mean) and ``seed`` (:meth:`reset` restarts it).
+        horizon: planning horizon H.
+        num_samples: candidate sequences N per iteration.
+        num_elites: best samples that define the next distribution.
+        noise_sigma: initial std, scalar or ``(A,)``; None: a quarter of the action range.
+        iterations: optimization iterations per control step.
+        momentum: weight kept on the previous mean and std.
+        min_std: floor of the std.
+        return_best: act on the best sequence seen instead of the elite mean.
+        seed: seed of the planner's generators (:meth:`reset` restarts them).
+
+    The defaults are :class:`~tdm_mbrl.controllers.optim.CEMSettings`' (declared there
+    only); ``make_planner(settings, env)`` plans with a ``CEMSettings`` instance.
 
     Example:
         >>> import numpy as np
@@ -40,5 +51,19 @@ class CEM(PlanningPolicy):
         (1,)
     """
 
-    def __init__(self, env: ModelBasedEnv, **settings: Any) -> None:
+    def __init__(
+        self,
+        env: ModelBasedEnv,
+        *,
+        horizon: int = _D.horizon,
+        num_samples: int = _D.num_samples,
+        num_elites: int = _D.num_elites,
+        noise_sigma: float | Sequence[float] | Tensor | None = _D.noise_sigma,
+        iterations: int = _D.iterations,
+        momentum: float = _D.momentum,
+        min_std: float = _D.min_std,
+        return_best: bool = _D.return_best,
+        seed: int = _D.seed,
+    ) -> None:
+        settings = settings_kwargs(CEMSettings, locals())
         super().__init__(env, CEMOptimizer.for_task(env.task, device=env.device, **settings))

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
-from tdm_mbrl.controllers.optim import MPPIOptimizer
-from tdm_mbrl.controllers.policy import PlanningPolicy
+from torch import Tensor
+
+from tdm_mbrl.controllers.optim import MPPIOptimizer, MPPISettings
+from tdm_mbrl.controllers.policy import PlanningPolicy, settings_kwargs
 
 if TYPE_CHECKING:
     from tdm_mbrl.envs.model_based import ModelBasedEnv
+
+_D = MPPISettings  # the one place the defaults are written
 
 
 class MPPI(PlanningPolicy):
@@ -23,11 +28,16 @@ class MPPI(PlanningPolicy):
 
     Args:
         env: the model-based env that imagines candidate rollouts.
-        settings: keyword arguments of :class:`~tdm_mbrl.controllers.optim.MPPISettings`,
-            where they and their defaults are declared: ``horizon`` (H), ``num_samples``,
-            ``temperature`` (of the softmax on imagined returns), ``noise_sigma`` (scalar or
-            ``(A,)``; default half the action range), ``iterations`` (per control step),
-            ``momentum`` and ``seed`` (:meth:`reset` restarts it).
+        horizon: planning horizon H.
+        num_samples: candidate sequences N per iteration.
+        temperature: of the softmax on imagined returns; smaller is greedier.
+        noise_sigma: sampling std, scalar or ``(A,)``; None: half the action range.
+        iterations: optimization iterations per control step.
+        momentum: weight kept on the previous mean at each update.
+        seed: seed of the planner's generators (:meth:`reset` restarts them).
+
+    The defaults are :class:`~tdm_mbrl.controllers.optim.MPPISettings`' (declared there
+    only); ``make_planner(settings, env)`` plans with an ``MPPISettings`` instance.
 
     Example:
         >>> import numpy as np
@@ -43,5 +53,17 @@ class MPPI(PlanningPolicy):
         (4, 1)
     """
 
-    def __init__(self, env: ModelBasedEnv, **settings: Any) -> None:
+    def __init__(
+        self,
+        env: ModelBasedEnv,
+        *,
+        horizon: int = _D.horizon,
+        num_samples: int = _D.num_samples,
+        temperature: float = _D.temperature,
+        noise_sigma: float | Sequence[float] | Tensor | None = _D.noise_sigma,
+        iterations: int = _D.iterations,
+        momentum: float = _D.momentum,
+        seed: int = _D.seed,
+    ) -> None:
+        settings = settings_kwargs(MPPISettings, locals())
         super().__init__(env, MPPIOptimizer.for_task(env.task, device=env.device, **settings))

@@ -46,14 +46,16 @@ class SamplingSettings:
     """Settings shared by the sampling optimizers, declared once; defaults tuned on Pendulum-v1.
 
     The planners (:class:`~tdm_mbrl.controllers.MPPI`, :class:`~tdm_mbrl.controllers.CEM`)
-    and the optimizers take these as keyword arguments. Values are checked and converted to
-    plain Python types on construction.
+    and the optimizers take these as keyword arguments (the planners' signatures list them,
+    with these defaults); scripts nest the dataclasses in their arguments. Values are checked
+    and converted to plain Python types on construction.
     """
 
     horizon: int = 20  # planning horizon H
     num_samples: int = 200  # candidate sequences N per iteration
-    # std of the sampling noise, scalar or (A,); None: a fraction of the action range
-    noise_sigma: float | Sequence[float] | Tensor | None = None
+    # std of the sampling noise, scalar or (A,) (an (A,) tensor works too); None: a fraction
+    # of the action range
+    noise_sigma: float | Sequence[float] | None = None
     iterations: int = 1  # optimization iterations per call
     momentum: float = 0.0  # weight kept on the previous mean at each update
     seed: int = 0  # seed of the private torch.Generator; reset() restarts it
@@ -92,9 +94,9 @@ class MPPISettings(SamplingSettings):
 class CEMSettings(SamplingSettings):
     """:class:`CEMOptimizer`'s settings: the shared ones (other defaults) plus elites."""
 
-    num_samples: int = 100
-    iterations: int = 2
-    momentum: float = 0.1  # also kept on the previous std (mbrl-lib's alpha)
+    num_samples: int = 100  # candidate sequences N per iteration
+    iterations: int = 2  # optimization iterations per call
+    momentum: float = 0.1  # weight kept on the previous mean and std (mbrl-lib's alpha)
     num_elites: int = 10  # best samples that define the next distribution
     min_std: float = 0.05  # floor of the std, so the search never collapses completely
     return_best: bool = False  # return the best sequence seen instead of the final mean

@@ -9,7 +9,8 @@ true history, not its own predictions.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -18,7 +19,13 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
-from tdm_mbrl.controllers.optim import CEMOptimizer, MPPIOptimizer
+from tdm_mbrl.controllers.optim import (
+    CEMOptimizer,
+    CEMSettings,
+    MPPIOptimizer,
+    MPPISettings,
+    SamplingSettings,
+)
 
 if TYPE_CHECKING:
     from tdm_mbrl.envs.model_based import ModelBasedEnv
@@ -366,12 +373,28 @@ def noise_seed(seed: int) -> int:
     return int(sequence.generate_state(1, np.uint64)[0])
 
 
-def make_planner(kind: str, env: ModelBasedEnv, **settings: Any) -> PlanningPolicy:
-    """The planning policy named ``kind`` on ``env``: ``"mppi"`` or ``"cem"``.
+def settings_kwargs(cls: type[SamplingSettings], values: Mapping[str, Any]) -> dict[str, Any]:
+    """The planner keyword arguments in ``values`` (a planner's ``locals()``) that the
+    settings dataclass ``cls`` declares: a planner's signature lists every field of its
+    settings, with the dataclass's defaults, so an IDE shows them.
 
-    ``settings`` are the planner's keyword arguments (see
-    :class:`~tdm_mbrl.controllers.optim.MPPISettings` and
-    :class:`~tdm_mbrl.controllers.optim.CEMSettings`), for scripts that pick a planner by name.
+    Example:
+        >>> settings_kwargs(MPPISettings, {"env": None, **vars(MPPISettings(horizon=5))})
+        {'horizon': 5, 'num_samples': 200, 'noise_sigma': None, 'iterations': 1, 'momentum': 0.0, 'seed': 0, 'temperature': 0.2}
+    """
+    return {f.name: values[f.name] for f in dataclasses.fields(cls)}
+
+
+def make_planner(
+    kind: str | MPPISettings | CEMSettings, env: ModelBasedEnv, **settings: Any
+) -> PlanningPolicy:
+    """The planning policy ``kind`` on ``env``: ``"mppi"`` or ``"cem"``, or the planner a
+    settings instance configures (``MPPISettings`` -> MPPI, ``CEMSettings`` -> CEM) with its
+    values.
+
+    ``settings`` are the planner's keyword arguments (see :class:`~tdm_mbrl.controllers.MPPI`
+    and :class:`~tdm_mbrl.controllers.CEM`); with a settings instance they override its values.
+    For scripts that pick a planner by name or nest its settings in their arguments.
 
     Example:
         >>> from tdm_mbrl.envs.model_based import ModelBasedEnv
@@ -379,11 +402,16 @@ def make_planner(kind: str, env: ModelBasedEnv, **settings: Any) -> PlanningPoli
         >>> env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1")
         >>> type(make_planner("cem", env, horizon=10, num_samples=32, num_elites=4)).__name__
         'CEM'
+        >>> make_planner(MPPISettings(horizon=10), env, num_samples=32).settings()["horizon"]
+        10
     """
     # Imported here: the planner modules import this one.
     from tdm_mbrl.controllers.cem import CEM
     from tdm_mbrl.controllers.mppi import MPPI
 
+    if isinstance(kind, MPPISettings | CEMSettings):
+        settings = dataclasses.asdict(kind) | settings
+        kind = "mppi" if isinstance(kind, MPPISettings) else "cem"
     planners: dict[str, type[PlanningPolicy]] = {"mppi": MPPI, "cem": CEM}
     if kind not in planners:
         raise ValueError(f"unknown planner {kind!r}; use one of {sorted(planners)}")

@@ -46,6 +46,10 @@ from tqdm.auto import tqdm
 
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs.tasks import Task, get_task
+from tdm_mbrl.seeds import DATA_SEED_BASE as DATA_SEED_BASE  # re-exported from tdm_mbrl.seeds
+from tdm_mbrl.seeds import DATA_SEED_STRIDE as DATA_SEED_STRIDE
+from tdm_mbrl.seeds import data_reset_seed as data_reset_seed
+from tdm_mbrl.seeds import seed_list as seed_list
 
 __all__ = ["OU_SIGMA", "OU_THETA", "collect", "rollout", "seed_list"]
 
@@ -63,25 +67,6 @@ _MAX_TASK = 128
 _IDENTITY_FIELDS = ("env_id", "env_kwargs", "num_trajectories", "horizon", "policy", "seed")
 
 Act = Callable[[int, np.ndarray], np.ndarray]  # act(t, obs (K, O)) -> model-space actions (K, A)
-
-
-def seed_list(seeds: str | int | Iterable[int]) -> list[int]:
-    """Seeds as a list from ``"0-99"`` or ``"1,5,9"``, an int, or an iterable of ints.
-
-    Example:
-        >>> seed_list("0-2,7")
-        [0, 1, 2, 7]
-    """
-    from tdm_mbrl.args import parse_seeds
-
-    if isinstance(seeds, str):
-        return parse_seeds(seeds)
-    if isinstance(seeds, (int, np.integer)):
-        return [int(seeds)]
-    out = [int(s) for s in seeds]
-    if not out:
-        raise ValueError("no seeds given")
-    return out
 
 
 def _make_env(env_id: str, env_kwargs: dict) -> gym.Env:
@@ -375,22 +360,6 @@ def rollout(
 
 # ----------------------------------------------------------------------------- collect
 _WORKER_ENV: dict[str, gym.Env] = {}
-
-#: Reset seeds of collected data start here: evaluation starts (0-99 reported, 1000+ for
-#: tuning, 10,000+ for agents' and refit rounds' own episodes) all lie below it.
-DATA_SEED_BASE = 10**9
-#: Reset seeds per data seed: data seeds ``s`` and ``s + 1`` never share a start.
-DATA_SEED_STRIDE = 10**6
-
-
-def data_reset_seed(seed: int, i: int) -> int:
-    """The reset seed of trajectory ``i`` of the data collected with ``seed``.
-
-    Example:
-        >>> data_reset_seed(0, 5), data_reset_seed(2, 0)
-        (1000000005, 1002000000)
-    """
-    return DATA_SEED_BASE + seed * DATA_SEED_STRIDE + i
 
 
 def _run_task(env_id, env_kwargs, info, horizon, policy, seed, start, stop, env=None):

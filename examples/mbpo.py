@@ -18,7 +18,12 @@ It writes ``results.json`` and ``learning_curve.png`` (mean and 95 % CI over the
 published anchors) and prints one line of JSON last.
 
     python examples/mbpo.py --env Pendulum-v1      # defaults: 3 seeds, 5000 real steps each
-    python examples/mbpo.py --quick                # smoke run, well under a minute
+    python examples/mbpo.py --preset quick         # smoke run, well under a minute
+
+The world model's settings are the library's: ``--model.*`` (WorldModelConfig; its dimensions,
+and a reward and termination head where the task has no known reward, come from the env),
+``--first-fit.*`` and ``--refit.*`` (TrainConfig of the first fit and of each refit; their
+``seed`` is the training seed). The agent's own are ``--sac.*``.
 """
 
 from __future__ import annotations
@@ -26,11 +31,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+import tyro
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
@@ -39,7 +45,7 @@ from torchrl.objectives import SoftUpdate
 from tqdm.auto import tqdm
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
-from tdm_mbrl.args import config_from, parse_args, parse_seeds
+from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers import run_closed_loop
 from tdm_mbrl.controllers.mbpo import (
     ANCHORS,
@@ -51,15 +57,36 @@ from tdm_mbrl.controllers.mbpo import (
 )
 from tdm_mbrl.data import EpisodeStore, json_safe, write_json
 from tdm_mbrl.envs import ModelBasedEnv, get_task
+from tdm_mbrl.envs.tasks import Task
 from tdm_mbrl.evaluate import mean_ci95
 from tdm_mbrl.plots import plot_learning_curve
+from tdm_mbrl.seeds import TRAIN_SEED_OFFSET, TRAIN_SEED_STRIDE, parse_seeds, train_seed_start
 
-#: Real-env reset seeds of training seed s start here, far from any evaluation seed.
-TRAIN_SEED_OFFSET = 10_000
+
+@dataclass
+class SAC:
+    """The agent: TorchRL's SAC on model transitions mixed with a few real ones."""
+
+    hidden: int = 128
+    """actor and critic width"""
+    lr: float = 1e-3
+    """learning rate of the actor, the critics and the temperature"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """target critic update rate"""
+    batch_size: int = 256
+    """transitions per update"""
+    real_ratio: float = 0.05
+    """share of real transitions in each batch"""
+    utd: int = 5
+    """updates per real step"""
 
 
 @dataclass
 class Args:
+    """A TorchRL SAC agent that learns inside a transformer world model (MBPO-style)."""
+
     env: str = "Pendulum-v1"
     """any Gymnasium id with Box action and observation spaces"""
     out_dir: str = "outputs/mbpo"
@@ -76,66 +103,79 @@ class Args:
     """real steps per collector batch (an update round)"""
     eval_every: int = 1000
     """real steps between evaluations"""
-    context_length: int = 16
-    """world model window in steps"""
-    n_layer: int = 2
-    """transformer layers"""
-    n_head: int = 4
-    """attention heads"""
-    n_embd: int = 64
-    """embedding width"""
-    first_model_steps: int = 1000
-    """optimizer steps of the first world-model fit"""
-    model_steps: int = 200
-    """optimizer steps of each later refit"""
     refit_every: int = 250
     """real steps between refits"""
-    learned_reward: bool = False
-    """score imagined steps with a learned reward head even where the task knows the reward"""
     branches: int = 1000
     """imagined rollouts per collector batch"""
     rollout_horizon: int = 5
     """steps per imagined rollout"""
     model_buffer: int = 100_000
     """imagined transitions kept"""
-    real_ratio: float = 0.05
-    """share of real transitions in each SAC batch"""
-    utd: int = 5
-    """SAC updates per real step"""
-    batch_size: int = 256
-    """SAC batch"""
-    hidden: int = 128
-    """actor and critic width"""
-    lr: float = 1e-3
-    """SAC learning rate"""
-    gamma: float = 0.99
-    """discount"""
-    tau: float = 0.005
-    """target critic update rate"""
     threads: int = 2
     """torch.set_num_threads"""
-    quick: bool = False
-    """smoke mode: tiny budgets"""
+    quick: tyro.conf.Suppress[bool] = False
+    """a smoke run (set by --preset quick)"""
+    model: WorldModelConfig = field(
+        # Dimensions from --env (no flags); reward=True learns the reward even where the task
+        # knows it, and a task without a known reward always gets both heads.
+        default_factory=lambda: WorldModelConfig(
+            obs_dim=3, action_dim=1, context_length=16, n_layer=2, n_embd=64
+        )
+    )
+    """the transformer world model"""
+    first_fit: TrainConfig = field(
+        default_factory=lambda: TrainConfig(**TrainConfig.schedule(1000), progress=False)
+    )
+    """the world model's first fit (seed: the training seed)"""
+    refit: TrainConfig = field(
+        default_factory=lambda: TrainConfig(
+            **TrainConfig.schedule(200), progress=False, fit_normalizer=False
+        )
+    )
+    """each later refit, which keeps the normalizer (seed: the training seed)"""
+    sac: SAC = field(default_factory=SAC)
+    """the agent"""
 
 
-QUICK = dict(
-    seeds="0-1",
-    eval_seeds="0-3",
-    real_steps=300,
-    init_random_steps=100,
-    eval_every=100,
-    first_model_steps=20,
-    model_steps=5,
-    refit_every=100,
-    branches=32,
-    rollout_horizon=3,
-    utd=1,
-    batch_size=32,
-    hidden=32,
-    context_length=8,
-    n_layer=1,
-    n_embd=32,
-)
+def quick() -> Args:
+    """The smoke run: tiny budgets."""
+    base = Args()
+    return dataclasses.replace(
+        base,
+        seeds="0-1",
+        eval_seeds="0-3",
+        real_steps=300,
+        init_random_steps=100,
+        eval_every=100,
+        refit_every=100,
+        branches=32,
+        rollout_horizon=3,
+        quick=True,
+        model=dataclasses.replace(base.model, context_length=8, n_layer=1, n_embd=32),
+        first_fit=dataclasses.replace(base.first_fit, **TrainConfig.schedule(20)),
+        refit=dataclasses.replace(base.refit, **TrainConfig.schedule(5)),
+        sac=dataclasses.replace(base.sac, hidden=32, batch_size=32, utd=1),
+    )
+
+
+PRESETS = {"quick": quick}
+
+
+def world_model_configs(
+    args: Args, task: Task, seed: int
+) -> tuple[WorldModelConfig, TrainConfig, TrainConfig]:
+    """The world model's config for ``task`` and its first-fit and refit configs for training
+    seed ``seed``."""
+    unknown = not task.known_reward
+    model = dataclasses.replace(
+        args.model,
+        obs_dim=task.obs_dim,
+        action_dim=task.action_dim,
+        reward=args.model.reward or unknown,
+        termination=args.model.termination or unknown,
+    )
+    first = dataclasses.replace(args.first_fit, seed=seed)
+    return model, first, dataclasses.replace(args.refit, seed=seed)
 
 
 def make_env(task, seed: int) -> TransformedEnv:
@@ -152,42 +192,31 @@ def evaluate(task, actor, seeds: list[int]) -> list[float]:
 def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    actor, _, loss = make_sac(task, hidden=args.hidden, gamma=args.gamma)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=args.lr)
-    target = SoftUpdate(loss, tau=args.tau)
-    learn_reward = args.learned_reward or not task.known_reward
-    model = TransformerWorldModel(
-        config_from(
-            WorldModelConfig,
-            args,
-            obs_dim=task.obs_dim,
-            action_dim=task.action_dim,
-            reward=learn_reward,
-            termination=not task.known_reward,
-        )
-    )
+    sac = args.sac
+    actor, _, loss = make_sac(task, hidden=sac.hidden, gamma=sac.gamma)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=sac.lr)
+    target = SoftUpdate(loss, tau=sac.tau)
+    model_config, first_fit, refit = world_model_configs(args, task, seed)
+    model = TransformerWorldModel(model_config)
     model_env = ModelBasedEnv(
         model,
         task,
         batch_size=[args.branches],
         nonfinite="terminate",
-        reward="model" if learn_reward else "task",
+        reward="model" if model_config.reward else "task",
     )
     store = EpisodeStore.in_memory(task.obs_dim, task.action_dim, {"env_id": task.env_id})
     real_rb = ReplayBuffer(storage=LazyTensorStorage(args.real_steps))
     model_rb = ReplayBuffer(storage=LazyTensorStorage(args.model_buffer))
     assembler = EpisodeAssembler()
     collector = Collector(
-        make_env(task, TRAIN_SEED_OFFSET + 1000 * seed),
+        make_env(task, train_seed_start(seed)),
         actor,
         frames_per_batch=args.frames_per_batch,
         total_frames=args.real_steps,
         init_random_frames=args.init_random_steps,
         exploration_type=ExplorationType.RANDOM,
         auto_register_policy_transforms=False,  # the actor is Markov: it needs no transforms
-    )
-    model_cfg = TrainConfig(
-        **TrainConfig.schedule(args.first_model_steps), seed=seed, progress=False, batch_size=64
     )
     curve, steps, fitted, last_refit = [], 0, False, 0
     bar = tqdm(total=args.real_steps, desc=f"{task.env_id} seed {seed}", unit="step")
@@ -201,21 +230,17 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
             store.extend(finished)
         if steps >= args.init_random_steps and store.num_episodes >= 1:
             if not fitted or steps - last_refit >= args.refit_every:
-                cfg = model_cfg
-                if fitted:  # later refits keep the normalizer and train for less
-                    cfg = dataclasses.replace(
-                        cfg, **TrainConfig.schedule(args.model_steps), fit_normalizer=False
-                    )
+                cfg = refit if fitted else first_fit  # later refits keep the normalizer
                 train_world_model(model, store, cfg, val_data=store)
                 model.eval()
                 fitted, last_refit = True, steps
             model_rb.extend(
                 branch_rollouts(model_env, store, actor, args.branches, args.rollout_horizon, gen)
             )
-            n_real = max(1, round(args.batch_size * args.real_ratio))
-            for _ in range(args.utd * n):
+            n_real = max(1, round(sac.batch_size * sac.real_ratio))
+            for _ in range(sac.utd * n):
                 sample = torch.cat(
-                    [real_rb.sample(n_real), model_rb.sample(args.batch_size - n_real)]
+                    [real_rb.sample(n_real), model_rb.sample(sac.batch_size - n_real)]
                 )
                 losses = loss(sample)
                 total = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
@@ -234,8 +259,6 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
 
 
 def main(args: Args) -> dict:
-    if args.quick:
-        args = dataclasses.replace(args, **QUICK)
     torch.set_num_threads(args.threads)
     task = get_task(args.env)
     out = Path(args.out_dir)
@@ -267,7 +290,7 @@ def main(args: Args) -> dict:
         "env": task.env_id,
         "seeds": seeds,
         "eval_seeds": args.eval_seeds,
-        "train_reset_seeds": f"from {TRAIN_SEED_OFFSET} + 1000 * seed on",
+        "train_reset_seeds": f"from {TRAIN_SEED_OFFSET} + {TRAIN_SEED_STRIDE} * seed on",
         "real_steps": points,
         "eval_returns": eval_returns,
         "ms_per_action": float(np.median([r["ms_per_action"] for r in runs])),
@@ -285,4 +308,4 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(parse_args(Args, description=__doc__))
+    main(parse_args(Args, description=__doc__, presets=PRESETS))

@@ -7,72 +7,57 @@
    NMPC on the analytic dynamics, and random actions,
 4. prints a table, writes results.json, plots and a GIF of one learned-model swing-up.
 
-    python examples/mppi_pendulum.py            # defaults: about 4 minutes on 2 CPU cores
-    python examples/mppi_pendulum.py --quick    # smoke run, well under a minute
+    python examples/mppi_pendulum.py                   # defaults: about 4 minutes on 2 CPU cores
+    python examples/mppi_pendulum.py --preset quick    # smoke run, well under a minute
+    python examples/mppi_pendulum.py --help            # every setting, the library's nested
+
+The settings are the library's own dataclasses, nested: ``--model.*`` (WorldModelConfig),
+``--train.*`` (TrainConfig), ``--planner.*`` (MPPISettings, for both MPPI planners).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
+import tyro
 from matplotlib.animation import FuncAnimation, PillowWriter
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, collect, train_or_load
-from tdm_mbrl.args import config_from, parse_args, parse_seeds
+from tdm_mbrl.args import check_dims, parse_args
 from tdm_mbrl.controllers import MPPI, CasadiPendulumMPC, RandomPolicy, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.data import write_json
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
 from tdm_mbrl.evaluate import paired_difference
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.seeds import parse_seeds
 
 ENV_ID = "Pendulum-v1"
 
 
 @dataclass
 class Args:
+    """Learned-model MPPI against exact-dynamics MPPI, CasADi NMPC and random actions on the
+    real Pendulum-v1."""
+
     out_dir: str = "outputs/mppi_pendulum"
     """where data, checkpoint, results.json and figures go"""
     seeds: str = "0-49"
     """closed-loop episodes: reset seeds, e.g. 0-19 or 0,4,7"""
     num_trajectories: int = 1000
     """random-action trajectories to train on (200 steps each)"""
-    train_steps: int = 3000
-    """optimizer steps"""
-    batch_size: int = 64
-    """training windows per step"""
-    lr: float = 1e-3
-    """peak learning rate"""
-    context_length: int = 32
-    """model window in steps; at least real_context + horizon - 1 keeps plans on the KV cache"""
     real_context: int = 8
-    """real steps of history the planner conditions on"""
-    n_layer: int = 2
-    """transformer layers"""
-    n_head: int = 4
-    """attention heads"""
-    n_embd: int = 64
-    """embedding width"""
-    horizon: int = 20
-    """MPPI planning horizon"""
-    num_samples: int = 200
-    """MPPI candidate sequences per iteration"""
-    temperature: float = 0.2
-    """MPPI softmax temperature on imagined returns"""
-    noise_sigma: float = 2.0
-    """MPPI sampling std of the torque"""
-    iterations: int = 1
-    """MPPI iterations per control step"""
+    """real steps of history the planner conditions on (model.context_length >= real_context + planner.horizon - 1 keeps plans on the KV cache)"""
     casadi_horizon: int = 60
     """CasADi NMPC horizon"""
     max_steps: int | None = None
-    """steps per closed-loop episode (default: the env's 200)"""
+    """steps per closed-loop episode (None: the env's 200)"""
     num_envs: int = 50
     """real envs run at once; the MPPI planners plan for all of them in one batched pass"""
     gif: bool = True
@@ -80,24 +65,42 @@ class Args:
     threads: int = 2
     """torch.set_num_threads"""
     device: str = "cpu"
-    """torch device for the model and the planner"""
+    """torch device for the model (its training too) and the planner"""
     seed: int = 0
-    """seed for data, training and planners"""
-    quick: bool = False
-    """smoke mode: tiny data, training and episodes"""
+    """seed of the data, its split, the model's initial weights and the random baseline"""
+    quick: tyro.conf.Suppress[bool] = False
+    """a smoke run (set by --preset quick; marks the results)"""
+    model: WorldModelConfig = field(
+        # Pendulum-v1's 3 observations (cos, sin, thdot) and 1 torque: from the data, no flags.
+        default_factory=lambda: WorldModelConfig(
+            obs_dim=3, action_dim=1, context_length=32, n_layer=2, n_embd=64
+        )
+    )
+    """the transformer world model"""
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(**TrainConfig.schedule(3000)))
+    """its training"""
+    planner: MPPISettings = field(default_factory=lambda: MPPISettings(noise_sigma=2.0))
+    """both MPPI planners (learned and exact dynamics)"""
 
 
-QUICK = dict(
-    seeds="0-1",
-    num_trajectories=40,
-    train_steps=30,
-    horizon=10,
-    num_samples=32,
-    casadi_horizon=20,
-    max_steps=25,
-    context_length=20,
-    real_context=4,
-)
+def quick() -> Args:
+    """The smoke run: tiny data, training, planner and episodes."""
+    base = Args()
+    return dataclasses.replace(
+        base,
+        seeds="0-1",
+        num_trajectories=40,
+        real_context=4,
+        casadi_horizon=20,
+        max_steps=25,
+        quick=True,
+        model=dataclasses.replace(base.model, context_length=20),
+        train=TrainConfig(**TrainConfig.schedule(30)),
+        planner=dataclasses.replace(base.planner, horizon=10, num_samples=32),
+    )
+
+
+PRESETS = {"quick": quick}
 
 
 def visited(episode) -> np.ndarray:
@@ -156,8 +159,6 @@ def plot_returns(summary: dict, seeds: list[int], path: Path) -> None:
 
 
 def main(args: Args) -> dict:
-    if args.quick:
-        args = dataclasses.replace(args, **QUICK, gif=args.gif)
     torch.set_num_threads(args.threads)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -171,20 +172,16 @@ def main(args: Args) -> dict:
         path=out / "data" / f"{ENV_ID}_random_n{args.num_trajectories}_s{args.seed}",
     )
     train, val = store.split((0.95, 0.05), seed=args.seed)
-    train_cfg = config_from(
-        TrainConfig,
-        args,
-        **TrainConfig.schedule(args.train_steps),
-    )
+    train_cfg = args.train
     torch.manual_seed(args.seed)
-    model = TransformerWorldModel(config_from(WorldModelConfig, args, obs_dim=3, action_dim=1))
+    model = TransformerWorldModel(check_dims(args.model, store.obs_dim, store.action_dim))
     model, info = train_or_load(model.to(args.device), train, train_cfg, out / "models", val)
     print(
         f"world model: {'reused' if info['reused'] else 'trained'} "
         f"({model.num_params():,} parameters, {time.perf_counter() - t0:.0f} s)"
     )
 
-    planner = dataclasses.asdict(config_from(MPPISettings, args))
+    planner = dataclasses.asdict(args.planner)
     learned_env = ModelBasedEnv(model, ENV_ID, device=args.device, real_context=args.real_context)
     controllers = {
         "mppi_learned": MPPI(learned_env, **planner),
@@ -260,4 +257,4 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(parse_args(Args))
+    main(parse_args(Args, presets=PRESETS))

@@ -11,8 +11,15 @@ Acrobot; on HalfCheetah after plan-collect-refit rounds). Models are reused from
 
     python examples/reproduce_paper.py                          # default budget, 2 CPU cores
     python examples/reproduce_paper.py --envs Acrobot-v1        # one system (keeps the others)
-    python examples/reproduce_paper.py --paper-scale --device cuda   # 100k trajectories each
-    python examples/reproduce_paper.py --tiny                   # smoke run
+    python examples/reproduce_paper.py --preset paper-scale --device cuda   # 100k trajectories each
+    python examples/reproduce_paper.py --preset tiny            # smoke run
+
+Each system's settings are the library's dataclasses, nested under its name (``pendulum``,
+``acrobot``, ``halfcheetah``): ``--acrobot.model.*`` (WorldModelConfig), ``--acrobot.train.*``
+(TrainConfig of the transformer; the ensembles train on the same schedule with
+``train.batch_size * model.context_length`` transitions per step), ``--acrobot.refit.*``
+(TrainConfig of the refit rounds), ``--acrobot.planner.*`` (CEMSettings on Acrobot, MPPISettings
+elsewhere), next to its budget (``--acrobot.num-trajectories``, ``--acrobot.seeds``, ...).
 """
 
 from __future__ import annotations
@@ -21,14 +28,16 @@ import copy
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
+import tyro
 
 from tdm_mbrl import plots
-from tdm_mbrl.args import config_from, parse_args, parse_seeds
+from tdm_mbrl.args import check_dims, parse_args
 from tdm_mbrl.baselines import ConstantModel, MLPEnsemble, ProbabilisticEnsemble, ZeroDeltaModel
 from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.controllers import RandomPolicy, make_planner, plan_collect_refit, run_closed_loop
@@ -37,6 +46,7 @@ from tdm_mbrl.data import EpisodeStore, code_version, json_safe, write_json
 from tdm_mbrl.envs import ModelBasedEnv, collect, get_task
 from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, mean_ci95, median_trajectory
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.seeds import parse_seeds, refit_round_seeds
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -44,99 +54,98 @@ from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 #: "about 50 % of the trajectories have loss values less than 5"; Fig. 7b: "less than 1.75").
 #: For HalfCheetah it gives no number, only that the histogram does not start near zero.
 PAPER_MEDIAN = {"Pendulum-v1": 5.0, "Acrobot-v1": 1.75, "HalfCheetah-v5": None}
-PLANNER_SETTINGS = {"mppi": MPPISettings, "cem": CEMSettings}
+#: The systems, by gym id, and the name of each one's settings (``--acrobot.seeds``, ...).
+ENV_IDS = {"Pendulum-v1": "pendulum", "Acrobot-v1": "acrobot", "HalfCheetah-v5": "halfcheetah"}
 
 
 @dataclass
 class System:
-    """Per-system budget and planner settings of the default run."""
+    """One system's data budget, transformer, training and closed loop."""
 
     episode_steps: int
+    """steps per random-action trajectory"""
     num_trajectories: int
-    train_steps: int
-    context_length: int
-    planner: str  # "mppi" or "cem"
-    horizon: int
-    num_samples: int
+    """random-action trajectories"""
+    model: WorldModelConfig
+    """the transformer (its dimensions are the env's)"""
+    train: TrainConfig
+    """the transformer's training (seed: each training seed; val_fraction: the validation split); the ensembles take the same steps with train.batch_size * model.context_length transitions per step"""
+    refit: TrainConfig
+    """the refit rounds' fine-tuning of the first training seed's transformer (seed: that seed + 1)"""
+    planner: MPPISettings | CEMSettings
+    """the closed loop's planner (CEM over relaxed one-hot actions on Acrobot)"""
     real_context: int
+    """real steps of history the planner conditions on"""
     seeds: str
-    temperature: float = 0.2  # MPPI only
-    noise_sigma: float | None = None  # None: the planner's default fraction of the action range
-    iterations: int = 1
-    num_elites: int = 20  # CEM only
-    height_weight: float = 0.0  # Acrobot: tip-height shaping of the planning reward
-    max_steps: int | None = None  # closed-loop episode length (None: the env's limit)
-    refit_rounds: int = 0  # plan-collect-refit rounds before the closed-loop evaluation
+    """closed-loop reset seeds"""
+    height_weight: float = 0.0
+    """Acrobot: tip-height shaping of the planning reward"""
+    max_steps: int | None = None
+    """closed-loop episode length (None: the env's limit)"""
+    refit_rounds: int = 0
+    """plan-collect-refit rounds before the closed-loop evaluation"""
     refit_episodes: int = 1
-    refit_steps: int = 1000
-    loss_comparison: bool = False  # also train with smooth L1 (the paper's Fig. 5)
+    """planner episodes per refit round"""
+    loss_comparison: bool = False
+    """also train with smooth L1 (the paper's Fig. 5)"""
 
 
-# fmt: off
-SYSTEMS = {
-    "Pendulum-v1": System(
-        episode_steps=200, num_trajectories=2000, train_steps=4000, context_length=32,
-        planner="mppi", horizon=20, num_samples=200, real_context=8, seeds="0-9",
-        temperature=0.2, noise_sigma=2.0, loss_comparison=True),
-    "Acrobot-v1": System(
-        episode_steps=500, num_trajectories=1000, train_steps=4000, context_length=32,
-        planner="cem", horizon=25, num_samples=100, real_context=1, seeds="0-9",
-        iterations=2, num_elites=10, height_weight=1.0),
-    "HalfCheetah-v5": System(
-        episode_steps=200, num_trajectories=1000, train_steps=4000, context_length=16,
-        planner="mppi", horizon=10, num_samples=200, real_context=1, seeds="0-2",
-        temperature=0.3, noise_sigma=0.3, max_steps=1000, refit_rounds=6, refit_steps=1000),
-}
-# fmt: on
+def _dims(env_id: str) -> dict[str, int]:
+    task = get_task(env_id)
+    return {"obs_dim": task.obs_dim, "action_dim": task.action_dim}
+
+
+# Per system: windows per step are 1024 transitions / context length; validation every 250 steps.
+def pendulum() -> System:
+    return System(
+        episode_steps=200, num_trajectories=2000,
+        model=WorldModelConfig(**_dims("Pendulum-v1"), context_length=32),
+        train=TrainConfig(steps=4000, batch_size=32, val_every=250),
+        refit=TrainConfig(steps=1000, batch_size=32, val_every=250, warmup_steps=50, lr=3e-4),
+        planner=MPPISettings(horizon=20, num_samples=200, temperature=0.2, noise_sigma=2.0),
+        real_context=8, seeds="0-9", loss_comparison=True,
+    )  # fmt: skip
+
+
+def acrobot() -> System:
+    return System(
+        episode_steps=500, num_trajectories=1000,
+        model=WorldModelConfig(**_dims("Acrobot-v1"), context_length=32),
+        train=TrainConfig(steps=4000, batch_size=32, val_every=250),
+        refit=TrainConfig(steps=1000, batch_size=32, val_every=250, warmup_steps=50, lr=3e-4),
+        planner=CEMSettings(horizon=25, num_samples=100, iterations=2, num_elites=10),
+        real_context=1, seeds="0-9", height_weight=1.0,
+    )  # fmt: skip
+
+
+def halfcheetah() -> System:
+    return System(
+        episode_steps=200, num_trajectories=1000,
+        model=WorldModelConfig(**_dims("HalfCheetah-v5"), context_length=16),
+        train=TrainConfig(steps=4000, batch_size=64, val_every=250),
+        refit=TrainConfig(steps=1000, batch_size=64, val_every=250, warmup_steps=50, lr=3e-4),
+        planner=MPPISettings(horizon=10, num_samples=200, temperature=0.3, noise_sigma=0.3),
+        real_context=1, seeds="0-2", max_steps=1000, refit_rounds=6,
+    )  # fmt: skip
 
 
 @dataclass
 class Args:
+    """TransDynaMo's open-loop comparison and closed-loop control on Pendulum, Acrobot and
+    HalfCheetah."""
+
     envs: str = "Pendulum-v1,Acrobot-v1,HalfCheetah-v5"
     """comma-separated gym ids to run"""
     out_dir: str = "outputs/reproduce_paper"
     """data, checkpoints, figures and results.json go here"""
-    paper_scale: bool = False
-    """the paper's 100k trajectories per system and a longer schedule (for a GPU machine)"""
-    tiny: bool = False
-    """smoke run: a few trajectories, steps and closed-loop steps"""
-    num_trajectories: int | None = None
-    """random-action trajectories per system (default: the system's budget)"""
-    train_steps: int | None = None
-    """optimizer steps for the transformer and each ensemble member (default: per system)"""
-    seeds: str | None = None
-    """closed-loop reset seeds, e.g. 0-9 (default: per system)"""
-    refit_rounds: int | None = None
-    """HalfCheetah plan-collect-refit rounds (default: per system)"""
     closed_loop: bool = True
     """run the MPC experiments"""
     num_envs: int = 10
     """real envs per closed loop, planned in one batched pass"""
-    batch_tokens: int = 1024
-    """transitions per optimizer step: batch_tokens / context_length transformer windows, or
-    batch_tokens single transitions for each MLP"""
-    lr: float = 1e-3
-    """peak learning rate (warmup + cosine decay)"""
-    n_layer: int = 3
-    """transformer layers (the paper's size)"""
-    n_head: int = 4
-    """attention heads"""
-    n_embd: int = 128
-    """embedding width"""
-    context_length: int | None = None
-    """transformer context in steps (default: per system)"""
-    dropout: float = 0.0
-    """transformer dropout"""
-    weight_decay: float = 1e-4
-    """AdamW weight decay of every learned model"""
-    kstep: int = 0
-    """k-step open-loop loss length of the transformer (0: off)"""
     train_seeds: str = "0-2"
-    """training seeds (initial weights, windows, bootstrap draws) of every learned model, on
-    the one dataset and split of --seed; tables give the mean and 95 % CI over them"""
+    """training seeds (initial weights, windows, bootstrap draws) of every learned model, on the one dataset and split of --seed; tables give the mean and 95 % CI over them"""
     ensemble_seeds: str | None = None
-    """training seeds of the ensembles, a subset of --train-seeds (default: all of them); an
-    ensemble costs its members' training, so on a small machine it may get fewer seeds"""
+    """training seeds of the ensembles, a subset of --train-seeds (None: all of them); an ensemble costs its members' training, so on a small machine it may get fewer seeds"""
     ensemble_members: int = 5
     """members of PETS's probabilistic ensemble (and of the deterministic one)"""
     mlp_hidden: int = 200
@@ -145,8 +154,6 @@ class Args:
     """hidden layers of each ensemble member (PETS: 4)"""
     deterministic_ensemble: bool = False
     """also train the deterministic bootstrap ensemble of MSE-trained MLPs"""
-    val_fraction: float = 0.05
-    """trajectories held out for validation during training"""
     test_fraction: float = 0.05
     """trajectories held out for the open-loop evaluation"""
     num_starts: int = 512
@@ -158,31 +165,90 @@ class Args:
     device: str = "cpu"
     """torch device for training, evaluation and planning"""
     seed: int = 0
-    """seed of the data, its split, the evaluation's start points and the planners"""
+    """seed of the data, its split and the evaluation's start points"""
     plots: bool = True
     """write the figures"""
     progress: bool = True
-    """tqdm bars on stderr"""
+    """tqdm bars on stderr (training's: each system's --*.train.progress)"""
+    quick: tyro.conf.Suppress[bool] = False
+    """a smoke run (set by --preset tiny)"""
+    pendulum: System = field(default_factory=pendulum)
+    """Pendulum-v1"""
+    acrobot: System = field(default_factory=acrobot)
+    """Acrobot-v1"""
+    halfcheetah: System = field(default_factory=halfcheetah)
+    """HalfCheetah-v5"""
+
+    def system(self, env_id: str) -> System:
+        """The settings of the system ``env_id``."""
+        return getattr(self, ENV_IDS[env_id])
 
 
-def budget(args: Args, env_id: str) -> System:
-    """The system's settings with the scale presets and command-line overrides applied."""
-    s = SYSTEMS[env_id]
-    if args.paper_scale:
-        s = dataclasses.replace(s, num_trajectories=100_000, train_steps=50_000)
-    if args.tiny:
-        s = dataclasses.replace(
-            s, num_trajectories=12, train_steps=10, horizon=min(s.horizon, 5), num_samples=16,
-            num_elites=4, iterations=1, seeds="0", max_steps=15,
-            refit_rounds=min(s.refit_rounds, 1), refit_steps=5,
+def _presets(change: Callable[[System], System]) -> Args:
+    """The default run with every system changed by ``change(system) -> System``."""
+    base = Args()
+    return dataclasses.replace(
+        base, **{name: change(base.system(e)) for e, name in ENV_IDS.items()}
+    )
+
+
+def tiny() -> Args:
+    """The smoke run: a few trajectories, steps and closed-loop steps on every system."""
+
+    def shrink(s: System) -> System:
+        planner = dataclasses.replace(
+            s.planner, horizon=min(s.planner.horizon, 5), num_samples=16, iterations=1,
+            **({"num_elites": 4} if isinstance(s.planner, CEMSettings) else {}),
         )  # fmt: skip
-    names = ("num_trajectories", "train_steps", "seeds", "refit_rounds", "context_length")
-    overrides = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
-    return dataclasses.replace(s, **overrides)
+        return dataclasses.replace(
+            s, num_trajectories=12, train=dataclasses.replace(s.train, steps=10, val_every=10),
+            refit=dataclasses.replace(s.refit, steps=5, warmup_steps=5, val_every=10),
+            planner=planner, seeds="0", max_steps=15, refit_rounds=min(s.refit_rounds, 1),
+        )  # fmt: skip
+
+    return dataclasses.replace(_presets(shrink), quick=True)
+
+
+def paper_scale() -> Args:
+    """The paper's 100k trajectories per system and a longer schedule (for a GPU machine)."""
+    return _presets(
+        lambda s: dataclasses.replace(
+            s, num_trajectories=100_000, train=dataclasses.replace(s.train, steps=50_000)
+        )
+    )
+
+
+PRESETS = {"tiny": tiny, "paper-scale": paper_scale}
+
+
+def planner_kind(settings: MPPISettings | CEMSettings) -> str:
+    return "cem" if isinstance(settings, CEMSettings) else "mppi"
+
+
+def configs(args: Args, env_id: str, train_seed: int) -> dict[str, Any]:
+    """Every configuration system ``env_id`` trains and plans with, for one training seed."""
+    s = args.system(env_id)
+    train = dataclasses.replace(s.train, seed=train_seed)
+    # Same steps and transitions per step: a Markov model sees each window step as one sample,
+    # with the one-step loss only.
+    flat = dataclasses.replace(train, batch_size=train.batch_size * s.model.context_length, kstep=0)
+    return {
+        "model": s.model,
+        "train": train,
+        "smooth_l1": dataclasses.replace(train, loss="smooth_l1"),
+        "pets": dataclasses.replace(flat, loss="gaussian_nll"),
+        "mlp": flat,
+        "fine": dataclasses.replace(s.refit, seed=train_seed + 1),
+        "planner": s.planner,
+        "planner_kind": planner_kind(s.planner),
+        "refit_seeds": refit_round_seeds(s.refit_rounds, s.refit_episodes),
+        "ens": {"members": args.ensemble_members, "hidden": args.mlp_hidden,
+                "layers": args.mlp_layers},
+    }  # fmt: skip
 
 
 def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
-    s, task = budget(args, env_id), get_task(env_id)
+    s, task = args.system(env_id), get_task(env_id)
     fig_dir, model_dir = out / env_id / "figures", out / env_id / "models"
     seconds: dict[str, float] = {}
 
@@ -194,17 +260,13 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         path=path, num_workers=args.collect_workers, progress=args.progress,
     )  # fmt: skip
     seconds["collect"] = time.perf_counter() - t0
-    val, test = args.val_fraction, args.test_fraction
+    val, test = s.train.val_fraction, args.test_fraction
     train_view, val_view, test_view = store.split((1.0 - val - test, val, test), seed=args.seed)
 
     # 2-4. per training seed: the transformer(s) and the ensembles, trained or reused from
     # model_dir, then scored open loop on the held-out trajectories (same starts every seed)
-    batch = max(1, args.batch_tokens // s.context_length)
-    val_every = max(1, min(250, s.train_steps))
-    cfg = config_from(TrainConfig, args, steps=s.train_steps, batch_size=batch, val_every=val_every)
+    wm_cfg = check_dims(s.model, store.obs_dim, store.action_dim)
     dims = {"obs_dim": store.obs_dim, "action_dim": store.action_dim}
-    wm_cfg = config_from(WorldModelConfig, args, **dims, context_length=s.context_length)
-    ens = {"members": args.ensemble_members, "hidden": args.mlp_hidden, "layers": args.mlp_layers}
     test_td = test_view.episodes()
     train_seeds = parse_seeds(args.train_seeds)
     ensemble_seeds = (
@@ -213,18 +275,15 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     per_seed: list[dict[str, Any]] = []
     first: dict[str, Any] = {}  # the first training seed's models, histories and results
     for i, train_seed in enumerate(train_seeds):
-        seed_cfg = dataclasses.replace(cfg, seed=train_seed)
-        runs = {"transformer": seed_cfg}
+        c = configs(args, env_id, train_seed)
+        ens = c["ens"]
+        runs = {"transformer": c["train"]}
         if s.loss_comparison and i == 0:  # Fig. 5, on the first training seed
-            runs["transformer_smooth_l1"] = dataclasses.replace(seed_cfg, loss="smooth_l1")
-        # Same steps and transitions per step: a Markov model sees each window step as one
-        # sample.
-        flat = dataclasses.replace(seed_cfg, batch_size=batch * s.context_length)
-        flat = dataclasses.replace(flat, kstep=0)  # Markov models: one-step loss only
+            runs["transformer_smooth_l1"] = c["smooth_l1"]
         if train_seed in ensemble_seeds:
-            runs["pets_ensemble"] = dataclasses.replace(flat, loss="gaussian_nll")
+            runs["pets_ensemble"] = c["pets"]
             if args.deterministic_ensemble:
-                runs["mlp_ensemble"] = flat
+                runs["mlp_ensemble"] = c["mlp"]
         models, histories, checkpoints = {}, {}, {}
         for name, run_cfg in runs.items():
             torch.manual_seed(train_seed)  # the initial weights are part of the cache key
@@ -275,7 +334,9 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     report: dict[str, Any] = {
         "paper_reported_median": PAPER_MEDIAN[env_id],
         "num_test_trajectories": test_view.num_episodes,
-        **{k: getattr(s, k) for k in ("num_trajectories", "episode_steps", "train_steps")},
+        "num_trajectories": s.num_trajectories,
+        "episode_steps": s.episode_steps,
+        "train_steps": s.train.steps,
         "train_seeds": train_seeds,
         "ensemble_seeds": ensemble_seeds,
         "models": across_seeds(per_seed),
@@ -284,9 +345,9 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             "data_seed": args.seed,
             "split": [1.0 - val - test, val, test],
             "world_model": dataclasses.asdict(wm_cfg),
-            "train": dataclasses.asdict(cfg) | {"seed": "the training seed"},
-            "precision": "bf16 autocast" if cfg.bf16 else "fp32",
-            "ensembles": ens | {"batch_size": batch * s.context_length},
+            "train": dataclasses.asdict(s.train) | {"seed": "the training seed"},
+            "precision": "bf16 autocast" if s.train.bf16 else "fp32",
+            "ensembles": c["ens"] | {"batch_size": c["pets"].batch_size},
             "num_starts": args.num_starts,
         },
     }
@@ -313,19 +374,20 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     if args.closed_loop:
         t0 = time.perf_counter()
         # The first training seed's transformer plans (its refit rounds fine-tune it).
-        model, tf_cfg, views = models["transformer"], runs["transformer"], (train_view, val_view)
+        fine = configs(args, env_id, train_seeds[0])["fine"]
+        model, views = models["transformer"], (train_view, val_view)
         others = {
             k: v for k, v in models.items() if k not in ("transformer", "transformer_smooth_l1")
         }
         report["closed_loop"], cl_figs = closed_loop(
-            args, s, task, model, tf_cfg, *views, fig_dir, others, test_td
+            args, s, task, model, fine, *views, fig_dir, others, test_td
         )
         seconds["closed_loop"] = time.perf_counter() - t0
         figures += cl_figs
     report["seconds"] = seconds
     report["figures"] = [str(p) for p in figures]
     report["provenance"] = provenance(
-        {"args": args, "system": s}, device=args.device, quick=args.tiny
+        {"args": args, "system": s}, device=args.device, quick=args.quick
     )  # per system: the systems of one results.json may come from different runs
     return report
 
@@ -346,26 +408,22 @@ def across_seeds(per_seed: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def closed_loop(args, s, task, model, cfg, train_view, val_view, fig_dir, others, test_td):
+def closed_loop(args, s, task, model, fine, train_view, val_view, fig_dir, others, test_td):
     """6. MPC through the learned transformer on the real env, against random actions, after
-    ``s.refit_rounds`` plan-collect-refit rounds (which fine-tune ``model`` in place); then
-    every model's open-loop error on the planner's own closed-loop episodes ("on_policy"),
-    next to that on the random-action test set."""
+    ``s.refit_rounds`` plan-collect-refit rounds (which fine-tune ``model`` in place with the
+    train config ``fine``); then every model's open-loop error on the planner's own
+    closed-loop episodes ("on_policy"), next to that on the random-action test set."""
     env_id, plan_task = task.env_id, task
     if s.height_weight:  # Acrobot: the planner sees a shaped reward, the real env scores
         plan_task = dataclasses.replace(task, height_weight=s.height_weight)
     env = ModelBasedEnv(model, plan_task, device=args.device, real_context=s.real_context)
-    settings = config_from(PLANNER_SETTINGS[s.planner], s, seed=args.seed)
-    policy = make_planner(s.planner, env, **dataclasses.asdict(settings))
+    policy = make_planner(s.planner, env)
     rounds, seconds, t0 = [], {}, time.perf_counter()
     scored = {"transformer": model} | others
     if s.refit_rounds:
         # Kept as trained on random data, to score next to the refit model.
         scored = {"transformer (random data only)": copy.deepcopy(model).eval()} | others
-        n, steps = s.refit_episodes, s.refit_steps
-        seeds = [[10_000 + r * n + e for e in range(n)] for r in range(s.refit_rounds)]
-        fine = dataclasses.replace(cfg, steps=steps, warmup_steps=min(50, steps), lr=cfg.lr * 0.3,
-                                   seed=cfg.seed + 1)  # fmt: skip
+        seeds = refit_round_seeds(s.refit_rounds, s.refit_episodes)
         # The planner's episodes join a writable copy of the training episodes, tagged.
         rounds = plan_collect_refit(
             model, train_view.to_memory(), policy, env_id, seeds, fine, share=0.5,
@@ -397,8 +455,13 @@ def closed_loop(args, s, task, model, cfg, train_view, val_view, fig_dir, others
         )  # fmt: skip
         on_policy_scores[name] = {m: {k: r[k] for k in keys} for m, r in res.items()}
     seconds["on_policy_evaluate"] = time.perf_counter() - t0
+    # What the closed loop ran, flat (the planner by name and its settings); the system's
+    # whole tree is in the provenance.
+    settings = {"planner": planner_kind(s.planner), **dataclasses.asdict(s.planner)}
+    settings |= {k: getattr(s, k) for k in ("real_context", "seeds", "max_steps", "height_weight",
+                                            "refit_rounds", "refit_episodes")}  # fmt: skip
     out = {
-        "settings": dataclasses.asdict(s),
+        "settings": settings | {"refit": dataclasses.asdict(fine)},
         "success": task.success_rule,
         "on_policy": on_policy_scores | {"valid_horizon_steps": horizon},
         "learned": learned.summary() | {"planner": policy.settings()},
@@ -466,8 +529,8 @@ def tables(report: dict) -> str:
 def main(args: Args) -> dict[str, Any]:
     env_ids = [e.strip() for e in args.envs.split(",") if e.strip()]
     for env_id in env_ids or [args.envs]:
-        if env_id not in SYSTEMS:
-            raise ValueError(f"--envs: unknown env id {env_id!r}; known: {', '.join(SYSTEMS)}")
+        if env_id not in ENV_IDS:
+            raise ValueError(f"--envs: unknown env id {env_id!r}; known: {', '.join(ENV_IDS)}")
     if args.ensemble_seeds is not None and not set(parse_seeds(args.ensemble_seeds)) <= set(
         parse_seeds(args.train_seeds)
     ):
@@ -499,4 +562,4 @@ def main(args: Args) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main(parse_args(Args, description=__doc__.splitlines()[0]))
+    main(parse_args(Args, presets=PRESETS))

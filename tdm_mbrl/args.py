@@ -1,104 +1,145 @@
-"""Command-line arguments from a dataclass, for the flat example and benchmark scripts.
+"""Command-line arguments of the example and benchmark scripts: one parser, tyro, over
+dataclasses that compose the library's own configurations.
 
-Each field becomes ``--field-name`` typed by its hint, booleans become ``--flag/--no-flag``, and
-the string right after a field (its attribute docstring, cleanrl style) becomes its help.
+A script's ``Args`` dataclass (cleanrl style) holds the few knobs that are its own (paths,
+seeds, threads, device) and nests the library's dataclasses for everything else
+(``model: WorldModelConfig``, ``train: TrainConfig``, ``planner: MPPISettings``), with the
+script's values as their default instances. Every field is a flag (``--out-dir``,
+``--model.n-layer``, ``--planner.num-samples``) whose help is the field's docstring or comment,
+with its default shown. ``--preset NAME`` starts from one of the script's named instances
+instead (a smoke run, a paper-scale run); every other flag overrides the preset's value.
+
+The data's dimensions (``WorldModelConfig.obs_dim``/``action_dim``) are facts of the data, not
+settings, so they are never flags: a script's default instance carries its env's dimensions,
+and :func:`check_dims` or the data puts them right (see :data:`DATA_FIELDS`).
+
+Example:
+    >>> from dataclasses import dataclass, field
+    >>> @dataclass
+    ... class Args:
+    ...     out_dir: str = "outputs/demo"
+    ...     '''where results go'''
+    ...     model: WorldModelConfig = field(default_factory=lambda: WorldModelConfig(3, 1))
+    >>> presets = {"small": lambda: Args(model=WorldModelConfig(3, 1, n_layer=1, n_embd=32))}
+    >>> args = parse_args(Args, ["--preset", "small", "--model.n-embd", "64"], presets=presets)
+    >>> args.model.n_layer, args.model.n_embd, args.model.obs_dim
+    (1, 64, 3)
 """
 
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import inspect
-import typing
-from collections.abc import Sequence
-from typing import Any, TypeVar
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from typing import Annotated, Any, TypeVar
+
+import tyro
+from tyro.constructors import ConstructorRegistry, StructConstructorSpec, StructTypeInfo
+
+from tdm_mbrl.seeds import parse_seeds as parse_seeds  # re-exported: its home is tdm_mbrl.seeds
+from tdm_mbrl.world_model import WorldModelConfig
+
+__all__ = ["DATA_FIELDS", "REGISTRY", "check_dims", "parse_args", "parse_seeds"]
 
 T = TypeVar("T")
 
+#: Fields of library dataclasses that come from the data, not from the user: they are no
+#: command-line flags, and keep the value of the script's default instance.
+DATA_FIELDS: dict[type, tuple[str, ...]] = {WorldModelConfig: ("obs_dim", "action_dim")}
 
-def _field_docs(cls: type) -> dict[str, str]:
-    """Attribute docstrings (a string literal right after a field), as cleanrl writes them."""
+#: The project's tyro rules (today only :data:`DATA_FIELDS`); :func:`parse_args` applies them.
+REGISTRY = ConstructorRegistry()
+_in_rule: list[bool] = []  # set while the rule asks tyro's own rules for the plain spec
+
+
+@REGISTRY.struct_rule
+def _data_fields_are_not_flags(info: StructTypeInfo) -> StructConstructorSpec | None:
+    hidden = DATA_FIELDS.get(info.type) if isinstance(info.type, type) else None
+    if hidden is None or _in_rule:
+        return None
+    _in_rule.append(True)
     try:
-        tree = ast.parse(inspect.getsource(cls))
-    except (OSError, TypeError, SyntaxError):
-        return {}
-    docs: dict[str, str] = {}
-    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-    for node, nxt in zip(body, body[1:], strict=False):
-        if (
-            isinstance(node, ast.AnnAssign)
-            and isinstance(node.target, ast.Name)
-            and isinstance(nxt, ast.Expr)
-            and isinstance(nxt.value, ast.Constant)
-            and isinstance(nxt.value.value, str)
-        ):
-            docs[node.target.id] = nxt.value.value.strip()
-    return docs
-
-
-def _parser_type(hint: Any) -> Any:
-    origin = typing.get_origin(hint)
-    if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
-        args = [a for a in typing.get_args(hint) if a is not type(None)]
-        return _parser_type(args[0])
-    return hint if hint in (int, float, str) else str
+        spec = ConstructorRegistry.get_struct_spec(info)  # tyro's own dataclass rule
+    finally:
+        _in_rule.pop()
+    if not isinstance(spec, StructConstructorSpec):
+        return spec
+    fields = tuple(
+        dataclasses.replace(f, type=Annotated[f.type, tyro.conf.Suppress])
+        if f.name in hidden
+        else f
+        for f in spec.fields
+    )
+    return StructConstructorSpec(instantiate=spec.instantiate, fields=fields)
 
 
 def parse_args(
-    cls: type[T], argv: Sequence[str] | None = None, description: str | None = None
+    cls: type[T],
+    argv: Sequence[str] | None = None,
+    description: str | None = None,
+    presets: Mapping[str, Callable[[], T]] | None = None,
 ) -> T:
-    """Parse ``argv`` into an instance of the dataclass ``cls``."""
-    hints = typing.get_type_hints(cls)
-    docs = _field_docs(cls)
-    parser = argparse.ArgumentParser(description=description or (cls.__doc__ or "").strip())
-    for f in dataclasses.fields(cls):
-        hint = hints[f.name]
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        flag = "--" + f.name.replace("_", "-")
-        help_text = f"{docs.get(f.name, '')} (default: {default})"
-        if hint is bool:
-            parser.add_argument(
-                flag, action=argparse.BooleanOptionalAction, default=default, help=help_text
-            )
-        else:
-            parser.add_argument(flag, type=_parser_type(hint), default=default, help=help_text)
-    return cls(**vars(parser.parse_args(argv)))
+    """Parse ``argv`` (default ``sys.argv[1:]``) into an instance of the dataclass ``cls``.
+
+    Args:
+        cls: the script's ``Args`` dataclass; nested dataclasses become groups of flags
+            (``--model.n-layer``); a union of dataclasses takes the type of its default.
+        argv: the command-line arguments.
+        description: the ``--help`` text above the flags (default: ``cls``'s docstring).
+        presets: named starting points, each a function that returns an instance of ``cls``.
+            ``--preset NAME`` makes that instance the defaults; every other flag overrides
+            it. ``--preset NAME --help`` shows the preset's values as the defaults.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    default: Any = tyro.MISSING_NONPROP
+    if presets:
+        pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+        pre.add_argument("--preset", choices=list(presets))
+        known, argv = pre.parse_known_args(argv)
+        if known.preset is not None:
+            default = presets[known.preset]()
+        note = (
+            f"--preset {{{','.join(presets)}}}: start from that preset's settings (shown as "
+            "the defaults with --preset NAME --help); every other flag overrides them."
+        )
+        chosen = f" Defaults below: preset {known.preset}." if known.preset else ""
+        description = f"{_description(cls) if description is None else description}\n\n"
+        description += note + chosen
+    return tyro.cli(
+        cls,
+        args=argv,
+        default=default,
+        description=description,
+        config=(tyro.conf.AvoidSubcommands,),
+        registry=REGISTRY,
+    )
 
 
-def parse_seeds(spec: str) -> list[int]:
-    """``"0-99"`` or ``"0,3,7"`` or ``"0-4,10"`` -> a list of ints."""
-    seeds: list[int] = []
-    for part in spec.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        if "-" in part:
-            lo, hi = part.split("-", 1)
-            if int(hi) < int(lo):
-                raise ValueError(f"empty seed range {part!r}")
-            seeds.extend(range(int(lo), int(hi) + 1))
-        else:
-            seeds.append(int(part))
-    if not seeds:
-        raise ValueError(f"no seeds in {spec!r}")
-    return seeds
+def _description(cls: type) -> str:
+    """``cls``'s docstring, dedented ('' for the signature a dataclass gets without one)."""
+    doc = inspect.cleandoc(cls.__doc__ or "")
+    return "" if doc.startswith(f"{cls.__name__}(") else doc
 
 
-def config_from(cls: type[T], source: Any, **overrides: Any) -> T:
-    """An instance of the dataclass ``cls`` from the same-named attributes of ``source`` (an
-    argument dataclass or namespace), then ``overrides``; ``None`` attributes keep defaults.
+def check_dims(config: WorldModelConfig, obs_dim: int, action_dim: int) -> WorldModelConfig:
+    """``config`` itself when its dimensions are the data's, else a ValueError naming both.
+
+    For scripts whose env is fixed: their default ``WorldModelConfig`` carries that env's
+    dimensions (never a flag), so only a config built in code can disagree with the data.
 
     Example:
-        >>> from tdm_mbrl.world_model import WorldModelConfig
-        >>> args = argparse.Namespace(n_layer=2, n_embd=64, context_length=None, seed=3)
-        >>> cfg = config_from(WorldModelConfig, args, obs_dim=3, action_dim=1)
-        >>> cfg.n_layer, cfg.n_embd, cfg.context_length == WorldModelConfig(3, 1).context_length
-        (2, 64, True)
+        >>> check_dims(WorldModelConfig(3, 1), 3, 1).obs_dim
+        3
+        >>> check_dims(WorldModelConfig(4, 1), 3, 1)
+        Traceback (most recent call last):
+        ...
+        ValueError: the model config has obs_dim=4, action_dim=1; the data has obs_dim=3, action_dim=1
     """
-    values = {
-        f.name: getattr(source, f.name)
-        for f in dataclasses.fields(cls)
-        if getattr(source, f.name, None) is not None
-    }
-    return cls(**{**values, **overrides})
+    if (config.obs_dim, config.action_dim) != (obs_dim, action_dim):
+        raise ValueError(
+            f"the model config has obs_dim={config.obs_dim}, action_dim={config.action_dim}; "
+            f"the data has obs_dim={obs_dim}, action_dim={action_dim}"
+        )
+    return config

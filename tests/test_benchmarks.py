@@ -1,6 +1,44 @@
-"""Smoke runs of the planning benchmarks, in-process at tiny budgets."""
+"""Smoke runs of the planning and speed benchmarks, in-process at tiny budgets, and every
+script's command line."""
 
 from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import pytest
+
+from tdm_mbrl.args import parse_args
+from tdm_mbrl.controllers.optim import MPPISettings
+from tdm_mbrl.train import TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = sorted(
+    (p.parent.name, p.stem)
+    for folder in ("examples", "benchmarks")
+    for p in (ROOT / folder).glob("*.py")
+    if p.stem != "report"
+)
+
+
+@pytest.mark.parametrize("folder, name", SCRIPTS)
+def test_every_script_parses_its_help_with_the_one_parser(
+    folder, name, load_script, capsys, monkeypatch
+):
+    # Whatever module of that name another test file imported stays as it was afterwards.
+    monkeypatch.delitem(sys.modules, name, raising=False)
+    script = load_script(folder, name)
+    presets = getattr(script, "PRESETS", None)
+    with pytest.raises(SystemExit) as exit_info:
+        parse_args(script.Args, ["--help"], presets=presets)
+    out = capsys.readouterr().out
+    assert exit_info.value.code == 0 and "--help" in out
+    assert "obs-dim" not in out  # the data's dimensions are never flags
+    for preset in presets or ():
+        assert isinstance(
+            parse_args(script.Args, ["--preset", preset], presets=presets), script.Args
+        )
 
 
 def test_closed_loop_batched_against_serial(tmp_path, load_script):
@@ -10,7 +48,7 @@ def test_closed_loop_batched_against_serial(tmp_path, load_script):
         controllers="mppi_learned,cem_exact,random",
         max_steps=8,
         train_trajectories=6,
-        train_steps=3,
+        train=TrainConfig(**TrainConfig.schedule(3), progress=False),
         num_envs=2,
         serial_seeds=2,
         out_dir=str(tmp_path),
@@ -25,9 +63,22 @@ def test_closed_loop_batched_against_serial(tmp_path, load_script):
         assert summary["serial_max_abs_diff"] < 1e-2  # the same episodes, batched or not
 
 
+def test_tune_planners_ranks_a_tiny_grid(load_script, capsys):
+    bench = load_script("benchmarks", "tune_planners")
+    argv = ["--seeds", "1000-1001", "--max-steps", "4", "--temperatures", "0.2", "--noise-sigmas",
+            "1.0,2.0", "--cem-noise-sigmas", "1.0", "--threads", "1"]  # fmt: skip
+    report = bench.main(argv)
+    assert [len(report[p]) for p in ("mppi", "cem")] == [2, 1]
+    assert report["defaults"] == {
+        "mppi": {"temperature": 0.2, "noise_sigma": 2.0}, "cem": {"cem_noise_sigma": 1.0}
+    }  # fmt: skip
+    assert {"temperature", "noise_sigma", "mean_return", "minus_best"} <= set(report["mppi"][0])
+
+
 def test_plan_latency_reports_the_flop_ratio(load_script):
     bench = load_script("benchmarks", "plan_latency")
-    report = bench.main(bench.Args(models="2x64", steps=2, num_envs=2, horizon=5, num_samples=8))
+    planner = MPPISettings(horizon=5, num_samples=8, noise_sigma=2.0)
+    report = bench.main(bench.Args(models="2x64", steps=2, num_envs=2, planner=planner))
     one = report["models"]["2x64"]
     assert one["params"] == 100611
     # FLOPs per step: close to 2 * linear params * tokens, plus attention.
@@ -36,21 +87,46 @@ def test_plan_latency_reports_the_flop_ratio(load_script):
     assert one["ms_per_env_step_batched"] > 0 and one["ms_per_step_generic"] > 0
 
 
+def test_imagine_and_train_benchmarks_run_at_tiny_sizes(load_script):
+    imagine = load_script("benchmarks", "imagine")
+    argv = ["--history", "4", "--horizon", "3", "--num-samples", "8", "--model.context-length",
+            "6", "--model.n-layer", "1", "--model.n-embd", "16", "--repeats", "1", "--threads", "1"]  # fmt: skip
+    report = imagine.main(parse_args(imagine.Args, argv))
+    assert report["max_abs_diff"] < 1e-3 and report["args"]["model"]["context_length"] == 6
+    with pytest.raises(ValueError, match="pass --model.context-length 69"):
+        imagine.main(parse_args(imagine.Args, ["--history", "40"]))  # 40 + 30 - 1 > 61
+    train = load_script("benchmarks", "train")
+    argv = ["--train.batch-size", "4", "--model.context-length", "8", "--model.n-layer", "1",
+            "--model.n-embd", "16", "--train.steps", "2", "--threads", "1"]  # fmt: skip
+    report = train.main(parse_args(train.Args, argv))
+    assert report["tokens_per_s"] > 0 and report["args"]["train"]["steps"] == 2
+
+
+def pets_loop_args(bench, **changes):
+    base = bench.Args()
+    return dataclasses.replace(
+        base,
+        model=dataclasses.replace(base.model, context_length=16),
+        train=TrainConfig(**TrainConfig.schedule(5), progress=False),
+        refit=TrainConfig(**TrainConfig.schedule(3), progress=False),
+        planner=dataclasses.replace(base.planner, horizon=5, num_samples=16),
+        **changes,
+    )
+
+
 def test_pets_loop_counts_real_steps_and_compares_with_exact(load_script):
     bench = load_script("benchmarks", "pets_loop")
-    args = bench.Args(seeds="0-1", eval_seeds="0-1", random_episodes=2, rounds=1, round_envs=2,
-                      train_steps=5, refit_steps=3, max_steps=10, horizon=5, num_samples=16,
-                      context_length=16, num_envs=2)  # fmt: skip
+    args = pets_loop_args(bench, seeds="0-1", eval_seeds="0-1", random_episodes=2, rounds=1,
+                          round_envs=2, max_steps=10, num_envs=2)  # fmt: skip
     report = bench.main(args)
     assert report["real_steps"] == 2 * 10 + 1 * 2 * 10  # random, then one round of 2 episodes
     assert len(report["learned"]["per_seed"]) == 2 and len(report["exact"]["returns"]) == 2
     assert report["exact_over_learned"] == report["exact"]["mean"] / report["learned"]["mean"]
     assert report["runs"][0]["rounds"][0]["collect_seeds"] == [20_000, 20_001]
+    assert report["runs"][1]["rounds"][0]["collect_seeds"] == [21_000, 21_001]
 
 
 def test_pets_loop_refuses_a_plan_over_budget(load_script):
-    import pytest
-
     bench = load_script("benchmarks", "pets_loop")
     with pytest.raises(SystemExit, match="exceed --budget 5000"):
         bench.main(bench.Args(random_episodes=10, rounds=4, round_envs=5))

@@ -232,9 +232,10 @@ def test_open_loop_benchmark_smoke(tmp_path):
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "open_loop.py"
-    args = "--num-trajectories 12 --steps 4 --batch-size 8 --context-length 4 --n-layer 1 "
-    args += "--n-embd 32 --mlp-hidden 16 --num-starts 16 --valid-horizon-steps 20 --threads 1 "
-    args += f"--collect-workers 1 --no-progress --out-dir {tmp_path}"
+    args = "--num-trajectories 12 --train.steps 4 --train.batch-size 8 --model.context-length 4 "
+    args += "--model.n-layer 1 --model.n-embd 32 --mlp-hidden 16 --num-starts 16 "
+    args += "--valid-horizon-steps 20 --threads 1 --collect-workers 1 --no-progress "
+    args += f"--train.no-progress --out-dir {tmp_path}"
     run = subprocess.run(
         [sys.executable, str(script), *args.split()], capture_output=True, text=True, timeout=120
     )

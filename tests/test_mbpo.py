@@ -9,12 +9,15 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers.mbpo import TRANSITION_KEYS, EpisodeAssembler, branch_rollouts, make_sac
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import ModelBasedEnv, get_task
 from tdm_mbrl.envs.pendulum import PendulumDynamics
 from tdm_mbrl.envs.real import rollout
 from tdm_mbrl.envs.tasks import PendulumTask
+from tdm_mbrl.train import TrainConfig
+from tdm_mbrl.world_model import WorldModelConfig
 
 
 def collector_batch(ids: list[int], done: list[bool]) -> TensorDict:
@@ -96,10 +99,48 @@ def test_make_sac_refuses_discrete_actions():
         make_sac("Acrobot-v1")
 
 
+def test_mbpo_builds_the_world_model_configs_it_always_built(load_script):
+    """The defaults and ``--preset quick`` (once ``--quick``) build the values of the
+    hand-written parser they replaced: per training seed, the model, its first fit and its
+    refits, and the collector's reset seed."""
+    example = load_script("examples", "mbpo")
+    task = get_task("Pendulum-v1")
+    for argv, model, first, refit in (
+        ([], WorldModelConfig(obs_dim=3, action_dim=1, context_length=16, n_layer=2, n_head=4,
+                              n_embd=64, reward=False, termination=False), 1000, 200),
+        (["--preset", "quick"], WorldModelConfig(obs_dim=3, action_dim=1, context_length=8,
+                                                 n_layer=1, n_head=4, n_embd=32), 20, 5),
+    ):  # fmt: skip
+        args = parse_args(example.Args, argv, presets=example.PRESETS)
+        for seed in (0, 1):
+            assert example.world_model_configs(args, task, seed) == (
+                model,
+                TrainConfig(**TrainConfig.schedule(first), seed=seed, progress=False, batch_size=64),
+                TrainConfig(**TrainConfig.schedule(refit), seed=seed, progress=False,
+                            batch_size=64, fit_normalizer=False),
+            )  # fmt: skip
+    args = parse_args(example.Args, [], presets=example.PRESETS)
+    sac = args.sac
+    assert (sac.hidden, sac.lr, sac.gamma, sac.tau, sac.batch_size, sac.utd) == (
+        128, 1e-3, 0.99, 0.005, 256, 5
+    )  # fmt: skip
+    assert (args.real_steps, args.eval_seeds, args.seeds, args.branches) == (
+        5000,
+        "0-49",
+        "0-2",
+        1000,
+    )
+    # A task without a known reward always gets both heads.
+    hopper = get_task("Hopper-v5")
+    model, _, _ = example.world_model_configs(args, hopper, 0)
+    assert (model.obs_dim, model.reward, model.termination) == (hopper.obs_dim, True, True)
+
+
 def test_mbpo_example_quick(tmp_path, capsys, load_script):
     example = load_script("examples", "mbpo")
     out = tmp_path / "mbpo"
-    result = example.main(example.Args(quick=True, out_dir=str(out)))
+    argv = ["--preset", "quick", "--out-dir", str(out)]
+    result = example.main(parse_args(example.Args, argv, presets=example.PRESETS))
     line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert line["real_steps"] == [100, 200, 300] == result["real_steps"]
     assert {"steps", "mean", "ci95"} <= set(line["eval_returns"][0])

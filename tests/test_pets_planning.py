@@ -1,4 +1,4 @@
-"""Smoke run of benchmarks/pets_planning.py, in-process at its --quick budget."""
+"""Smoke run of benchmarks/pets_planning.py, in-process at its quick preset."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ from tdm_mbrl.args import parse_args
 
 def test_pets_planning_quick_run_is_seeded_and_writes_its_json(tmp_path, load_script):
     bench = load_script("benchmarks", "pets_planning")
-    args = parse_args(bench.Args, ["--quick", "--out-dir", str(tmp_path)])
+    argv = ["--preset", "quick", "--out-dir", str(tmp_path)]
+    args = parse_args(bench.Args, argv, presets=bench.PRESETS)
     threads = torch.get_num_threads()
     try:
         report = bench.main(args)

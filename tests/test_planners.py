@@ -11,7 +11,7 @@ from torch import Tensor
 from tdm_mbrl.controllers.cem import CEM
 from tdm_mbrl.controllers.closed_loop import run_closed_loop
 from tdm_mbrl.controllers.mppi import MPPI
-from tdm_mbrl.controllers.optim import CEMOptimizer, MPPIOptimizer
+from tdm_mbrl.controllers.optim import CEMOptimizer, CEMSettings, MPPIOptimizer, MPPISettings
 from tdm_mbrl.controllers.policy import make_planner
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
@@ -281,6 +281,21 @@ def test_make_planner_builds_the_named_planner(name):
         make_planner("ilqr", pendulum_env())
     with pytest.raises(TypeError, match="unexpected keyword argument 'colour'"):
         make_planner(name, pendulum_env(), colour="red")
+
+
+@pytest.mark.parametrize("name", POLICIES)
+def test_make_planner_takes_a_settings_instance(name):
+    settings = (
+        MPPISettings(horizon=15, num_samples=64, temperature=0.2, noise_sigma=2.0)
+        if name == "mppi"
+        else CEMSettings(horizon=15, num_samples=64, num_elites=8, iterations=2)
+    )
+    policy = make_planner(settings, pendulum_env(), seed=2)  # keywords override the instance
+    assert type(policy) is {"mppi": MPPI, "cem": CEM}[name]
+    direct = POLICIES[name](seed=2)
+    assert policy.settings() == direct.settings()
+    policy.reset(), direct.reset()
+    np.testing.assert_array_equal(policy.act(HANGING), direct.act(HANGING))
 
 
 def test_mppi_swings_the_exact_pendulum_up():

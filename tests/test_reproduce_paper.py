@@ -1,7 +1,8 @@
-"""Smoke tests of examples/reproduce_paper.py at its --tiny budget."""
+"""Smoke tests of examples/reproduce_paper.py at its tiny preset, and its configurations."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import subprocess
@@ -9,6 +10,11 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from tdm_mbrl.args import parse_args
+from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
+from tdm_mbrl.train import TrainConfig
+from tdm_mbrl.world_model import WorldModelConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "examples" / "reproduce_paper.py"
@@ -41,13 +47,76 @@ def check_system(system: dict, seeds: int = 1) -> None:
     assert isinstance(system["closed_loop"]["success"], str)
 
 
+# Per system, the values of the hand-written parser the nested configs replaced (the one
+# change: train.device None, the model's device, where it was "cpu"; not in the cache key):
+# the transformer, its training (batch: 1024 transitions / context), the ensembles' training,
+# the refit rounds' fine-tuning and the planner.
+SYSTEMS = {
+    "Pendulum-v1": (
+        WorldModelConfig(obs_dim=3, action_dim=1, context_length=32, n_layer=3, n_head=4,
+                         n_embd=128, dropout=0.0),
+        TrainConfig(steps=4000, batch_size=32, val_every=250, lr=1e-3, weight_decay=1e-4),
+        MPPISettings(horizon=20, num_samples=200, temperature=0.2, noise_sigma=2.0, seed=0),
+    ),
+    "Acrobot-v1": (
+        WorldModelConfig(obs_dim=6, action_dim=3, context_length=32, n_layer=3, n_head=4,
+                         n_embd=128, dropout=0.0),
+        TrainConfig(steps=4000, batch_size=32, val_every=250, lr=1e-3, weight_decay=1e-4),
+        CEMSettings(horizon=25, num_samples=100, iterations=2, num_elites=10, momentum=0.1,
+                    seed=0),
+    ),
+    "HalfCheetah-v5": (
+        WorldModelConfig(obs_dim=18, action_dim=6, context_length=16, n_layer=3, n_head=4,
+                         n_embd=128, dropout=0.0),
+        TrainConfig(steps=4000, batch_size=64, val_every=250, lr=1e-3, weight_decay=1e-4),
+        MPPISettings(horizon=10, num_samples=200, temperature=0.3, noise_sigma=0.3, seed=0),
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("preset", [None, "tiny", "paper-scale"])
+@pytest.mark.parametrize("env_id", SYSTEMS)
+def test_each_system_builds_the_configs_it_always_built(env_id, preset):
+    args = parse_args(rp.Args, [] if preset is None else ["--preset", preset], presets=rp.PRESETS)
+    model, train, planner = SYSTEMS[env_id]
+    refit_steps, rounds = 1000, {"HalfCheetah-v5": 6}.get(env_id, 0)
+    if preset == "tiny":  # once --tiny
+        train = TrainConfig(steps=10, batch_size=train.batch_size, val_every=10)
+        more = {"num_elites": 4} if isinstance(planner, CEMSettings) else {}
+        planner = type(planner)(**{
+            **vars(planner), "horizon": min(planner.horizon, 5), "num_samples": 16,
+            "iterations": 1, **more})  # fmt: skip
+        refit_steps, rounds = 5, min(rounds, 1)
+    if preset == "paper-scale":  # once --paper-scale
+        train = TrainConfig(steps=50_000, batch_size=train.batch_size, val_every=250)
+    c = rp.configs(args, env_id, train_seed=2)
+    assert c["model"] == model and c["planner"] == planner
+    assert c["train"] == TrainConfig(**{**vars(train), "seed": 2})
+    assert c["pets"] == TrainConfig(**{
+        **vars(train), "seed": 2, "batch_size": 1024, "kstep": 0, "loss": "gaussian_nll"})  # fmt: skip
+    assert c["fine"] == TrainConfig(**{
+        **vars(train), "steps": refit_steps, "warmup_steps": min(50, refit_steps), "lr": 3e-4,
+        "seed": 3})  # fmt: skip
+    assert c["refit_seeds"] == [[10_000 + r] for r in range(rounds)]
+    assert c["ens"] == {"members": 5, "hidden": 200, "layers": 4}
+    s = args.system(env_id)
+    expected = {"Pendulum-v1": (2000, "0-9", 8), "Acrobot-v1": (1000, "0-9", 1),
+                "HalfCheetah-v5": (1000, "0-2", 1)}[env_id]  # fmt: skip
+    if preset == "tiny":
+        expected = (12, "0", expected[2])
+    elif preset == "paper-scale":
+        expected = (100_000, *expected[1:])
+    assert (s.num_trajectories, s.seeds, s.real_context) == expected
+
+
 def test_tiny_pendulum_in_process(tmp_path, capsys):
-    # --tiny with smaller models, so the whole pipeline runs in seconds on 2 cores.
-    small = dict(n_layer=1, n_head=2, n_embd=32, ensemble_members=2, mlp_hidden=32, mlp_layers=1)
-    args = rp.Args(
-        tiny=True, envs="Pendulum-v1", out_dir=str(tmp_path), progress=False, num_starts=32,
-        train_seeds="0-1", ensemble_seeds="0", **small,
-    )  # fmt: skip
+    # The tiny preset with smaller models, so the whole pipeline runs in seconds on 2 cores.
+    argv = ["--preset", "tiny", "--envs", "Pendulum-v1", "--out-dir", str(tmp_path),
+            "--no-progress", "--pendulum.train.no-progress", "--num-starts", "32",
+            "--train-seeds", "0-1", "--ensemble-seeds", "0", "--ensemble-members", "2",
+            "--mlp-hidden", "32", "--mlp-layers", "1", "--pendulum.model.n-layer", "1",
+            "--pendulum.model.n-head", "2", "--pendulum.model.n-embd", "32"]  # fmt: skip
+    args = parse_args(rp.Args, argv, presets=rp.PRESETS)
     report = rp.main(args)
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk == json.loads(json.dumps(report))
@@ -69,7 +138,9 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
     assert "pets_ensemble" not in system["per_seed"][1]["models"]
     assert system["seconds"]["train_transformer_s0"] > 0
     settings = system["settings"]
-    assert settings["world_model"]["layout"] == "step" and settings["train"]["lr"] == args.lr
+    assert settings["world_model"]["layout"] == "step"
+    assert settings["train"]["lr"] == args.pendulum.train.lr
+    assert settings["world_model"]["n_embd"] == 32 and settings["ensembles"]["batch_size"] == 1024
     assert settings["precision"] == "fp32" and on_disk["code_version"]
     assert system["closed_loop"]["refit_rounds"] == []
     # Every model is also scored on the planner's own closed-loop episodes.
@@ -99,21 +170,21 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
 
 
 def test_ensemble_seeds_outside_the_training_seeds_are_a_clear_error(tmp_path):
-    args = rp.Args(tiny=True, envs="Pendulum-v1", out_dir=str(tmp_path), train_seeds="0-1",
-                   ensemble_seeds="2", progress=False)  # fmt: skip
+    args = dataclasses.replace(rp.tiny(), envs="Pendulum-v1", out_dir=str(tmp_path),
+                               train_seeds="0-1", ensemble_seeds="2", progress=False)  # fmt: skip
     with pytest.raises(ValueError, match="--ensemble-seeds '2' must be a subset"):
         rp.main(args)
 
 
 def test_unknown_env_is_a_clear_error(tmp_path):
-    args = rp.Args(tiny=True, envs="Pendulum-v1,CartPole-v1", out_dir=str(tmp_path))
+    args = dataclasses.replace(rp.tiny(), envs="Pendulum-v1,CartPole-v1", out_dir=str(tmp_path))
     with pytest.raises(ValueError, match="'CartPole-v1'"):
         rp.main(args)
     assert not (tmp_path / "results.json").exists()
 
 
 def run(*argv: str, cwd: Path) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, str(SCRIPT), "--tiny", "--no-progress", *argv]
+    cmd = [sys.executable, str(SCRIPT), "--preset", "tiny", "--no-progress", *argv]
     return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=900, check=False)
 
 
