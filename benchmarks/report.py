@@ -391,9 +391,27 @@ def main_job_claims(d: Json) -> list[str]:
     return [*lines, ""]
 
 
+def flat_args(a: Json) -> Json:
+    """A script's recorded arguments under the flat names of the earlier scripts: the nested
+    library settings (``model``, ``train``, ``planner``, ``refit``) merged in, ``train.steps``
+    as ``train_steps`` and ``refit.steps`` as ``refit_steps``; a flat record is returned as
+    it is."""
+    out = {k: v for k, v in a.items() if not isinstance(v, dict)}
+    for group in ("model", "train", "planner", "refit"):
+        sub = a.get(group)
+        if not isinstance(sub, dict):
+            continue
+        for k, v in sub.items():
+            name = f"{group}_steps" if k == "steps" and group in ("train", "refit") else k
+            out.setdefault(name, v)
+    if isinstance(a.get("model"), dict) and "reward" in a["model"]:
+        out.setdefault("learned_reward", a["model"]["reward"])
+    return out
+
+
 def render_main_job(rs: Mapping[str, Json], page: Page) -> list[str]:
     rel = "mppi_pendulum/results.json"
-    d, a = rs[rel], rs[rel]["args"]
+    d, a = rs[rel], flat_args(rs[rel]["args"])
     lines = [
         f"Collects {a['num_trajectories']} random-action {d['env']} trajectories, trains a "
         f"{a['n_layer']}-layer, {a['n_embd']}-wide transformer ({d['model']['params']:,} "
@@ -458,7 +476,7 @@ def tune_planners(d: Json) -> list[str]:
 
 
 def casadi_seeds(d: Json) -> str:
-    a = d["args"]
+    a = flat_args(d["args"])
     if a.get("seed_list"):
         return str(a["seed_list"])
     return seed_ranges(range(a["seed_start"], a["seed_start"] + a["seeds"]))
@@ -554,7 +572,7 @@ def render_paper_preset(rs: Mapping[str, Json], page: Page) -> list[str]:
 def render_closed_loop(rs: Mapping[str, Json], page: Page) -> list[str]:
     batched = next(d for d in rs.values() if d["num_envs"] > 1)
     serial = next((d for d in rs.values() if d["num_envs"] == 1), None)
-    n, s = batched["num_envs"], batched["settings"]
+    n, s = batched["num_envs"], flat_args(batched["settings"])
     lines = [
         f"Seeds {s['seeds']}, the main job's {s['n_layer']}x{s['n_embd']} model "
         f"(real context {s['real_context']}), the same planner settings for exact and learned "
@@ -602,7 +620,7 @@ def render_plan_latency(rs: Mapping[str, Json], page: Page) -> list[str]:
     main = rs.get("plan_latency.json")
     if main:
         n = main["settings"]["num_envs"]
-        st = main["settings"]
+        st = flat_args(main["settings"])
         lines += [
             f"One MPPI control step ({st['num_samples']} candidates, horizon {st['horizon']}, "
             f"real context {st['real_context']}) on a real Pendulum-v1 closed loop; `ratio` "
@@ -651,6 +669,7 @@ def three_runs_note() -> list[str]:
     ):
         if (ROOT / RESULTS / rel).exists():
             a, c = get(load(rel))
+            a = flat_args(a)
             runs.append((rel, f"{a['n_layer']}x{a['n_embd']}", a["num_envs"], c["ms_per_env_step"]))
     if (ROOT / RESULTS / "plan_latency.json").exists():
         for name, m in load("plan_latency.json")["models"].items():
@@ -681,7 +700,7 @@ def three_runs_note() -> list[str]:
 
 def render_mbpo(rs: Mapping[str, Json], page: Page) -> list[str]:
     rel, d = next(iter(rs.items()))
-    a = d["args"]
+    a = flat_args(d["args"])
     seeds = seed_ranges(d["seeds"])
     steps = [r["steps"] for r in d["eval_returns"]]
     header = ["real env steps", *(str(s) for s in steps)]
@@ -739,7 +758,11 @@ def render_mbpo(rs: Mapping[str, Json], page: Page) -> list[str]:
 
 def render_pets_loop(rs: Mapping[str, Json], page: Page) -> list[str]:
     d = next(iter(rs.values()))
-    s, ratios, p = d["settings"], d["exact_over_learned_per_seed"], d["paired_learned_minus_exact"]
+    s, ratios, p = (
+        flat_args(d["settings"]),
+        d["exact_over_learned_per_seed"],
+        d["paired_learned_minus_exact"],
+    )
     seeds = [r["seed"] for r in d["runs"]]
     lines = [
         f"Per training seed: {s['random_episodes']} random-action episodes train the "
@@ -894,7 +917,7 @@ def render_speed(rs: Mapping[str, Json], page: Page) -> list[str]:
     rows = []
     t = rs.get("train.json")
     if t:
-        a = t["args"]
+        a = flat_args(t["args"])
         rows.append(
             [f"`benchmarks/train.py` ({a['n_layer']}x{a['n_embd']}, {a['batch_size']} windows of "
              f"{a['context_length']})",
@@ -906,7 +929,7 @@ def render_speed(rs: Mapping[str, Json], page: Page) -> list[str]:
     for rel in ("imagine.json", "imagine_k512.json"):
         i = rs.get(rel)
         if i:
-            a = i["args"]
+            a = flat_args(i["args"])
             rows.append(
                 [f"`benchmarks/imagine.py` ({a['n_layer']}x{a['n_embd']}, L={a['history']} "
                  f"history, H={a['horizon']}, N={a['num_samples']})",
@@ -928,7 +951,7 @@ def render_speed(rs: Mapping[str, Json], page: Page) -> list[str]:
 def render_scale(rs: Mapping[str, Json], page: Page) -> list[str]:
     d = next(iter(rs.values()))
     big, small, rss = d["train"]["large"], d["train"]["small"], d["peak_rss_mb"]
-    a = d["args"]
+    a = flat_args(d["args"])
     return [
         f"- `collect` wrote {d['collected_trajectories']:,} random-action {d['env']} "
         f"trajectories of {d['horizon']} steps ({d['store_gb']:.2f} GB on disk) in "
