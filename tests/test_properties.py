@@ -496,7 +496,7 @@ def reencode_any(model, obs, act, actions, mask) -> torch.Tensor:
 
 
 #: Examples of the default run; ``pytest -m slow`` runs the same property over many more.
-IMAGINE_EXAMPLES = 100
+IMAGINE_EXAMPLES = 60
 PATHS = ("fast", "generic", "reference")  # folded decode, per-block KV decode, re-encoding
 
 
