@@ -559,7 +559,9 @@ def test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims(case):
                 head_outputs(model, shifted, actions, moved),
                 strict=True,
             ):
-                torch.testing.assert_close(after, before, atol=1e-4, rtol=1e-4)
+                # The heads read x_{t+1} - x_t: its rounding at |x| + 10 is scaled up by
+                # 1 / delta_std, so the tolerance is looser; reading x itself would move them by O(1).
+                torch.testing.assert_close(after, before, atol=1e-3, rtol=1e-3)
 
 
 @pytest.mark.slow
