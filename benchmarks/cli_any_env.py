@@ -60,9 +60,14 @@ def cli(*argv: str, threads: int) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def _mean_ci(values: list[float]) -> dict[str, float]:
-    mean, half = mean_ci95(values)
-    return {"mean": mean, "ci95": half}
+def _mean_ci(values: list[float | None]) -> dict[str, float | int | None]:
+    """Mean and 95 % CI over the seeds that have the figure (``evaluate`` gives ``None`` for,
+    e.g., a termination recall on data with no terminal step)."""
+    known = [v for v in values if v is not None]
+    if not known:
+        return {"mean": None, "ci95": None, "seeds": 0}
+    mean, half = mean_ci95(known)
+    return {"mean": mean, "ci95": half, "seeds": len(known)}
 
 
 def main(args: Args) -> dict:

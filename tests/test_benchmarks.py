@@ -130,3 +130,12 @@ def test_pets_loop_refuses_a_plan_over_budget(load_script):
     bench = load_script("benchmarks", "pets_loop")
     with pytest.raises(SystemExit, match="exceed --budget 5000"):
         bench.main(bench.Args(random_episodes=10, rounds=4, round_envs=5))
+
+
+def test_cli_any_env_averages_only_the_seeds_that_have_a_figure(load_script, monkeypatch):
+    # evaluate reports a termination recall of None on data with no terminal step.
+    monkeypatch.delitem(sys.modules, "cli_any_env", raising=False)
+    bench = load_script("benchmarks", "cli_any_env")
+    assert bench._mean_ci([None, None]) == {"mean": None, "ci95": None, "seeds": 0}
+    both = bench._mean_ci([1.0, None, 3.0])
+    assert both["mean"] == 2.0 and both["seeds"] == 2
