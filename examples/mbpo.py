@@ -42,6 +42,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import SoftUpdate
+from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
@@ -113,6 +114,9 @@ class Args:
     """imagined transitions kept"""
     threads: int = 2
     """torch.set_num_threads"""
+    logger: str = "csv"
+    """a TorchRL logger per training seed under <out-dir>/logs: csv, tensorboard, wandb,
+    mlflow or '' for none; it gets the model fits' losses, the SAC losses and the returns"""
     quick: tyro.conf.Suppress[bool] = False
     """a smoke run (set by --preset quick)"""
     model: WorldModelConfig = field(
@@ -190,6 +194,11 @@ def evaluate(task, actor, seeds: list[int]) -> list[float]:
 
 
 def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
+    # One TorchRL logger per training seed, made before seeding so that it changes no draw.
+    logger = None
+    if args.logger:
+        log_dir = str(Path(args.out_dir) / "logs")
+        logger = get_logger(args.logger, logger_name=log_dir, experiment_name=f"seed{seed}")
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     sac = args.sac
@@ -231,7 +240,7 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
         if steps >= args.init_random_steps and store.num_episodes >= 1:
             if not fitted or steps - last_refit >= args.refit_every:
                 cfg = refit if fitted else first_fit  # later refits keep the normalizer
-                train_world_model(model, store, cfg, val_data=store)
+                train_world_model(model, store, cfg, val_data=store, logger=logger)
                 model.eval()
                 fitted, last_refit = True, steps
             model_rb.extend(
@@ -248,10 +257,15 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
                 total.backward()
                 optimizer.step()
                 target.step()
+            if logger is not None:
+                for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
+                    logger.log_scalar(f"sac/{key}", float(losses[key]), step=steps)
             collector.update_policy_weights_()
         if steps % args.eval_every == 0 or steps == args.real_steps:
             returns = evaluate(task, actor, eval_seeds)
             curve.append({"steps": steps, "mean": float(np.mean(returns)), "returns": returns})
+            if logger is not None:
+                logger.log_scalar("eval/return", curve[-1]["mean"], step=steps)
             bar.set_postfix(eval=f"{curve[-1]['mean']:.1f}")
     bar.close()
     collector.shutdown()

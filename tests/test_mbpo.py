@@ -148,3 +148,9 @@ def test_mbpo_example_quick(tmp_path, capsys, load_script):
     assert len(result["eval_returns"][-1]["per_seed"]) == 2
     assert (out / "learning_curve.png").stat().st_size > 0
     assert json.loads((out / "results.json").read_text())["anchors"][0]["env"] == "Pendulum-v1"
+    # The default TorchRL CSV logger: one per training seed, with the agent's losses and
+    # returns next to the model fits' losses.
+    for seed in ("seed0", "seed1"):
+        scalars = out / "logs" / seed / "scalars"
+        for name in ("eval/return.csv", "sac/loss_actor.csv", "train_loss.csv"):
+            assert (scalars / name).stat().st_size > 0, (seed, name)
