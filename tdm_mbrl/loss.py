@@ -44,6 +44,27 @@ def _reduce(err: Tensor, mask: Tensor | None, reduction: str) -> Tensor:
     return per_step.sum() / count.to(per_step.dtype).clamp_min(1.0)
 
 
+def _reduce_members(
+    err: Tensor, mask: Tensor | None, reduction: str, weight: Tensor | None
+) -> Tensor:
+    """An ensemble's ``err (E, B, T, D)``, member ``e``'s in row ``e``: per-step ``(E, B, T)``
+    losses (padding zeroed, times ``weight (B, T, E)`` when given), or the sum over members of
+    each member's own mean over its weighted steps, so that member ``e``'s gradient is the one
+    of its own loss."""
+    per_step = err.mean(-1)  # (E, B, T)
+    w = per_step.new_ones(()) if mask is None else mask.to(per_step.dtype)  # (B, T)
+    if weight is not None:
+        w = w * weight.movedim(-1, 0).to(per_step.dtype)  # (E, B, T)
+    w = w.expand_as(per_step)
+    per_step = per_step * w
+    if reduction == "none":
+        return per_step
+    if reduction == "sum":
+        return per_step.sum()
+    count = w.sum((1, 2))  # (E,): a member with no weighted step in the batch scores 0
+    return (per_step.sum((1, 2)) / torch.where(count > 0, count, 1.0)).sum()
+
+
 class WorldModelLoss(LossModule):
     """TorchRL loss module for a :class:`~tdm_mbrl.dynamics.DynamicsModel` with ``predict_delta``.
 
@@ -57,6 +78,12 @@ class WorldModelLoss(LossModule):
     ``loss_kstep`` is ``kstep_weight`` times the normalized-state MSE of a ``kstep``-step
     open-loop rollout over the last ``kstep`` steps of each window, fed the true actions. As in
     every TorchRL loss, the training objective is the sum of the ``loss_*`` entries.
+
+    An ensemble (:class:`~tdm_mbrl.baselines.MLPEnsemble`, whose predictions carry a leading
+    member dimension ``(E, B, T, O)``) is scored member by member: ``loss_world_model`` is the
+    sum over members of each member's mean loss, so each member gets the gradient of its own
+    loss. The optional entry ``member_weight`` ``[B, T, E]`` weighs each step in each member's
+    mean (a bootstrap resample's episode counts; see ``MLPEnsemble.fit``).
 
     A model with learned heads (``WorldModelConfig(reward=True, termination=True)``, see
     :mod:`tdm_mbrl.heads`) also gets ``loss_reward``, the MSE of the standardized reward
@@ -90,6 +117,7 @@ class WorldModelLoss(LossModule):
         reward: NestedKey = ("next", "reward")
         terminated: NestedKey = ("next", "terminated")
         mask: NestedKey = MASK_KEY
+        member_weight: NestedKey = "member_weight"  # [B, T, E], an ensemble's only
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -172,17 +200,26 @@ class WorldModelLoss(LossModule):
             mask = mask.reshape(td.batch_size).bool()
         model, norm = self.world_model, self.world_model.normalizer
         target = norm.norm_delta(nxt - obs)
+        weight = td.get(keys.member_weight, None)
+
+        def reduce(err: Tensor) -> Tensor:
+            if err.dim() == target.dim() + 1:  # an ensemble's (E, B, T, O)
+                return _reduce_members(err, mask, self.reduction, weight)
+            if weight is not None:
+                raise ValueError(f"{keys.member_weight!r} weighs an ensemble's members only")
+            return _reduce(err, mask, self.reduction)
+
         if self.loss == "gaussian_nll":
             mean, logvar = model.predict_delta_dist(obs, action, mask)  # (B, T, O) each
             err = 0.5 * ((mean - target) ** 2 * torch.exp(-logvar) + logvar)
             out = {
-                "loss_world_model": _reduce(err, mask, self.reduction),
+                "loss_world_model": reduce(err),
                 "loss_var_bounds": model.var_bounds_penalty(),
             }
         else:
             pred = model.predict_delta(obs, action, mask)  # (B, T, O)
             err = _elementwise(pred, target, self.loss)
-            out = {"loss_world_model": _reduce(err, mask, self.reduction)}
+            out = {"loss_world_model": reduce(err)}
         if self.kstep:
             out["loss_kstep"] = self.kstep_weight * self._kstep_loss(obs, action, nxt, mask)
         if model.heads is not None:

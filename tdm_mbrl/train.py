@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -307,12 +308,22 @@ def _global_mean(loss: torch.Tensor, world: int) -> float:
     return loss.item()
 
 
+def validation_split(data: EpisodeStore, cfg: TrainConfig) -> tuple[EpisodeStore, EpisodeStore]:
+    """The training and held-out episodes of a store when no ``val_data`` is given:
+    ``val_fraction`` of the episodes (at least one, at most half), split with ``cfg.seed``."""
+    if data.num_episodes < 2:
+        raise ValueError(f"need at least 2 episodes to hold some out, got {data.num_episodes}")
+    val_fraction = min(max(cfg.val_fraction, 1.0 / data.num_episodes), 0.5)
+    return data.split((1.0 - val_fraction, val_fraction), seed=cfg.seed)
+
+
 def train_world_model(
     model: DynamicsModel,
     data: EpisodeStore | Any,
     cfg: TrainConfig | None = None,
     val_data: EpisodeStore | Any | None = None,
     logger: Logger | None = None,
+    window_weights: Callable[[TensorDictBase], torch.Tensor] | None = None,
 ) -> dict:
     """Train ``model`` on windows of whole episodes; returns the loss history.
 
@@ -335,6 +346,10 @@ def train_world_model(
             the scalars ``train_loss`` (every step) and ``val_loss`` (every ``val_every``) at
             the optimizer step. Default: a ``CSVLogger`` in ``cfg.log_dir`` when one is set,
             else no logging.
+        window_weights: for an ensemble, the per-step weights ``[B, T, E]`` of its members
+            for a training batch (which then also carries ``"episode"``), set as the loss's
+            ``member_weight`` entry; validation batches are never weighted. ``MLPEnsemble.fit``
+            passes its members' bootstrap counts this way.
 
     The model's normalizer is fitted on the training data (``cfg.fit_normalizer``, the
     default): on a store, on all of its (training) steps; on a replay buffer, on
@@ -396,12 +411,7 @@ def train_world_model(
             if have != dim:
                 raise ValueError(f"dataset {name!r} has dimension {have}, the model expects {dim}")
         if val_data is None:
-            if data.num_episodes < 2:
-                raise ValueError(
-                    f"need at least 2 episodes to hold some out, got {data.num_episodes}"
-                )
-            val_fraction = min(max(cfg.val_fraction, 1.0 / data.num_episodes), 0.5)
-            data, val_data = data.split((1.0 - val_fraction, val_fraction), seed=cfg.seed)
+            data, val_data = validation_split(data, cfg)
     elif val_data is None:
         val_data = data
 
@@ -425,7 +435,8 @@ def train_world_model(
             f"window={length} is longer than the model's context_length={model.context_length}"
         )
     length = _fit_window_to_episodes(length, data, val_data, cfg)
-    train_windows = _Windows(data, length, cfg, _train_keys(model))
+    weighted = ("episode",) if window_weights is not None else ()  # what the weights read
+    train_windows = _Windows(data, length, cfg, _train_keys(model) + weighted)
     if cfg.fit_normalizer and not resuming:
         if isinstance(data, EpisodeStore):
             model.normalizer.load_state_dict(fit_normalizer(data).state_dict())
@@ -516,13 +527,19 @@ def train_world_model(
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, cfg)
         batch = train_windows.sample(cfg.batch_size, gen, shard).to(device)
+        if window_weights is not None:
+            batch.set(loss_fn.tensor_keys.member_weight, window_weights(batch))
         with autocast:
             losses = step_loss(batch)
             loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            clip = getattr(model, "clip_grad_norm_", None)  # an ensemble clips each member
+            if clip is not None:
+                clip(cfg.grad_clip)
+            else:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         optimizer.step()
         step += 1
         tokens += batch.numel() * world

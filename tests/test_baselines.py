@@ -154,15 +154,16 @@ def test_ensemble_mean_and_fit(tmp_path):
     td = linear_system(n=12)
     ens = MLPEnsemble(members=2, obs_dim=2, action_dim=1, hidden=16, layers=1)
     obs, act = td["observation"][:2], td["action"][:2]
-    mean = (ens.members[0].predict_next(obs, act) + ens.members[1].predict_next(obs, act)) / 2
+    mean = (ens.member(0).predict_next(obs, act) + ens.member(1).predict_next(obs, act)) / 2
     torch.testing.assert_close(ens.predict_next(obs, act), mean)
     cfg = TrainConfig(
         steps=20, batch_size=32, val_every=20, progress=False, checkpoint_dir=str(tmp_path)
     )
-    hists = ens.fit(as_store(td), cfg)
-    assert len(hists) == 2 and (tmp_path / "member1" / "best.pt").exists()
-    # Bootstrap resamples and seeds differ, so the members differ.
-    p0, p1 = (m.predict_next(obs, act) for m in ens.members)
+    history = ens.fit(as_store(td), cfg)
+    # One model, one run: one history and one checkpoint folder for all members.
+    assert history["steps"] == 20 and (tmp_path / "best.pt").exists()
+    # Bootstrap resamples and initial weights differ, so the members differ.
+    p0, p1 = ens.predict_delta(obs, act)
     assert not torch.allclose(p0, p1)
     assert ens.imagine(obs[:1, :1], act[:1, :0], act[:, :4]).shape == (2, 4, 2)
 
@@ -176,18 +177,18 @@ def test_ensemble_save_load_roundtrip_and_wrong_kind(tmp_path):
     back = MLPEnsemble.load(tmp_path / "ens.pt")
     obs, act = td["observation"][:2], td["action"][:2]
     torch.testing.assert_close(back.predict_next(obs, act), ens.predict_next(obs, act))
-    assert len(back.members) == 3 and back.checkpoint_extra == {"note": "x"}
+    assert back.num_members == 3 and back.checkpoint_extra == {"note": "x"}
     assert load_checkpoint(tmp_path / "ens.pt")["config"] == {
         "members": 3,
         "obs_dim": 2,
         "action_dim": 1,
         "hidden": 16,
         "layers": 1,
+        "layout": "stacked",
     }
-    # Every member's normalizer travels with the ensemble.
-    for a, b in zip(ens.members, back.members, strict=True):
-        torch.testing.assert_close(a.normalizer.delta_std, b.normalizer.delta_std)
-    assert not torch.allclose(back.members[0].normalizer.delta_std, torch.ones(2))
+    # The members' shared normalizer travels with the ensemble.
+    torch.testing.assert_close(ens.normalizer.delta_std, back.normalizer.delta_std)
+    assert not torch.allclose(back.normalizer.delta_std, torch.ones(2))
     loaded = DynamicsModel.load(tmp_path / "ens.pt")
     assert type(loaded) is MLPEnsemble
     torch.testing.assert_close(loaded.predict_next(obs, act), ens.predict_next(obs, act))
@@ -262,10 +263,9 @@ def test_gaussian_nll_loss_is_the_likelihood_plus_the_bounds_penalty():
 def test_pets_propagation_mean_and_trajectory_sampling():
     torch.manual_seed(0)
     ens = ProbabilisticEnsemble(members=3, obs_dim=2, action_dim=1, hidden=8, layers=1)
-    for member in ens.members:  # near-deterministic members: noise std ~ e^-10
-        with torch.no_grad():
-            member.min_logvar.fill_(-20.0)
-            member.max_logvar.fill_(-19.9)
+    with torch.no_grad():  # near-deterministic members: noise std ~ e^-10
+        ens.min_logvar.fill_(-20.0)
+        ens.max_logvar.fill_(-19.9)
     obs, act = torch.randn(2, 1, 2), torch.zeros(2, 0, 1)
     cands = torch.rand(2, 7, 5, 1) * 2 - 1  # (B, N, H, A)
 
@@ -276,15 +276,16 @@ def test_pets_propagation_mean_and_trajectory_sampling():
             out.append(x)
         return torch.stack(out, dim=2)
 
-    own = torch.stack([mean_rollout(m, obs[:, -1], cands) for m in ens.members])  # (E, B, N, H, O)
+    members = [ens.member(i) for i in range(3)]
+    own = torch.stack([mean_rollout(m, obs[:, -1], cands) for m in members])  # (E, B, N, H, O)
     torch.testing.assert_close(ens.imagine(obs, act, cands), own.mean(0))
     ens.propagation = "ts"
     ts = ens.imagine(obs, act, cands)
     for n in range(7):  # particle n follows member n % 3 for the whole horizon
         torch.testing.assert_close(ts[:, n], own[n % 3, :, n], atol=1e-3, rtol=0)
     # With the learned spread, particles of one member and one action sequence differ.
-    ens.members[0].max_logvar.data.fill_(0.0)
-    ens.members[0].min_logvar.data.fill_(-0.1)
+    ens.max_logvar.data[0].fill_(0.0)
+    ens.min_logvar.data[0].fill_(-0.1)
     same = cands[:, :1].expand(-1, 6, -1, -1)
     draws = ens.imagine(obs, act, same)[:, 0::3]
     assert not torch.allclose(draws[:, 0], draws[:, 1])
@@ -304,7 +305,7 @@ def test_pets_ensemble_fits_on_the_likelihood_and_round_trips(tmp_path):
     ens.save(tmp_path / "pets.pt")
     back = DynamicsModel.load(tmp_path / "pets.pt")
     assert type(back) is ProbabilisticEnsemble and back.propagation == "ts"
-    assert isinstance(back.members[0], GaussianMLPDynamics)
+    assert isinstance(back.member(0), GaussianMLPDynamics)
     td = linear_system(n=2)
     torch.testing.assert_close(
         back.predict_next(td["observation"], td["action"]),
@@ -315,10 +316,10 @@ def test_pets_ensemble_fits_on_the_likelihood_and_round_trips(tmp_path):
 def test_ensembles_of_two_training_seeds_share_no_member_seed(monkeypatch):
     import tdm_mbrl.train
 
-    seeds = []
+    runs = []
 
-    def record(model, data, cfg, val_data=None):
-        seeds.append(cfg.seed)
+    def record(model, data, cfg, val_data=None, logger=None, window_weights=None):
+        runs.append((data, window_weights))
         return {}
 
     monkeypatch.setattr(tdm_mbrl.train, "train_world_model", record)
@@ -326,8 +327,16 @@ def test_ensembles_of_two_training_seeds_share_no_member_seed(monkeypatch):
     for seed in (0, 1):
         ens = MLPEnsemble(members=3, obs_dim=2, action_dim=1, hidden=8, layers=1)
         ens.fit(store, TrainConfig(steps=1, seed=seed, progress=False))
-    # Member i of training seed s trains (and draws its bootstrap) with s * members + i.
-    assert seeds == [0, 1, 2, 3, 4, 5]
+        # Member i of training seed s draws its bootstrap of the training split with
+        # s * members + i, and the training windows carry those counts as its weights.
+        data, weights = runs[-1]
+        n = data.num_episodes
+        ids = data.episodes()["episode"][:, :1]  # (n, 1): the episode ids windows carry
+        got = weights(TensorDict({"episode": ids}, batch_size=[n, 1]))[:, 0]  # (n, E)
+        for i in range(3):
+            g = torch.Generator().manual_seed(seed * 3 + i)
+            want = torch.bincount(torch.randint(n, (n,), generator=g), minlength=n)
+            torch.testing.assert_close(got[:, i], want.float())
 
 
 def test_mppi_plans_through_pets_with_trajectory_sampling():
@@ -359,10 +368,9 @@ def random_pets(members: int = 3) -> ProbabilisticEnsemble:
     matters)."""
     torch.manual_seed(0)
     ens = ProbabilisticEnsemble(members=members, obs_dim=3, action_dim=1, hidden=16, layers=1)
-    for member in ens.members:
-        with torch.no_grad():
-            member.max_logvar.fill_(0.5)
-            member.min_logvar.fill_(0.4)
+    with torch.no_grad():
+        ens.max_logvar.fill_(0.5)
+        ens.min_logvar.fill_(0.4)
     ens.propagation = "ts"
     return ens.eval()
 
@@ -414,10 +422,10 @@ def test_planner_scores_a_candidate_by_the_mean_return_of_its_particles():
     torch.manual_seed(0)
     ens = ProbabilisticEnsemble(members=2, obs_dim=6, action_dim=3, hidden=8, layers=1,
                                 propagation="ts", particles=4)  # fmt: skip
-    for member in ens.members:  # a wide spread: particles end at different steps
-        with torch.no_grad():
-            member.max_logvar.fill_(1.1)
-            member.min_logvar.fill_(1.0)
+    with torch.no_grad():  # a wide spread: particles end at different steps
+        ens.max_logvar.fill_(1.1)
+        ens.min_logvar.fill_(1.0)
+    members = [ens.member(i) for i in range(2)]
     env = ModelBasedEnv(ens.eval(), "Acrobot-v1")
     task, n, p, h = env.task, 3, 4, 5
     x0 = torch.tensor([1.0, 0.0, 1.0, 0.0, 0.0, 0.0])
@@ -434,7 +442,7 @@ def test_planner_scores_a_candidate_by_the_mean_return_of_its_particles():
     with torch.no_grad():
         for i in range(n):
             for j in range(p):
-                member, x, done, total = ens.members[j % 2], x0, False, 0.0
+                member, x, done, total = members[j % 2], x0, False, 0.0
                 for k in range(h):
                     mean, logvar = member.predict_delta_dist(x, actions[i, k])
                     nxt = x + member.normalizer.denorm_delta(
