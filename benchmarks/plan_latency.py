@@ -18,14 +18,26 @@ replaced (``ms_per_step_generic``), and, with ``--compile``, the folded decode u
 ``torch.compile`` (with its compile time). Weights are random: the time does not depend on
 them.
 
+``layouts`` sets the two cache layouts of ``imagine`` against each other in the same run, for
+each model, ``--layout-envs`` env counts and ``--layout-horizons`` horizons at the planner's N:
+the shared real history (its keys and values computed once per env and attended by all N
+candidates, the default) against a copy of it in every candidate's cache
+(``shared_history = False``). The two alternate call by call, so drift of a busy machine hits
+both alike. Each entry has both medians (``ms_shared``, ``ms_per_candidate``), their
+``speedup``, the call's ``gflop`` (the same arithmetic in both layouts) and each layout's
+achieved GFLOP/s as a fraction of ``peak_matmul_gflops``: a (2048, 2048) fp32 matmul on the
+device, measured in the same run (on a CPU, the fingerprint of :mod:`tdm_mbrl.provenance`).
+
     python benchmarks/plan_latency.py                     # both models, ~2 minutes on 2 cores
-    python benchmarks/plan_latency.py --steps 3 --models 2x64 --num-envs 2  # smoke run
+    python benchmarks/plan_latency.py --steps 3 --models 2x64 --num-envs 2 \
+        --layout-envs 1,2 --layout-horizons 2,3  # smoke run
     python benchmarks/plan_latency.py --sweep 1,2,5,10,25,50 --figure plan_cost.png
 
 The planner's settings are MPPISettings, nested (``--planner.num-samples``, ``--planner.horizon``);
 the two models are :data:`MODELS`.
 
-Last stdout line: JSON ``{"threads", "device", "settings", "models": {name: {...}}}``.
+Last stdout line: JSON ``{"threads", "device", "settings", "models": {name: {...}},
+"peak_matmul_gflops", "layouts": {name: {"<envs>x<H>": {...}}}, "provenance"}``.
 """
 
 from __future__ import annotations
@@ -44,6 +56,7 @@ from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers import MPPI, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv
+from tdm_mbrl.provenance import MATMUL_SIZE, machine_speed, provenance
 
 ENV_ID = "Pendulum-v1"
 MODELS = {
@@ -73,12 +86,18 @@ class Args:
     """with --sweep: write the plot of ms per env-step against env count here"""
     threads: int = 2
     """torch.set_num_threads"""
+    layout_envs: str = "1,50"
+    """env counts of the shared-history against per-candidate comparison ('': skip it)"""
+    layout_horizons: str = "5,20"
+    """horizons of that comparison (N is planner.num_samples)"""
     device: str = "cpu"
     """torch device"""
     seed: int = 0
     """seed of the random weights and of the closed loop's reset"""
     planner: MPPISettings = field(default_factory=lambda: MPPISettings(noise_sigma=2.0))
     """the planner (examples/mppi_pendulum.py's: N=200 candidates, H=20 steps)"""
+    quick: bool = False
+    """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
 
 
 def model_flops(cfg: WorldModelConfig, n: int, h: int, real: int) -> float:
@@ -90,6 +109,25 @@ def model_flops(cfg: WorldModelConfig, n: int, h: int, real: int) -> float:
     imagined = n * h * (cfg.n_layer * (linear + 4 * slots * d) + 2 * (o + a) * d + 2 * d * o)
     encoded = prefix * (cfg.n_layer * (linear + 4 * prefix * d) + 2 * (o + a) * d)
     return float(imagined + encoded)
+
+
+def peak_matmul_gflops(device: torch.device, quick: bool = False) -> float:
+    """GFLOP/s of a (2048, 2048) @ (2048, 2048) fp32 matmul on ``device``, near its peak
+    (``quick``: the smoke runs' 512 matmul on CPU)."""
+    if device.type == "cpu":
+        return float(machine_speed(quick)["matmul_gflops"])  # the run's provenance fingerprint
+    n = MATMUL_SIZE
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    for _ in range(3):
+        a @ b
+    times = []
+    for _ in range(20):
+        torch.cuda.synchronize(device)
+        t0 = time.perf_counter()
+        a @ b
+        torch.cuda.synchronize(device)
+        times.append(time.perf_counter() - t0)
+    return 2 * n**3 / statistics.median(times) / 1e9
 
 
 def matmul_flops(n: int, d: int, ratio: int, device: torch.device) -> float:
@@ -170,6 +208,57 @@ def measure(name: str, args: Args, device: torch.device) -> dict[str, Any]:
     return out
 
 
+def compare_layouts(
+    name: str, args: Args, device: torch.device, peak: float
+) -> dict[str, dict[str, Any]]:
+    """``imagine`` of N candidates per env on the shared real history against a copy of the
+    history per candidate, per env count and horizon: ms medians over ``args.steps`` calls
+    of each (after one untimed call of each), alternating, and the fraction of ``peak``.
+
+    Both layouts do the same arithmetic (every candidate's query meets every history key);
+    the shared one skips copying the history into B * N caches and attends it as one dense
+    matmul per env."""
+    cfg, n, real = MODELS[name], args.planner.num_samples, args.real_context
+    torch.manual_seed(args.seed)
+    model = TransformerWorldModel(cfg).to(device).eval()
+    sync = torch.cuda.synchronize if device.type == "cuda" else lambda: None
+    out: dict[str, dict[str, Any]] = {}
+    for envs in (int(x) for x in args.layout_envs.split(",")):
+        for h in (int(x) for x in args.layout_horizons.split(",")):
+            g = torch.Generator().manual_seed(args.seed)
+            obs = torch.randn(envs, real, cfg.obs_dim, generator=g).to(device)
+            act = torch.randn(envs, real - 1, cfg.action_dim, generator=g).to(device)
+            actions = torch.randn(envs, n, h, cfg.action_dim, generator=g).to(device)
+            times: dict[bool, list[float]] = {True: [], False: []}
+            for i in range(args.steps + 1):
+                for shared in (True, False) if i % 2 else (False, True):  # ABBA: no order bias
+                    model.shared_history = shared
+                    sync()
+                    t0 = time.perf_counter()
+                    with torch.no_grad():
+                        model.imagine(obs, act, actions)
+                    sync()
+                    if i > 0:  # the first call of each allocates and folds
+                        times[shared].append((time.perf_counter() - t0) * 1e3)
+            model.shared_history = True
+            gflop = envs * model_flops(cfg, n, h, real) / 1e9
+            ms = {shared: statistics.median(t) for shared, t in times.items()}
+            out[f"{envs}x{h}"] = {
+                "envs": envs,
+                "horizon": h,
+                "num_samples": n,
+                "gflop": gflop,
+                "ms_shared": ms[True],
+                "ms_per_candidate": ms[False],
+                "speedup": ms[False] / ms[True],
+                "gflops_shared": gflop / (ms[True] / 1e3),
+                "gflops_per_candidate": gflop / (ms[False] / 1e3),
+                "peak_fraction_shared": gflop / (ms[True] / 1e3) / peak,
+                "peak_fraction_per_candidate": gflop / (ms[False] / 1e3) / peak,
+            }
+    return out
+
+
 def main(args: Args) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -186,6 +275,14 @@ def main(args: Args) -> dict[str, Any]:
     for name in names:
         result["models"][name] = measure(name, args, device)
         print(name, json.dumps(result["models"][name]), flush=True)
+    if args.layout_envs and args.layout_horizons:
+        peak = peak_matmul_gflops(device, args.quick)
+        result["peak_matmul_gflops"] = peak
+        result["layouts"] = {}
+        for name in names:
+            result["layouts"][name] = compare_layouts(name, args, device, peak)
+            print(name, "layouts", json.dumps(result["layouts"][name]), flush=True)
+    result["provenance"] = provenance({"args": args}, device, quick=args.quick)
     if args.sweep and args.figure:
         models = result["models"]
         plots.plot_plan_cost(

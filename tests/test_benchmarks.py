@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.controllers.optim import MPPISettings
+from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
 from tdm_mbrl.train import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,6 +49,9 @@ def test_closed_loop_batched_against_serial(tmp_path, load_script):
         max_steps=8,
         train_trajectories=6,
         train=TrainConfig(**TrainConfig.schedule(3), progress=False),
+        # Small planners: the test is about batched against serial, not about planning well.
+        mppi=MPPISettings(horizon=5, num_samples=32, noise_sigma=2.0),
+        cem=CEMSettings(horizon=5, num_samples=32, num_elites=4, noise_sigma=1.0),
         num_envs=2,
         serial_seeds=2,
         out_dir=str(tmp_path),
@@ -78,8 +81,14 @@ def test_tune_planners_ranks_a_tiny_grid(load_script, capsys):
 def test_plan_latency_reports_the_flop_ratio(load_script):
     bench = load_script("benchmarks", "plan_latency")
     planner = MPPISettings(horizon=5, num_samples=8, noise_sigma=2.0)
-    report = bench.main(bench.Args(models="2x64", steps=2, num_envs=2, planner=planner))
+    args = bench.Args(models="2x64", steps=2, num_envs=2, planner=planner, layout_envs="1,2",
+                      layout_horizons="3", quick=True)  # fmt: skip
+    report = bench.main(args)
     one = report["models"]["2x64"]
+    # Shared against per-candidate history, timed in the same run at each env count.
+    layouts = report["layouts"]["2x64"]
+    assert set(layouts) == {"1x3", "2x3"} and report["peak_matmul_gflops"] > 0
+    assert all(v["ms_shared"] > 0 and v["ms_per_candidate"] > 0 for v in layouts.values())
     assert one["params"] == 100611
     # FLOPs per step: close to 2 * linear params * tokens, plus attention.
     assert 2 * 98304 * 8 * 5 < one["gflop_per_step"] * 1e9 < 2 * 100611 * 8 * 5 * 1.5

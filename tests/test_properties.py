@@ -279,7 +279,7 @@ def optimizer_cases(draw):
     )
 )  # fmt: skip
 @given(optimizer_cases())
-@settings(max_examples=800, **COMMON)
+@settings(max_examples=200, **COMMON)  # 800 under -m slow
 def test_optimizer_plans_and_samples_within_bounds(case):
     kind, a, low, high, s, w, quantum, calls = case
     cls = MPPIOptimizer if kind == "mppi" else CEMOptimizer
@@ -367,7 +367,7 @@ def _run_planner(env_id: str, kind: str, s: dict, observations: list[np.ndarray]
 
 
 @given(planner_cases())
-@settings(max_examples=100, **COMMON)
+@settings(max_examples=30, **COMMON)  # 100 under -m slow
 def test_planner_actions_within_bounds_and_reproducible(case):
     env_id, kind, s, observations = case
     task = get_task(env_id)
@@ -497,15 +497,18 @@ def reencode_any(model, obs, act, actions, mask) -> torch.Tensor:
 
 #: Examples of the default run; ``pytest -m slow`` runs the same property over many more.
 IMAGINE_EXAMPLES = 60
-PATHS = ("fast", "generic", "reference")  # folded decode, per-block KV decode, re-encoding
+#: Folded decode, per-block KV decode (each on the shared history, the default, and with a
+#: copy of the history in every candidate's cache), and the library's re-encoding.
+PATHS = ("fast", "fast/per-candidate", "generic", "generic/per-candidate", "reference")
 
 
 def imagine_on(model, path: str, *inputs) -> torch.Tensor:
-    model.fold_decode = path == "fast"  # the folded decode serves the "step" layout only
+    model.fold_decode = path.startswith("fast")  # the folded decode serves "step" only
+    model.shared_history = not path.endswith("/per-candidate")
     try:
         return model.imagine(*inputs, reference=path == "reference")
     finally:
-        model.fold_decode = True
+        model.fold_decode = model.shared_history = True
 
 
 def head_outputs(model, obs, actions, preds) -> list[torch.Tensor]:
@@ -526,8 +529,9 @@ def head_outputs(model, obs, actions, preds) -> list[torch.Tensor]:
 )  # fmt: skip
 def test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims(case):
     """Across layouts x positions x invariant dims x real context x heads x shapes, the
-    folded decode, the generic KV decode and the library's re-encoding all equal the
-    written-out re-encoding; shifting an invariant dim moves only that dim, by the shift."""
+    folded decode, the generic KV decode (each on the shared real history and on a copy of it
+    per candidate) and the library's re-encoding all equal the written-out re-encoding;
+    shifting an invariant dim moves only that dim, by the shift."""
     cfg, invariant, t, h, n, shape, pad, seed = case
     g = torch.Generator().manual_seed(seed)
     model, om, os_, am, as_ = trained_like(cfg, g, invariant)
@@ -546,9 +550,15 @@ def test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims(case):
     with torch.no_grad():
         truth = reencode_any(model, obs, act, actions, mask)
         assert truth.shape == (*cand_shape, cfg.obs_dim)
-        for path in PATHS:
+        # fold_decode changes nothing in the "interleaved" layout: its "generic" is its "fast".
+        paths = [p for p in PATHS if cfg.layout == "step" or not p.startswith("generic")]
+        for path in paths:
             pred = imagine_on(model, path, obs, act, actions, mask)
             torch.testing.assert_close(pred, truth, atol=1e-5, rtol=1e-5, msg=path)
+            if path.endswith("/per-candidate"):
+                # The cache layout changes only the attention, not how inputs are read: the
+                # invariant-dim check below on the default layout covers both.
+                continue
             moved = imagine_on(model, path, shifted, act, actions, mask)
             torch.testing.assert_close(moved[..., keep], pred[..., keep], atol=1e-5, rtol=1e-5)
             torch.testing.assert_close(
@@ -569,3 +579,17 @@ def test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims(case):
 @settings(max_examples=1500, **COMMON)
 def test_every_imagine_path_equals_reencoding_many_examples(case):
     test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims.hypothesis.inner_test(case)
+
+
+@pytest.mark.slow
+@given(optimizer_cases())
+@settings(max_examples=800, **COMMON)
+def test_optimizer_plans_and_samples_within_bounds_many_examples(case):
+    test_optimizer_plans_and_samples_within_bounds.hypothesis.inner_test(case)
+
+
+@pytest.mark.slow
+@given(planner_cases())
+@settings(max_examples=100, **COMMON)
+def test_planner_actions_within_bounds_and_reproducible_many_examples(case):
+    test_planner_actions_within_bounds_and_reproducible.hypothesis.inner_test(case)
