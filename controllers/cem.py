@@ -8,11 +8,18 @@ from typing import TYPE_CHECKING
 from torch import Tensor
 
 from tdm_mbrl.controllers.optim import CEMOptimizer, CEMSettings
-from tdm_mbrl.controllers.policy import PlanningPolicy, settings_kwargs
+from tdm_mbrl.controllers.policy import (
+    ObjectiveSettings,
+    PlanningPolicy,
+    Prior,
+    Value,
+    settings_kwargs,
+)
 
 if TYPE_CHECKING:
     from tdm_mbrl.envs.model_based import ModelBasedEnv
 
+_O = ObjectiveSettings  # the objective's defaults
 _D = CEMSettings  # the one place the defaults are written
 
 
@@ -36,8 +43,15 @@ class CEM(PlanningPolicy):
         min_std: floor of the std.
         return_best: act on the best sequence seen instead of the elite mean.
         seed: seed of the planner's generators (:meth:`reset` restarts them).
+        gamma: discount of the imagined rewards and of the terminal value.
+        value: ``V((..., O)) -> (...)``: add ``gamma^H V(x_H)`` to every candidate's return
+            (e.g. :class:`~tdm_mbrl.controllers.value.SACValue`); None: rewards only.
+        prior: ``prior(observation, noise) -> action``: a policy whose own sequences join the
+            candidates (e.g. :class:`~tdm_mbrl.controllers.value.ActorPrior`).
+        prior_samples: how many of the ``num_samples`` candidates the prior proposes.
 
-    The defaults are :class:`~tdm_mbrl.controllers.optim.CEMSettings`' (declared there
+    The defaults are :class:`~tdm_mbrl.controllers.optim.CEMSettings`' and, for the
+    objective, :class:`~tdm_mbrl.controllers.policy.ObjectiveSettings`' (declared there
     only); ``make_planner(settings, env)`` plans with a ``CEMSettings`` instance.
 
     Example:
@@ -64,6 +78,17 @@ class CEM(PlanningPolicy):
         min_std: float = _D.min_std,
         return_best: bool = _D.return_best,
         seed: int = _D.seed,
+        gamma: float = _O.gamma,
+        value: Value | None = None,
+        prior: Prior | None = None,
+        prior_samples: int = _O.prior_samples,
     ) -> None:
         settings = settings_kwargs(CEMSettings, locals())
-        super().__init__(env, CEMOptimizer.for_task(env.task, device=env.device, **settings))
+        super().__init__(
+            env,
+            CEMOptimizer.for_task(env.task, device=env.device, **settings),
+            gamma=gamma,
+            value=value,
+            prior=prior,
+            prior_samples=prior_samples,
+        )

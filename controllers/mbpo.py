@@ -13,6 +13,7 @@ pieces together in one flat loop.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -20,16 +21,24 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.data import Bounded
+from torchrl.data import Bounded, ReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import SACLoss
+from torchrl.objectives import SACLoss, SoftUpdate
 
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs.model_based import ModelBasedEnv
 from tdm_mbrl.envs.tasks import Task, get_task
 
-__all__ = ["ANCHORS", "TRANSITION_KEYS", "EpisodeAssembler", "branch_rollouts", "make_sac"]
+__all__ = [
+    "ANCHORS",
+    "TRANSITION_KEYS",
+    "EpisodeAssembler",
+    "SACAgent",
+    "SACSettings",
+    "branch_rollouts",
+    "make_sac",
+]
 
 #: The keys of a transition an off-policy agent trains on.
 TRANSITION_KEYS = (
@@ -120,6 +129,74 @@ def make_sac(
     )
     loss.make_value_estimator(gamma=gamma)
     return actor, qvalue, loss
+
+
+@dataclass
+class SACSettings:
+    """The agent: TorchRL's SAC trained on model transitions mixed with a few real ones
+    (MBPO's mix); the examples nest it as ``--sac.*``."""
+
+    hidden: int = 128  # actor and critic width
+    lr: float = 1e-3  # learning rate of the actor, the critics and the temperature
+    gamma: float = 0.99  # discount of the critics' TD target
+    tau: float = 0.005  # target critic update rate
+    batch_size: int = 256  # transitions per update
+    real_ratio: float = 0.05  # share of real transitions in each batch
+    utd: int = 5  # updates per real step
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.real_ratio <= 1.0:
+            raise ValueError(f"real_ratio must be in [0, 1], got {self.real_ratio}")
+        if self.utd < 0 or self.batch_size < 1:
+            raise ValueError(f"utd must be >= 0 and batch_size >= 1, got {self}")
+
+
+class SACAgent:
+    """The SAC agent of :class:`SACSettings`: :func:`make_sac`'s actor and loss, one Adam
+    over the loss's parameters and the soft target update; :meth:`update` runs the MBPO
+    updates.
+
+    Example:
+        >>> from torchrl.data import LazyTensorStorage
+        >>> agent = SACAgent("Pendulum-v1", SACSettings(hidden=16, batch_size=8, utd=1))
+        >>> rb = ReplayBuffer(storage=LazyTensorStorage(32))
+        >>> _ = rb.extend(TensorDict({
+        ...     "observation": torch.randn(32, 3), "action": torch.rand(32, 1) * 4 - 2,
+        ...     "next": {"observation": torch.randn(32, 3), "reward": -torch.rand(32, 1),
+        ...              "terminated": torch.zeros(32, 1, dtype=torch.bool),
+        ...              "done": torch.zeros(32, 1, dtype=torch.bool)}}, [32]))
+        >>> sorted(agent.update(rb, rb, steps=2))
+        ['loss_actor', 'loss_alpha', 'loss_qvalue']
+    """
+
+    def __init__(
+        self, task: Task | str, settings: SACSettings, device: torch.device | str | None = None
+    ) -> None:
+        self.settings = settings
+        self.actor, self.qvalue, self.loss = make_sac(
+            task, hidden=settings.hidden, gamma=settings.gamma, device=device
+        )
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=settings.lr)
+        self.target = SoftUpdate(self.loss, tau=settings.tau)
+
+    def update(self, real: ReplayBuffer, model: ReplayBuffer, steps: int) -> dict[str, float]:
+        """``utd * steps`` updates, each on a batch of ``real_ratio`` real transitions and the
+        rest from ``model``; returns the last update's losses."""
+        s = self.settings
+        n_real = max(1, round(s.batch_size * s.real_ratio))
+        losses = None
+        for _ in range(s.utd * steps):
+            losses = self.loss(
+                torch.cat([real.sample(n_real), model.sample(s.batch_size - n_real)])
+            )
+            total = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
+            self.optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            self.optimizer.step()
+            self.target.step()
+        if losses is None:
+            return {}
+        return {k: float(losses[k].detach()) for k in ("loss_actor", "loss_qvalue", "loss_alpha")}
 
 
 class EpisodeAssembler:

@@ -4,7 +4,10 @@ The optimizers know nothing about models: they maximize any ``objective(actions)
 with ``actions`` of shape ``(N, H, A)`` and ``returns`` of shape ``(N,)``; with
 ``batch_size=B`` they solve B independent problems at once, ``(B, N, H, A) -> (B, N)``, each
 with its own warm start and its own seeded generator, so problem ``b`` gets exactly what an
-unbatched optimizer with that seed would. The planning policies
+unbatched optimizer with that seed would. ``optimize(objective, candidates=...)`` also takes
+sequences proposed from elsewhere (a policy prior's): they take the last slots of every
+iteration's samples, are scored with them and enter the update like any sample, and the
+optimizer never asks where they came from. The planning policies
 (:class:`~tdm_mbrl.controllers.MPPI`, :class:`~tdm_mbrl.controllers.CEM`) build that objective
 from a :class:`~tdm_mbrl.envs.ModelBasedEnv`.
 
@@ -249,9 +252,10 @@ class _SamplingOptimizer:
         """The current (warm-start) mean plan, ``(H, A)`` (``(B, H, A)`` batched); a copy."""
         return self._mean.clone() if self.batch_size is not None else self._mean[0].clone()
 
-    def _sample(self, std: Tensor) -> Tensor:
-        """Clamped samples around each mean; sample 0 is the mean itself. ``std`` broadcasts
-        to ``(P, N, H, A)``."""
+    def _sample(self, std: Tensor, candidates: Tensor | None = None) -> Tensor:
+        """Clamped samples around each mean; sample 0 is the mean itself, and the last ``M``
+        are ``candidates`` ``(P, M, H, A)`` where given. ``std`` broadcasts to
+        ``(P, N, H, A)``."""
         shape = self._noise.shape[1:]
         # One draw per problem from its own generator: what an unbatched optimizer with that
         # seed draws. P small draws cost microseconds next to scoring P * N rollouts.
@@ -259,7 +263,39 @@ class _SamplingOptimizer:
             torch.randn(shape, generator=gen, out=noise)
         self._noise[:, 0].zero_()
         torch.addcmul(self._mean[:, None], self._noise, std, out=self._samples)
-        return self._samples.clamp_(self.low, self.high)  # (P, N, H, A)
+        self._samples.clamp_(self.low, self.high)  # (P, N, H, A)
+        if candidates is not None:
+            # The noise of these slots is drawn all the same, so the other samples are the
+            # ones an optimizer without candidates draws.
+            self._samples[:, self.num_samples - candidates.shape[1] :] = candidates
+        return self._samples
+
+    def _candidates(self, candidates: Tensor | None) -> Tensor | None:
+        """Given candidates as ``(P, M, H, A)`` float32 on the device, within the bounds, or
+        None for none (``M == 0``)."""
+        if candidates is None:
+            return None
+        c = torch.as_tensor(candidates, dtype=torch.float32, device=self.device)
+        h, a, n = self.horizon, self.action_dim, self.num_samples
+        if self.batch_size is None:
+            ok = c.ndim == 3 and c.shape[1:] == (h, a)
+            c, expected = c.unsqueeze(0), f"(M, {h}, {a})"
+        else:
+            ok = c.ndim == 4 and c.shape[0] == self.batch_size and c.shape[2:] == (h, a)
+            expected = f"({self.batch_size}, M, {h}, {a})"
+        if not ok:
+            raise ValueError(f"candidates must have shape {expected}, got {tuple(c.shape)}")
+        m = c.shape[1]
+        if m == 0:
+            return None
+        if m >= n:
+            raise ValueError(
+                f"{m} candidates leave no room for samples: give at most num_samples - 1 = {n - 1}"
+            )
+        # A non-finite candidate would poison the weighted mean (0 * nan); it becomes the
+        # fresh-plan action instead, without a host sync to check for it.
+        c = torch.where(torch.isfinite(c), c, self.initial_action)
+        return c.clamp(self.low, self.high)
 
     def _score(self, objective: Objective, samples: Tensor) -> Tensor:
         p, n = self._problems, self.num_samples
@@ -280,17 +316,24 @@ class _SamplingOptimizer:
         self._mean[:, :-1] = plan[:, 1:]
         self._mean[:, -1] = self.initial_action
 
-    def optimize(self, objective: Objective) -> Tensor:
+    def optimize(self, objective: Objective, candidates: Tensor | None = None) -> Tensor:
         """Maximize ``objective`` and return the plan, then shift it for warm start.
 
         Unbatched: ``objective((N, H, A)) -> (N,)`` and an ``(H, A)`` plan. With
         ``batch_size=B``: ``objective((B, N, H, A)) -> (B, N)`` and ``(B, H, A)`` plans.
+
+        ``candidates`` (``(M, H, A)``, or ``(B, M, H, A)`` batched, ``M < N``): sequences to
+        try besides the samples, such as a policy prior's. At every iteration they replace the
+        last ``M`` of the ``N`` samples (clamped to the bounds; a non-finite entry becomes the
+        fresh-plan action), so they are scored with the samples and weighted (MPPI) or ranked
+        (CEM) with them. The samples themselves and the warm start do not change: with
+        ``M == 0`` or None the result is exactly that of a call without candidates.
         """
-        plan = self._optimize(objective)  # (P, H, A)
+        plan = self._optimize(objective, self._candidates(candidates))  # (P, H, A)
         self._shift(plan)
         return plan if self.batch_size is not None else plan[0]
 
-    def _optimize(self, objective: Objective) -> Tensor:
+    def _optimize(self, objective: Objective, candidates: Tensor | None) -> Tensor:
         raise NotImplementedError
 
 
@@ -327,11 +370,11 @@ class MPPIOptimizer(_SamplingOptimizer):
     temperature: float
 
     @torch.no_grad()
-    def _optimize(self, objective: Objective) -> Tensor:
+    def _optimize(self, objective: Objective, candidates: Tensor | None) -> Tensor:
         p = self._problems
         flat = self._samples.view(p, self.num_samples, -1)  # (P, N, H*A), shares memory
         for _ in range(self.iterations):
-            samples = self._sample(self.noise_sigma)
+            samples = self._sample(self.noise_sigma, candidates)
             returns = self._score(objective, samples)  # (P, N)
             # Subtracting the max first keeps an all-invalid batch finite (uniform weights).
             best = returns.max(dim=-1, keepdim=True).values
@@ -382,12 +425,12 @@ class CEMOptimizer(_SamplingOptimizer):
         self._best_return = torch.empty(self._problems, device=self.device)  # (P,)
 
     @torch.no_grad()
-    def _optimize(self, objective: Objective) -> Tensor:
+    def _optimize(self, objective: Objective, candidates: Tensor | None) -> Tensor:
         self._std.copy_(self.noise_sigma.expand_as(self._std))
         self._best.copy_(self._mean)
         self._best_return.fill_(self._worst)
         for _ in range(self.iterations):
-            samples = self._sample(self._std[:, None])  # (P, N, H, A)
+            samples = self._sample(self._std[:, None], candidates)  # (P, N, H, A)
             returns = self._score(objective, samples)  # (P, N)
             top, idx = torch.topk(returns, self.num_elites, dim=-1, sorted=True)  # (P, K)
             elites = torch.take_along_dim(samples, idx[:, :, None, None], dim=1)  # (P, K, H, A)

@@ -10,7 +10,8 @@ true history, not its own predictions.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -30,6 +31,40 @@ from tdm_mbrl.controllers.optim import (
 if TYPE_CHECKING:
     from tdm_mbrl.envs.model_based import ModelBasedEnv
     from tdm_mbrl.envs.tasks import Task
+
+
+#: A value function on observations, ``V((..., O)) -> (...)`` (e.g.
+#: :class:`~tdm_mbrl.controllers.value.SACValue`).
+Value = Callable[[Tensor], Tensor]
+#: A policy prior, ``prior(observation (R, O), noise (R, A)) -> action (R, A)``: ``noise`` is
+#: standard normal (zero for the prior's own, deterministic sequence), for a stochastic policy
+#: to draw its action from (e.g. :class:`~tdm_mbrl.controllers.value.ActorPrior`).
+Prior = Callable[[Tensor, Tensor], Tensor]
+
+
+@dataclass
+class ObjectiveSettings:
+    """What a planner maximizes besides the imagined rewards: the discount and the number of
+    policy-prior candidates. The value function and the prior are callables, given to the
+    planner (:class:`~tdm_mbrl.controllers.MPPI`, :class:`~tdm_mbrl.controllers.CEM`) beside
+    these; the defaults are today's plain sum of rewards.
+
+    Example:
+        >>> ObjectiveSettings(gamma=0.99, prior_samples=8)
+        ObjectiveSettings(gamma=0.99, prior_samples=8)
+    """
+
+    gamma: float = 1.0  # discount of the imagined rewards and the terminal value
+    # candidates (of num_samples) that are the prior's sequences, where a prior is given: the
+    # first is its deterministic sequence, the others drawn with noise (TD-MPC2: 24 of 512)
+    prior_samples: int = 1
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if self.prior_samples < 0:
+            raise ValueError(f"prior_samples must be >= 0, got {self.prior_samples}")
+        self.gamma, self.prior_samples = float(self.gamma), int(self.prior_samples)
 
 
 def _one_hot_argmax(action: Tensor) -> Tensor:
@@ -164,7 +199,16 @@ class PlanningPolicy(_ActionPolicy):
     sequences, ``N`` for each of the ``K`` envs it controls, in one batched pass, and returns
     the first action of each env's plan. Where the env's model samples (PETS's ensemble with
     trajectory sampling, ``env.particles``), a candidate's score is the mean of that sum over
-    its particles. Every env has its own warm start and its own seeded generators, the
+    its particles.
+
+    With a learned value (TD-MPC's and LOOP's short horizon and terminal value) the objective
+    is ``sum_{k<H} gamma^k r_k + gamma^H V(x_H)``: a predicted termination ends the sum (the
+    env scores the steps after it ``task.terminal_reward``, 0 for every built-in task, and no
+    value is added). With a policy prior, ``prior_samples`` of the ``N`` candidates are the
+    prior's own sequences, rolled from the current state through the env once per call
+    (TD-MPC2's policy trajectories): the optimizer scores and weights them with its samples,
+    and its warm start is unchanged. The defaults (``gamma=1``, no value, no prior) are the
+    plain sum of rewards. Every env has its own warm start and its own seeded generators, the
     optimizer's for the candidates and the policy's for the model's noise (seeded from the
     same per-env seed, on a stream of its own), so env ``k`` of a batched run gets exactly
     the actions of a run on that env alone with the same seed (up to float rounding), and
@@ -178,6 +222,12 @@ class PlanningPolicy(_ActionPolicy):
     Args:
         env: the model-based env (learned or exact dynamics) that scores candidates.
         optimizer: an :class:`MPPIOptimizer` or :class:`CEMOptimizer` on ``env``'s device.
+        gamma: discount of the rewards and of the terminal value (:class:`ObjectiveSettings`).
+        value: ``V((..., O)) -> (...)``, the value of the state the horizon ends in, or None.
+        prior: ``prior(observation, noise) -> action`` (see :data:`Prior`), or None.
+        prior_samples: how many candidates the prior proposes (where ``prior`` is given):
+            its deterministic sequence, then ``prior_samples - 1`` drawn with noise from the
+            env's own generator. At most ``num_samples - 1``.
 
     Example:
         >>> from tdm_mbrl.envs.model_based import ModelBasedEnv
@@ -192,7 +242,26 @@ class PlanningPolicy(_ActionPolicy):
         (3, 1)
     """
 
-    def __init__(self, env: ModelBasedEnv, optimizer: MPPIOptimizer | CEMOptimizer) -> None:
+    def __init__(
+        self,
+        env: ModelBasedEnv,
+        optimizer: MPPIOptimizer | CEMOptimizer,
+        *,
+        gamma: float = ObjectiveSettings.gamma,
+        value: Value | None = None,
+        prior: Prior | None = None,
+        prior_samples: int = ObjectiveSettings.prior_samples,
+    ) -> None:
+        objective = ObjectiveSettings(gamma=gamma, prior_samples=prior_samples)
+        if value is not None and not callable(value):
+            raise ValueError(f"value must be a callable on observations, got {value!r}")
+        if prior is not None and not callable(prior):
+            raise ValueError(f"prior must be a callable (observation, noise), got {prior!r}")
+        if prior is not None and objective.prior_samples >= optimizer.num_samples:
+            raise ValueError(
+                f"prior_samples={objective.prior_samples} leaves no room for samples: give at "
+                f"most num_samples - 1 = {optimizer.num_samples - 1}"
+            )
         task = env.task
         super().__init__(task.obs_dim, task.action_dim, env.device)
         if optimizer.action_dim != task.action_dim:
@@ -204,14 +273,20 @@ class PlanningPolicy(_ActionPolicy):
         self.task = task
         self.optimizer = optimizer
         self.horizon = optimizer.horizon
+        self.gamma, self.value = objective.gamma, value
+        self.prior = prior
+        self.prior_samples = objective.prior_samples if prior is not None else 0
         self._postprocess = _one_hot_argmax if task.discrete else _identity
         self._state: TensorDictBase | None = None
         self._last_action: Tensor | None = None
         self._fresh: Tensor | None = None  # (K,) envs whose episode restarts at the next call
         self.last_plan: Tensor | None = None
-        # One generator per env for the model's sampling noise, and the seed of each env.
+        # One generator per env for the model's sampling noise, and the seed of each env; and
+        # one per env for the prior's noise, on a stream of its own.
         self._noise_generators: list[torch.Generator] = []
         self._noise_seeds: list[int] = []
+        self._prior_generators: list[torch.Generator] = []
+        self._prior_seeds: list[int] = []
 
     @property
     def seed(self) -> int:
@@ -235,21 +310,36 @@ class PlanningPolicy(_ActionPolicy):
         self._seed_noise(seeds)
 
     def _seed_noise(self, seeds: list[int]) -> None:
-        """One fresh model-noise generator per env, from the envs' planner seeds."""
+        """One fresh model-noise and prior-noise generator per env, from the envs' planner
+        seeds."""
         self._noise_seeds = [noise_seed(s) for s in seeds]
+        self._prior_seeds = [noise_seed(s, stream=2) for s in seeds]
         self._noise_generators = [
             torch.Generator(device=self._device).manual_seed(s) for s in self._noise_seeds
+        ]
+        self._prior_generators = [
+            torch.Generator(device=self._device).manual_seed(s) for s in self._prior_seeds
         ]
 
     def _reset_envs(self, mask: Tensor) -> None:
         self.optimizer.reset(envs=mask)
         for k in mask.nonzero().flatten().tolist():
             self._noise_generators[k].manual_seed(self._noise_seeds[k])
+            self._prior_generators[k].manual_seed(self._prior_seeds[k])
         self._fresh = mask if self._fresh is None else self._fresh | mask
 
     def settings(self) -> dict[str, Any]:
-        """The optimizer's settings, for reports and benchmark JSON."""
-        return self.optimizer.settings()
+        """The optimizer's settings, for reports and benchmark JSON, plus ``gamma``,
+        ``value`` (whether there is one) and ``prior_samples`` where the objective is not the
+        plain sum of rewards."""
+        out = self.optimizer.settings()
+        if self.gamma != 1.0 or self.value is not None or self.prior is not None:
+            out |= {
+                "gamma": self.gamma,
+                "value": self.value is not None,
+                "prior_samples": self.prior_samples,
+            }
+        return out
 
     def objective(
         self,
@@ -261,29 +351,95 @@ class PlanningPolicy(_ActionPolicy):
         state of batch ``[]``, ``[1]`` or ``[N]`` give ``(N,)``; ``(K, N, H, A)`` from a state
         of batch ``[K]`` give ``(K, N)``.
 
-        Where the env's model samples, the return is the mean over the candidate's
-        :attr:`~tdm_mbrl.envs.ModelBasedEnv.particles` of each particle's own return, the
-        model's noise drawn from ``generator`` (see :meth:`ModelBasedEnv.imagine`; :meth:`plan`
-        passes the policy's per-env generators)."""
+        The return is ``sum_{k<H} gamma^k r_k``, plus ``gamma^H V(x_H)`` where the policy has
+        a value and no termination was predicted within the horizon. Where the env's model
+        samples, it is the mean over the candidate's
+        :attr:`~tdm_mbrl.envs.ModelBasedEnv.particles` of each particle's own return (its own
+        rewards, termination and terminal value), the model's noise drawn from ``generator``
+        (see :meth:`ModelBasedEnv.imagine`; :meth:`plan` passes the policy's per-env
+        generators)."""
         # The env makes termination absorbing (later steps earn task.terminal_reward) and scores
         # non-finite predictions -inf, so the plain sum is the imagined return of a trajectory.
         # Discrete tasks: relaxed candidates are scored by the one-hot action they stand for, so
         # the model only ever sees the one-hots it was trained on.
         imagined = self.env.imagine(state, self._postprocess(actions), generator=generator)
-        returns = imagined.get(("next", "reward")).sum(dim=(-2, -1))  # (*lead) or (*lead, P)
+        reward = imagined.get(("next", "reward"))  # (*rows, H, 1), rows (*lead) or (*lead, P)
+        h = reward.shape[-2]
+        if self.gamma == 1.0:  # the plain sum, exactly as without a discount
+            returns = reward.sum(dim=(-2, -1))  # (*rows)
+        else:
+            discounts = self.gamma ** torch.arange(h, device=reward.device, dtype=reward.dtype)
+            returns = (reward[..., 0] * discounts).sum(dim=-1)
+        if self.value is not None:
+            last = imagined[..., -1]  # (*rows): the step that reaches x_H
+            x_h = last.get(("next", "observation"))  # (*rows, O)
+            value = torch.as_tensor(self.value(x_h), device=returns.device)
+            if value.shape != returns.shape:
+                raise ValueError(
+                    f"value must map observations {tuple(x_h.shape)} to {tuple(returns.shape)}, "
+                    f"got {tuple(value.shape)}"
+                )
+            # An ended episode has no future: a termination anywhere in the horizon (absorbing,
+            # so it shows at the last step) drops the value, NaN or not.
+            ended = last.get(("next", "terminated"))[..., 0]
+            returns = returns + torch.where(ended, 0.0, self.gamma**h * value.to(returns.dtype))
         # One score per candidate: the mean over its particles (a deterministic model has one).
         return returns.reshape(*actions.shape[:-2], -1).mean(dim=-1)
+
+    @torch.no_grad()
+    def prior_candidates(self, state: TensorDictBase) -> Tensor:
+        """The prior's ``(K, M, H, A)`` action sequences from a state of batch ``[K]`` (or
+        ``[]``), ``M = prior_samples``: each rolls the prior ``H`` steps from env ``k``'s
+        state through the model-based env (its deterministic prediction, also for a model
+        that samples), candidate 0 on zero noise, the others on standard normal noise drawn
+        from env ``k``'s prior generator. Actions are clamped to the bounds, a non-finite one
+        replaced by the fresh-plan action."""
+        if self.prior is None or self.prior_samples == 0:
+            raise ValueError("this planner has no prior (give prior= and prior_samples >= 1)")
+        from tdm_mbrl.envs.model_based import STATE_KEYS
+
+        td = state if state.batch_dims else state.unsqueeze(0)
+        k, m, h, a = td.batch_size[0], self.prior_samples, self.horizon, self.action_dim
+        if len(self._prior_generators) != k:  # planned without act(): the policy's seed
+            self._seed_noise([self.seed] * k)
+        noise = torch.zeros(k, m, h, a, device=self._device)
+        for b, gen in enumerate(self._prior_generators):  # env b's noise from its own stream
+            noise[b, 1:] = torch.randn(m - 1, h, a, generator=gen, device=self._device)
+        # M copies of every env's state, env-major: row b * M + j is candidate j of env b.
+        td = td.select(*STATE_KEYS, strict=False).unsqueeze(1).expand(k, m).reshape(k * m)
+        td = td.clone()
+        opt = self.optimizer
+        steps = []
+        for t in range(h):
+            action = self.prior(td.get("observation"), noise[:, :, t].reshape(k * m, a))
+            action = torch.where(torch.isfinite(action), action, opt.initial_action)
+            action = action.clamp(opt.low, opt.high)  # (K*M, A)
+            steps.append(action)
+            if t < h - 1:  # the last action needs no next state
+                td.set("action", self._postprocess(action))
+                # The env's own step rather than TorchRL's step(), which asserts the env's
+                # batch size: these K * M rows run on an env of any batch.
+                td = self.env._step(td).select(*STATE_KEYS)
+        return torch.stack(steps, dim=1).view(k, m, h, a)
 
     @torch.no_grad()
     def plan(self, state: TensorDictBase) -> Tensor:
         """Optimize from a model-based-env state of batch ``[K]`` and return the ``(K, H, A)``
         plans (the optimizer must have ``batch_size == K``); the model's noise, if it samples,
-        comes from env ``k``'s generator."""
+        comes from env ``k``'s generator. With a prior, its :meth:`prior_candidates` are
+        rolled once and join every iteration's candidates."""
         k = state.batch_size[0] if state.batch_dims else 1
         if len(self._noise_generators) != k:  # planned without act(): the policy's seed
             self._seed_noise([self.seed] * k)
         generators = self._noise_generators
-        return self.optimizer.optimize(lambda actions: self.objective(state, actions, generators))
+        candidates = None
+        if self.prior is not None and self.prior_samples > 0:
+            candidates = self.prior_candidates(state)  # (K, M, H, A)
+            if self.optimizer.batch_size is None:
+                candidates = candidates[0]
+        return self.optimizer.optimize(
+            lambda actions: self.objective(state, actions, generators), candidates=candidates
+        )
 
     def _update_state(self, obs: Tensor) -> TensorDictBase:
         def fresh() -> TensorDictBase:  # the state of episodes starting at obs
@@ -361,15 +517,18 @@ class RandomPolicy(_ActionPolicy):
         return torch.stack([self._draw(g) for g in self._generators])  # (K, A)
 
 
-def noise_seed(seed: int) -> int:
-    """The seed of an env's model-noise generator, derived from its planner seed: a stream of
-    its own, unrelated to the optimizer's (seeded with ``seed`` itself).
+def noise_seed(seed: int, stream: int = 1) -> int:
+    """The seed of an env's noise generator, derived from its planner seed: a stream of its
+    own, unrelated to the optimizer's (seeded with ``seed`` itself). ``stream`` 1 is the
+    model's noise, 2 the policy prior's.
 
     Example:
         >>> noise_seed(0) == noise_seed(0) != noise_seed(1)
         True
+        >>> noise_seed(0, stream=2) != noise_seed(0)
+        True
     """
-    sequence = np.random.SeedSequence(entropy=int(seed) % 2**64, spawn_key=(1,))
+    sequence = np.random.SeedSequence(entropy=int(seed) % 2**64, spawn_key=(int(stream),))
     return int(sequence.generate_state(1, np.uint64)[0])
 
 

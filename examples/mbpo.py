@@ -41,7 +41,6 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType
-from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
@@ -51,9 +50,10 @@ from tdm_mbrl.controllers import run_closed_loop
 from tdm_mbrl.controllers.mbpo import (
     ANCHORS,
     EpisodeAssembler,
+    SACAgent,
+    SACSettings,
     action_timer,
     branch_rollouts,
-    make_sac,
     transitions,
 )
 from tdm_mbrl.data import EpisodeStore, json_safe, write_json
@@ -62,26 +62,6 @@ from tdm_mbrl.envs.tasks import Task
 from tdm_mbrl.evaluate import mean_ci95
 from tdm_mbrl.plots import plot_learning_curve
 from tdm_mbrl.seeds import TRAIN_SEED_OFFSET, TRAIN_SEED_STRIDE, parse_seeds, train_seed_start
-
-
-@dataclass
-class SAC:
-    """The agent: TorchRL's SAC on model transitions mixed with a few real ones."""
-
-    hidden: int = 128
-    """actor and critic width"""
-    lr: float = 1e-3
-    """learning rate of the actor, the critics and the temperature"""
-    gamma: float = 0.99
-    """discount"""
-    tau: float = 0.005
-    """target critic update rate"""
-    batch_size: int = 256
-    """transitions per update"""
-    real_ratio: float = 0.05
-    """share of real transitions in each batch"""
-    utd: int = 5
-    """updates per real step"""
 
 
 @dataclass
@@ -137,7 +117,7 @@ class Args:
         )
     )
     """each later refit, which keeps the normalizer (seed: the training seed)"""
-    sac: SAC = field(default_factory=SAC)
+    sac: SACSettings = field(default_factory=SACSettings)
     """the agent"""
 
 
@@ -147,7 +127,7 @@ def quick() -> Args:
     return dataclasses.replace(
         base,
         seeds="0-1",
-        eval_seeds="0-3",
+        eval_seeds="0",
         real_steps=300,
         init_random_steps=100,
         eval_every=100,
@@ -201,10 +181,8 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
         logger = get_logger(args.logger, logger_name=log_dir, experiment_name=f"seed{seed}")
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    sac = args.sac
-    actor, _, loss = make_sac(task, hidden=sac.hidden, gamma=sac.gamma)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=sac.lr)
-    target = SoftUpdate(loss, tau=sac.tau)
+    agent = SACAgent(task, args.sac)
+    actor = agent.actor
     model_config, first_fit, refit = world_model_configs(args, task, seed)
     model = TransformerWorldModel(model_config)
     model_env = ModelBasedEnv(
@@ -246,20 +224,10 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
             model_rb.extend(
                 branch_rollouts(model_env, store, actor, args.branches, args.rollout_horizon, gen)
             )
-            n_real = max(1, round(sac.batch_size * sac.real_ratio))
-            for _ in range(sac.utd * n):
-                sample = torch.cat(
-                    [real_rb.sample(n_real), model_rb.sample(sac.batch_size - n_real)]
-                )
-                losses = loss(sample)
-                total = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]
-                optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                optimizer.step()
-                target.step()
+            losses = agent.update(real_rb, model_rb, n)
             if logger is not None:
-                for key in ("loss_actor", "loss_qvalue", "loss_alpha"):
-                    logger.log_scalar(f"sac/{key}", float(losses[key]), step=steps)
+                for key, value in losses.items():
+                    logger.log_scalar(f"sac/{key}", value, step=steps)
             collector.update_policy_weights_()
         if steps % args.eval_every == 0 or steps == args.real_steps:
             returns = evaluate(task, actor, eval_seeds)

@@ -12,6 +12,7 @@ import pytest
 from tdm_mbrl.args import check_dims, parse_args
 from tdm_mbrl.controllers import CEM, MPPI
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
+from tdm_mbrl.controllers.policy import ObjectiveSettings
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import WorldModelConfig
 
@@ -114,8 +115,12 @@ def test_planner_signatures_list_every_setting_with_its_dataclass_default(planne
     assert list(params)[0] == "env"
     named = {k: p for k, p in params.items() if k != "env"}
     assert all(p.kind is inspect.Parameter.KEYWORD_ONLY for p in named.values())
+    # The optimizer's settings, then the objective's: its settings and its two callables.
     assert {k: p.default for k, p in named.items()} == {
         f.name: f.default for f in dataclasses.fields(settings)
+    } | {f.name: f.default for f in dataclasses.fields(ObjectiveSettings)} | {
+        "value": None,
+        "prior": None,
     }
 
 

@@ -16,6 +16,7 @@ from tdm_mbrl.envs import ModelBasedEnv, get_task
 from tdm_mbrl.envs.pendulum import PendulumDynamics
 from tdm_mbrl.envs.real import rollout
 from tdm_mbrl.envs.tasks import PendulumTask
+from tdm_mbrl.seeds import parse_seeds
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import WorldModelConfig
 
@@ -136,21 +137,24 @@ def test_mbpo_builds_the_world_model_configs_it_always_built(load_script):
     assert (model.obs_dim, model.reward, model.termination) == (hopper.obs_dim, True, True)
 
 
-def test_mbpo_example_quick(tmp_path, capsys, load_script):
+# One training seed in the default run; the two-seed interval under -m slow.
+@pytest.mark.parametrize("seeds", ["0", pytest.param("0-1", marks=pytest.mark.slow)])
+def test_mbpo_example_quick(tmp_path, capsys, load_script, seeds):
     example = load_script("examples", "mbpo")
     out = tmp_path / "mbpo"
-    argv = ["--preset", "quick", "--out-dir", str(out)]
+    argv = ["--preset", "quick", "--out-dir", str(out), "--seeds", seeds]
     result = example.main(parse_args(example.Args, argv, presets=example.PRESETS))
     line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert line["real_steps"] == [100, 200, 300] == result["real_steps"]
     assert {"steps", "mean", "ci95"} <= set(line["eval_returns"][0])
     assert len(line["eval_returns"][0]) == 3 and line["ms_per_action"] > 0
-    assert len(result["eval_returns"][-1]["per_seed"]) == 2
+    n = len(parse_seeds(seeds))
+    assert len(result["eval_returns"][-1]["per_seed"]) == n
     assert (out / "learning_curve.png").stat().st_size > 0
     assert json.loads((out / "results.json").read_text())["anchors"][0]["env"] == "Pendulum-v1"
     # The default TorchRL CSV logger: one per training seed, with the agent's losses and
     # returns next to the model fits' losses.
-    for seed in ("seed0", "seed1"):
+    for seed in (f"seed{k}" for k in range(n)):
         scalars = out / "logs" / seed / "scalars"
         for name in ("eval/return.csv", "sac/loss_actor.csv", "train_loss.csv"):
             assert (scalars / name).stat().st_size > 0, (seed, name)
