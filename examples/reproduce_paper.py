@@ -42,7 +42,7 @@ from tdm_mbrl.baselines import ConstantModel, MLPEnsemble, ProbabilisticEnsemble
 from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.controllers import RandomPolicy, make_planner, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
-from tdm_mbrl.data import EpisodeStore, code_version, json_safe, write_json
+from tdm_mbrl.data import EpisodeStore, code_version, fit_normalizer, json_safe, write_json
 from tdm_mbrl.envs import ModelBasedEnv, collect, get_task
 from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, mean_ci95, median_trajectory
 from tdm_mbrl.provenance import provenance
@@ -138,6 +138,8 @@ class Args:
     """comma-separated gym ids to run"""
     out_dir: str = "outputs/reproduce_paper"
     """data, checkpoints, figures and results.json go here"""
+    results_dir: str | None = None
+    """each (system, model, training seed) result is written to <results-dir>/<env>/<model>_seed<k>.json as soon as it is scored; a rerun with the same settings and data takes it from there instead of training and scoring again (None: <out-dir>/runs)"""
     closed_loop: bool = True
     """run the MPC experiments"""
     num_envs: int = 10
@@ -272,6 +274,19 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     ensemble_seeds = (
         train_seeds if args.ensemble_seeds is None else parse_seeds(args.ensemble_seeds)
     )
+    # One obs_var for every model's normalized error (the training split's, which is what each
+    # model's fitted normalizer holds), so a model scored alone scores as it does with others.
+    obs_var = fit_normalizer(train_view).obs_std.detach().float().cpu() ** 2
+    eval_kw = {
+        "num_starts": args.num_starts, "valid_horizon_steps": min(100, s.episode_steps),
+        "seed": args.seed, "obs_var": obs_var, "details": True,
+    }  # fmt: skip
+    runs_dir = (Path(args.results_dir) if args.results_dir else out / "runs") / env_id
+    data_key = {
+        "env": env_id, "data_seed": args.seed, "num_trajectories": s.num_trajectories,
+        "episode_steps": s.episode_steps, "split": [1.0 - val - test, val, test],
+        "evaluation": {k: v for k, v in eval_kw.items() if k not in ("obs_var", "details")},
+    }  # fmt: skip
     per_seed: list[dict[str, Any]] = []
     first: dict[str, Any] = {}  # the first training seed's models, histories and results
     for i, train_seed in enumerate(train_seeds):
@@ -284,8 +299,13 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             runs["pets_ensemble"] = c["pets"]
             if args.deterministic_ensemble:
                 runs["mlp_ensemble"] = c["mlp"]
-        models, histories, checkpoints = {}, {}, {}
+        # The first seed's models draw the figures and plan in the closed loop.
+        need_models = i == 0 and (args.plots or args.closed_loop)
+        models, histories, checkpoints, results = {}, {}, {}, {}
         for name, run_cfg in runs.items():
+            # Each (system, model, seed) result is its own file, written when it is scored:
+            # a run cut short resumes from the files, and they can be committed as they land.
+            run_path = runs_dir / f"{name}_seed{train_seed}.json"
             torch.manual_seed(train_seed)  # the initial weights are part of the cache key
             extra: dict[str, Any] = {}
             if name == "pets_ensemble":
@@ -296,34 +316,55 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
                 extra = {"fit": MLPEnsemble.fit, "method": "bootstrap_ensemble"}
             else:
                 model = TransformerWorldModel(wm_cfg)
+            key = json_safe(
+                data_key | {"model": model.config_dict(), "train": dataclasses.asdict(run_cfg)}
+            )
+            done = _read_run(run_path, key)
+            if done is not None and not need_models:
+                print(f"{name} (training seed {train_seed}): from {run_path}", flush=True)
+                results[name], checkpoints[name] = done["result"], done["checkpoint"]
+                seconds[f"train_{name}_s{train_seed}"] = done["train_seconds"]
+                continue
             t0 = time.perf_counter()
             model, info = train_or_load(
                 model.to(args.device), train_view, run_cfg, model_dir, val_data=val_view, **extra
             )
-            seconds[f"train_{name}_s{train_seed}"] = (
-                0.0 if info["reused"] else time.perf_counter() - t0
-            )
+            train_s = 0.0 if info["reused"] else time.perf_counter() - t0
+            seconds[f"train_{name}_s{train_seed}"] = train_s
             verb = "reused" if info["reused"] else "trained"
             print(f"{name} (training seed {train_seed}): {verb} {info['path']}", flush=True)
             models[name], history = model.eval(), info["history"]
             checkpoints[name] = {"path": info["path"], "reused": info["reused"]}
-            if name.endswith("ensemble"):
-                name, history = f"{name} (member 0)", history[0] if history else None
-            histories[name] = history
-        models["constant"] = ConstantModel.fit(train_view).to(args.device)
-        models["zero_delta"] = ZeroDeltaModel(store.obs_dim, store.action_dim)
-        t0 = time.perf_counter()
-        results = evaluate_models(
-            models, test_td, num_starts=args.num_starts,
-            valid_horizon_steps=min(100, s.episode_steps), seed=args.seed, details=True,
-            progress=args.progress,
-        )  # fmt: skip
-        seconds[f"evaluate_s{train_seed}"] = time.perf_counter() - t0
+            # A vectorized ensemble trains as one model with one history (an ensemble cached
+            # before that kept one per member: the first member's stands for it).
+            histories[name] = history[0] if isinstance(history, list) and history else history
+            if done is not None:
+                results[name] = done["result"]
+                continue
+            t0 = time.perf_counter()
+            results[name] = evaluate_models({name: model}, test_td, **eval_kw)[name]
+            results[name]["params"] = model.num_params()
+            seconds[f"evaluate_{name}_s{train_seed}"] = time.perf_counter() - t0
+            run_path.parent.mkdir(parents=True, exist_ok=True)
+            write_json(
+                run_path,
+                {"key": key, "result": results[name], "checkpoint": checkpoints[name],
+                 "train_seconds": train_s,
+                 "provenance": provenance({"key": key}, device=args.device, quick=args.quick)},
+            )  # fmt: skip
+        controls = {
+            "constant": ConstantModel.fit(train_view).to(args.device),
+            "zero_delta": ZeroDeltaModel(store.obs_dim, store.action_dim),
+        }
+        # The controls are cheap to score: every seed scores them again.
+        for name, r in evaluate_models(controls, test_td, **eval_kw).items():
+            results[name] = r | {"params": controls[name].num_params()}
+        models |= controls
         per_seed.append(
             {
                 "train_seed": train_seed,
                 "models": {
-                    name: {k: r[k] for k in METRIC_KEYS} | {"params": models[name].num_params()}
+                    name: {k: r[k] for k in METRIC_KEYS} | {"params": r["params"]}
                     for name, r in results.items()
                 },
                 "checkpoints": checkpoints,
@@ -390,6 +431,18 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         {"args": args, "system": s}, device=args.device, quick=args.quick
     )  # per system: the systems of one results.json may come from different runs
     return report
+
+
+def _read_run(path: Path, key: Any) -> dict[str, Any] | None:
+    """The result file of one (system, model, seed) if it was made with the settings ``key``
+    (anything else is run again and overwrites it)."""
+    if not path.exists():
+        return None
+    try:
+        done = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None  # written by write_json, so never partial; a hand-edited file reruns
+    return done if done.get("key") == key else None
 
 
 def across_seeds(per_seed: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:

@@ -98,7 +98,10 @@ def _versions() -> dict[str, str | None]:
 
 
 def json_safe(x: Any) -> Any:
-    """``x`` with every non-finite float replaced by ``None``, so it is strict JSON."""
+    """``x`` with every non-finite float replaced by ``None`` and arrays and tensors as lists,
+    so it is strict JSON."""
+    if isinstance(x, (np.ndarray, np.generic, torch.Tensor)):
+        return json_safe(x.tolist())
     if isinstance(x, Mapping):
         return {k: json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):

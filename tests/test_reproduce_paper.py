@@ -109,8 +109,39 @@ def test_each_system_builds_the_configs_it_always_built(env_id, preset):
     assert (s.num_trajectories, s.seeds, s.real_context) == expected
 
 
+TINY_PENDULUM = ["--preset", "tiny", "--envs", "Pendulum-v1", "--no-progress",
+    "--pendulum.train.no-progress", "--num-starts", "32", "--train-seeds", "0-1",
+    "--ensemble-seeds", "0", "--ensemble-members", "2", "--mlp-hidden", "32", "--mlp-layers", "1",
+    "--pendulum.model.n-layer", "1", "--pendulum.model.n-head", "2",
+    "--pendulum.model.n-embd", "32"]  # fmt: skip
+
+
+def test_each_result_is_a_file_and_a_rerun_resumes_from_them(tmp_path, capsys):
+    # Each (system, model, seed) result is its own file; a rerun reads them back instead of
+    # training and scoring again, and its tables are the same.
+    argv = [*TINY_PENDULUM, "--out-dir", str(tmp_path), "--no-plots", "--no-closed-loop"]
+    system = rp.main(parse_args(rp.Args, argv, presets=rp.PRESETS))["systems"]["Pendulum-v1"]
+    # Two training seeds: a mean with an interval, from the per-seed values it reports.
+    tf = system["models"]["transformer"]
+    assert tf["seeds"] == 2 and tf["mse_1"] == pytest.approx(sum(tf["mse_1_per_seed"]) / 2)
+    assert tf["mse_1_ci95"] > 0 and system["models"]["pets_ensemble"]["seeds"] == 1
+    runs = sorted(p.name for p in (tmp_path / "runs" / "Pendulum-v1").glob("*.json"))
+    assert runs == ["pets_ensemble_seed0.json", "transformer_seed0.json",
+                    "transformer_seed1.json", "transformer_smooth_l1_seed0.json"]  # fmt: skip
+    capsys.readouterr()
+    rerun = rp.main(parse_args(rp.Args, argv, presets=rp.PRESETS))
+    log = capsys.readouterr().out
+    assert "transformer (training seed 1): from" in log and "trained" not in log
+    assert rerun["systems"]["Pendulum-v1"]["models"] == json.loads(json.dumps(system["models"]))
+    # A changed setting (here the training steps) is run again, not read back.
+    changed = parse_args(rp.Args, [*argv, "--pendulum.train.steps", "11"], presets=rp.PRESETS)
+    rp.main(dataclasses.replace(changed, train_seeds="1", ensemble_seeds="1"))
+    assert "transformer (training seed 1): trained" in capsys.readouterr().out
+
+
+@pytest.mark.slow
 def test_tiny_pendulum_in_process(tmp_path, capsys):
-    # The tiny preset with smaller models, so the whole pipeline runs in seconds on 2 cores.
+    # The tiny preset with smaller models: the whole pipeline, figures and closed loop included.
     argv = ["--preset", "tiny", "--envs", "Pendulum-v1", "--out-dir", str(tmp_path),
             "--no-progress", "--pendulum.train.no-progress", "--num-starts", "32",
             "--train-seeds", "0-1", "--ensemble-seeds", "0", "--ensemble-members", "2",
