@@ -25,11 +25,13 @@ endif
 run: $(BIN)/.installed  ## the main job: examples/mppi_pendulum.py with its defaults
 	$(BIN)/python examples/mppi_pendulum.py
 
+# Two pytest-xdist workers, one torch thread each (tests/conftest.py): the default suite's
+# wall time on a 2-core machine. A single test file runs as well with plain pytest.
 test: $(BIN)/.installed  ## the default test suite (slow tests excluded)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2
 
 slow: $(BIN)/.installed  ## the slow tests only
-	$(BIN)/python -m pytest -m slow
+	$(BIN)/python -m pytest -n 2 -m slow
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

@@ -3,10 +3,22 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
 import pytest
+import torch
+
+# Under pytest-xdist each worker owns one core, so torch runs one thread per worker, and so do
+# the processes the tests start: two workers with two threads each oversubscribe the two cores,
+# which slows every op far more than the second thread gains. Scripts run in-process call
+# torch.set_num_threads(args.threads); under xdist that call is capped at one thread.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ["OMP_NUM_THREADS"] = "1"
+    _set_num_threads = torch.set_num_threads
+    torch.set_num_threads = lambda threads: _set_num_threads(1)  # noqa: ARG005
+    torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parents[1]
 

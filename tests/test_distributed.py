@@ -70,9 +70,7 @@ def _train(store: str, source: str, **overrides) -> tuple[TransformerWorldModel,
     return model, history, windows
 
 
-def _rank_main(
-    rank: int, world: int, port: int, store: str, source: str, out: str, runs: list
-) -> None:
+def _rank_main(rank: int, world: int, port: int, store: str, out: str, runs: list) -> None:
     os.environ.update(
         RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
     )
@@ -81,7 +79,7 @@ def _rank_main(
     torch.set_num_threads(1)
     assert distributed.init_from_env(backend="gloo")
     try:
-        for i, overrides in enumerate(runs):
+        for i, (source, overrides) in enumerate(runs):
             model, history, windows = _train(store, source, **overrides)
             torch.save(model.state_dict(), Path(out) / f"run{i}_rank{rank}.pt")
             torch.save(windows, Path(out) / f"run{i}_rank{rank}_windows.pt")
@@ -98,33 +96,41 @@ def store_path(tmp_path_factory) -> Path:
     return path
 
 
-@pytest.mark.parametrize("source", ["store", "replay_buffer"])
-def test_two_gloo_ranks_equal_one_process_and_resume(store_path, tmp_path, source):
-    ckpt = tmp_path / "ckpt"
-    runs = [
-        {},  # uninterrupted, 6 steps
-        {"steps": 3, "checkpoint_dir": str(ckpt)},  # "killed" after its checkpoint at step 3
-        {"checkpoint_dir": str(ckpt), "resume": True},  # resumed to step 6
-    ]
-    args = (2, _free_port(), str(store_path), source, str(tmp_path), runs)
+def test_two_gloo_ranks_equal_one_process_and_resume(store_path, tmp_path):
+    # Both data sources in one pair of rank processes: starting them costs more than training.
+    sources = ["store", "replay_buffer"]
+    runs = []
+    for source in sources:
+        ckpt = str(tmp_path / f"ckpt_{source}")
+        runs += [
+            (source, {}),  # uninterrupted, 6 steps
+            (source, {"steps": 3, "checkpoint_dir": ckpt}),  # "killed" after its step-3 checkpoint
+            (source, {"checkpoint_dir": ckpt, "resume": True}),  # resumed to step 6
+        ]
+    args = (2, _free_port(), str(store_path), str(tmp_path), runs)
     mp.start_processes(_rank_main, args=args, nprocs=2, start_method="spawn", join=True)
-
     torch.set_num_threads(1)
+    for k, source in enumerate(sources):
+        _check_ranks_equal_one_process(store_path, tmp_path, source, first=3 * k)
+
+
+def _check_ranks_equal_one_process(store_path, tmp_path, source, first):
+    run0, run2, ckpt = f"run{first}", f"run{first + 2}", tmp_path / f"ckpt_{source}"
     single, single_loss, single_windows = _train(str(store_path), source)
     # Each step the ranks trained on disjoint halves of the global batch, rank 0 on the first:
     # together, in rank order, exactly the windows the one process trained on.
-    shares = [torch.load(tmp_path / f"run0_rank{r}_windows.pt") for r in range(2)]
+    shares = [torch.load(tmp_path / f"{run0}_rank{r}_windows.pt") for r in range(2)]
     assert len(shares[0]) == len(shares[1]) == len(single_windows) == CFG.steps
     for step, (a, b, whole) in enumerate(zip(*shares, single_windows, strict=True)):
-        assert len(a) == len(b) == CFG.batch_size // 2, f"step {step}: {len(a)}, {len(b)} windows"
-        assert torch.equal(torch.cat([a, b]), whole), f"step {step}: not the one-process batch"
-    ranks = [torch.load(tmp_path / f"run0_rank{r}.pt", weights_only=True) for r in range(2)]
+        assert len(a) == len(b) == CFG.batch_size // 2, f"{source} step {step}: {len(a)}, {len(b)}"
+        assert torch.equal(torch.cat([a, b]), whole), f"{source} step {step}: not one batch"
+    ranks = [torch.load(tmp_path / f"{run0}_rank{r}.pt", weights_only=True) for r in range(2)]
     for name, value in single.state_dict().items():
         assert torch.equal(ranks[0][name], ranks[1][name]), name  # ranks hold one model
         # Summation order differs (two shards, then the all-reduce); Adam divides near-zero
         # gradients by their own scale, so a weight can move by ~1e-6 of its 3e-3 steps.
         torch.testing.assert_close(ranks[0][name], value, rtol=1e-4, atol=1e-5)
-    ddp_loss = json.loads((tmp_path / "run0_rank0.json").read_text())
+    ddp_loss = json.loads((tmp_path / f"{run0}_rank0.json").read_text())
     assert [s for s, _ in ddp_loss] == [s for s, _ in single_loss["train_loss"]]
     torch.testing.assert_close(
         torch.tensor([v for _, v in ddp_loss]),
@@ -134,7 +140,7 @@ def test_two_gloo_ranks_equal_one_process_and_resume(store_path, tmp_path, sourc
     )
     # Rank 0 wrote the ordinary checkpoint; the resumed run ends where the uninterrupted one did.
     last = TransformerWorldModel.load(ckpt / "last.pt")
-    resumed = torch.load(tmp_path / "run2_rank0.pt", weights_only=True)
+    resumed = torch.load(tmp_path / f"{run2}_rank0.pt", weights_only=True)
     for name, value in ranks[0].items():
         torch.testing.assert_close(resumed[name], value, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(last.state_dict()[name], value, rtol=1e-5, atol=1e-6)

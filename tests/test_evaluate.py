@@ -225,35 +225,25 @@ def test_median_trajectory_picks_the_median_error_and_rolls_every_model_out():
     assert set(preds) == set(models) and preds["zero_delta"].shape == (30, 3)
 
 
-def test_open_loop_benchmark_smoke(tmp_path):
+def test_open_loop_benchmark_smoke(tmp_path, capsys, load_script):
     import json
-    import subprocess
-    import sys
     from pathlib import Path
 
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "open_loop.py"
+    bench = load_script("benchmarks", "open_loop")  # in-process: no second torch import
     args = "--num-trajectories 12 --train.steps 4 --train.batch-size 8 --model.context-length 4 "
     args += "--model.n-layer 1 --model.n-embd 32 --mlp-hidden 16 --num-starts 16 "
     args += "--valid-horizon-steps 20 --threads 1 --collect-workers 1 --no-progress "
     args += f"--train.no-progress --out-dir {tmp_path}"
-    run = subprocess.run(
-        [sys.executable, str(script), *args.split()], capture_output=True, text=True, timeout=120
-    )
-    assert run.returncode == 0, run.stderr[-2000:]
-    report = json.loads(run.stdout.strip().splitlines()[-1])
+    bench.main(args.split())
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["env"] == "Pendulum-v1" and report["threads"] == 1
     assert set(report["models"]) == {"transformer", "mlp", "constant", "zero_delta"}
     for name in ("paper_median", "paper_p90", "paper_frac_below_5", "mse_1", "mse_10", "mse_30"):
         assert all(isinstance(m[name], float) for m in report["models"].values())
     assert all(Path(p).exists() for p in report["figures"])
     # A second run reuses the cached dataset and the checkpoints.
-    rerun = subprocess.run(
-        [sys.executable, str(script), *args.split(), "--reuse-checkpoints"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    again = json.loads(rerun.stdout.strip().splitlines()[-1])
+    bench.main([*args.split(), "--reuse-checkpoints", "--no-plots"])
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert again["models"]["transformer"]["mse_10"] == report["models"]["transformer"]["mse_10"]
     assert again["models"]["transformer"]["train_seconds"] == 0.0
 
