@@ -21,8 +21,8 @@ them.
 ``layouts`` sets the two cache layouts of ``imagine`` against each other in the same run, for
 each model, ``--layout-envs`` env counts and ``--layout-horizons`` horizons at the planner's N:
 the shared real history (its keys and values computed once per env and attended by all N
-candidates, the default) against a copy of it in every candidate's cache
-(``shared_history = False``). The two alternate call by call, so drift of a busy machine hits
+candidates, ``shared_history = True``) against a copy of it in every candidate's cache (the
+default). The two alternate call by call, so drift of a busy machine hits
 both alike. Each entry has both medians (``ms_shared``, ``ms_per_candidate``), their
 ``speedup``, the call's ``gflop`` (the same arithmetic in both layouts) and each layout's
 achieved GFLOP/s as a fraction of ``peak_matmul_gflops``: a (2048, 2048) fp32 matmul on the
@@ -240,7 +240,7 @@ def compare_layouts(
                     sync()
                     if i > 0:  # the first call of each allocates and folds
                         times[shared].append((time.perf_counter() - t0) * 1e3)
-            model.shared_history = True
+            model.shared_history = False  # the default again
             gflop = envs * model_flops(cfg, n, h, real) / 1e9
             ms = {shared: statistics.median(t) for shared, t in times.items()}
             out[f"{envs}x{h}"] = {

@@ -638,6 +638,25 @@ def render_plan_latency(rs: Mapping[str, Json], page: Page) -> list[str]:
                   f"ms per env-step, {n} envs", f"ratio, {n} envs", "ms/step, generic decode",
                   "matmul GFLOP/s, same run"]  # fmt: skip
         lines += table(header, rows)
+    layouts = (main or {}).get("layouts")
+    if layouts:
+        peak = main["peak_matmul_gflops"]
+        lines += [
+            "The real history shared by all candidates against a copy per candidate "
+            f"(`model.shared_history`), `imagine` alone, alternating in one run; the fraction "
+            f"is of the same run's 2048² fp32 matmul, {peak:.1f} GFLOP/s:",
+            "",
+        ]
+        rows = [
+            [name, v["envs"], v["horizon"], v["num_samples"], f1(v["ms_shared"]),
+             f1(v["ms_per_candidate"]), f2(v["speedup"]), f2(v["peak_fraction_shared"]),
+             f2(v["peak_fraction_per_candidate"])]
+            for name, per in layouts.items() for v in per.values()
+        ]  # fmt: skip
+        header = ["model", "envs", "H", "N", "ms shared", "ms per candidate",
+                  "per candidate ÷ shared", "peak fraction, shared",
+                  "peak fraction, per candidate"]  # fmt: skip
+        lines += table(header, rows)
     sweep = rs.get("plan_latency_sweep.json")
     if sweep:
         envs = list(next(iter(sweep["models"].values()))["sweep_ms_per_env_step"])
@@ -657,6 +676,39 @@ def render_plan_latency(rs: Mapping[str, Json], page: Page) -> list[str]:
                   "compiled in the same run:", ""]  # fmt: skip
         lines += table(["model", "compile s", "ms/step eager", "ms/step compiled"], rows)
     return lines + three_runs_note()
+
+
+def render_ensemble_cost(rs: Mapping[str, Json], page: Page) -> list[str]:
+    lines: list[str] = []
+    for rel, d in rs.items():
+        a = flat_args(d["provenance"]["config"]["args"])
+        e, m = d["members"], d["models"]
+        lines += [
+            f"`{rel}`: {d['kind']} members of {a['layers']}×{a['hidden']}, "
+            f"{a['batch_size']} windows of {a['window']} steps per training step, "
+            f"{a['threads']} thread(s); each model in its own process:",
+            "",
+        ]
+        rows = [
+            [name, f"{v['params']:,}", f"{v['s_per_step'] * 1e3:.1f}",
+             f2(d["ratios_to_member"][name]), f"{v['peak_rss_over_baseline_mib']:.0f}"]
+            for name, v in m.items()
+        ]  # fmt: skip
+        header = [
+            "model",
+            "params",
+            "ms per step",
+            "÷ one member",
+            "peak memory over baseline, MiB",
+        ]
+        lines += table(header, rows)
+        lines.append(
+            f"- {e} members vectorized: {f2(d['ratios_to_member'][f'ensemble_{e}'])}× one member, "
+            f"against {f2(d['ratios_to_member'][f'sequential_{e}'])}× one after another "
+            f"(target ≤ 1.5×: {'met' if d['meets_target'] else 'not met'})."
+        )
+        lines.append("")
+    return lines
 
 
 def three_runs_note() -> list[str]:
@@ -1163,6 +1215,18 @@ SECTIONS: tuple[Section, ...] = (
          "python benchmarks/plan_latency.py --sweep 1,2,5,10,25,50 --figure benchmarks/results/figures/plan_cost.png",
          "python benchmarks/plan_latency.py --compile --models 2x64"),
         "Weights are random: the time does not depend on them.",
+    ),
+    Section(
+        "results", "Ensemble training cost", ("ensemble_cost/*.json",),
+        ("benchmarks/ensemble_cost.py", "tdm_mbrl/baselines.py", "tdm_mbrl/loss.py",
+         "tdm_mbrl/train.py"),
+        render_ensemble_cost,
+        ("python benchmarks/ensemble_cost.py",
+         "python benchmarks/ensemble_cost.py --batch-size 32 --window 1 --results benchmarks/results/ensemble_cost/pendulum_batch32.json"),
+        "One training step (loss, backward, clipping, AdamW) on a fixed batch of random data: "
+        "one member, the vectorized ensemble of 1 and of E, and E standalone members stepped "
+        "one after another (the layout before vectorizing). Batch 32 is mbrl-lib's "
+        "HalfCheetah PETS batch.",
     ),
     Section(
         "results", "Learning inside the model: Pendulum", ("mbpo/pendulum.json",),

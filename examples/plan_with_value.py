@@ -63,7 +63,7 @@ from tdm_mbrl.envs.real import rollout
 from tdm_mbrl.envs.tasks import Task
 from tdm_mbrl.evaluate import mean_ci95
 from tdm_mbrl.plots import plot_learning_curve
-from tdm_mbrl.provenance import provenance
+from tdm_mbrl.provenance import config_tree, provenance
 from tdm_mbrl.seeds import parse_seeds, train_seed_start
 
 CURVES = ("planner", "actor")
@@ -251,8 +251,18 @@ def main(args: Args) -> dict:
     eval_seeds, seeds = parse_seeds(args.eval_seeds), parse_seeds(args.seeds)
     t0 = time.perf_counter()
     prov = provenance(args, quick=args.quick)  # the machine's speed, measured once
+    # A seed's result is reused when it was made with these settings (any --seeds): seeds
+    # can run as separate one-thread processes, then one call over all of them draws the curve.
+    key = config_tree(dataclasses.replace(args, seeds="", threads=0, out_dir=""))
     runs = []
     for s in seeds:
+        path = out / "results" / f"seed{s}.json"
+        if path.exists():
+            done = json.loads(path.read_text())
+            if done.get("key") == json_safe(key):
+                print(f"seed {s}: from {path}", flush=True)
+                runs.append(done)
+                continue
         t_seed = time.perf_counter()
         run = train_seed(args, task, s, eval_seeds)
         run |= {
@@ -261,8 +271,9 @@ def main(args: Args) -> dict:
             "train_reset_seeds": f"from {train_seed_start(s)} on",
             "wall_s": time.perf_counter() - t_seed,
             "provenance": prov,
+            "key": key,
         }
-        write_json(out / "results" / f"seed{s}.json", run)
+        write_json(path, run)
         runs.append(run)
     # Evaluation points are the same for every seed: episodes have fixed lengths here unless
     # an env terminates, so points are matched by index.

@@ -365,9 +365,10 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
     fold_decode: bool = True
     #: Share each env's real history among its candidates: its keys and values are computed
     #: once per env and attended by all N candidates; a candidate's cache holds only its
-    #: imagined tokens. False copies the history into every candidate's cache (the earlier
-    #: layout, kept to time against); both give the same values.
-    shared_history: bool = True
+    #: imagined tokens. False (the default) copies the history into every candidate's cache;
+    #: both give the same values. Off by default because on CPU the shared layout's extra
+    #: small ops cost more than the copy saves (``benchmarks/plan_latency.py`` times both).
+    shared_history: bool = False
 
     def __init__(self, config: WorldModelConfig, normalizer: Normalizer | None = None) -> None:
         super().__init__()

@@ -43,6 +43,7 @@ def test_shared_history_on_cuda_equals_per_candidate_and_cpu(layout):
     actions = torch.randn(4, 64, 20, 1, generator=g)
     inputs = [x.cuda() for x in (obs, act, actions, mask)]
     gpu = model("cuda", layout)
+    gpu.shared_history = True
     shared = gpu.imagine(*inputs)
     gpu.shared_history = False
     per_candidate = gpu.imagine(*inputs)

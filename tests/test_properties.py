@@ -497,18 +497,19 @@ def reencode_any(model, obs, act, actions, mask) -> torch.Tensor:
 
 #: Examples of the default run; ``pytest -m slow`` runs the same property over many more.
 IMAGINE_EXAMPLES = 60
-#: Folded decode, per-block KV decode (each on the shared history, the default, and with a
-#: copy of the history in every candidate's cache), and the library's re-encoding.
+#: Folded decode, per-block KV decode (each on the shared history and with a copy of the
+#: history in every candidate's cache, the default), and the library's re-encoding.
 PATHS = ("fast", "fast/per-candidate", "generic", "generic/per-candidate", "reference")
 
 
 def imagine_on(model, path: str, *inputs) -> torch.Tensor:
+    before = model.fold_decode, model.shared_history
     model.fold_decode = path.startswith("fast")  # the folded decode serves "step" only
     model.shared_history = not path.endswith("/per-candidate")
     try:
         return model.imagine(*inputs, reference=path == "reference")
     finally:
-        model.fold_decode = model.shared_history = True
+        model.fold_decode, model.shared_history = before
 
 
 def head_outputs(model, obs, actions, preds) -> list[torch.Tensor]:

@@ -168,6 +168,7 @@ def test_shared_history_is_encoded_once_per_env_and_attended_by_every_candidate(
     layout, monkeypatch
 ):
     model = trained_like_model(layout, "rope")
+    model.shared_history = True
     b, n, t, h = 2, 5, 4, 3
     g = torch.Generator().manual_seed(11)
     obs, act = torch.randn(b, t, 3, generator=g), torch.randn(b, t - 1, 2, generator=g)
