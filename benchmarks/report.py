@@ -808,6 +808,52 @@ def render_mbpo(rs: Mapping[str, Json], page: Page) -> list[str]:
     return lines
 
 
+def ci95(values: Sequence[float]) -> tuple[float, float | None]:
+    """Mean and 95 % half-width over runs, with the library's Student's t quantiles
+    (``tdm_mbrl.evaluate._T975``, read from its source: this script imports no torch)."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, None
+    t = source_constants("tdm_mbrl/evaluate.py")["_T975"]
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    return mean, (t[n - 2] if n - 1 <= len(t) else 1.96) * sd / math.sqrt(n)
+
+
+def render_plan_with_value(rs: Mapping[str, Json], page: Page) -> list[str]:
+    runs = sorted(rs.values(), key=lambda r: r["seed"])
+    seeds = [r["seed"] for r in runs]
+    points = min(len(r["curve"]) for r in runs)
+    steps = [runs[0]["curve"][i]["steps"] for i in range(points)]
+    rows = []
+    for name, label in (("planner", "MPPI + value + prior"), ("actor", "SAC actor alone")):
+        per = [[r["curve"][i][name]["mean"] for r in runs] for i in range(points)]
+        rows.append([label, *(pm(*ci95(v), f1) for v in per)])
+        rows.append([f"{label}, seeds {' / '.join(map(str, seeds))}",
+                     *(" / ".join(f"{x:.0f}" for x in v) for v in per)])  # fmt: skip
+    st = runs[0]["planner_settings"]
+    lines = [
+        f"Mean return over eval seeds {runs[0]['eval_seeds']} (never used in training), mean ± "
+        f"95 % CI over training seeds {seed_ranges(seeds)}; the planner: MPPI, H={st['horizon']}, "
+        f"N={st['num_samples']}, gamma {st.get('gamma', 1.0)}, {st.get('prior_samples', 0)} prior "
+        "candidates:",
+        "",
+        *table(["real env steps", *(str(x) for x in steps)], rows),
+    ]
+    last = [r["curve"][points - 1]["planner"]["mean"] for r in runs]
+    mean, half = ci95(last)
+    lines.append(
+        f"- At {steps[-1]} real steps the planner scores {pm(mean, half, f1)} "
+        f"({'at or above' if mean >= -150 else 'below'} the issue's −150)."
+    )
+    walls = [r["wall_s"] for r in runs]
+    lines += [f"- One training seed took {min(walls):.0f}–{max(walls):.0f} s (1 thread each).", ""]
+    curve = f"{RESULTS}/{Path(next(iter(rs))).parent.parent}/learning_curve.png"
+    if (ROOT / curve).exists():
+        lines += [page.figure(curve, "planner and actor learning curves", True), ""]
+    return lines
+
+
 def render_pets_loop(rs: Mapping[str, Json], page: Page) -> list[str]:
     d = next(iter(rs.values()))
     s, ratios, p = (
@@ -1227,6 +1273,18 @@ SECTIONS: tuple[Section, ...] = (
         "one member, the vectorized ensemble of 1 and of E, and E standalone members stepped "
         "one after another (the layout before vectorizing). Batch 32 is mbrl-lib's "
         "HalfCheetah PETS batch.",
+    ),
+    Section(
+        "results", "Planning with a learned value: Pendulum",
+        ("plan_with_value_pendulum/results/seed*.json",),
+        ("examples/plan_with_value.py", "controllers/", *MODEL, "envs/model_based.py"),
+        render_plan_with_value,
+        ("python examples/plan_with_value.py --env Pendulum-v1 --seeds 0 --real-steps 3000 "
+         "--eval-every 1000 --eval-seeds 0-49 --threads 1 "
+         "--out-dir benchmarks/results/plan_with_value_pendulum    # and --seeds 1, 2",),
+        "MPPI acting through the transformer with SAC's critics as the terminal value and the "
+        "actor's sequences among its candidates, while the SAC agent learns from its episodes "
+        "and imagined branches; both are evaluated from held-out reset seeds. Untuned defaults.",
     ),
     Section(
         "results", "Learning inside the model: Pendulum", ("mbpo/pendulum.json",),
