@@ -404,6 +404,7 @@ def _kill_collect(
 
 
 @linux_only
+@pytest.mark.slow  # with its 30-kill version; the default run kills training, saves, workers
 def test_killed_collect_resumes_identically_and_leaves_no_orphan(driver, tmp_path):
     n = _kill_collect(driver, tmp_path, points=5, seed=20240601, real=False)
     assert n["orphans"] == 0 and n["identical"] == n["tried"] == 5

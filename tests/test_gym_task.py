@@ -87,6 +87,7 @@ def test_terminating_episodes_are_stored_whole():
         assert ep[m].unique().numel() == 1  # a window never crosses an episode
 
 
+@pytest.mark.slow  # the CLI end to end is in the default run on Pendulum-v1 (test_examples)
 def test_cli_end_to_end_on_an_env_without_a_task(tmp_path, capsys):
     data, out = tmp_path / "data", tmp_path / "model"
     assert cli(["collect", "--env", "InvertedPendulum-v5", "--num-trajectories", "80",

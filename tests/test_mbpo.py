@@ -137,8 +137,10 @@ def test_mbpo_builds_the_world_model_configs_it_always_built(load_script):
     assert (model.obs_dim, model.reward, model.termination) == (hopper.obs_dim, True, True)
 
 
-# One training seed in the default run; the two-seed interval under -m slow.
-@pytest.mark.parametrize("seeds", ["0", pytest.param("0-1", marks=pytest.mark.slow)])
+# Under -m slow: the example end to end takes seconds of SACLoss overhead per seed; its
+# pieces (make_sac, SACAgent, branch_rollouts, EpisodeAssembler) are tested above.
+@pytest.mark.slow
+@pytest.mark.parametrize("seeds", ["0", "0-1"])
 def test_mbpo_example_quick(tmp_path, capsys, load_script, seeds):
     example = load_script("examples", "mbpo")
     out = tmp_path / "mbpo"
