@@ -36,6 +36,13 @@ device, measured in the same run (on a CPU, the fingerprint of :mod:`tdm_mbrl.pr
 The planner's settings are MPPISettings, nested (``--planner.num-samples``, ``--planner.horizon``);
 the two models are :data:`MODELS`.
 
+``ms_per_env_step_batched_by_horizon`` times the batched step at the ``--horizons`` too, with
+the same N (a short plan ended by a terminal value against the example's H=20). ``profile``
+runs ``torch.profiler`` over ``imagine`` at ``--num-envs`` envs and each layout horizon, for
+the ``--profile`` models: each op group's share of the time (the linear layers' GEMMs, the
+attention's batched matmuls over each candidate's cache, softmax, GELU, layer norm, cache
+writes and zeroing) and the GEMM groups' own GFLOP/s against the peak.
+
 Last stdout line: JSON ``{"threads", "device", "settings", "models": {name: {...}},
 "peak_matmul_gflops", "layouts": {name: {"<envs>x<H>": {...}}}, "provenance"}``.
 """
@@ -96,6 +103,10 @@ class Args:
     """seed of the random weights and of the closed loop's reset"""
     planner: MPPISettings = field(default_factory=lambda: MPPISettings(noise_sigma=2.0))
     """the planner (examples/mppi_pendulum.py's: N=200 candidates, H=20 steps)"""
+    horizons: str = "5"
+    """further horizons of the batched step, beside planner.horizon: ms per env-step at each, same N"""
+    profile: str = "2x64"
+    """models whose ``imagine`` at --num-envs envs and each --layout-horizons horizon is profiled ('': none)"""
     quick: bool = False
     """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
 
@@ -186,6 +197,15 @@ def measure(name: str, args: Args, device: torch.device) -> dict[str, Any]:
         out["ms_per_call_batched"] = batched
         out["ms_per_env_step_batched"] = batched / args.num_envs
         out["ratio_batched"] = gflop / (batched / args.num_envs / 1e3) / mm
+        # The same N at other horizons: what a short plan (a terminal value's) saves.
+        by_h = {h: batched / args.num_envs}
+        for other in (int(x) for x in args.horizons.split(",") if x.strip()):
+            if other == h:
+                continue
+            short = MPPI(env, **(dataclasses.asdict(args.planner) | {"horizon": other}))
+            by_h[other] = statistics.median(step_times(short, args.num_envs, steps, args.seed))
+            by_h[other] /= args.num_envs
+        out["ms_per_env_step_batched_by_horizon"] = by_h
     if args.sweep:
         steps = max(3, args.steps // 4)
         out["sweep_ms_per_env_step"] = {
@@ -259,11 +279,80 @@ def compare_layouts(
     return out
 
 
+#: Profiler categories of ``imagine``'s ops: the linear layers' GEMMs, the attention's batched
+#: matmuls over each candidate's cache, and the elementwise and memory ops around them.
+OP_GROUPS = {
+    "linear (addmm, baddbmm, mm)": ("aten::addmm", "aten::baddbmm", "aten::mm"),
+    "attention matmuls (bmm)": ("aten::bmm",),
+    "softmax": ("aten::_softmax",),
+    "gelu": ("aten::gelu",),
+    "layer_norm": ("aten::native_layer_norm",),
+    "cache writes and copies (copy_, cat)": ("aten::copy_", "aten::cat", "aten::index_put_"),
+    "cache zeroing (fill_, zero_)": ("aten::fill_", "aten::zero_"),
+}
+
+
+def profile_imagine(
+    name: str, args: Args, device: torch.device, peak: float
+) -> dict[str, dict[str, Any]]:
+    """Where ``imagine``'s time goes at ``--num-envs`` envs, per horizon: each op group's share
+    of the profiled self time and, for the matmul groups, their own GFLOP/s (the profiler's
+    FLOP counts over their self time) against ``peak``."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cfg, n, real, b = MODELS[name], args.planner.num_samples, args.real_context, args.num_envs
+    torch.manual_seed(args.seed)
+    model = TransformerWorldModel(cfg).to(device).eval()
+    out: dict[str, dict[str, Any]] = {}
+    for h in (int(x) for x in args.layout_horizons.split(",")):
+        g = torch.Generator().manual_seed(args.seed)
+        obs = torch.randn(b, real, cfg.obs_dim, generator=g).to(device)
+        act = torch.randn(b, real - 1, cfg.action_dim, generator=g).to(device)
+        actions = torch.randn(b, n, h, cfg.action_dim, generator=g).to(device)
+        calls = max(1, args.steps // 4)
+        with torch.no_grad():
+            model.imagine(obs, act, actions)  # allocates and folds, untimed
+            activities = [ProfilerActivity.CPU] + (
+                [ProfilerActivity.CUDA] if device.type == "cuda" else []
+            )
+            with profile(activities=activities, with_flops=True) as prof:
+                for _ in range(calls):
+                    model.imagine(obs, act, actions)
+        events = prof.key_averages()
+        total = sum(
+            e.self_device_time_total if device.type == "cuda" else e.self_cpu_time_total
+            for e in events
+        )
+        groups: dict[str, Any] = {}
+        for group, ops in OP_GROUPS.items():
+            sel = [e for e in events if e.key in ops]
+            us = sum(
+                e.self_device_time_total if device.type == "cuda" else e.self_cpu_time_total
+                for e in sel
+            )
+            flop = sum(e.flops or 0 for e in sel)
+            groups[group] = {"share": us / total if total else 0.0}
+            if flop:
+                groups[group]["gflops"] = flop / (us / 1e6) / 1e9 if us else 0.0
+                groups[group]["peak_fraction"] = groups[group]["gflops"] / peak
+        groups["other"] = {"share": 1.0 - sum(v["share"] for v in groups.values())}
+        out[f"{b}x{h}"] = {
+            "envs": b,
+            "horizon": h,
+            "num_samples": n,
+            "calls": calls,
+            "ms_per_call_profiled": total / calls / 1e3,
+            "groups": groups,
+        }
+    return out
+
+
 def main(args: Args) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     names = [n.strip() for n in args.models.split(",") if n.strip()]
-    unknown = sorted(set(names) - set(MODELS))
+    profiled = [n.strip() for n in args.profile.split(",") if n.strip()]
+    unknown = sorted((set(names) | set(profiled)) - set(MODELS))
     if unknown:
         raise ValueError(f"unknown models {unknown}; known: {', '.join(MODELS)}")
     result: dict[str, Any] = {
@@ -282,6 +371,12 @@ def main(args: Args) -> dict[str, Any]:
         for name in names:
             result["layouts"][name] = compare_layouts(name, args, device, peak)
             print(name, "layouts", json.dumps(result["layouts"][name]), flush=True)
+    if profiled and args.num_envs > 0 and args.layout_horizons:
+        peak = result.get("peak_matmul_gflops") or peak_matmul_gflops(device, args.quick)
+        result["profile"] = {}
+        for name in profiled:
+            result["profile"][name] = profile_imagine(name, args, device, peak)
+            print(name, "profile", json.dumps(result["profile"][name]), flush=True)
     result["provenance"] = provenance({"args": args}, device, quick=args.quick)
     if args.sweep and args.figure:
         models = result["models"]

@@ -82,7 +82,7 @@ def test_plan_latency_reports_the_flop_ratio(load_script):
     bench = load_script("benchmarks", "plan_latency")
     planner = MPPISettings(horizon=5, num_samples=8, noise_sigma=2.0)
     args = bench.Args(models="2x64", steps=2, num_envs=2, planner=planner, layout_envs="1,2",
-                      layout_horizons="3", quick=True)  # fmt: skip
+                      layout_horizons="3", horizons="2", quick=True)  # fmt: skip
     report = bench.main(args)
     one = report["models"]["2x64"]
     # Shared against per-candidate history, timed in the same run at each env count.
@@ -94,6 +94,12 @@ def test_plan_latency_reports_the_flop_ratio(load_script):
     assert 2 * 98304 * 8 * 5 < one["gflop_per_step"] * 1e9 < 2 * 100611 * 8 * 5 * 1.5
     assert one["achieved_flops"] > 0 and 0 < one["ratio"] < 1
     assert one["ms_per_env_step_batched"] > 0 and one["ms_per_step_generic"] > 0
+    # The same N at a shorter horizon, and where imagine's time goes at each layout horizon.
+    assert set(one["ms_per_env_step_batched_by_horizon"]) == {2, 5}
+    groups = report["profile"]["2x64"]["2x3"]["groups"]
+    assert abs(sum(g["share"] for g in groups.values()) - 1) < 1e-6
+    assert groups["linear (addmm, baddbmm, mm)"]["share"] > 0
+    assert groups["linear (addmm, baddbmm, mm)"]["gflops"] > 0
 
 
 def test_imagine_and_train_benchmarks_run_at_tiny_sizes(load_script):
