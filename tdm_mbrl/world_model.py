@@ -118,11 +118,17 @@ def apply_rotary(x: Tensor, rope: tuple[Tensor, Tensor]) -> Tensor:
 
 
 Rope = tuple[Tensor, Tensor] | None
+KV = tuple[Tensor, Tensor]  # one layer's keys and values (B, h, S, hd)
+
+
+def _rope_slice(rope: Rope, start: int, stop: int) -> Rope:
+    """The rotary angles of tokens ``start .. stop - 1`` out of those precomputed for all."""
+    return None if rope is None else (rope[0][:, start:stop], rope[1][:, start:stop])
 
 
 def _step_rope(rope: Rope, k: int) -> Rope:
     """The rotary angles of imagined step k out of those precomputed for all steps."""
-    return None if rope is None else (rope[0][:, k : k + 1], rope[1][:, k : k + 1])
+    return _rope_slice(rope, k, k + 1)
 
 
 def _imagined_positions(last_pos: Tensor, h: int) -> Tensor:
@@ -136,13 +142,18 @@ def _additive_mask(visible: Tensor, dtype: torch.dtype) -> Tensor:
     return zeros.masked_fill(~visible, float("-inf"))
 
 
-def _causal_bias(tok_mask: Tensor, dtype: torch.dtype) -> Tensor:
-    """Additive mask ``(B, 1, S, S)`` of causal attention over tokens ``tok_mask`` ``(B, S)``
+def _causal_mask(tok_mask: Tensor) -> Tensor:
+    """Boolean mask ``(B, 1, S, S)`` of causal attention over tokens ``tok_mask`` ``(B, S)``
     (True: real): query j sees the real tokens <= j, and itself, so no row is all masked."""
     s, dev = tok_mask.shape[1], tok_mask.device
     causal = torch.ones(s, s, dtype=torch.bool, device=dev).tril()
     eye = torch.eye(s, dtype=torch.bool, device=dev)  # a padded query sees itself
-    return _additive_mask(causal & (tok_mask[:, None, None, :] | eye), dtype)
+    return causal & (tok_mask[:, None, None, :] | eye)
+
+
+def _causal_bias(tok_mask: Tensor, dtype: torch.dtype) -> Tensor:
+    """:func:`_causal_mask` as an additive mask, 0 where visible and -inf elsewhere."""
+    return _additive_mask(_causal_mask(tok_mask), dtype)
 
 
 @dataclass
@@ -212,11 +223,22 @@ class CausalSelfAttention(nn.Module):
         return self.resid_dropout(self.c_proj(y))
 
     def forward(self, x: Tensor, rope: Rope, attn_mask: Tensor) -> Tensor:
-        q, k, v = self._qkv(x, rope)
+        return self.attend(x, rope, attn_mask)[0]
+
+    def attend(
+        self, x: Tensor, rope: Rope, attn_mask: Tensor, past: KV | None = None
+    ) -> tuple[Tensor, KV]:
+        """Attention of new tokens ``x`` ``(B, T, D)`` over the ``P`` tokens before them
+        (``past``, their keys and values ``(B, h, P, hd)``) and themselves, under the boolean
+        ``attn_mask`` ``(B, 1, T, P + T)``; also the keys and values of all ``P + T`` tokens.
+        The cache grows by concatenation, not by an in-place write, so autograd follows it."""
+        q, k, v = self._qkv(x, rope)  # (B, h, T, hd)
+        if past is not None:
+            k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)  # (B, h, P+T, hd)
         y = F.scaled_dot_product_attention(
             q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
         )
-        return self._out(y)
+        return self._out(y), (k, v)
 
     def decode(
         self,
@@ -279,8 +301,15 @@ class Block(nn.Module):
         self.mlp = MLP(config)
 
     def forward(self, x: Tensor, rope: Rope, attn_mask: Tensor) -> Tensor:
-        x = x + self.attn(self.ln_1(x), rope, attn_mask)
-        return x + self.mlp(self.ln_2(x))
+        return self.attend(x, rope, attn_mask)[0]
+
+    def attend(
+        self, x: Tensor, rope: Rope, attn_mask: Tensor, past: KV | None = None
+    ) -> tuple[Tensor, KV]:
+        """The block on new tokens after ``past`` ones (see :meth:`CausalSelfAttention.attend`)."""
+        y, kv = self.attn.attend(self.ln_1(x), rope, attn_mask, past)
+        x = x + y
+        return x + self.mlp(self.ln_2(x)), kv
 
     def decode(
         self,
@@ -436,6 +465,11 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
     def _rope(self, tok_pos: Tensor) -> Rope:
         return self.rotary(tok_pos) if self.rotary is not None else None
 
+    def _tok_mask(self, mask: Tensor) -> Tensor:
+        """Real tokens ``(B, S)`` from real steps ``(B, T)``."""
+        tps = self.config.tokens_per_step
+        return mask if tps == 1 else mask.repeat_interleave(tps, dim=1)
+
     @staticmethod
     def _step_positions(mask: Tensor) -> Tensor:
         return (mask.long().cumsum(-1) - 1).clamp_min(0)  # (B, T)
@@ -462,14 +496,8 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             mask = torch.ones(b, t, dtype=torch.bool, device=obs.device)
         step_pos = self._step_positions(mask)
         x = self.drop(self._tokens(obs, action, step_pos))  # (B, S, D)
-        tok_mask = mask if self.config.layout == "step" else mask.repeat_interleave(2, dim=1)
-        s = x.shape[1]
-        causal = torch.ones(s, s, dtype=torch.bool, device=obs.device).tril()
         # Padded keys are hidden; a padded query still sees itself so no row is all-masked.
-        attn_mask = causal & (
-            tok_mask[:, None, :] | torch.eye(s, dtype=torch.bool, device=obs.device)
-        )
-        attn_mask = attn_mask[:, None]  # (B, 1, S, S)
+        attn_mask = _causal_mask(self._tok_mask(mask))  # (B, 1, S, S)
         rope = self._rope(self._token_pos(step_pos))
         for block in self.blocks:
             x = block(x, rope, attn_mask)
@@ -493,6 +521,86 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         nxt = self.predict_next(flat(obs), flat(action), None if mask is None else flat(mask))
         tensordict.set(self.out_keys[0], nxt.reshape(obs.shape))
         return tensordict
+
+    # ------------------------------------------------------------------ open loop, with gradients
+    def open_loop(
+        self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor | None = None
+    ) -> Tensor:
+        """Open-loop rollout with autograd: the true ``actions`` fed in turn, each predicted
+        state fed back as the next input, on a KV cache (the k-step loss's rollout).
+
+        The real prefix is encoded once; each rolled step then decodes its one token (two,
+        interleaved: the predicted x and the true u) against the keys and values of the
+        tokens before it, which grow by concatenation so that gradients reach every one of
+        them. It equals re-encoding the growing sequence with :meth:`predict_next` at every
+        step (to float rounding). In training mode with dropout each token draws its dropout
+        once here, where re-encoding draws it anew at every step: both are dropout, but the
+        two draws differ, so their values do.
+
+        Args:
+            obs: ``(B, T, O)`` real observations x_0..x_{T-1}.
+            action: ``(B, T-1, A)`` the real actions between them.
+            actions: ``(B, H, A)`` the true actions u_{T-1}..u_{T+H-2}.
+            mask: ``(B, T)`` or ``(B, T+H-1)`` bool, True for real steps of the sequence
+                x_0..x_{T+H-2} (left padding); the rolled steps are real unless it says.
+        Returns:
+            the predicted x_T..x_{T+H-1}, ``(B, H, O)``. The sequence the last of them reads,
+            ``T + H - 1`` steps, must fit in ``context_length`` (no sliding window).
+        """
+        self.check_inputs(obs, actions)
+        b, t, _ = obs.shape
+        h = actions.shape[1]
+        w = t + h - 1  # steps of the longest sequence read
+        if action.shape != (b, t - 1, self.action_dim) or actions.shape[0] != b or h < 1:
+            raise ValueError(
+                f"expected obs (B, T, O), action (B, T-1, A), actions (B, H, A) with H >= 1; got "
+                f"{tuple(obs.shape)}, {tuple(action.shape)} and {tuple(actions.shape)}"
+            )
+        if w > self.context_length:
+            raise ValueError(
+                f"{t} real steps and {h} rolled steps read {w} steps, more than "
+                f"context_length={self.context_length}"
+            )
+        if mask is None:
+            mask = torch.ones(b, t, dtype=torch.bool, device=obs.device)
+        if mask.shape[1] == t:
+            mask = torch.cat([mask, mask.new_ones(b, w - t)], dim=1)  # (B, W)
+        tps = self.config.tokens_per_step
+        # Positions, rotary angles and attention mask of the whole sequence, sliced per step:
+        # a prefix of re-encoding's, which is why the cache equals it.
+        step_pos = self._step_positions(mask)  # (B, W)
+        rope = self._rope(self._token_pos(step_pos))  # (B, W * tps, 1, 1, hd/2) each, or None
+        attn_mask = _causal_mask(self._tok_mask(mask))  # (B, 1, S, S), S = W * tps
+        # The real prefix x_0..x_{T-1} with u_0..u_{T-1}, in one pass; its last token reads x_T.
+        p = t * tps
+        x = self.drop(self._tokens(obs, torch.cat([action, actions[:, :1]], 1), step_pos[:, :t]))
+        x, kv = self._attend(x, _rope_slice(rope, 0, p), attn_mask[:, :, :p, :p])  # (B, P, D)
+        cur = obs[:, -1]  # (B, O)
+        preds = []
+        for k in range(h):
+            if k:  # step i = T-1+k: the predicted x_i and the true u_i
+                i, s0 = t - 1 + k, (t - 1 + k) * tps
+                tok = self._tokens(cur[:, None], actions[:, k : k + 1], step_pos[:, i : i + 1])
+                x, kv = self._attend(
+                    self.drop(tok),  # (B, tps, D)
+                    _rope_slice(rope, s0, s0 + tps),
+                    attn_mask[:, :, s0 : s0 + tps, : s0 + tps],
+                    kv,
+                )
+            cur = cur + self.normalizer.denorm_delta(self.head(self.ln_f(x[:, -1])))  # (B, O)
+            preds.append(cur)
+        return torch.stack(preds, dim=1)  # (B, H, O)
+
+    def _attend(
+        self, x: Tensor, rope: Rope, attn_mask: Tensor, past: list[KV] | None = None
+    ) -> tuple[Tensor, list[KV]]:
+        """Every block on new tokens ``x`` after the tokens whose keys and values are ``past``
+        (one pair per layer): the outputs and every layer's grown keys and values."""
+        kv = []
+        for i, block in enumerate(self.blocks):
+            x, layer_kv = block.attend(x, rope, attn_mask, None if past is None else past[i])
+            kv.append(layer_kv)
+        return x, kv
 
     # ------------------------------------------------------------------ imagination
     def _imagine(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:

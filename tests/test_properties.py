@@ -3,7 +3,8 @@
 1. The normalizer's fit, norm and denorm are consistent for any finite data.
 2. The batched task rewards and terminations equal Gymnasium's on arbitrary states.
 3. The planners only ever return actions within the task's bounds, and are reproducible.
-4. The KV-cached ``imagine`` rollout equals re-encoding the whole sequence at every step.
+4. The KV-cached ``imagine`` rollout equals re-encoding the whole sequence at every step, and
+   so does the differentiable KV-cached ``open_loop`` of the k-step loss.
 
 Every test runs a fixed, derandomized set of examples with no example database, so a CI run
 sees exactly what a local run sees; the example counts keep the file to a few seconds.
@@ -512,6 +513,20 @@ def imagine_on(model, path: str, *inputs) -> torch.Tensor:
         model.fold_decode, model.shared_history = before
 
 
+def open_loop_any(model, obs, act, actions, mask) -> torch.Tensor:
+    """:meth:`TransformerWorldModel.open_loop` (one history per row) for every candidate shape
+    :meth:`imagine` takes: each history repeated for its candidates."""
+    if actions.dim() == 4:  # (B, N, H, A)
+        b, n, h, a = actions.shape
+        rows = lambda x: x.repeat_interleave(n, dim=0)  # noqa: E731
+        pred = model.open_loop(rows(obs), rows(act), actions.reshape(b * n, h, a), rows(mask))
+        return pred.view(b, n, h, -1)
+    n = actions.shape[0]
+    if obs.shape[0] == 1:
+        obs, act, mask = obs.expand(n, -1, -1), act.expand(n, -1, -1), mask.expand(n, -1)
+    return model.open_loop(obs, act, actions, mask)
+
+
 def head_outputs(model, obs, actions, preds) -> list[torch.Tensor]:
     """The learned reward and termination of each imagined transition."""
     heads = getattr(model, "transition_heads", None)
@@ -531,7 +546,8 @@ def head_outputs(model, obs, actions, preds) -> list[torch.Tensor]:
 def test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims(case):
     """Across layouts x positions x invariant dims x real context x heads x shapes, the
     folded decode, the generic KV decode (each on the shared real history and on a copy of it
-    per candidate) and the library's re-encoding all equal the written-out re-encoding;
+    per candidate), the library's re-encoding and, where history and rollout fit the window,
+    the differentiable ``open_loop`` all equal the written-out re-encoding;
     shifting an invariant dim moves only that dim, by the shift."""
     cfg, invariant, t, h, n, shape, pad, seed = case
     g = torch.Generator().manual_seed(seed)
@@ -573,6 +589,9 @@ def test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims(case):
                 # The heads read x_{t+1} - x_t: its rounding at |x| + 10 is scaled up by
                 # 1 / delta_std, so the tolerance is looser; reading x itself would move them by O(1).
                 torch.testing.assert_close(after, before, atol=1e-3, rtol=1e-3)
+        if t + h - 1 <= cfg.context_length:  # the open loop never slides the window
+            pred = open_loop_any(model, obs, act, actions, mask)
+            torch.testing.assert_close(pred, truth, atol=1e-5, rtol=1e-5, msg="open_loop")
 
 
 @pytest.mark.slow
