@@ -2,10 +2,11 @@
 control each real env by planning through the learned transformer.
 
 Per system: collect random-action trajectories, split by trajectory; train the transformer
-(on Pendulum also with smooth L1, Fig. 5) and an ensemble of 5 MLPs on the same data and
-budget; score them, the constant and the zero-delta predictor open loop on held-out
-trajectories; redraw the paper's figures in ``<out>/<env>/figures``; then run MPC through the
-transformer on the real env against random actions (MPPI; CEM over relaxed one-hot actions on
+(on Pendulum also with smooth L1, Fig. 5), PETS's ensemble of 5 MLPs on the same data and
+budget and, on Acrobot, an ensemble of 5 transformers (each member trained as the transformer
+is); score them, the constant and the zero-delta predictor open loop on held-out trajectories;
+redraw the paper's figures in ``<out>/<env>/figures``; then run MPC through the transformer on
+the real env against random actions (MPPI; CEM over relaxed one-hot actions on
 Acrobot; on HalfCheetah after plan-collect-refit rounds). Models are reused from
 ``<out>/<env>/models`` when nothing that made them changed. Writes ``<out>/results.json``.
 
@@ -48,6 +49,7 @@ from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, mean_ci95, median_tr
 from tdm_mbrl.provenance import provenance
 from tdm_mbrl.seeds import parse_seeds, refit_round_seeds
 from tdm_mbrl.train import TrainConfig
+from tdm_mbrl.transformer_ensemble import TransformerEnsemble
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 #: The paper's own statistic: the median per-trajectory MSE read off its histograms (Fig. 4b:
@@ -88,6 +90,8 @@ class System:
     """planner episodes per refit round"""
     loss_comparison: bool = False
     """also train with smooth L1 (the paper's Fig. 5)"""
+    transformer_ensemble: int = 0
+    """members of the transformer ensemble (0: none); each member trains with train, its full steps, on its own bootstrap resample; it trains on --ensemble-seeds"""
 
 
 def _dims(env_id: str) -> dict[str, int]:
@@ -114,7 +118,7 @@ def acrobot() -> System:
         train=TrainConfig(steps=4000, batch_size=32, val_every=250),
         refit=TrainConfig(steps=1000, batch_size=32, val_every=250, warmup_steps=50, lr=3e-4),
         planner=CEMSettings(horizon=25, num_samples=100, iterations=2, num_elites=10),
-        real_context=1, seeds="0-9", height_weight=1.0,
+        real_context=1, seeds="0-9", height_weight=1.0, transformer_ensemble=5,
     )  # fmt: skip
 
 
@@ -147,7 +151,7 @@ class Args:
     train_seeds: str = "0-2"
     """training seeds (initial weights, windows, bootstrap draws) of every learned model, on the one dataset and split of --seed; tables give the mean and 95 % CI over them"""
     ensemble_seeds: str | None = None
-    """training seeds of the ensembles, a subset of --train-seeds (None: all of them); an ensemble costs its members' training, so on a small machine it may get fewer seeds"""
+    """training seeds of the ensembles (the MLP ones and the transformer ensemble), a subset of --train-seeds (None: all of them); an ensemble costs its members' training, so on a small machine it may get fewer seeds"""
     ensemble_members: int = 5
     """members of PETS's probabilistic ensemble (and of the deterministic one)"""
     mlp_hidden: int = 200
@@ -195,7 +199,8 @@ def _presets(change: Callable[[System], System]) -> Args:
 
 
 def tiny() -> Args:
-    """The smoke run: a few trajectories, steps and closed-loop steps on every system."""
+    """The smoke run: a few trajectories, steps and closed-loop steps on every system, and a
+    transformer ensemble of 2 members on every system (so that the smoke run covers it)."""
 
     def shrink(s: System) -> System:
         planner = dataclasses.replace(
@@ -206,6 +211,7 @@ def tiny() -> Args:
             s, num_trajectories=12, train=dataclasses.replace(s.train, steps=10, val_every=10),
             refit=dataclasses.replace(s.refit, steps=5, warmup_steps=5, val_every=10),
             planner=planner, seeds="0", max_steps=15, refit_rounds=min(s.refit_rounds, 1),
+            transformer_ensemble=2,
         )  # fmt: skip
 
     return dataclasses.replace(_presets(shrink), quick=True)
@@ -299,6 +305,8 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             runs["pets_ensemble"] = c["pets"]
             if args.deterministic_ensemble:
                 runs["mlp_ensemble"] = c["mlp"]
+            if s.transformer_ensemble:  # every member on the transformer's own schedule
+                runs["transformer_ensemble"] = c["train"]
         # The first seed's models draw the figures and plan in the closed loop.
         need_models = i == 0 and (args.plots or args.closed_loop)
         models, histories, checkpoints, results = {}, {}, {}, {}
@@ -314,6 +322,10 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             elif name == "mlp_ensemble":
                 model = MLPEnsemble(**ens, **dims)
                 extra = {"fit": MLPEnsemble.fit, "method": "bootstrap_ensemble"}
+            elif name == "transformer_ensemble":
+                # Member i initializes from seed train_seed * E + i.
+                model = TransformerEnsemble(wm_cfg, members=s.transformer_ensemble, seed=train_seed)
+                extra = {"fit": TransformerEnsemble.fit, "method": "transformer_ensemble"}
             else:
                 model = TransformerWorldModel(wm_cfg)
             key = json_safe(
@@ -336,7 +348,8 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             models[name], history = model.eval(), info["history"]
             checkpoints[name] = {"path": info["path"], "reused": info["reused"]}
             # A vectorized ensemble trains as one model with one history (an ensemble cached
-            # before that kept one per member: the first member's stands for it).
+            # before that kept one per member: the first member's stands for it). The
+            # transformer ensemble's history holds its members' mean curves.
             histories[name] = history[0] if isinstance(history, list) and history else history
             if done is not None:
                 results[name] = done["result"]
@@ -389,6 +402,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             "train": dataclasses.asdict(s.train) | {"seed": "the training seed"},
             "precision": "bf16 autocast" if s.train.bf16 else "fp32",
             "ensembles": c["ens"] | {"batch_size": c["pets"].batch_size},
+            "transformer_ensemble": s.transformer_ensemble,
             "num_starts": args.num_starts,
         },
     }

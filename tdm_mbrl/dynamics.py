@@ -27,7 +27,11 @@ _REQUIRED_KEYS = ("kind", "config", "state_dict")
 # Every DynamicsModel subclass by class name, filled by __init_subclass__, so that
 # DynamicsModel.load can rebuild any kind of model from its checkpoint.
 _KINDS: dict[str, type[DynamicsModel]] = {}
-_CORE_MODULES = ("tdm_mbrl.world_model", "tdm_mbrl.baselines")  # the library's own kinds
+_CORE_MODULES = (  # the library's own kinds
+    "tdm_mbrl.world_model",
+    "tdm_mbrl.baselines",
+    "tdm_mbrl.transformer_ensemble",
+)
 
 
 def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:

@@ -14,6 +14,12 @@ transformer uses its KV cache). Two protocols:
   horizon at which the normalized error crosses a threshold ("valid horizon").
 
 Steps with ``mask == False`` in the dataset (padding after a termination) never count.
+
+An ensemble is scored by the mean over its members of each member's own rollout
+(:func:`open_loop`): :class:`~tdm_mbrl.baselines.MLPEnsemble` averages inside ``imagine``,
+and an ensemble whose ``imagine`` routes candidates to members for planning (the
+:class:`~tdm_mbrl.transformer_ensemble.TransformerEnsemble`) gives its members' rollouts
+through ``imagine_members``.
 """
 
 from __future__ import annotations
@@ -91,6 +97,25 @@ def _masked_mean(x: Tensor, mask: Tensor, dim: int) -> Tensor:
     return total / count  # 0/0 -> NaN marks "no real step"
 
 
+def open_loop(
+    model: DynamicsModel,
+    obs: Tensor,
+    action: Tensor,
+    actions: Tensor,
+    mask: Tensor | None = None,
+) -> Tensor:
+    """The open-loop rollout a model is scored by (arguments as in ``model.imagine``).
+
+    ``model.imagine``, except for an ensemble with ``imagine_members`` (every member's own
+    rollout, ``(E, ..., H, O)``), whose ``imagine`` sends each candidate to one member for
+    planning: it is scored by the mean over members of their rollouts.
+    """
+    members = getattr(model, "imagine_members", None)
+    if members is None:
+        return model.imagine(obs, action, actions, mask)
+    return members(obs, action, actions, mask).mean(0)
+
+
 @torch.no_grad()
 def paper_protocol(
     model: DynamicsModel,
@@ -127,7 +152,7 @@ def paper_protocol(
         for lo in range(0, n, batch_size):
             sl = slice(lo, lo + batch_size)
             # History is x_0 alone: obs (B, 1, O), no past actions (B, 0, A).
-            preds.append(model.imagine(obs[sl, :1], act[sl, :0], act[sl, :h]))
+            preds.append(open_loop(model, obs[sl, :1], act[sl, :0], act[sl, :h]))
     pred = torch.cat(preds).float()  # (N, H, O)
     true, m = nxt[:, :h], mask[:, :h]
     step_mse = ((pred - true) ** 2).mean(-1)  # (N, H)
@@ -333,7 +358,7 @@ def horizon_errors(
     with _EvalMode(model):
         for lo in range(0, traj.numel(), batch_size):
             sl = slice(lo, lo + batch_size)
-            preds.append(model.imagine(hist_obs[sl], hist_act[sl], fut_act[sl], hist_mask[sl]))
+            preds.append(open_loop(model, hist_obs[sl], hist_act[sl], fut_act[sl], hist_mask[sl]))
     pred = torch.cat(preds).float()  # (M, R, O)
     mse_dim = _masked_mean((pred - true) ** 2, fut_mask, dim=0)  # (R, O)
     mse = mse_dim.mean(-1)  # (R,)

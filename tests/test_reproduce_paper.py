@@ -107,6 +107,9 @@ def test_each_system_builds_the_configs_it_always_built(env_id, preset):
     elif preset == "paper-scale":
         expected = (100_000, *expected[1:])
     assert (s.num_trajectories, s.seeds, s.real_context) == expected
+    # The transformer ensemble: 5 members on Acrobot only; 2 everywhere in the smoke run.
+    members = 2 if preset == "tiny" else {"Acrobot-v1": 5}.get(env_id, 0)
+    assert s.transformer_ensemble == members
 
 
 TINY_PENDULUM = ["--preset", "tiny", "--envs", "Pendulum-v1", "--no-progress",
@@ -126,8 +129,13 @@ def test_each_result_is_a_file_and_a_rerun_resumes_from_them(tmp_path, capsys):
     assert tf["seeds"] == 2 and tf["mse_1"] == pytest.approx(sum(tf["mse_1_per_seed"]) / 2)
     assert tf["mse_1_ci95"] > 0 and system["models"]["pets_ensemble"]["seeds"] == 1
     runs = sorted(p.name for p in (tmp_path / "runs" / "Pendulum-v1").glob("*.json"))
-    assert runs == ["pets_ensemble_seed0.json", "transformer_seed0.json",
-                    "transformer_seed1.json", "transformer_smooth_l1_seed0.json"]  # fmt: skip
+    assert runs == ["pets_ensemble_seed0.json", "transformer_ensemble_seed0.json",
+                    "transformer_seed0.json", "transformer_seed1.json",
+                    "transformer_smooth_l1_seed0.json"]  # fmt: skip
+    # The tiny preset's transformer ensemble (2 members) on the ensemble seeds only.
+    te = system["models"]["transformer_ensemble"]
+    assert te["seeds"] == 1 and te["params"] == 2 * tf["params"]
+    assert system["settings"]["transformer_ensemble"] == 2
     capsys.readouterr()
     rerun = rp.main(parse_args(rp.Args, argv, presets=rp.PRESETS))
     log = capsys.readouterr().out
