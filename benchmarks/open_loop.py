@@ -38,9 +38,10 @@ from tdm_mbrl import plots
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.baselines import ConstantModel, MLPDynamics, ZeroDeltaModel
 from tdm_mbrl.cache import train_or_load
-from tdm_mbrl.data import EpisodeStore, json_safe
+from tdm_mbrl.data import EpisodeStore, json_safe, write_json
 from tdm_mbrl.envs import collect, get_task
 from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, mean_ci95, median_trajectory
+from tdm_mbrl.provenance import provenance
 from tdm_mbrl.seeds import parse_seeds
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
@@ -87,6 +88,8 @@ class Args:
     """train-or-load cache (None: <out_dir>/models)"""
     reuse_checkpoints: bool = True
     """load a model from the cache when this exact run (model config, initial weights, training config, data) was trained before; --no-reuse-checkpoints trains afresh and saves nothing"""
+    results_dir: str | None = None
+    """also write each training seed's report to <results_dir>/seed<k>.json as it finishes (a run cut short keeps the seeds it finished)"""
     plots: bool = True
     """write the PNG figures"""
     progress: bool = True
@@ -279,7 +282,11 @@ def run(args: Args) -> dict[str, Any]:
         "seconds": {"collect": collect_s, "evaluate": eval_s},
         "data_path": str(data_path),
         "figures": figures,
+        "provenance": provenance({"args": args}, device),
     }
+    if args.results_dir:
+        Path(args.results_dir).mkdir(parents=True, exist_ok=True)
+        write_json(Path(args.results_dir) / f"seed{train_seed}.json", report)
     return report
 
 

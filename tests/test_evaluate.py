@@ -234,8 +234,12 @@ def test_open_loop_benchmark_smoke(tmp_path, capsys, load_script):
     args += "--model.n-layer 1 --model.n-embd 32 --mlp-hidden 16 --num-starts 16 "
     args += "--valid-horizon-steps 20 --threads 1 --collect-workers 1 --no-progress "
     args += f"--train.no-progress --out-dir {tmp_path}"
-    bench.main(args.split())
+    bench.main([*args.split(), "--results-dir", str(tmp_path / "results")])
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # The seed's report is also its own file, with the configuration and the machine.
+    saved = json.loads((tmp_path / "results" / "seed0.json").read_text())
+    assert saved["models"]["transformer"]["mse_1"] == report["models"]["transformer"]["mse_1"]
+    assert saved["provenance"]["config"]["args"]["train"]["steps"] == 4
     assert report["env"] == "Pendulum-v1" and report["threads"] == 1
     assert set(report["models"]) == {"transformer", "mlp", "constant", "zero_delta"}
     for name in ("paper_median", "paper_p90", "paper_frac_below_5", "mse_1", "mse_10", "mse_30"):
