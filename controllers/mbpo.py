@@ -6,15 +6,22 @@ and critics from :mod:`torchrl.modules` (:func:`make_sac`); the branches are ima
 batched :class:`~tdm_mbrl.envs.ModelBasedEnv` from replay states *with their real history*
 (:func:`branch_rollouts`), so a transformer world model sees the context it was trained on.
 :class:`EpisodeAssembler` turns a TorchRL collector's batches into whole episodes for the
-:class:`~tdm_mbrl.data.EpisodeStore` the world model trains on. ``examples/mbpo.py`` puts the
-pieces together in one flat loop.
+:class:`~tdm_mbrl.data.EpisodeStore` the world model trains on. The rules the agent examples
+share live here too: :func:`agent_model_config` (the world model an agent learns in),
+:func:`evaluate_returns` (closed-loop returns from held-out starts), :meth:`SACAgent.save` /
+:meth:`SACAgent.load` (the agent's file) and :meth:`SACAgent.planner` (MPPI or CEM with the
+agent's critics as terminal value and its actor as policy prior). ``examples/mbpo.py`` and
+``examples/plan_with_value.py`` put the pieces together in flat loops.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -26,19 +33,35 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
+from tdm_mbrl.controllers.closed_loop import run_closed_loop, seed_list
+from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
+from tdm_mbrl.controllers.policy import ObjectiveSettings, make_planner
+from tdm_mbrl.controllers.value import REDUCTIONS, ActorPrior, SACValue
 from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.dynamics import atomic_torch_save
 from tdm_mbrl.envs.model_based import ModelBasedEnv
 from tdm_mbrl.envs.tasks import Task, get_task
+from tdm_mbrl.world_model import WorldModelConfig
+
+if TYPE_CHECKING:
+    from tdm_mbrl.controllers.policy import PlanningPolicy
 
 __all__ = [
+    "AGENT_FORMAT",
     "ANCHORS",
     "TRANSITION_KEYS",
     "EpisodeAssembler",
     "SACAgent",
     "SACSettings",
+    "agent_env",
+    "agent_model_config",
     "branch_rollouts",
+    "evaluate_returns",
     "make_sac",
 ]
+
+#: The format tag of :meth:`SACAgent.save`'s file.
+AGENT_FORMAT = "tdm_mbrl.sac_agent/1"
 
 #: The keys of a transition an off-policy agent trains on.
 TRANSITION_KEYS = (
@@ -173,11 +196,13 @@ class SACAgent:
         self, task: Task | str, settings: SACSettings, device: torch.device | str | None = None
     ) -> None:
         self.settings = settings
+        self.task = get_task(task) if isinstance(task, str) else task
         self.actor, self.qvalue, self.loss = make_sac(
-            task, hidden=settings.hidden, gamma=settings.gamma, device=device
+            self.task, hidden=settings.hidden, gamma=settings.gamma, device=device
         )
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=settings.lr)
         self.target = SoftUpdate(self.loss, tau=settings.tau)
+        self.checkpoint_extra: dict[str, Any] = {}  # the ``extra`` of the file :meth:`load` read
 
     def update(self, real: ReplayBuffer, model: ReplayBuffer, steps: int) -> dict[str, float]:
         """``utd * steps`` updates, each on a batch of ``real_ratio`` real transitions and the
@@ -197,6 +222,179 @@ class SACAgent:
         if losses is None:
             return {}
         return {k: float(losses[k].detach()) for k in ("loss_actor", "loss_qvalue", "loss_alpha")}
+
+    def state_dict(self) -> dict[str, Any]:
+        """The agent's weights as plain tensors: the loss module's state (the actor's and the
+        critics' parameters, the target critics and the temperature), on the CPU. The
+        optimizer's state is not included: a loaded agent acts and plans, it does not resume
+        training."""
+        return {k: v.detach().cpu().clone() for k, v in self.loss.state_dict().items()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Load :meth:`state_dict`'s tensors into the loss module (strict); the actor, which
+        shares its parameters with the loss, follows."""
+        self.loss.load_state_dict(state)
+
+    def save(self, path: str | Path, **extra: Any) -> None:
+        """Write the agent to one file, atomically: :data:`AGENT_FORMAT`, the
+        :class:`SACSettings`, the task's id, :meth:`state_dict` and ``extra`` (plain values),
+        all readable with ``torch.load(..., weights_only=True)``.
+
+        The file is written to a temporary file in the same folder (named by the pid, so a
+        later save removes what a killed job left) and renamed over ``path``.
+        """
+        blob = {
+            "format": AGENT_FORMAT,
+            "settings": dataclasses.asdict(self.settings),
+            "env_id": self.task.env_id,
+            "state_dict": self.state_dict(),
+            "extra": dict(extra),
+        }
+        atomic_torch_save(blob, path)
+
+    @classmethod
+    def load(
+        cls,
+        path: str | Path,
+        task: Task | str | None = None,
+        settings: SACSettings | None = None,
+        device: torch.device | str | None = None,
+    ) -> SACAgent:
+        """The agent :meth:`save` wrote to ``path``, rebuilt from ``settings`` (default: the
+        file's) for ``task`` (default: the file's env id) and loaded with its weights.
+
+        Raises ``ValueError`` for a file of another format, another env, or settings whose
+        networks do not match the file's weights.
+
+        Example:
+            >>> import tempfile
+            >>> agent = SACAgent("Pendulum-v1", SACSettings(hidden=16))
+            >>> path = Path(tempfile.mkdtemp()) / "agent.pt"
+            >>> agent.save(path)
+            >>> again = SACAgent.load(path)
+            >>> obs = torch.zeros(2, 3)
+            >>> torch.equal(SACValue(again.loss)(obs), SACValue(agent.loss)(obs))
+            True
+        """
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(blob, dict) or blob.get("format") != AGENT_FORMAT:
+            raise ValueError(f"{path} is not a SACAgent file ({AGENT_FORMAT})")
+        task = blob["env_id"] if task is None else task
+        task = get_task(task) if isinstance(task, str) else task
+        if task.env_id != blob["env_id"]:
+            raise ValueError(f"{path} holds an agent for {blob['env_id']}, not {task.env_id}")
+        settings = settings if settings is not None else SACSettings(**blob["settings"])
+        agent = cls(task, settings, device=device)
+        state, own = blob["state_dict"], agent.loss.state_dict()
+        bad = sorted(set(own) ^ set(state)) + sorted(
+            k for k in set(own) & set(state) if own[k].shape != state[k].shape
+        )
+        if bad:
+            raise ValueError(
+                f"{path}: the weights do not fit these settings ({settings}): {len(bad)} "
+                f"entries differ, e.g. {bad[0]}"
+            )
+        agent.load_state_dict(state)
+        agent.checkpoint_extra = blob.get("extra", {})
+        return agent
+
+    def planner(
+        self,
+        settings: MPPISettings | CEMSettings,
+        env: ModelBasedEnv,
+        objective: ObjectiveSettings | None = None,
+        value: str | None = "min",
+        prior: bool = True,
+    ) -> PlanningPolicy:
+        """The planner of ``settings`` on ``env`` (MPPI or CEM, :func:`make_planner`)
+        maximizing ``objective``'s discounted imagined return, ended by ``gamma^H V(x_H)``
+        with ``V`` this agent's critics (:class:`SACValue` reduced by ``value``: ``"min"`` or
+        ``"mean"``; ``None``: no terminal value), with the actor's sequences among the
+        candidates (:class:`ActorPrior`) when ``prior``.
+
+        The value and the prior read the agent's weights at every call: training the agent
+        changes the plans.
+
+        Example:
+            >>> from tdm_mbrl.envs.pendulum import PendulumDynamics
+            >>> agent = SACAgent("Pendulum-v1", SACSettings(hidden=16))
+            >>> env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1")
+            >>> plan = agent.planner(MPPISettings(horizon=3, num_samples=16), env,
+            ...                      ObjectiveSettings(gamma=0.99, prior_samples=2))
+            >>> s = plan.settings()
+            >>> s["horizon"], s["value"], s["prior_samples"]
+            (3, True, 2)
+        """
+        if value is not None and value not in REDUCTIONS:
+            raise ValueError(f"value must be one of {', '.join(REDUCTIONS)} or None, got {value!r}")
+        objective = objective if objective is not None else ObjectiveSettings()
+        return make_planner(
+            settings,
+            env,
+            value=None if value is None else SACValue(self.loss, reduce=value),
+            prior=ActorPrior(self.actor) if prior else None,
+            **dataclasses.asdict(objective),
+        )
+
+
+def agent_model_config(model: WorldModelConfig, task: Task) -> WorldModelConfig:
+    """The world model an agent learns in, from the script's ``model`` for ``task``: the
+    task's dimensions, and a learned reward and termination head where the task has no known
+    reward (``model.reward`` / ``model.termination`` switch them on anywhere else).
+
+    Example:
+        >>> cfg = WorldModelConfig(obs_dim=3, action_dim=1, n_layer=1, n_embd=32)
+        >>> hopper = agent_model_config(cfg, get_task("Hopper-v5"))
+        >>> hopper.obs_dim == get_task("Hopper-v5").obs_dim, hopper.reward, hopper.termination
+        (True, True, True)
+        >>> agent_model_config(cfg, get_task("Pendulum-v1")) == cfg
+        True
+    """
+    unknown = not task.known_reward
+    return dataclasses.replace(
+        model,
+        obs_dim=task.obs_dim,
+        action_dim=task.action_dim,
+        reward=model.reward or unknown,
+        termination=model.termination or unknown,
+    )
+
+
+def agent_env(model: Any, task: Task | str, **kwargs: Any) -> ModelBasedEnv:
+    """The model-based env an agent and its planner imagine in: the reward of ``model``'s
+    reward head where it has one (:func:`agent_model_config` gives it one where the task has
+    no known reward), else the task's; ``kwargs`` go to :class:`ModelBasedEnv`
+    (``batch_size``, ``nonfinite``, ...).
+
+    Example:
+        >>> from tdm_mbrl import TransformerWorldModel
+        >>> cfg = WorldModelConfig(obs_dim=3, action_dim=1, n_layer=1, n_embd=32, reward=True)
+        >>> agent_env(TransformerWorldModel(cfg), "Pendulum-v1", batch_size=[4]).batch_size
+        torch.Size([4])
+    """
+    heads = getattr(model, "heads", None)
+    learned = heads is not None and heads.has_reward
+    return ModelBasedEnv(model, task, reward="model" if learned else "task", **kwargs)
+
+
+def evaluate_returns(
+    task: Task | str, policy: Any, seeds: Iterable[int] | str, max_steps: int | None = None
+) -> list[float]:
+    """The return of one real episode per reset seed in ``seeds`` under ``policy`` (a
+    TensorDict policy such as the actor, or a planner), all envs in lockstep
+    (:func:`~tdm_mbrl.controllers.run_closed_loop` with ``num_envs=len(seeds)``), each at
+    most ``max_steps`` steps (default: the env's time limit).
+
+    Example:
+        >>> agent = SACAgent("Pendulum-v1", SACSettings(hidden=16))
+        >>> len(evaluate_returns("Pendulum-v1", agent.actor, [0, 1], max_steps=5))
+        2
+    """
+    seeds = seed_list(seeds)
+    res = run_closed_loop(
+        task, policy, seeds, max_steps=max_steps, progress=False, num_envs=len(seeds)
+    )
+    return [float(r) for r in res.returns]
 
 
 class EpisodeAssembler:

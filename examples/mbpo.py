@@ -46,19 +46,20 @@ from tqdm.auto import tqdm
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.controllers import run_closed_loop
 from tdm_mbrl.controllers.mbpo import (
     ANCHORS,
     EpisodeAssembler,
     SACAgent,
     SACSettings,
     action_timer,
+    agent_env,
+    agent_model_config,
     branch_rollouts,
+    evaluate_returns,
     transitions,
 )
 from tdm_mbrl.data import EpisodeStore, json_safe, write_json
-from tdm_mbrl.envs import ModelBasedEnv, get_task
-from tdm_mbrl.envs.tasks import Task
+from tdm_mbrl.envs import get_task
 from tdm_mbrl.evaluate import mean_ci95
 from tdm_mbrl.plots import plot_learning_curve
 from tdm_mbrl.seeds import TRAIN_SEED_OFFSET, TRAIN_SEED_STRIDE, parse_seeds, train_seed_start
@@ -145,32 +146,10 @@ def quick() -> Args:
 PRESETS = {"quick": quick}
 
 
-def world_model_configs(
-    args: Args, task: Task, seed: int
-) -> tuple[WorldModelConfig, TrainConfig, TrainConfig]:
-    """The world model's config for ``task`` and its first-fit and refit configs for training
-    seed ``seed``."""
-    unknown = not task.known_reward
-    model = dataclasses.replace(
-        args.model,
-        obs_dim=task.obs_dim,
-        action_dim=task.action_dim,
-        reward=args.model.reward or unknown,
-        termination=args.model.termination or unknown,
-    )
-    first = dataclasses.replace(args.first_fit, seed=seed)
-    return model, first, dataclasses.replace(args.refit, seed=seed)
-
-
 def make_env(task, seed: int) -> TransformedEnv:
     env = TransformedEnv(GymEnv(task.env_id, **task.env_kwargs), DoubleToFloat())
     env.set_seed(seed)
     return env
-
-
-def evaluate(task, actor, seeds: list[int]) -> list[float]:
-    res = run_closed_loop(task, actor, seeds, progress=False, num_envs=len(seeds))
-    return [float(r) for r in res.returns]
 
 
 def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
@@ -183,15 +162,10 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
     gen = torch.Generator().manual_seed(seed)
     agent = SACAgent(task, args.sac)
     actor = agent.actor
-    model_config, first_fit, refit = world_model_configs(args, task, seed)
+    model_config = agent_model_config(args.model, task)
+    first_fit, refit = (dataclasses.replace(c, seed=seed) for c in (args.first_fit, args.refit))
     model = TransformerWorldModel(model_config)
-    model_env = ModelBasedEnv(
-        model,
-        task,
-        batch_size=[args.branches],
-        nonfinite="terminate",
-        reward="model" if model_config.reward else "task",
-    )
+    model_env = agent_env(model, task, batch_size=[args.branches], nonfinite="terminate")
     store = EpisodeStore.in_memory(task.obs_dim, task.action_dim, {"env_id": task.env_id})
     real_rb = ReplayBuffer(storage=LazyTensorStorage(args.real_steps))
     model_rb = ReplayBuffer(storage=LazyTensorStorage(args.model_buffer))
@@ -230,7 +204,7 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
                     logger.log_scalar(f"sac/{key}", value, step=steps)
             collector.update_policy_weights_()
         if steps % args.eval_every == 0 or steps == args.real_steps:
-            returns = evaluate(task, actor, eval_seeds)
+            returns = evaluate_returns(task, actor, eval_seeds)
             curve.append({"steps": steps, "mean": float(np.mean(returns)), "returns": returns})
             if logger is not None:
                 logger.log_scalar("eval/return", curve[-1]["mean"], step=steps)

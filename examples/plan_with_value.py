@@ -18,8 +18,12 @@ training seed:
    reset seeds that training never uses.
 
 It writes one JSON per training seed (``<out-dir>/results/seed<k>.json``, with the full
-configuration and provenance) and ``<out-dir>/learning_curve.png`` (planner and actor, mean
-and 95 % CI over the seeds), and prints one line of JSON last.
+configuration and provenance), the seed's trained world model and agent
+(``<out-dir>/models/seed<k>.pt``, the project's checkpoint format, and
+``<out-dir>/models/seed<k>_agent.pt``, :meth:`~tdm_mbrl.controllers.mbpo.SACAgent.save`; their
+paths, relative to the out-dir, are the JSON's ``"models"``; ``benchmarks/value_ablation.py``
+plays them) and ``<out-dir>/learning_curve.png`` (planner and actor, mean and 95 % CI over the
+seeds), and prints one line of JSON last.
 
     python examples/plan_with_value.py --env Pendulum-v1    # defaults: 3 seeds
     python examples/plan_with_value.py --preset quick       # smoke run
@@ -46,19 +50,20 @@ from tqdm.auto import tqdm
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.controllers import make_planner, run_closed_loop
 from tdm_mbrl.controllers.mbpo import (
     ANCHORS,
     SACAgent,
     SACSettings,
+    agent_env,
+    agent_model_config,
     branch_rollouts,
+    evaluate_returns,
     transitions,
 )
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.controllers.policy import ObjectiveSettings
-from tdm_mbrl.controllers.value import ActorPrior, SACValue
 from tdm_mbrl.data import EpisodeStore, json_safe, write_json
-from tdm_mbrl.envs import ModelBasedEnv, get_task
+from tdm_mbrl.envs import get_task
 from tdm_mbrl.envs.real import rollout
 from tdm_mbrl.envs.tasks import Task
 from tdm_mbrl.evaluate import mean_ci95
@@ -158,46 +163,21 @@ def quick() -> Args:
 PRESETS = {"quick": quick}
 
 
-def world_model_configs(
-    args: Args, task: Task, seed: int
-) -> tuple[WorldModelConfig, TrainConfig, TrainConfig]:
-    """The world model's config for ``task`` and its first-fit and refit configs for training
-    seed ``seed``."""
-    unknown = not task.known_reward
-    model = dataclasses.replace(
-        args.model,
-        obs_dim=task.obs_dim,
-        action_dim=task.action_dim,
-        reward=args.model.reward or unknown,
-        termination=args.model.termination or unknown,
-    )
-    first = dataclasses.replace(args.first_fit, seed=seed)
-    return model, first, dataclasses.replace(args.refit, seed=seed)
-
-
-def evaluate(task: Task, policy, seeds: list[int], steps: int) -> list[float]:
-    res = run_closed_loop(task, policy, seeds, max_steps=steps, progress=False, num_envs=len(seeds))
-    return [float(r) for r in res.returns]
-
-
 def train_seed(args: Args, task: Task, seed: int, eval_seeds: list[int]) -> dict:
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     agent = SACAgent(task, args.sac)
-    actor, loss = agent.actor, agent.loss
-    model_config, first_fit, refit = world_model_configs(args, task, seed)
+    actor = agent.actor
+    model_config = agent_model_config(args.model, task)
+    first_fit, refit = (dataclasses.replace(c, seed=seed) for c in (args.first_fit, args.refit))
     model = TransformerWorldModel(model_config)
-    reward = "model" if model_config.reward else "task"
     # Branches for the agent: non-finite predictions end a branch instead of poisoning targets.
-    branch_env = ModelBasedEnv(
-        model, task, batch_size=[args.branches], nonfinite="terminate", reward=reward
-    )
-    planner = make_planner(
+    branch_env = agent_env(model, task, batch_size=[args.branches], nonfinite="terminate")
+    planner = agent.planner(  # MPPI + the critics' value + the actor's sequences
         dataclasses.replace(args.planner, seed=seed),
-        ModelBasedEnv(model, task, reward=reward),
-        value=SACValue(loss, reduce=args.value_reduce),
-        prior=ActorPrior(actor),
-        **dataclasses.asdict(args.objective),
+        agent_env(model, task),
+        args.objective,
+        value=args.value_reduce,
     )
     store = EpisodeStore.in_memory(task.obs_dim, task.action_dim, {"env_id": task.env_id})
     real_rb = ReplayBuffer(storage=LazyTensorStorage(args.real_steps))
@@ -234,13 +214,36 @@ def train_seed(args: Args, task: Task, seed: int, eval_seeds: list[int]) -> dict
         if steps >= next_eval or steps >= args.real_steps:
             point = {"steps": steps}
             for name, policy in zip(CURVES, (planner, actor), strict=True):
-                returns = evaluate(task, policy, eval_seeds, args.episode_steps)
+                returns = evaluate_returns(task, policy, eval_seeds, args.episode_steps)
                 point[name] = {"mean": float(np.mean(returns)), "returns": returns}
             curve.append(point)
             next_eval = steps + args.eval_every
             bar.set_postfix(planner=f"{point['planner']['mean']:.1f}")
     bar.close()
-    return {"seed": seed, "curve": curve, "planner_settings": planner.settings()}
+    return {
+        "seed": seed,
+        "curve": curve,
+        "planner_settings": planner.settings(),
+        "models": save_models(args, model, agent, seed),
+    }
+
+
+def model_paths(seed: int) -> dict[str, str]:
+    """Where training seed ``seed``'s trained world model and agent are saved, relative to
+    the out-dir (so the folder can move): ``models/seed<k>.pt`` (the world model's checkpoint)
+    and ``models/seed<k>_agent.pt`` (:meth:`SACAgent.save`)."""
+    return {"world_model": f"models/seed{seed}.pt", "agent": f"models/seed{seed}_agent.pt"}
+
+
+def save_models(args: Args, model: TransformerWorldModel, agent: SACAgent, seed: int) -> dict:
+    """Save the seed's trained world model (:meth:`~tdm_mbrl.dynamics.DynamicsModel.save`,
+    the project's checkpoint format) and agent (:meth:`SACAgent.save`) under the out-dir,
+    each atomically; returns :func:`model_paths`. Saving draws no random numbers."""
+    paths = model_paths(seed)
+    extra = {"env_id": agent.task.env_id, "seed": seed, "real_steps": args.real_steps}
+    model.save(Path(args.out_dir) / paths["world_model"], **extra)
+    agent.save(Path(args.out_dir) / paths["agent"], **extra)
+    return paths
 
 
 def main(args: Args) -> dict:
@@ -259,7 +262,9 @@ def main(args: Args) -> dict:
         path = out / "results" / f"seed{s}.json"
         if path.exists():
             done = json.loads(path.read_text())
-            if done.get("key") == json_safe(key):
+            # Reused only with its saved world model and agent (older runs saved none).
+            saved = all((out / f).is_file() for f in done.get("models", {}).values())
+            if done.get("key") == json_safe(key) and done.get("models") and saved:
                 print(f"seed {s}: from {path}", flush=True)
                 runs.append(done)
                 continue

@@ -34,6 +34,28 @@ _CORE_MODULES = (  # the library's own kinds
 )
 
 
+def atomic_torch_save(obj: Any, path: str | Path) -> None:
+    """``torch.save(obj)`` to ``path`` so that a reader sees the old file or the new one,
+    never a partial one: through a temporary file in the same folder, then a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # A unique name next to the target (so the rename stays on one file system), opened
+    # with the umask's permissions, unlike mkstemp's owner-only ones.
+    # A job killed while saving left its temporary file (named by its pid): remove it.
+    remove_orphans(path.parent, f".{path.name}.")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        with open(tmp, "xb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
 def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:
     """Read a :data:`CHECKPOINT_FORMAT` file safely (``weights_only=True``, no pickled code).
 
@@ -384,23 +406,7 @@ class DynamicsModel(nn.Module):
         }
         if train_state is not None:
             ckpt["train_state"] = train_state
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        # A unique name next to the target (so the rename stays on one file system), opened
-        # with the umask's permissions, unlike mkstemp's owner-only ones.
-        # A job killed while saving left its temporary file (named by its pid): remove it.
-        remove_orphans(path.parent, f".{path.name}.")
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-        try:
-            with open(tmp, "xb") as f:
-                torch.save(ckpt, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-            raise
+        atomic_torch_save(ckpt, path)
 
     @classmethod
     def load(cls, path: str | Path, map_location: Any = None) -> Self:

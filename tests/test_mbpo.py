@@ -5,12 +5,27 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.controllers.mbpo import TRANSITION_KEYS, EpisodeAssembler, branch_rollouts, make_sac
+from tdm_mbrl.controllers.mbpo import (
+    AGENT_FORMAT,
+    TRANSITION_KEYS,
+    EpisodeAssembler,
+    SACAgent,
+    SACSettings,
+    agent_model_config,
+    branch_rollouts,
+    evaluate_returns,
+    make_sac,
+)
+from tdm_mbrl.controllers.optim import MPPISettings
+from tdm_mbrl.controllers.policy import ObjectiveSettings
+from tdm_mbrl.controllers.value import SACValue
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import ModelBasedEnv, get_task
 from tdm_mbrl.envs.pendulum import PendulumDynamics
@@ -113,12 +128,14 @@ def test_mbpo_builds_the_world_model_configs_it_always_built(load_script):
                                                  n_layer=1, n_head=4, n_embd=32), 20, 5),
     ):  # fmt: skip
         args = parse_args(example.Args, argv, presets=example.PRESETS)
-        for seed in (0, 1):
-            assert example.world_model_configs(args, task, seed) == (
-                model,
-                TrainConfig(**TrainConfig.schedule(first), seed=seed, progress=False, batch_size=64),
-                TrainConfig(**TrainConfig.schedule(refit), seed=seed, progress=False,
-                            batch_size=64, fit_normalizer=False),
+        assert agent_model_config(args.model, task) == model
+        for seed in (0, 1):  # the example sets the training seed on both fits
+            assert dataclasses.replace(args.first_fit, seed=seed) == TrainConfig(
+                **TrainConfig.schedule(first), seed=seed, progress=False, batch_size=64
+            )
+            assert dataclasses.replace(args.refit, seed=seed) == TrainConfig(
+                **TrainConfig.schedule(refit), seed=seed, progress=False, batch_size=64,
+                fit_normalizer=False,
             )  # fmt: skip
     args = parse_args(example.Args, [], presets=example.PRESETS)
     sac = args.sac
@@ -133,8 +150,131 @@ def test_mbpo_builds_the_world_model_configs_it_always_built(load_script):
     )
     # A task without a known reward always gets both heads.
     hopper = get_task("Hopper-v5")
-    model, _, _ = example.world_model_configs(args, hopper, 0)
+    model = agent_model_config(args.model, hopper)
     assert (model.obs_dim, model.reward, model.termination) == (hopper.obs_dim, True, True)
+
+
+# ------------------------------------------------------------------ the examples' shared rules
+
+
+def test_agent_model_config_takes_the_tasks_dims_and_heads_where_the_reward_is_unknown():
+    base = WorldModelConfig(obs_dim=1, action_dim=1, n_layer=1, n_embd=32)
+    pendulum, hopper = get_task("Pendulum-v1"), get_task("Hopper-v5")
+    cfg = agent_model_config(base, pendulum)
+    assert (cfg.obs_dim, cfg.action_dim, cfg.reward, cfg.termination) == (3, 1, False, False)
+    assert dataclasses.replace(cfg, obs_dim=1) == base  # nothing else changes
+    cfg = agent_model_config(base, hopper)
+    dims = (hopper.obs_dim, hopper.action_dim)
+    assert (cfg.obs_dim, cfg.action_dim, cfg.reward, cfg.termination) == (*dims, True, True)
+    # Asked for, the heads are kept on a task with a known reward; the input is not mutated.
+    cfg = agent_model_config(dataclasses.replace(base, reward=True), pendulum)
+    assert (cfg.reward, cfg.termination, base.reward) == (True, False, False)
+
+
+def test_agent_env_imagines_the_models_reward_where_it_has_a_head():
+    from tdm_mbrl import TransformerWorldModel
+    from tdm_mbrl.controllers.mbpo import agent_env
+
+    small = WorldModelConfig(obs_dim=3, action_dim=1, context_length=4, n_layer=1, n_embd=16)
+    for heads, learned in (({}, False), ({"termination": True}, False), ({"reward": True}, True)):
+        model = TransformerWorldModel(dataclasses.replace(small, **heads))
+        env = agent_env(model, "Pendulum-v1", batch_size=[2], nonfinite="terminate")
+        assert env.batch_size == (2,) and env.learned_reward is learned, heads
+
+
+def test_evaluate_returns_are_the_closed_loop_returns_of_each_seed():
+    from tdm_mbrl.controllers import run_closed_loop
+
+    actor, _, _ = make_sac("Pendulum-v1", hidden=16)
+    got = evaluate_returns("Pendulum-v1", actor, [3, 4, 5], max_steps=6)
+    serial = run_closed_loop("Pendulum-v1", actor, [3, 4, 5], max_steps=6, progress=False)
+    assert len(got) == 3 and all(isinstance(r, float) for r in got)
+    assert got == pytest.approx([float(r) for r in serial.returns], abs=1e-4)
+    assert evaluate_returns(get_task("Pendulum-v1"), actor, "3-5", max_steps=6) == got
+
+
+def _filled_agent(seed: int) -> SACAgent:
+    """An agent with a few updates behind it (its weights are no initial draw)."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    torch.manual_seed(seed)
+    agent = SACAgent("Pendulum-v1", SACSettings(hidden=16, batch_size=8, utd=1))
+    rb = ReplayBuffer(storage=LazyTensorStorage(32))
+    g = torch.Generator().manual_seed(seed)
+    rb.extend(
+        TensorDict(
+            {
+                "observation": torch.randn(32, 3, generator=g),
+                "action": torch.rand(32, 1, generator=g) * 4 - 2,
+                ("next", "observation"): torch.randn(32, 3, generator=g),
+                ("next", "reward"): -torch.rand(32, 1, generator=g),
+                ("next", "terminated"): torch.zeros(32, 1, dtype=torch.bool),
+                ("next", "done"): torch.zeros(32, 1, dtype=torch.bool),
+            },
+            [32],
+        )
+    )
+    agent.update(rb, rb, steps=3)
+    return agent
+
+
+def test_sac_agent_save_load_round_trip(tmp_path):
+    agent = _filled_agent(0)
+    path = tmp_path / "models" / "agent.pt"
+    agent.save(path, seed=0)
+    assert [p.name for p in path.parent.iterdir()] == ["agent.pt"]  # no temporary file left
+    blob = torch.load(path, weights_only=True)  # plain tensors and values: no code
+    assert blob["format"] == AGENT_FORMAT and blob["settings"]["hidden"] == 16
+    again = SACAgent.load(path)
+    assert again.settings == agent.settings and again.checkpoint_extra == {"seed": 0}
+    for key, value in agent.loss.state_dict().items():
+        assert torch.equal(again.loss.state_dict()[key], value), key
+    obs = torch.randn(6, 3, generator=torch.Generator().manual_seed(1))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):  # the actor follows the loss
+        td = TensorDict({"observation": obs}, [6])
+        torch.testing.assert_close(again.actor(td.clone())["action"], agent.actor(td)["action"])
+    torch.testing.assert_close(SACValue(again.loss)(obs), SACValue(agent.loss)(obs))
+    # The same plans from the same settings.
+    env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1")
+    settings, objective = MPPISettings(horizon=3, num_samples=16), ObjectiveSettings(0.99, 2)
+    hanging = np.array([-1.0, 0.0, 0.0], dtype=np.float32)
+    np.testing.assert_array_equal(
+        again.planner(settings, env, objective).act(hanging),
+        agent.planner(settings, env, objective).act(hanging),
+    )
+    # Saving again replaces the file; another agent's weights are not these.
+    _filled_agent(1).save(path)
+    other = SACAgent.load(path, "Pendulum-v1", agent.settings)
+    assert not torch.equal(SACValue(other.loss)(obs), SACValue(agent.loss)(obs))
+
+
+def test_sac_agent_load_refuses_other_envs_settings_and_files(tmp_path):
+    path = tmp_path / "agent.pt"
+    SACAgent("Pendulum-v1", SACSettings(hidden=16)).save(path)
+    with pytest.raises(ValueError, match="not MountainCarContinuous-v0"):
+        SACAgent.load(path, "MountainCarContinuous-v0")
+    with pytest.raises(ValueError, match="do not fit these settings"):
+        SACAgent.load(path, settings=SACSettings(hidden=32))
+    torch.save({"format": "something else"}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a SACAgent file"):
+        SACAgent.load(tmp_path / "other.pt")
+
+
+def test_sac_agent_planner_switches_the_value_and_the_prior():
+    agent = SACAgent("Pendulum-v1", SACSettings(hidden=16))
+    env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1")
+    settings, objective = MPPISettings(horizon=4, num_samples=16, seed=3), ObjectiveSettings(0.9, 3)
+    for value, prior in ((None, False), (None, True), ("min", False), ("mean", True)):
+        planner = agent.planner(settings, env, objective, value=value, prior=prior)
+        got = planner.settings()
+        assert (got["horizon"], got["seed"], got["gamma"]) == (4, 3, 0.9)
+        assert got["value"] is (value is not None) and got["prior_samples"] == (3 if prior else 0)
+        if value is not None:
+            assert planner.value.reduce == value and planner.value.loss is agent.loss
+        if prior:
+            assert planner.prior.actor is agent.actor
+    with pytest.raises(ValueError, match="value must be one of"):
+        agent.planner(settings, env, value="max")
 
 
 # Under -m slow: the example end to end takes seconds of SACLoss overhead per seed; its

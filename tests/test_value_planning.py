@@ -496,5 +496,11 @@ def test_plan_with_value_example_quick(tmp_path, capsys, load_script):
         assert run["seed"] == seed and run["provenance"]["config"]["objective"]["gamma"] == 0.99
         assert run["planner_settings"]["value"] and run["planner_settings"]["prior_samples"] == 2
         assert len(run["curve"][0]["planner"]["returns"]) == 2  # eval seeds 0-1
+        # The trained pair, for benchmarks/value_ablation.py (tests/test_value_ablation.py).
+        assert run["models"] == {
+            "world_model": f"models/seed{seed}.pt",
+            "agent": f"models/seed{seed}_agent.pt",
+        }
+        assert all((out / path).stat().st_size > 0 for path in run["models"].values())
     assert result["runs"][0]["train_reset_seeds"] == "from 10000 on"
     assert (out / "learning_curve.png").stat().st_size > 0
