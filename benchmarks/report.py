@@ -663,6 +663,35 @@ def render_plan_latency(rs: Mapping[str, Json], page: Page) -> list[str]:
                   "per candidate ÷ shared", "peak fraction, shared",
                   "peak fraction, per candidate"]  # fmt: skip
         lines += table(header, rows)
+    if main:
+        by_h = {name: m["ms_per_env_step_batched_by_horizon"] for name, m in main["models"].items()
+                if m.get("ms_per_env_step_batched_by_horizon")}  # fmt: skip
+        if by_h:
+            hs = sorted({int(h) for v in by_h.values() for h in v})
+            lines += [f"ms per env-step of the batched step ({n} envs) at each horizon, the same "
+                      f"{st['num_samples']} candidates (`plan_latency.json`):", ""]  # fmt: skip
+            rows = [[name, *(f1(v.get(str(h), v.get(h))) for h in hs)] for name, v in by_h.items()]
+            lines += table(["model", *(f"H={h}" for h in hs)], rows)
+    prof = (main or {}).get("profile")
+    if prof:
+        peak = main.get("peak_matmul_gflops")
+        lines += ["Where `imagine`'s time goes (`torch.profiler`, self time per op group; the "
+                  "GEMM groups' own GFLOP/s as a fraction of the same run's 2048² matmul, "
+                  f"{f1(peak)} GFLOP/s; `plan_latency.json`):", ""]  # fmt: skip
+        groups = list(next(iter(next(iter(prof.values())).values()))["groups"])
+        rows = []
+        for name, per in prof.items():
+            for v in per.values():
+                cells = []
+                for gname in groups:
+                    gv = v["groups"][gname]
+                    c = f"{gv['share']:.0%}"
+                    if "peak_fraction" in gv:
+                        c += f" ({gv['peak_fraction']:.2f} of peak)"
+                    cells.append(c)
+                rows.append([name, v["envs"], v["horizon"], v["num_samples"],
+                             f1(v["ms_per_call_profiled"]), *cells])  # fmt: skip
+        lines += table(["model", "envs", "H", "N", "ms/call (profiled)", *groups], rows)
     sweep = rs.get("plan_latency_sweep.json")
     if sweep:
         envs = list(next(iter(sweep["models"].values()))["sweep_ms_per_env_step"])
@@ -850,13 +879,47 @@ def render_plan_with_value(rs: Mapping[str, Json], page: Page) -> list[str]:
     mean, half = ci95(last)
     lines.append(
         f"- At {steps[-1]} real steps the planner scores {pm(mean, half, f1)} "
-        f"({'at or above' if mean >= -150 else 'below'} the issue's −150)."
+        f"({'at or above' if mean >= -150 else 'below'} the target of −150)."
     )
     walls = [r["wall_s"] for r in runs]
     lines += [f"- One training seed took {min(walls):.0f}–{max(walls):.0f} s (1 thread each).", ""]
     curve = f"{RESULTS}/{Path(next(iter(rs))).parent.parent}/learning_curve.png"
     if (ROOT / curve).exists():
         lines += [page.figure(curve, "planner and actor learning curves", True), ""]
+    return lines
+
+
+def render_value_ablation(rs: Mapping[str, Json], page: Page) -> list[str]:
+    lines: list[str] = []
+    for rel, d in rs.items():
+        st, configs = d["setup"], d["configs"]
+        actor = configs.get("actor")
+        horizons = sorted({c["horizon"] for c in configs.values() if c.get("horizon")})
+        lines += [
+            f"{d['env']}, the world model and agent of training seed {d['seed']}, "
+            f"{len(st['eval_seeds'])} held-out starts (reset seeds {seed_ranges(st['eval_seeds'])}, "
+            f"{st['episode_steps']} steps); MPPI with N={st['planner']['num_samples']}, gamma "
+            f"{st['objective']['gamma']} with or without the value, "
+            f"{st['objective']['prior_samples']} prior candidates when on; mean ± 95 % CI over "
+            f"the starts (`{rel}`):",
+            "",
+        ]
+        rows = []
+        for value in (True, False):
+            for prior in (True, False):
+                label = f"{'value' if value else 'no value'}, {'prior' if prior else 'no prior'}"
+                cells = []
+                for h in horizons:
+                    c = next((c for c in configs.values() if c.get("horizon") == h
+                              and c["value"] == value and c["prior"] == prior), None)  # fmt: skip
+                    cells.append(pm(c["mean"], c["ci95"], f1) if c else "")
+                rows.append([label, *cells])
+        lines += table(["planner", *(f"H={h}" for h in horizons)], rows)
+        if actor:
+            lines += [f"- The actor alone: {pm(actor['mean'], actor['ci95'], f1)}.", ""]
+        fig = f"{RESULTS}/{Path(rel).with_suffix('.png')}"
+        if (ROOT / fig).exists():
+            lines += [page.figure(fig, "return against the planning horizon", True), ""]
     return lines
 
 
@@ -1293,6 +1356,16 @@ SECTIONS: tuple[Section, ...] = (
         "MPPI acting through the transformer with SAC's critics as the terminal value and the "
         "actor's sequences among its candidates, while the SAC agent learns from its episodes "
         "and imagined branches; both are evaluated from held-out reset seeds. Untuned defaults.",
+    ),
+    Section(
+        "results", "What the value buys: Pendulum", ("value_ablation/*.json",),
+        ("benchmarks/value_ablation.py", "examples/plan_with_value.py", "controllers/", *MODEL,
+         "envs/model_based.py"),
+        render_value_ablation,
+        ("python benchmarks/value_ablation.py --run-dir benchmarks/results/plan_with_value_pendulum --seed 0 --threads 1",),
+        "One trained world model and SAC agent of the value-guided run, replanned at each "
+        "horizon with and without the critics' terminal value and the actor's candidates; "
+        "without the value the imagined rewards are still discounted.",
     ),
     Section(
         "results", "Learning inside the model: Pendulum", ("mbpo/pendulum.json",),

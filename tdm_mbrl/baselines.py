@@ -701,6 +701,8 @@ class ProbabilisticEnsemble(MLPEnsemble):
     member_class = GaussianMLPDynamics
     PROPAGATIONS = ("mean", "ts")
     VAR_BOUNDS_WEIGHT = GaussianMLPDynamics.VAR_BOUNDS_WEIGHT
+    #: Initial (min, max) log-variance bounds of PETS and mbrl-lib, in normalized units.
+    LOGVAR_BOUNDS = (-10.0, 0.5)
     _outputs = 2
 
     def __init__(
@@ -716,12 +718,32 @@ class ProbabilisticEnsemble(MLPEnsemble):
     ) -> None:
         super().__init__(members, obs_dim, action_dim, hidden, layers, normalizer)
         # Initial bounds of PETS (in normalized units), one row per member; both are learned.
-        self.max_logvar = nn.Parameter(torch.full((members, obs_dim), 0.5))
-        self.min_logvar = nn.Parameter(torch.full((members, obs_dim), -10.0))
+        low, high = self.LOGVAR_BOUNDS
+        self.max_logvar = nn.Parameter(torch.full((members, obs_dim), high))
+        self.min_logvar = nn.Parameter(torch.full((members, obs_dim), low))
         self.propagation = propagation
         if isinstance(particles, bool) or int(particles) != particles or particles < 1:
             raise ValueError(f"particles must be an integer >= 1, got {particles!r}")
         self.particles = int(particles)  # per candidate, with propagation "ts"
+
+    @classmethod
+    def mbrl_lib(cls, obs_dim: int, action_dim: int, **overrides: Any) -> ProbabilisticEnsemble:
+        """mbrl-lib's PETS ensemble (``conf/dynamics_model/gaussian_mlp_ensemble.yaml``): 7
+        members of 4 hidden layers of 200 with SiLU, log-variance soft-bounded to
+        :data:`LOGVAR_BOUNDS` [-10, 0.5] with the bounds' penalty 0.01. Train it with
+        :meth:`TrainConfig.mbrl_lib_pets <tdm_mbrl.train.TrainConfig.mbrl_lib_pets>`.
+
+        Where it differs from mbrl-lib's: the bounds are learned per member (mbrl-lib shares
+        one row between members), and there are no elites: mbrl-lib plans with its 5 members
+        of lowest validation loss, this ensemble with all of them.
+
+        Example:
+            >>> ens = ProbabilisticEnsemble.mbrl_lib(3, 1)
+            >>> ens.num_members, ens.hidden, ens.layers, type(ens.net[1]).__name__
+            (7, 200, 4, 'SiLU')
+        """
+        settings = {"members": 7, "hidden": 200, "layers": 4} | overrides
+        return cls(obs_dim=obs_dim, action_dim=action_dim, **settings)
 
     @property
     def propagation(self) -> str:

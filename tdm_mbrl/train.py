@@ -58,6 +58,26 @@ class TrainConfig:
     tag_weights: dict[int, float] | None = None  # sampling weight per episode tag (data mix)
     log_dir: str | None = None  # CSV logs (TorchRL CSVLogger) go here, unless a logger is given
     progress: bool = True
+    # Early stopping: stop after this many validations in a row (every val_every steps) in
+    # which no member's validation loss improved; None: run all steps. Use with keep="best".
+    patience: int | None = None
+    min_improvement: float = 0.01  # relative drop that counts as an improvement (mbrl-lib's)
+
+    def key_dict(self) -> dict[str, Any]:
+        """The fields as a dict for cache and result keys: :func:`dataclasses.asdict`
+        without the fields that were added after keys were first written while they change
+        nothing (:data:`KEYED_ONLY_WHEN_USED`), so that a config that does not use them keys
+        exactly as it did before they existed.
+
+        Example:
+            >>> "patience" in TrainConfig().key_dict(), TrainConfig(patience=3).key_dict()["patience"]
+            (False, 3)
+        """
+        out = asdict(self)
+        for name, unused in KEYED_ONLY_WHEN_USED.items():
+            if unused(self):
+                del out[name]
+        return out
 
     @staticmethod
     def schedule(steps: int) -> dict[str, int]:
@@ -101,6 +121,60 @@ class TrainConfig:
             grad_clip=0.0,
         )
         return replace(base, **overrides)
+
+    @classmethod
+    def mbrl_lib_pets(cls, setting: str = "cartpole", **overrides: object) -> TrainConfig:
+        """mbrl-lib's training of PETS's ensemble (``setting``: a key of
+        :data:`MBRL_LIB_PETS`, the lr, weight decay and batch of transitions of its
+        ``pets_<setting>.yaml``): the Gaussian NLL on one-step windows, Adam's betas at a
+        constant lr (no warm-up, no decay), no gradient clipping, and early stopping on the
+        validation loss (patience 5 validations, 1 % relative), keeping the best weights.
+
+        Differences that remain: the weight decay is AdamW's decoupled decay on the weight
+        matrices (``configure_optimizers``), mbrl-lib's is Adam's L2 term on every
+        parameter; mbrl-lib validates once per epoch and counts its patience in epochs,
+        this counts validations (every ``val_every`` steps).
+
+        Example:
+            >>> cfg = TrainConfig.mbrl_lib_pets("halfcheetah", steps=4000)
+            >>> cfg.lr, cfg.weight_decay, cfg.batch_size, lr_at(3999, cfg) == cfg.lr
+            (0.00028, 0.0001, 32, True)
+        """
+        if setting not in MBRL_LIB_PETS:
+            raise ValueError(f"unknown setting {setting!r}; known: {', '.join(MBRL_LIB_PETS)}")
+        own = MBRL_LIB_PETS[setting]
+        base = cls(
+            batch_size=own["batch_size"],
+            window=1,
+            lr=own["lr"],
+            min_lr=own["lr"],
+            warmup_steps=0,
+            weight_decay=own["weight_decay"],
+            betas=(0.9, 0.999),
+            grad_clip=0.0,
+            loss="gaussian_nll",
+            val_windows=4096,  # one-step windows: 4096 held-out transitions
+            keep="best",
+            patience=5,
+        )
+        return replace(base, **overrides)
+
+
+#: mbrl-lib's PETS model training per ``conf/overrides/pets_<name>.yaml``: ``model_lr``,
+#: ``model_wd`` and ``model_batch_size`` (transitions).
+MBRL_LIB_PETS: dict[str, dict[str, float]] = {
+    "cartpole": {"lr": 7.5e-4, "weight_decay": 3e-5, "batch_size": 256},
+    "halfcheetah": {"lr": 2.8e-4, "weight_decay": 1e-4, "batch_size": 32},
+    "mppi_halfcheetah": {"lr": 2e-4, "weight_decay": 3e-5, "batch_size": 32},
+}
+
+#: TrainConfig fields added after cache and result keys were first written, each with the
+#: test of a config that does not use it: :meth:`TrainConfig.key_dict` leaves such a field out,
+#: so the keys of every run that does not use it are those it had before the field existed.
+KEYED_ONLY_WHEN_USED: dict[str, Callable[[TrainConfig], bool]] = {
+    "patience": lambda cfg: cfg.patience is None,
+    "min_improvement": lambda cfg: cfg.patience is None,  # only read by early stopping
+}
 
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
@@ -295,7 +369,7 @@ _RESUME_FREE = ("steps", "resume", "progress", "checkpoint_dir", "log_dir", "dev
 
 
 def _run_identity(cfg: TrainConfig, data: Any) -> dict:
-    config = {k: v for k, v in asdict(cfg).items() if k not in _RESUME_FREE}
+    config = {k: v for k, v in cfg.key_dict().items() if k not in _RESUME_FREE}
     return {"config": config, "data": data.identity() if isinstance(data, EpisodeStore) else None}
 
 
@@ -306,6 +380,32 @@ def _global_mean(loss: torch.Tensor, world: int) -> float:
         torch.distributed.all_reduce(loss)
         loss /= world
     return loss.item()
+
+
+def _member_means(per_step: torch.Tensor, windows: TensorDictBase) -> torch.Tensor:
+    """Each member's mean over the real steps of a batch, ``(E,)`` (``(1,)`` for a single
+    model), from :class:`WorldModelLoss`'s ``reduction="none"`` losses ``([E,] B, T)``, whose
+    padded steps are zero: the terms whose sum is the loss's ``"mean"``."""
+    mask = windows.get(MASK_KEY, None)
+    count = per_step.new_tensor(per_step.shape[-2:].numel()) if mask is None else mask.sum()
+    count = count.to(per_step.dtype).clamp_min(1.0)
+    return (per_step.sum((-2, -1)) / count).reshape(-1)
+
+
+def _no_member_improved(history: dict, members: list[float], cfg: TrainConfig) -> bool:
+    """Record one validation's member losses for early stopping; True when it ends
+    ``cfg.patience`` validations in a row in which no member improved on its reference (its
+    loss at its last improvement) by more than ``cfg.min_improvement``, relative."""
+    history["member_val_loss"].append(members)
+    reference = history["member_reference"] or [math.inf] * len(members)
+    improved = [
+        v < r * (1.0 - cfg.min_improvement) for v, r in zip(members, reference, strict=True)
+    ]
+    history["member_reference"] = [
+        v if up else r for v, r, up in zip(members, reference, improved, strict=True)
+    ]
+    history["since_improved"] = 0 if any(improved) else history["since_improved"] + 1
+    return history["since_improved"] >= cfg.patience
 
 
 def validation_split(data: EpisodeStore, cfg: TrainConfig) -> tuple[EpisodeStore, EpisodeStore]:
@@ -368,6 +468,17 @@ def train_world_model(
     The model keeps the weights of the last step (``cfg.keep="last"``) or is given back the
     weights of the best validation loss (``cfg.keep="best"``); ``history["kept"]`` says which.
     It stays on its device unless ``cfg.device`` names one.
+
+    Early stopping (``cfg.patience``, off by default) uses the validations of ``val_every``.
+    Each member of an ensemble (a single model is one member) is judged on its own
+    validation loss: a member improves when its loss is more than ``cfg.min_improvement``
+    (relative) below its reference, the loss of its last improvement (the first validation
+    always improves), so slow gains add up until they count. Training stops at the first
+    validation that ends ``patience`` validations in a row in which no member improved,
+    as mbrl-lib's ``ModelTrainer`` stops. ``history["stopped_at"]`` is that step (None: it
+    ran all ``cfg.steps``), and ``history["steps"]`` too; with ``keep="best"`` the model then
+    holds the weights of the lowest validation loss (the sum over members: the whole ensemble
+    at one step, as mbrl-lib keeps it). A stopped run that is resumed stays stopped.
 
     Under ``torchrun`` (``WORLD_SIZE`` > 1; the process group is joined here with
     :func:`tdm_mbrl.distributed.init_from_env` unless the caller did) the loss is wrapped in
@@ -460,8 +571,20 @@ def train_world_model(
     ]
     loss_fn = WorldModelLoss(model, kstep=cfg.kstep, kstep_weight=cfg.kstep_weight, loss=cfg.loss)
     val_fn = WorldModelLoss(model)  # always MSE, so runs with different losses compare
+    stopping = cfg.patience is not None
+    if stopping and cfg.patience < 1:
+        raise ValueError(f"patience must be None or >= 1, got {cfg.patience}")
+    member_fn = WorldModelLoss(model, reduction="none") if stopping else None
     optimizer = model.configure_optimizers(cfg.weight_decay, cfg.lr, cfg.betas, device.type)
-    history: dict = {"train_loss": [], "val_loss": [], "best_val": math.inf, "best_step": -1}
+    history: dict = {
+        "train_loss": [],
+        "val_loss": [],
+        "best_val": math.inf,
+        "best_step": -1,
+        "stopped_at": None,
+    }
+    if stopping:  # the early-stopping state, checkpointed with the history
+        history |= {"member_val_loss": [], "member_reference": None, "since_improved": 0}
     step = 0
     run = _run_identity(cfg, data)
     if resuming:
@@ -505,6 +628,11 @@ def train_world_model(
 
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
     best_state = None
+    best_path = ckpt_dir / "best.pt" if ckpt_dir else None
+    if resuming and cfg.keep == "best" and best_path.exists():
+        # The best weights so far, so that a resumed run (one that had stopped early, too)
+        # that finds no better one gives them back rather than its last.
+        best_state = load_checkpoint(best_path, map_location=device)["state_dict"]
 
     def evaluate() -> float:
         model.eval()
@@ -512,6 +640,17 @@ def train_world_model(
             losses = [val_fn(w)["loss_world_model"].item() for w in val_batch]
         model.train()
         return float(sum(losses) / len(losses))
+
+    def evaluate_members() -> tuple[float, list[float]]:
+        """The validation loss and each member's share of it (a sum over members)."""
+        model.eval()
+        with torch.no_grad(), autocast:
+            per = torch.stack(
+                [_member_means(member_fn(w)["loss_world_model"], w) for w in val_batch]
+            ).mean(0)
+        model.train()
+        members = per.double().tolist()
+        return float(sum(members)), members
 
     t0 = time.perf_counter()
     tokens = 0
@@ -523,7 +662,7 @@ def train_world_model(
         desc="train",
         dynamic_ncols=True,
     )
-    while step < cfg.steps:
+    while step < cfg.steps and history.get("stopped_at") is None:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, cfg)
         batch = train_windows.sample(cfg.batch_size, gen, shard).to(device)
@@ -551,7 +690,12 @@ def train_world_model(
             logger.log_scalar("train_loss", loss_value, step)
         bar.update(1)
         if step % cfg.val_every == 0 or step == cfg.steps:
-            val = evaluate()
+            if stopping:
+                val, members = evaluate_members()
+                if _no_member_improved(history, members, cfg) and step < cfg.steps:
+                    history["stopped_at"] = step
+            else:
+                val = evaluate()
             history["val_loss"].append((step, val))
             if logger is not None:
                 logger.log_scalar("val_loss", val, step)
@@ -561,7 +705,7 @@ def train_world_model(
                 if cfg.keep == "best":
                     best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
                 if ckpt_dir and main:
-                    model.save(ckpt_dir / "best.pt", step=step, val_loss=val)
+                    model.save(best_path, step=step, val_loss=val)
             if ckpt_dir and main:
                 train_state = {
                     "optimizer": optimizer.state_dict(),
@@ -573,6 +717,12 @@ def train_world_model(
                 model.save(last_path, train_state=train_state, step=step)
             distributed.barrier()  # no rank runs ahead of a checkpoint it could resume from
     bar.close()
+    if main and history.get("stopped_at") is not None and cfg.progress:
+        print(
+            f"train: stopped early at step {history['stopped_at']} of {cfg.steps} (no "
+            f"member improved by {cfg.min_improvement:.0%} in {cfg.patience} validations)",
+            flush=True,
+        )
     if best_state is not None:
         model.load_state_dict(best_state)
     seconds = time.perf_counter() - t0

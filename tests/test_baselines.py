@@ -478,3 +478,24 @@ def test_pets_checkpoint_keeps_particles_and_an_old_one_loads_with_the_default(t
     assert old.particles == 20 and old.propagation == "ts"
     with pytest.raises(ValueError, match="particles"):
         ProbabilisticEnsemble(members=2, obs_dim=2, action_dim=1, particles=0)
+
+
+def test_mbrl_lib_preset_is_its_gaussian_mlp_ensemble_and_training():
+    from tdm_mbrl.train import MBRL_LIB_PETS, TrainConfig, lr_at
+
+    ens = ProbabilisticEnsemble.mbrl_lib(3, 1)
+    assert (ens.num_members, ens.hidden, ens.layers) == (7, 200, 4)
+    assert sum(isinstance(m, torch.nn.SiLU) for m in ens.net) == 4
+    assert bool((ens.min_logvar == -10.0).all()) and bool((ens.max_logvar == 0.5).all())
+    assert ens.var_bounds_penalty().item() == pytest.approx(0.01 * 7 * 3 * 10.5)
+    assert ProbabilisticEnsemble.mbrl_lib(3, 1, members=2).num_members == 2
+    for setting, own in MBRL_LIB_PETS.items():
+        cfg = TrainConfig.mbrl_lib_pets(setting, steps=100)
+        assert (cfg.lr, cfg.weight_decay, cfg.batch_size) == (
+            own["lr"], own["weight_decay"], own["batch_size"]
+        )  # fmt: skip
+        assert cfg.loss == "gaussian_nll" and cfg.window == 1 and cfg.grad_clip == 0.0
+        assert lr_at(0, cfg) == lr_at(99, cfg) == cfg.lr  # constant, as Adam's in mbrl-lib
+        assert cfg.keep == "best" and cfg.patience is not None
+    with pytest.raises(ValueError, match="known: cartpole"):
+        TrainConfig.mbrl_lib_pets("hopper")

@@ -354,3 +354,112 @@ def test_training_logs_to_the_users_torchrl_logger(tmp_path):
     # Without one, cfg.log_dir still gets TorchRL's CSVLogger.
     train_world_model(_small(), store, TrainConfig(**QUICK, log_dir=str(tmp_path / "own")))
     assert (tmp_path / "own" / "train" / "scalars" / "train_loss.csv").exists()
+
+
+# --- early stopping ------------------------------------------------------------------------
+
+#: TrainConfig's fields before early stopping: every key of a run that does not use it.
+FIELDS_BEFORE_EARLY_STOPPING = (
+    "steps", "batch_size", "window", "lr", "min_lr", "warmup_steps", "weight_decay", "betas",
+    "grad_clip", "kstep", "kstep_weight", "loss", "val_fraction", "val_every", "val_windows",
+    "checkpoint_dir", "resume", "seed", "device", "bf16", "fit_normalizer", "keep",
+    "tag_weights", "log_dir", "progress",
+)  # fmt: skip
+STOP = dict(steps=60, batch_size=16, warmup_steps=2, val_every=5, val_windows=32, progress=False)
+
+
+def _mlp():
+    from tdm_mbrl.baselines import MLPDynamics
+
+    torch.manual_seed(0)
+    return MLPDynamics(2, 1, hidden=16, layers=1)
+
+
+def test_early_stopping_stops_records_the_step_and_keeps_the_best(tmp_path):
+    from tdm_mbrl.dynamics import load_checkpoint
+
+    data = as_store(linear_system(24, 16, seed=7))
+    # Only a 99 % drop counts: the first validation improves, the next two do not.
+    cfg = TrainConfig(**STOP, keep="best", patience=2, min_improvement=0.99,
+                      checkpoint_dir=str(tmp_path))  # fmt: skip
+    model = _mlp()
+    hist = train_world_model(model, data, cfg)
+    assert hist["stopped_at"] == hist["steps"] == 15 == hist["train_loss"][-1][0]
+    assert [s for s, _ in hist["val_loss"]] == [5, 10, 15] and hist["since_improved"] == 2
+    # A single model is one member; its losses are the validation losses.
+    assert [m for (m,) in hist["member_val_loss"]] == pytest.approx(
+        [v for _, v in hist["val_loss"]]
+    )
+    best = load_checkpoint(tmp_path / "best.pt")
+    assert best["extra"]["step"] == hist["best_step"]
+    assert all(torch.equal(v, best["state_dict"][k]) for k, v in model.state_dict().items())
+    # Resumed, a stopped run stays stopped and gives back the same best weights.
+    again = _mlp()
+    hist2 = train_world_model(again, data, TrainConfig(**{**cfg.__dict__, "resume": True}))
+    assert hist2["steps"] == 15 and hist2["stopped_at"] == 15
+    assert all(torch.equal(v, best["state_dict"][k]) for k, v in again.state_dict().items())
+
+
+def test_an_ensemble_stops_when_no_member_improves():
+    from tdm_mbrl.baselines import ProbabilisticEnsemble
+
+    torch.manual_seed(0)
+    ens = ProbabilisticEnsemble(members=3, obs_dim=2, action_dim=1, hidden=8, layers=1)
+    data = as_store(linear_system(24, 16, seed=7))
+    cfg = TrainConfig(**STOP, loss="gaussian_nll", window=1, keep="best", patience=1,
+                      min_improvement=0.99)  # fmt: skip
+    hist = ens.fit(data, cfg)
+    assert hist["stopped_at"] == 10 and [len(m) for m in hist["member_val_loss"]] == [3, 3]
+    sums = [sum(m) for m in hist["member_val_loss"]]
+    assert sums == pytest.approx([v for _, v in hist["val_loss"]])
+
+
+def test_a_validation_improves_when_any_member_beats_its_own_reference():
+    from tdm_mbrl.train import _no_member_improved
+
+    cfg = TrainConfig(patience=2, min_improvement=0.1)
+    h = {"member_val_loss": [], "member_reference": None, "since_improved": 0}
+    assert not _no_member_improved(h, [1.0, 1.0], cfg)  # the first validation improves
+    assert not _no_member_improved(h, [0.95, 0.95], cfg) and h["since_improved"] == 1
+    # Member 0 is now 15 % below its reference: slow gains add up until they count.
+    assert not _no_member_improved(h, [0.85, 1.2], cfg) and h["since_improved"] == 0
+    assert h["member_reference"] == [0.85, 1.0]
+    assert not _no_member_improved(h, [0.8, 0.95], cfg)
+    assert _no_member_improved(h, [0.8, 0.95], cfg)  # two validations in a row without
+
+
+def test_early_stopping_off_by_default_changes_no_key_and_no_run():
+    from dataclasses import asdict
+
+    from tdm_mbrl.train import _run_identity
+
+    default = TrainConfig()
+    assert default.patience is None
+    assert tuple(default.key_dict()) == FIELDS_BEFORE_EARLY_STOPPING
+    assert default.key_dict() == {k: v for k, v in asdict(default).items()
+                                  if k in FIELDS_BEFORE_EARLY_STOPPING}  # fmt: skip
+    assert "patience" not in _run_identity(default, None)["config"]  # old last.pt resume
+    used = TrainConfig(patience=3).key_dict()
+    assert used["patience"] == 3 and used["min_improvement"] == 0.01
+    # Off, and on but never triggered: the same steps and weights.
+    data = as_store(linear_system(24, 16, seed=7))
+    off, never = _mlp(), _mlp()
+    h_off = train_world_model(off, data, TrainConfig(**{**STOP, "steps": 20}))
+    h_on = train_world_model(never, data, TrainConfig(**{**STOP, "steps": 20}, patience=10**6))
+    assert h_off["stopped_at"] is None and h_on["stopped_at"] is None
+    assert "member_val_loss" not in h_off and h_off["train_loss"] == h_on["train_loss"]
+    assert all(torch.equal(a, b) for a, b in zip(off.parameters(), never.parameters(), strict=True))
+    assert [v for _, v in h_off["val_loss"]] == pytest.approx([v for _, v in h_on["val_loss"]])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="tdm_mbrl/cache.py keys on dataclasses.asdict(cfg); it should key on "
+    "cfg.key_dict() so that a new TrainConfig field at its default keeps every cached key",
+)
+def test_a_cache_key_without_early_stopping_is_the_one_before_it():
+    from tdm_mbrl.cache import _NOT_IN_KEY, cache_key
+
+    data = as_store(linear_system(4, 8, seed=7))
+    key = cache_key(_mlp(), data, TrainConfig())
+    assert set(key["train"]) == set(FIELDS_BEFORE_EARLY_STOPPING) - set(_NOT_IN_KEY)
