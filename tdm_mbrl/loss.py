@@ -277,9 +277,13 @@ class WorldModelLoss(LossModule):
             pred = self._reencoded_rollout(obs, action, mask, start)  # (B, kstep, O)
         err = (norm.norm_obs(pred) - norm.norm_obs(nxt[:, start:])) ** 2  # (B, kstep, O)
         total = obs.new_zeros(())
+        # A row whose x_start is padding (an episode that begins inside the rolled steps) has
+        # no real state to roll from: its rollout would chain from the padding, so it does
+        # not count.
+        rolls = None if mask is None else mask[:, start : start + 1]  # (B, 1)
         for j in range(self.kstep):  # each rolled step reduced over its own real rows
             i = start + j
-            m = None if mask is None else mask[:, i : i + 1]
+            m = None if mask is None else mask[:, i : i + 1] & rolls
             total = total + _reduce(err[:, j : j + 1], m, self.reduction)
         return total / self.kstep
 

@@ -34,8 +34,7 @@ def _one_thread():
 
 def windows(b: int = 4, t: int = WINDOW, pad: list[int] | None = None, seed: int = 0) -> TensorDict:
     """Windows ``[B, T]`` of off-centre data; ``pad[i]`` left-padded steps in row i, with
-    garbage in them. (A row padded past the rollout's start rolls from its padded x_start in
-    either path, so the garbage is kept moderate: it must not swamp the other rows' loss.)"""
+    garbage in them."""
     g = torch.Generator().manual_seed(seed)
     obs = 2.0 + 1.5 * torch.randn(b, t, OBS, generator=g, dtype=torch.float64)
     act = -1.0 + 0.5 * torch.randn(b, t, ACT, generator=g, dtype=torch.float64)
@@ -168,6 +167,21 @@ def test_a_model_without_the_cached_rollout_keeps_the_reencoding_loop():
     torch.testing.assert_close(loss, (total / 3).detach())
     same, _ = loss_and_grads(model, td, kstep=3, kstep_cache=False)
     torch.testing.assert_close(loss, same)
+
+
+@pytest.mark.parametrize("kstep_cache", [True, False])
+def test_a_row_whose_rollout_would_start_in_padding_does_not_count(kstep_cache):
+    # Row 1's episode begins inside the rolled steps: its x_start is padding, so a rollout
+    # from it would chain from garbage. The loss is that of the other rows alone.
+    model = model_like("step", "rope")
+    td = windows(pad=[0, WINDOW - 2, 1, 0])  # start = WINDOW - 3 for kstep 3
+    keep = torch.tensor([0, 2, 3])
+    loss, _ = loss_and_grads(model, td, kstep=3, kstep_cache=kstep_cache)
+    alone, _ = loss_and_grads(model, td[keep], kstep=3, kstep_cache=kstep_cache)
+    torch.testing.assert_close(loss, alone, atol=1e-12, rtol=1e-10)
+    td["next", "observation"][1, -2:] += 100.0  # nor do its real targets
+    moved, _ = loss_and_grads(model, td, kstep=3, kstep_cache=kstep_cache)
+    torch.testing.assert_close(moved, loss, atol=1e-12, rtol=1e-10)
 
 
 @pytest.mark.parametrize("kstep_cache", [True, False])
