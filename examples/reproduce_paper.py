@@ -328,9 +328,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
                 extra = {"fit": TransformerEnsemble.fit, "method": "transformer_ensemble"}
             else:
                 model = TransformerWorldModel(wm_cfg)
-            key = json_safe(
-                data_key | {"model": model.config_dict(), "train": dataclasses.asdict(run_cfg)}
-            )
+            key = json_safe(data_key | {"model": model.config_dict(), "train": run_cfg.key_dict()})
             done = _read_run(run_path, key)
             if done is not None and not need_models:
                 print(f"{name} (training seed {train_seed}): from {run_path}", flush=True)

@@ -10,7 +10,6 @@ field that changes the result, and the identity of the training and validation d
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 from collections.abc import Callable
@@ -48,7 +47,7 @@ def cache_key(
     **extra: Any,
 ) -> dict:
     """Everything that determines the trained model, as a JSON-able dict (hash it for a name)."""
-    train = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_IN_KEY}
+    train = {k: v for k, v in cfg.key_dict().items() if k not in _NOT_IN_KEY}
     identity = getattr(data, "identity", None)
     if identity is None:
         raise ValueError(

@@ -452,11 +452,6 @@ def test_early_stopping_off_by_default_changes_no_key_and_no_run():
     assert [v for _, v in h_off["val_loss"]] == pytest.approx([v for _, v in h_on["val_loss"]])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="tdm_mbrl/cache.py keys on dataclasses.asdict(cfg); it should key on "
-    "cfg.key_dict() so that a new TrainConfig field at its default keeps every cached key",
-)
 def test_a_cache_key_without_early_stopping_is_the_one_before_it():
     from tdm_mbrl.cache import _NOT_IN_KEY, cache_key
 
