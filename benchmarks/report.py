@@ -923,6 +923,36 @@ def render_value_ablation(rs: Mapping[str, Json], page: Page) -> list[str]:
     return lines
 
 
+def render_pets_tuning(rs: Mapping[str, Json], page: Page) -> list[str]:
+    lines: list[str] = []
+    for rel, d in rs.items():
+        if "grid" not in d:  # a grid point's own file: the merged one lists them all
+            continue
+        lines += [
+            f"{d['env']}, data seed {d['data_seed']}, training seed {d['train_seed']}, scored on "
+            f"{d['scored_on']}; the rule: {d['rule']} (`{rel}`):",
+            "",
+        ]
+        rows = [
+            [("**" + p["name"] + "**") if p["name"] == d["chosen"] else p["name"], p["members"],
+             g(p["lr"]), g(p["weight_decay"]), p["batch_size"], g(p["mse_1"]), g(p["mse_10"]),
+             g(p["mse_30"]), p["valid_horizon"],
+             f"{p['steps']}" + (f" (stopped at {p['stopped_at']})" if p["stopped_at"] else ""),
+             p["best_step"], f"{p['train_seconds']:.0f}"]
+            for p in d["grid"]
+        ]  # fmt: skip
+        header = ["setting", "members", "lr", "weight decay", "batch", "MSE@1", "MSE@10",
+                  "MSE@30", "valid horizon", "steps", "best step", "train s"]  # fmt: skip
+        lines += table(header, rows)
+        lines += [
+            f"- Chosen: `{d['chosen']}`, MSE@1 {g(d['chosen_mse_1'])}; the untuned setting "
+            f"scores {g(d['untuned_mse_1'])} on the same split (untuned ÷ chosen "
+            f"{f2(d['untuned_over_chosen_mse_1'])}).",
+            "",
+        ]
+    return lines
+
+
 def render_pets_loop(rs: Mapping[str, Json], page: Page) -> list[str]:
     d = next(iter(rs.values()))
     s, ratios, p = (
@@ -1344,6 +1374,18 @@ SECTIONS: tuple[Section, ...] = (
         "one member, the vectorized ensemble of 1 and of E, and E standalone members stepped "
         "one after another (the layout before vectorizing). Batch 32 is mbrl-lib's "
         "HalfCheetah PETS batch.",
+    ),
+    Section(
+        "results", "PETS tuned on held-out data", ("pets_tuning/pendulum.json", "pets_tuning/pendulum/*.json"),
+        ("benchmarks/pets_tuning.py", "tdm_mbrl/baselines.py", "tdm_mbrl/train.py",
+         "tdm_mbrl/loss.py", "tdm_mbrl/evaluate.py"),
+        render_pets_tuning,
+        ("python benchmarks/pets_tuning.py --threads 1",),
+        "PETS's probabilistic ensemble with mbrl-lib's settings (its cartpole and HalfCheetah "
+        "PETS configs: members of 4×200 SiLU, log-variance bounds [−10, 0.5], Adam at a "
+        "constant lr), the setting the comparisons ran with before, and lr neighbours of "
+        "the best, each stopped early on validation (patience 4 validations, 1 % relative) "
+        "within the same step budget. Tuned on seeds that are never reported.",
     ),
     Section(
         "results", "Planning with a learned value: Pendulum",
