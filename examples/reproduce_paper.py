@@ -2,9 +2,9 @@
 control each real env by planning through the learned transformer.
 
 Per system: collect random-action trajectories, split by trajectory; train the transformer
-(on Pendulum also with smooth L1, Fig. 5), PETS's ensemble of 5 MLPs on the same data and
-budget and, on Acrobot, an ensemble of 5 transformers (each member trained as the transformer
-is); score them, the constant and the zero-delta predictor open loop on held-out trajectories;
+(on Pendulum also with smooth L1, Fig. 5), PETS's ensemble of 7 Gaussian MLPs on the same
+data (mbrl-lib's training, tuned on held-out data: ``--pets.*``) and, on Acrobot, an ensemble
+of 5 transformers (each member trained as the transformer is); score them, the constant and the zero-delta predictor open loop on held-out trajectories;
 redraw the paper's figures in ``<out>/<env>/figures``; then run MPC through the transformer on
 the real env against random actions (MPPI; CEM over relaxed one-hot actions on
 Acrobot; on HalfCheetah after plan-collect-refit rounds). Models are reused from
@@ -17,7 +17,7 @@ Acrobot; on HalfCheetah after plan-collect-refit rounds). Models are reused from
 
 Each system's settings are the library's dataclasses, nested under its name (``pendulum``,
 ``acrobot``, ``halfcheetah``): ``--acrobot.model.*`` (WorldModelConfig), ``--acrobot.train.*``
-(TrainConfig of the transformer; the ensembles train on the same schedule with
+(TrainConfig of the transformer; the deterministic ensemble trains on the same schedule with
 ``train.batch_size * model.context_length`` transitions per step), ``--acrobot.refit.*``
 (TrainConfig of the refit rounds), ``--acrobot.planner.*`` (CEMSettings on Acrobot, MPPISettings
 elsewhere), next to its budget (``--acrobot.num-trajectories``, ``--acrobot.seeds``, ...).
@@ -71,7 +71,7 @@ class System:
     model: WorldModelConfig
     """the transformer (its dimensions are the env's)"""
     train: TrainConfig
-    """the transformer's training (seed: each training seed; val_fraction: the validation split); the ensembles take the same steps with train.batch_size * model.context_length transitions per step"""
+    """the transformer's training (seed: each training seed; val_fraction: the validation split); the deterministic ensemble takes the same steps with train.batch_size * model.context_length transitions per step"""
     refit: TrainConfig
     """the refit rounds' fine-tuning of the first training seed's transformer (seed: that seed + 1)"""
     planner: MPPISettings | CEMSettings
@@ -153,7 +153,15 @@ class Args:
     ensemble_seeds: str | None = None
     """training seeds of the ensembles (the MLP ones and the transformer ensemble), a subset of --train-seeds (None: all of them); an ensemble costs its members' training, so on a small machine it may get fewer seeds"""
     ensemble_members: int = 5
-    """members of PETS's probabilistic ensemble (and of the deterministic one)"""
+    """members of the deterministic ensemble"""
+    pets_members: int = 7
+    """members of PETS's probabilistic ensemble (mbrl-lib's 7)"""
+    pets: TrainConfig = field(
+        default_factory=lambda: TrainConfig.mbrl_lib_pets(
+            "cartpole", lr=2.5e-4, steps=10_000, val_every=250, patience=4, progress=False
+        )
+    )
+    """PETS's training on every system (seed: each training seed): mbrl-lib's cartpole setting at the lr that benchmarks/pets_tuning.py chose on held-out data (data and training seed 1000), stopped early on validation"""
     mlp_hidden: int = 200
     """width of each ensemble member (PETS: 200)"""
     mlp_layers: int = 4
@@ -214,7 +222,9 @@ def tiny() -> Args:
             transformer_ensemble=2,
         )  # fmt: skip
 
-    return dataclasses.replace(_presets(shrink), quick=True)
+    base = _presets(shrink)
+    pets = dataclasses.replace(base.pets, steps=10, val_every=5, patience=1)
+    return dataclasses.replace(base, pets=pets, pets_members=2, quick=True)
 
 
 def paper_scale() -> Args:
@@ -244,7 +254,7 @@ def configs(args: Args, env_id: str, train_seed: int) -> dict[str, Any]:
         "model": s.model,
         "train": train,
         "smooth_l1": dataclasses.replace(train, loss="smooth_l1"),
-        "pets": dataclasses.replace(flat, loss="gaussian_nll"),
+        "pets": dataclasses.replace(args.pets, seed=train_seed),
         "mlp": flat,
         "fine": dataclasses.replace(s.refit, seed=train_seed + 1),
         "planner": s.planner,
@@ -252,6 +262,8 @@ def configs(args: Args, env_id: str, train_seed: int) -> dict[str, Any]:
         "refit_seeds": refit_round_seeds(s.refit_rounds, s.refit_episodes),
         "ens": {"members": args.ensemble_members, "hidden": args.mlp_hidden,
                 "layers": args.mlp_layers},
+        "pets_ens": {"members": args.pets_members, "hidden": args.mlp_hidden,
+                     "layers": args.mlp_layers},
     }  # fmt: skip
 
 
@@ -317,7 +329,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             torch.manual_seed(train_seed)  # the initial weights are part of the cache key
             extra: dict[str, Any] = {}
             if name == "pets_ensemble":
-                model = ProbabilisticEnsemble(**ens, **dims)
+                model = ProbabilisticEnsemble(**c["pets_ens"], **dims)
                 extra = {"fit": ProbabilisticEnsemble.fit, "method": "pets_ensemble"}
             elif name == "mlp_ensemble":
                 model = MLPEnsemble(**ens, **dims)
@@ -399,7 +411,8 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             "world_model": dataclasses.asdict(wm_cfg),
             "train": dataclasses.asdict(s.train) | {"seed": "the training seed"},
             "precision": "bf16 autocast" if s.train.bf16 else "fp32",
-            "ensembles": c["ens"] | {"batch_size": c["pets"].batch_size},
+            "ensembles": c["ens"] | {"batch_size": c["mlp"].batch_size},
+            "pets": c["pets_ens"] | {"train": dataclasses.asdict(args.pets)},
             "transformer_ensemble": s.transformer_ensemble,
             "num_starts": args.num_starts,
         },

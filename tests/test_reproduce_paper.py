@@ -92,8 +92,13 @@ def test_each_system_builds_the_configs_it_always_built(env_id, preset):
     c = rp.configs(args, env_id, train_seed=2)
     assert c["model"] == model and c["planner"] == planner
     assert c["train"] == TrainConfig(**{**vars(train), "seed": 2})
-    assert c["pets"] == TrainConfig(**{
-        **vars(train), "seed": 2, "batch_size": 1024, "kstep": 0, "loss": "gaussian_nll"})  # fmt: skip
+    # PETS: mbrl-lib's training at the lr tuned on held-out data, the same on every system.
+    pets = TrainConfig.mbrl_lib_pets("cartpole", lr=2.5e-4, steps=10_000, val_every=250,
+                                     patience=4, progress=False, seed=2)  # fmt: skip
+    if preset == "tiny":
+        pets = dataclasses.replace(pets, steps=10, val_every=5, patience=1)
+    assert c["pets"] == pets
+    assert c["pets_ens"] == {"members": 2 if preset == "tiny" else 7, "hidden": 200, "layers": 4}
     assert c["fine"] == TrainConfig(**{
         **vars(train), "steps": refit_steps, "warmup_steps": min(50, refit_steps), "lr": 3e-4,
         "seed": 3})  # fmt: skip
