@@ -88,6 +88,8 @@ class Args:
     """train-or-load cache (None: <out_dir>/models)"""
     reuse_checkpoints: bool = True
     """load a model from the cache when this exact run (model config, initial weights, training config, data) was trained before; --no-reuse-checkpoints trains afresh and saves nothing"""
+    quick: bool = False
+    """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
     results_dir: str | None = None
     """also write each training seed's report to <results_dir>/seed<k>.json as it finishes (a run cut short keeps the seeds it finished)"""
     plots: bool = True
@@ -282,7 +284,7 @@ def run(args: Args) -> dict[str, Any]:
         "seconds": {"collect": collect_s, "evaluate": eval_s},
         "data_path": str(data_path),
         "figures": figures,
-        "provenance": provenance({"args": args}, device),
+        "provenance": provenance({"args": args}, device, quick=args.quick),
     }
     if args.results_dir:
         Path(args.results_dir).mkdir(parents=True, exist_ok=True)

@@ -638,15 +638,11 @@ def render_plan_latency(rs: Mapping[str, Json], page: Page) -> list[str]:
                   f"ms per env-step, {n} envs", f"ratio, {n} envs", "ms/step, generic decode",
                   "matmul GFLOP/s, same run"]  # fmt: skip
         lines += table(header, rows)
-    lay = rs.get("plan_latency_layouts.json") or main or {}
+    lay = main or {}
     layouts = lay.get("layouts")
     if layouts:
         peak = lay["peak_matmul_gflops"]
-        src = (
-            "plan_latency_layouts.json"
-            if "plan_latency_layouts.json" in rs
-            else "plan_latency.json"
-        )
+        src = "plan_latency.json"
         lines += [
             "The real history shared by all candidates against a copy per candidate "
             f"(`model.shared_history`), `imagine` alone, alternating in one run (`{src}`); the "
@@ -1352,15 +1348,13 @@ SECTIONS: tuple[Section, ...] = (
     ),
     Section(
         "results", "Planning speed",
-        ("plan_latency.json", "plan_latency_layouts.json", "plan_latency_sweep.json",
-         "plan_latency_compile_*.json"),
+        ("plan_latency.json", "plan_latency_sweep.json", "plan_latency_compile_*.json"),
         ("benchmarks/plan_latency.py", "tdm_mbrl/world_model.py", "controllers/mppi.py",
          "controllers/optim.py", "envs/model_based.py"),
         render_plan_latency,
-        ("python benchmarks/plan_latency.py",
+        ("python benchmarks/plan_latency.py --steps 10 --profile 2x64,3x128",
          "python benchmarks/plan_latency.py --sweep 1,2,5,10,25,50 --figure benchmarks/results/figures/plan_cost.png",
-         "python benchmarks/plan_latency.py --compile --models 2x64",
-         "python benchmarks/plan_latency.py --models 2x64 --steps 10 > benchmarks/results/plan_latency_layouts.json"),
+         "python benchmarks/plan_latency.py --compile --models 2x64"),
         "Weights are random: the time does not depend on them.",
     ),
     Section(

@@ -233,7 +233,7 @@ def test_open_loop_benchmark_smoke(tmp_path, capsys, load_script):
     args = "--num-trajectories 12 --train.steps 4 --train.batch-size 8 --model.context-length 4 "
     args += "--model.n-layer 1 --model.n-embd 32 --mlp-hidden 16 --num-starts 16 "
     args += "--valid-horizon-steps 20 --threads 1 --collect-workers 1 --no-progress "
-    args += f"--train.no-progress --out-dir {tmp_path}"
+    args += f"--train.no-progress --quick --out-dir {tmp_path}"
     bench.main([*args.split(), "--results-dir", str(tmp_path / "results")])
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     # The seed's report is also its own file, with the configuration and the machine.

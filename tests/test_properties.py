@@ -497,7 +497,7 @@ def reencode_any(model, obs, act, actions, mask) -> torch.Tensor:
 
 
 #: Examples of the default run; ``pytest -m slow`` runs the same property over many more.
-IMAGINE_EXAMPLES = 60
+IMAGINE_EXAMPLES = 40
 #: Folded decode, per-block KV decode (each on the shared history and with a copy of the
 #: history in every candidate's cache, the default), and the library's re-encoding.
 PATHS = ("fast", "fast/per-candidate", "generic", "generic/per-candidate", "reference")

@@ -147,7 +147,11 @@ def test_each_result_is_a_file_and_a_rerun_resumes_from_them(tmp_path, capsys):
     assert "transformer (training seed 1): from" in log and "trained" not in log
     assert rerun["systems"]["Pendulum-v1"]["models"] == json.loads(json.dumps(system["models"]))
     # A changed setting (here the training steps) is run again, not read back.
-    changed = parse_args(rp.Args, [*argv, "--pendulum.train.steps", "11"], presets=rp.PRESETS)
+    # (Without the transformer ensemble and the smooth-L1 run: they resume by the same files.)
+    only = ["--pendulum.transformer-ensemble", "0", "--pendulum.no-loss-comparison"]
+    changed = parse_args(
+        rp.Args, [*argv, *only, "--pendulum.train.steps", "11"], presets=rp.PRESETS
+    )
     rp.main(dataclasses.replace(changed, train_seeds="1", ensemble_seeds="1"))
     assert "transformer (training seed 1): trained" in capsys.readouterr().out
 
