@@ -1444,7 +1444,7 @@ SECTIONS: tuple[Section, ...] = (
     Section(
         "results", "Reproducing the paper", ("reproduce_paper/results.json",),
         ("examples/reproduce_paper.py", *MODEL, "tdm_mbrl/baselines.py", "tdm_mbrl/evaluate.py",
-         *PLANNING),
+         "tdm_mbrl/transformer_ensemble.py", *PLANNING),
         render_reproduce_paper,
         ("python examples/reproduce_paper.py --envs Pendulum-v1 --threads 1 --no-closed-loop --ensemble-seeds 0",
          "python examples/reproduce_paper.py --envs Acrobot-v1 --threads 1 --no-closed-loop --ensemble-seeds 0",
