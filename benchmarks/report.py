@@ -543,7 +543,27 @@ def render_open_loop(rs: Mapping[str, Json], page: Page) -> list[str]:
         lines += [f"Token layout, position encoding and precision ({', '.join(map(str, steps))} "
                   "steps, same data; the transformer's figures):", ""]  # fmt: skip
         lines += table(["variant", *(h for h, _ in OPEN_LOOP_METRICS), "train s"], rows)
+    kstep = {rel: d for rel, d in rs.items() if "_kstep" in rel}
+    if kstep:
+        base = rs.get("open_loop_pendulum_seeds.json")
+        rows = []
+        for rel, d in kstep.items():
+            t, tr = d["models"]["transformer"], d["provenance"]["config"]["args"]["train"]
+            rows.append([f"k-step {tr['kstep']}, training seed {d['train_seed']}", d["steps"],
+                         *(g(t[k]) for _, k in OPEN_LOOP_METRICS), f"`{rel}`"])  # fmt: skip
+            if base and d["train_seed"] in base["train_seeds"]:
+                i = base["train_seeds"].index(d["train_seed"])
+                b = base["across_seeds"]["transformer"]
+                rows.append([f"no k-step, training seed {d['train_seed']}", base["steps"],
+                             *(g(b[k]["values"][i]) for _, k in OPEN_LOOP_METRICS),
+                             "`open_loop_pendulum_seeds.json`"])  # fmt: skip
+        lines += ["The transformer with the k-step loss (the last k steps of each window rolled "
+                  "open loop on its differentiable KV cache) against the same seed without it, "
+                  "on the same data and test set:", ""]  # fmt: skip
+        lines += table(["run", "steps", *(h for h, _ in OPEN_LOOP_METRICS), "from"], rows)
     for rel, d in rs.items():
+        if rel in kstep:  # its figures stay in the run's own output folder
+            continue
         figures = page.figure_list(d.get("figures") or [])
         if figures:
             lines += [f"The figures of the training-seed-0 run (`{rel}`):", "", *figures]
@@ -1317,10 +1337,13 @@ SECTIONS: tuple[Section, ...] = (
     ),
     Section(
         "results", "Open-loop accuracy",
-        ("open_loop_pendulum_seeds.json", "open_loop_pendulum.json", "open_loop_3000steps_*.json"),
-        ("benchmarks/open_loop.py", *MODEL, "tdm_mbrl/evaluate.py", "tdm_mbrl/baselines.py"),
+        ("open_loop_pendulum_seeds.json", "open_loop_pendulum.json", "open_loop_3000steps_*.json",
+         "open_loop_pendulum_kstep10/seed*.json"),
+        ("benchmarks/open_loop.py", *MODEL, "tdm_mbrl/loss.py", "tdm_mbrl/evaluate.py",
+         "tdm_mbrl/baselines.py"),
         render_open_loop,
-        ("python benchmarks/open_loop.py --env Pendulum-v1 --train-seeds 0-2",),
+        ("python benchmarks/open_loop.py --env Pendulum-v1 --train-seeds 0-2",
+         "python benchmarks/open_loop.py --env Pendulum-v1 --train.kstep 10 --train.steps 10000 --threads 1 --results-dir benchmarks/results/open_loop_pendulum_kstep10"),
         "The rollouts feed the true actions. \"paper\" is TransDynaMo's per-trajectory MSE over "
         "the whole open-loop rollout; MSE@k is averaged over start points with real history; "
         "the valid horizon is the first step at which the variance-normalized error exceeds "
