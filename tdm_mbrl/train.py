@@ -63,6 +63,27 @@ class TrainConfig:
     patience: int | None = None
     min_improvement: float = 0.01  # relative drop that counts as an improvement (mbrl-lib's)
 
+    def __post_init__(self) -> None:
+        # A floor above the peak would make the "decay" climb to min_lr, silently.
+        if self.min_lr > self.lr:
+            raise ValueError(
+                f"TrainConfig: min_lr={self.min_lr:g} is above lr={self.lr:g}; the cosine "
+                "schedule would climb from lr to min_lr (set min_lr = lr for a constant lr)"
+            )
+
+    def override(self, **changes: object) -> TrainConfig:
+        """:func:`dataclasses.replace`, except that a config that holds its lr
+        (``min_lr == lr``: the presets' constant schedule) still holds it when only ``lr``
+        changes: the floor follows the new peak instead of staying at the old lr.
+
+        Example:
+            >>> TrainConfig(lr=1e-3, min_lr=1e-3).override(lr=3e-4).min_lr
+            0.0003
+        """
+        if "lr" in changes and "min_lr" not in changes and self.min_lr == self.lr:
+            changes = changes | {"min_lr": changes["lr"]}
+        return replace(self, **changes)
+
     def key_dict(self) -> dict[str, Any]:
         """The fields as a dict for cache and result keys: :func:`dataclasses.asdict`
         without the fields that were added after keys were first written while they change
@@ -120,7 +141,7 @@ class TrainConfig:
             betas=(0.9, 0.999),
             grad_clip=0.0,
         )
-        return replace(base, **overrides)
+        return base.override(**overrides)
 
     @classmethod
     def mbrl_lib_pets(cls, setting: str = "cartpole", **overrides: object) -> TrainConfig:
@@ -157,7 +178,7 @@ class TrainConfig:
             keep="best",
             patience=5,
         )
-        return replace(base, **overrides)
+        return base.override(**overrides)
 
 
 #: mbrl-lib's PETS model training per ``conf/overrides/pets_<name>.yaml``: ``model_lr``,

@@ -497,5 +497,11 @@ def test_mbrl_lib_preset_is_its_gaussian_mlp_ensemble_and_training():
         assert cfg.loss == "gaussian_nll" and cfg.window == 1 and cfg.grad_clip == 0.0
         assert lr_at(0, cfg) == lr_at(99, cfg) == cfg.lr  # constant, as Adam's in mbrl-lib
         assert cfg.keep == "best" and cfg.patience is not None
+    # Overriding the lr alone keeps the schedule constant: the floor follows the new peak
+    # (it stayed at the preset's 7.5e-4, so a lower lr climbed back to 7.5e-4).
+    tuned = TrainConfig.mbrl_lib_pets("cartpole", lr=2.5e-4, steps=100)
+    assert lr_at(0, tuned) == lr_at(50, tuned) == lr_at(99, tuned) == 2.5e-4
+    decayed = TrainConfig.mbrl_lib_pets("cartpole", lr=2.5e-4, min_lr=1e-5, steps=100)
+    assert lr_at(100, decayed) == pytest.approx(1e-5)
     with pytest.raises(ValueError, match="known: cartpole"):
         TrainConfig.mbrl_lib_pets("hopper")

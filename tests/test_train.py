@@ -258,6 +258,10 @@ def test_schedule_and_paper_preset():
     assert lr_at(0, paper) == pytest.approx(1e-5) and lr_at(599, paper) == pytest.approx(6e-3)
     assert lr_at(20_000, TrainConfig.paper(steps=30_000)) == pytest.approx(0.1)
     assert lr_at(0, TrainConfig.paper(warmup_steps=0)) == pytest.approx(0.1)
+    assert lr_at(599, TrainConfig.paper(lr=0.01, warmup_steps=0)) == pytest.approx(0.01)
+    # A floor above the peak would turn the cosine decay into a climb.
+    with pytest.raises(ValueError, match="min_lr=0.01 is above lr=0.001"):
+        TrainConfig(lr=1e-3, min_lr=1e-2)
 
 
 def test_smooth_l1_loss_option():
