@@ -40,7 +40,7 @@ from tdm_mbrl.baselines import ConstantModel, MLPDynamics, ZeroDeltaModel
 from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.data import EpisodeStore, json_safe, write_json
 from tdm_mbrl.envs import collect, get_task
-from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, mean_ci95, median_trajectory
+from tdm_mbrl.evaluate import METRIC_KEYS, across_seeds, evaluate_models, median_trajectory
 from tdm_mbrl.provenance import provenance
 from tdm_mbrl.seeds import parse_seeds
 from tdm_mbrl.train import TrainConfig, train_world_model
@@ -190,21 +190,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             )
             for i, s in enumerate(seeds)
         ]
-        report = runs[0] | {"train_seeds": seeds, "across_seeds": across_seeds(runs)}
+        report = runs[0] | {"train_seeds": seeds, "across_seeds": across_seeds(runs, METRIC_KEYS)}
     print(json.dumps(json_safe(report)))
     return report
-
-
-def across_seeds(runs: list[dict]) -> dict[str, dict[str, dict[str, Any]]]:
-    """Per model and metric: the value of every run, their mean and its 95 % CI half-width."""
-    out: dict[str, dict[str, dict[str, Any]]] = {}
-    for name in runs[0]["models"]:
-        for key in METRIC_KEYS:
-            values = [r["models"][name][key] for r in runs]
-            if all(isinstance(v, (int, float)) for v in values):
-                mean, half = mean_ci95(values)
-                out.setdefault(name, {})[key] = {"values": values, "mean": mean, "ci95": half}
-    return out
 
 
 def run(args: Args) -> dict[str, Any]:

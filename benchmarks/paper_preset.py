@@ -11,8 +11,13 @@ Pendulum-v1 trajectories (context 200) for 600 steps of 64:
 - ``ours``: our layout (one token per step, rotary positions, no dropout) and our schedule
   (lr 1e-3, warmup, cosine decay).
 
-Last stdout line: JSON ``{"threads", "settings": {name: {...}}}`` with each setting's
-configs and open-loop metrics.
+Every setting trains once per training seed (``--train-seeds``: its initial weights and
+windows) on the one dataset and split of ``--seed``. Each (training seed) result is written to
+``<results-dir>/seed<k>.json`` as soon as its settings are scored, and a rerun with the same
+settings resumes from those files.
+
+Last stdout line: JSON ``{"threads", "train_seeds", "per_seed": [...], "across_seeds":
+{setting: {metric: {"values", "mean", "ci95"}}}}``.
 
     python benchmarks/paper_preset.py --preset quick --data-path /tmp/paper_preset_smoke  # smoke
 
@@ -27,13 +32,16 @@ import json
 import sys
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import torch
 
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.data import code_version
+from tdm_mbrl.data import json_safe, write_json
 from tdm_mbrl.envs import collect
-from tdm_mbrl.evaluate import evaluate_models
+from tdm_mbrl.evaluate import METRIC_KEYS, across_seeds, evaluate_models
+from tdm_mbrl.provenance import provenance
+from tdm_mbrl.seeds import parse_seeds
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -70,7 +78,13 @@ class Args:
     device: str = "cpu"
     """torch device of the models"""
     seed: int = 0
-    """seed of the data, its split and the models' initial weights"""
+    """seed of the data and its split"""
+    train_seeds: str = "0-2"
+    """training seeds (initial weights and windows): every setting trains once per seed"""
+    results_dir: str | None = None
+    """write each training seed's result to <results_dir>/seed<k>.json as it finishes and resume from those files (None: keep nothing)"""
+    quick: bool = False
+    """the smoke preset (recorded in the provenance)"""
     paper: Setting = field(
         default_factory=lambda: Setting(
             WorldModelConfig.paper(3, 1, episode_steps=200), TrainConfig.paper(**_RUN)
@@ -101,47 +115,80 @@ def quick() -> Args:
         for name, s in (("paper", base.paper), ("paper_constant_lr", base.paper_constant_lr),
                         ("ours", base.ours))
     }  # fmt: skip
-    return dataclasses.replace(base, num_trajectories=40, num_starts=8, **short)
+    return dataclasses.replace(
+        base, num_trajectories=40, num_starts=8, train_seeds="0", quick=True, **short
+    )
 
 
 PRESETS = {"quick": quick}
 
 
-def main(args: Args) -> dict:
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    store = collect("Pendulum-v1", args.num_trajectories, seed=args.seed, path=args.data_path)
-    train, val, test = store.split((0.9, 0.05, 0.05), seed=args.seed)
-    test_episodes = test.episodes()
-    settings = {"paper": args.paper, "paper_constant_lr": args.paper_constant_lr, "ours": args.ours}
-    names = [n for n in args.settings.split(",") if n]
-    unknown = sorted(set(names) - set(settings))
-    if unknown:
-        raise ValueError(f"unknown settings {unknown}; known: {', '.join(settings)}")
-    out: dict = {"threads": args.threads, "code_version": code_version(), "settings": {}}
+def run_seed(args: Args, names: list[str], train_seed: int, train, val, test) -> dict:
+    """Every setting of ``names`` trained with ``train_seed`` and scored on ``test``."""
+    out: dict = {"train_seed": train_seed, "models": {}}
     for name in names:
-        model_cfg, cfg = settings[name].model, settings[name].train
-        torch.manual_seed(args.seed)  # every setting starts from its model's same weights
+        setting: Setting = getattr(args, name)
+        model_cfg, cfg = setting.model, dataclasses.replace(setting.train, seed=train_seed)
+        torch.manual_seed(train_seed)  # every setting starts from its model's same weights
         model = TransformerWorldModel(model_cfg).to(args.device)
         entry = {"model": asdict(model_cfg), "train": asdict(cfg)}
         t0 = time.perf_counter()
         try:
             hist = train_world_model(model, train, cfg, val_data=val)
         except FloatingPointError as err:  # a diverged run is a result too
-            out["settings"][name] = entry | {"error": str(err)}
+            out["models"][name] = entry | {"error": str(err)}
             continue
-        res = evaluate_models(
-            {"transformer": model.eval()}, test_episodes.to(args.device), num_starts=args.num_starts
-        )
-        out["settings"][name] = entry | {
+        res = evaluate_models({"transformer": model.eval()}, test, num_starts=args.num_starts)
+        out["models"][name] = entry | {
             "best_val": hist["best_val"],
             "final_train_loss": hist["train_loss"][-1][1],
             "train_s": time.perf_counter() - t0,
             **res["transformer"],
         }
-        print(name, out["settings"][name], file=sys.stderr, flush=True)
+        print(name, train_seed, {k: res["transformer"][k] for k in METRIC_KEYS},
+              file=sys.stderr, flush=True)  # fmt: skip
     return out
 
 
+def main(args: Args) -> dict:
+    torch.set_num_threads(args.threads)
+    store = collect("Pendulum-v1", args.num_trajectories, seed=args.seed, path=args.data_path)
+    train, val, test = store.split((0.9, 0.05, 0.05), seed=args.seed)
+    test_episodes = test.episodes().to(args.device)
+    known = ("paper", "paper_constant_lr", "ours")  # the Setting fields of Args
+    names = [n for n in args.settings.split(",") if n]
+    unknown = sorted(set(names) - set(known))
+    if unknown:
+        raise ValueError(f"unknown settings {unknown}; known: {', '.join(known)}")
+    seeds = parse_seeds(args.train_seeds)
+    per_seed = []
+    for train_seed in seeds:
+        # What a seed's file must match to be reused: everything but the run's own plumbing.
+        key = json_safe(
+            {"seed_of_data": args.seed, "train_seed": train_seed, "names": names,
+             "num_trajectories": args.num_trajectories, "num_starts": args.num_starts,
+             **{n: asdict(getattr(args, n)) for n in names}}
+        )  # fmt: skip
+        path = Path(args.results_dir) / f"seed{train_seed}.json" if args.results_dir else None
+        done = json.loads(path.read_text()) if path is not None and path.exists() else None
+        if done is not None and done.get("key") == key:
+            print(f"training seed {train_seed}: from {path}", file=sys.stderr, flush=True)
+            per_seed.append(done["result"])
+            continue
+        result = run_seed(args, names, train_seed, train, val, test_episodes)
+        per_seed.append(result)
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            prov = provenance({"args": args}, device=args.device, quick=args.quick)
+            write_json(path, {"key": key, "result": result, "provenance": prov})
+    return {
+        "threads": args.threads,
+        "train_seeds": seeds,
+        "per_seed": per_seed,
+        "across_seeds": across_seeds(per_seed, (*METRIC_KEYS, "best_val", "train_s")),
+        "provenance": provenance({"args": args}, device=args.device, quick=args.quick),
+    }
+
+
 if __name__ == "__main__":
-    print(json.dumps(main(parse_args(Args, presets=PRESETS))))
+    print(json.dumps(json_safe(main(parse_args(Args, presets=PRESETS)))))

@@ -580,13 +580,29 @@ OPEN_LOOP_VARIANTS = {
 
 def render_paper_preset(rs: Mapping[str, Json], page: Page) -> list[str]:
     d = next(iter(rs.values()))
-    entries = d.get("settings", d)
+    if "across_seeds" not in d:  # one training seed, before the per-seed runs
+        entries = d.get("settings", d)
+        rows = [
+            [name, *(g(m.get(k)) for _, k in OPEN_LOOP_METRICS), f"{m['train_s']:.0f}"]
+            for name, m in entries.items()
+            if isinstance(m, Mapping) and "paper_median" in m
+        ]
+        return table(["setting", *(h for h, _ in OPEN_LOOP_METRICS), "train s"], rows)
+    seeds = seed_ranges(d["train_seeds"])
+    lines = [f"Each cell is the mean ± the 95 % half-width over training seeds {seeds}:", ""]
     rows = [
-        [name, *(g(m.get(k)) for _, k in OPEN_LOOP_METRICS), f"{m['train_s']:.0f}"]
-        for name, m in entries.items()
-        if isinstance(m, Mapping) and "paper_median" in m
-    ]
-    return table(["setting", *(h for h, _ in OPEN_LOOP_METRICS), "train s"], rows)
+        [name, *(pm(m[k]["mean"], m[k]["ci95"] or None) for _, k in OPEN_LOOP_METRICS),
+         f"{m['train_s']['mean']:.0f}"]
+        for name, m in d["across_seeds"].items()
+    ]  # fmt: skip
+    lines += table(["setting", *(h for h, _ in OPEN_LOOP_METRICS), "train s (mean)"], rows)
+    diverged = [
+        f"{name} (training seed {r['train_seed']})"
+        for r in d["per_seed"] for name, m in r["models"].items() if "error" in m
+    ]  # fmt: skip
+    if diverged:
+        lines += ["", f"Diverged, left out of the means: {', '.join(diverged)}."]
+    return [*lines, ""]
 
 
 def render_closed_loop(rs: Mapping[str, Json], page: Page) -> list[str]:

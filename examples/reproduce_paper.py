@@ -45,7 +45,7 @@ from tdm_mbrl.controllers import RandomPolicy, make_planner, plan_collect_refit,
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
 from tdm_mbrl.data import EpisodeStore, code_version, fit_normalizer, json_safe, write_json
 from tdm_mbrl.envs import ModelBasedEnv, collect, get_task
-from tdm_mbrl.evaluate import METRIC_KEYS, evaluate_models, mean_ci95, median_trajectory
+from tdm_mbrl.evaluate import METRIC_KEYS, across_seeds, evaluate_models, median_trajectory
 from tdm_mbrl.provenance import provenance
 from tdm_mbrl.seeds import parse_seeds, refit_round_seeds
 from tdm_mbrl.train import TrainConfig
@@ -403,7 +403,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         "train_steps": s.train.steps,
         "train_seeds": train_seeds,
         "ensemble_seeds": ensemble_seeds,
-        "models": across_seeds(per_seed),
+        "models": flat_across_seeds(per_seed),
         "per_seed": per_seed,
         "settings": {
             "data_seed": args.seed,
@@ -470,19 +470,21 @@ def _read_run(path: Path, key: Any) -> dict[str, Any] | None:
     return done if done.get("key") == key else None
 
 
-def across_seeds(per_seed: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Per model: each metric's mean over the training seeds that ran it, its 95 % CI
-    half-width (``"<metric>_ci95"``, None for one seed) and the per-seed values."""
+def flat_across_seeds(per_seed: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per model: :func:`~tdm_mbrl.evaluate.across_seeds` flattened into the table's keys:
+    each metric's mean over the seeds that ran it, ``"<metric>_ci95"`` (NaN for one seed),
+    ``"<metric>_per_seed"``, the seed count and the parameter count."""
+    stats = across_seeds(per_seed, METRIC_KEYS)
     out: dict[str, dict[str, Any]] = {}
-    names = {name: None for r in per_seed for name in r["models"]}  # first-seen order
-    for name in names:
-        runs = [r["models"][name] for r in per_seed if name in r["models"]]
-        entry: dict[str, Any] = {"seeds": len(runs), "params": runs[0]["params"]}
-        for key in METRIC_KEYS:
-            values = [r[key] for r in runs]
-            mean, half = mean_ci95(values)
-            entry |= {key: mean, f"{key}_ci95": half, f"{key}_per_seed": values}
-        out[name] = entry
+    for name, metrics in stats.items():
+        ran = [r["models"][name] for r in per_seed if name in r["models"]]
+        out[name] = {"seeds": len(ran), "params": ran[0]["params"]}
+        for key, st in metrics.items():
+            out[name] |= {
+                key: st["mean"],
+                f"{key}_ci95": st["ci95"],
+                f"{key}_per_seed": st["values"],
+            }
     return out
 
 

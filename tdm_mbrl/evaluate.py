@@ -199,6 +199,33 @@ def mean_ci95(values: Sequence[float]) -> tuple[float, float]:
     return float(x.mean()), float(t * x.std(ddof=1) / np.sqrt(x.size))
 
 
+def across_seeds(
+    runs: Sequence[Mapping[str, Any]], keys: Sequence[str] | None = None
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per model and metric over training seeds: each run's value, their mean and the 95 %
+    CI half-width (:func:`mean_ci95`). ``runs`` holds one ``{"models": {name: metrics}}``
+    per seed; a model counts the seeds that ran it, in first-seen order. ``keys``: the
+    metrics (None: every key of the first run); one that is not a number in every run (a
+    per-trajectory list, say) is left out.
+
+    Example:
+        >>> runs = [{"models": {"m": {"mse_1": v}}} for v in (1.0, 2.0, 3.0)]
+        >>> s = across_seeds(runs)["m"]["mse_1"]
+        >>> s["values"], s["mean"], round(s["ci95"], 3)
+        ([1.0, 2.0, 3.0], 2.0, 2.484)
+    """
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    names = {name: None for r in runs for name in r["models"]}  # first-seen order
+    for name in names:
+        ran = [r["models"][name] for r in runs if name in r["models"]]
+        for key in ran[0] if keys is None else keys:
+            values = [m.get(key) for m in ran]
+            if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+                mean, half = mean_ci95(values)
+                out.setdefault(name, {})[key] = {"values": values, "mean": mean, "ci95": half}
+    return out
+
+
 def paired_difference(
     a: Sequence[float], b: Sequence[float], resamples: int = 10_000, seed: int = 0
 ) -> dict[str, float]:
