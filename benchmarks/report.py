@@ -1105,9 +1105,19 @@ def render_reproduce_paper(rs: Mapping[str, Json], page: Page) -> list[str]:
     return lines
 
 
+def first_loop(cl: Json | None) -> Json:
+    """The first planning seed's loop of a closed-loop section (one loop before the per-seed
+    loops: the section itself)."""
+    if not cl:
+        return {}
+    return cl["per_seed"][0] if cl.get("per_seed") else cl
+
+
 def closed_loop_lines(env: str, cl: Json | None) -> list[str]:
     if not cl:
         return []
+    if "per_seed" in cl:
+        return seeded_closed_loop_lines(env, cl)
     s, lines = cl["settings"], []
     on = cl.get("on_policy")
     if on:
@@ -1138,6 +1148,71 @@ def closed_loop_lines(env: str, cl: Json | None) -> list[str]:
         lines.append(
             f"- Refit round {r['round']}: the planner episode(s) from seeds "
             f"{seed_ranges(r['collect_seeds'])} before the refit returned {f1(r['mean'])}."
+        )
+    return [*lines, ""]
+
+
+def seeded_closed_loop_lines(env: str, cl: Json) -> list[str]:
+    """The closed loop of every planning seed's transformer, the references and the paired
+    differences."""
+    s, loops, lines = cl["settings"], cl["per_seed"], []
+    if not loops:
+        return []
+    first = loops[0]
+    on = first["on_policy"]
+    lines += [f"{env}, each model's error on the planner's closed-loop episodes (training seed "
+              f"{first['train_seed']}) next to that on the random-action test set:", ""]  # fmt: skip
+    keys = (("MSE@1", "mse_1"), ("MSE@10", "mse_10"), ("MSE@30", "mse_30"),
+            ("valid horizon", "valid_horizon"))  # fmt: skip
+    rows = [[name, *(f"{g(v[k])} / {g(on['random_test'][name][k])}" for _, k in keys)]
+            for name, v in on["planner_episodes"].items()]  # fmt: skip
+    lines += [*table(["model", *(f"{h} planner / random" for h, _ in keys)], rows), ""]
+
+    def row(name: str, c: Json) -> list[Any]:
+        rate = c.get("success_rate")
+        return [name, f1(c["mean"]), f1(c["median"]), f1(c["min"]),
+                "–" if rate is None else f"{rate:.2f}", f1(c["ms_per_step"]), len(c["returns"])]  # fmt: skip
+
+    rows = [row(f"learned, training seed {r['train_seed']}", r["learned"]) for r in loops]
+    across = cl.get("across_seeds", {})
+    if len(loops) > 1 and "mean" in across:
+        m, rate = across["mean"], across.get("success_rate")
+        rows.append([f"learned, mean over training seeds {seed_ranges(cl['train_seeds'])}",
+                     pm(m["mean"], m["ci95"], f1), "", "",
+                     pm(rate["mean"], rate["ci95"], f2) if rate else "–", "", ""])  # fmt: skip
+    for name, label in (("exact", "exact dynamics, same planner"), ("random", "random actions")):
+        if cl.get(name):
+            rows.append(row(label, cl[name]))
+    header = ["controller", "mean return", "median", "worst", "success rate", "ms/step",
+              "episodes"]  # fmt: skip
+    planner = f"{s['planner'].upper()}, horizon {s['horizon']}, {s['num_samples']} samples"
+    lines += [
+        f"{env} closed loop on the real env from reset seeds {s['seeds']} ({planner}, "
+        f"{s['max_steps'] or 'the env limit of'} steps, refit rounds: {s['refit_rounds']}; "
+        f"success: {cl.get('success', '–')}); the ± is the 95 % CI over training seeds:",
+        "",
+        *table(header, rows),
+    ]
+    paired = cl.get("paired_learned_minus_exact")
+    if paired:
+        for seed, p in paired["per_seed"].items():
+            lines.append(
+                f"- Learned (training seed {seed}) − exact, paired by reset seed: "
+                f"{signed(p['mean'])} ({signed(p['low'])} to {signed(p['high'])}): "
+                f"{verdict(p['low'], p['high'])}."
+            )
+        p = paired["seed_mean"]
+        lines.append(
+            f"- The mean over training seeds − exact, paired by reset seed: {signed(p['mean'])} "
+            f"({signed(p['low'])} to {signed(p['high'])}): {verdict(p['low'], p['high'])}; exact ÷ "
+            f"learned {paired['exact_over_learned']:.3f}, "
+            f"{ratio_claim(paired['exact_over_learned'], p)}."
+        )
+    for r in first.get("refit_rounds", []):
+        lines.append(
+            f"- Refit round {r['round']} (training seed {first['train_seed']}): the planner "
+            f"episode(s) from seeds {seed_ranges(r['collect_seeds'])} before the refit returned "
+            f"{f1(r['mean'])}."
         )
     return [*lines, ""]
 
@@ -1214,7 +1289,7 @@ def render_on_policy(rs: Mapping[str, Json], page: Page) -> list[str]:
     d = next(iter(rs.values()))
     lines = []
     for env, sysd in d["systems"].items():
-        on = (sysd.get("closed_loop") or {}).get("on_policy")
+        on = first_loop(sysd.get("closed_loop")).get("on_policy")
         if not on:
             continue
         for name, v in on["planner_episodes"].items():
@@ -1271,7 +1346,7 @@ def render_seeds(rs: Mapping[str, Json], page: Page) -> list[str]:
     row("reproduce_paper/results.json",
         lambda d: "; ".join(seed_ranges(r["collect_seeds"])
                             for sd in d["systems"].values()
-                            for r in (sd.get("closed_loop") or {}).get("refit_rounds", [])),
+                            for r in first_loop(sd.get("closed_loop")).get("refit_rounds", [])),
         "the planner episodes of `reproduce_paper.py` refit rounds")  # fmt: skip
     row("tune_planners.json", lambda d: d["seeds"], "planner tuning (exact dynamics)")
     row("casadi_tune.json", casadi_seeds, "CasADi tuning")

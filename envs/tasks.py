@@ -22,10 +22,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from tdm_mbrl.envs.pendulum import PendulumParams, pendulum_cost
+from tdm_mbrl.envs.pendulum import PendulumDynamics, PendulumParams, pendulum_cost
 
 if TYPE_CHECKING:
     from tensordict import TensorDict
+
+    from tdm_mbrl.dynamics import DynamicsModel
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,6 +100,11 @@ class Task:
         """Whether one real episode ``[T]`` (TorchRL keys, see the class doc) succeeded;
         ``None`` where the task has no success rule."""
         raise NotImplementedError
+
+    def exact_dynamics(self) -> DynamicsModel | None:
+        """The env's own dynamics as a :class:`DynamicsModel` (the reference a learned model
+        is compared with in the closed loop), or ``None`` where the project has none."""
+        return None
 
     @property
     def success_rule(self) -> str:
@@ -213,6 +220,13 @@ class PendulumTask(Task):
         if visited.shape[0] == 0:
             return False
         return bool((visited[-self.upright_steps :, 0] > self.upright_cos).all())
+
+    def exact_dynamics(self) -> PendulumDynamics:
+        """Example:
+        >>> get_task("Pendulum-v1").exact_dynamics().context_length
+        1
+        """
+        return PendulumDynamics(self.params)
 
     def reward_fn(self, obs: Tensor, action: Tensor, next_obs: Tensor) -> Tensor:
         # Gymnasium scores the state *before* the step and the clipped torque.

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import tyro
 
@@ -45,7 +46,13 @@ from tdm_mbrl.controllers import RandomPolicy, make_planner, plan_collect_refit,
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
 from tdm_mbrl.data import EpisodeStore, code_version, fit_normalizer, json_safe, write_json
 from tdm_mbrl.envs import ModelBasedEnv, collect, get_task
-from tdm_mbrl.evaluate import METRIC_KEYS, across_seeds, evaluate_models, median_trajectory
+from tdm_mbrl.evaluate import (
+    METRIC_KEYS,
+    across_seeds,
+    evaluate_models,
+    median_trajectory,
+    paired_difference,
+)
 from tdm_mbrl.provenance import provenance
 from tdm_mbrl.seeds import parse_seeds, refit_round_seeds
 from tdm_mbrl.train import TrainConfig
@@ -152,6 +159,8 @@ class Args:
     """training seeds (initial weights, windows, bootstrap draws) of every learned model, on the one dataset and split of --seed; tables give the mean and 95 % CI over them"""
     ensemble_seeds: str | None = None
     """training seeds of the ensembles (the MLP ones and the transformer ensemble), a subset of --train-seeds (None: all of them); an ensemble costs its members' training, so on a small machine it may get fewer seeds"""
+    closed_loop_seeds: str | None = None
+    """training seeds whose transformer plans in the closed loop, a subset of --train-seeds (None: all of them); the table gives the mean over them and each one's paired difference against exact dynamics where the task has them"""
     ensemble_members: int = 5
     """members of the deterministic ensemble"""
     pets_members: int = 7
@@ -305,7 +314,12 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         "episode_steps": s.episode_steps, "split": [1.0 - val - test, val, test],
         "evaluation": {k: v for k, v in eval_kw.items() if k not in ("obs_var", "details")},
     }  # fmt: skip
+    plan_seeds = (
+        train_seeds if args.closed_loop_seeds is None else parse_seeds(args.closed_loop_seeds)
+    )
     per_seed: list[dict[str, Any]] = []
+    loops: list[dict[str, Any]] = []  # per planning seed: its closed loop's summary
+    fresh: dict[str, Any] = {}  # closed-loop results run in this process, for the figures
     first: dict[str, Any] = {}  # the first training seed's models, histories and results
     for i, train_seed in enumerate(train_seeds):
         c = configs(args, env_id, train_seed)
@@ -319,8 +333,18 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
                 runs["mlp_ensemble"] = c["mlp"]
             if s.transformer_ensemble:  # every member on the transformer's own schedule
                 runs["transformer_ensemble"] = c["train"]
-        # The first seed's models draw the figures and plan in the closed loop.
-        need_models = i == 0 and (args.plots or args.closed_loop)
+        # The first seed's models draw the figures; each planning seed's transformer plans
+        # (and its other models score the planner's episodes) unless its loop is on file.
+        loop_path = runs_dir / f"closed_loop_seed{train_seed}.json"
+        loop_key = json_safe(
+            data_key | {"model": TransformerWorldModel(wm_cfg).config_dict(),
+                        "train": c["train"].key_dict(), "fine": c["fine"].key_dict(),
+                        "closed_loop": closed_loop_settings(s), "num_envs": args.num_envs,
+                        "scored": sorted(runs)}
+        )  # fmt: skip
+        plan_here = args.closed_loop and train_seed in plan_seeds
+        loop_done = _read_run(loop_path, loop_key) if plan_here else None
+        need_models = (i == 0 and args.plots) or (plan_here and loop_done is None)
         models, histories, checkpoints, results = {}, {}, {}, {}
         for name, run_cfg in runs.items():
             # Each (system, model, seed) result is its own file, written when it is scored:
@@ -383,6 +407,29 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         for name, r in evaluate_models(controls, test_td, **eval_kw).items():
             results[name] = r | {"params": controls[name].num_params()}
         models |= controls
+        if loop_done is not None:
+            print(f"closed loop (training seed {train_seed}): from {loop_path}", flush=True)
+            loops.append(loop_done["result"])
+        elif plan_here:
+            t0 = time.perf_counter()
+            others = {
+                k: v for k, v in models.items() if k not in ("transformer", "transformer_smooth_l1")
+            }
+            # Refit rounds fine-tune a copy: the figures show the model trained on random data.
+            planner_model = (
+                copy.deepcopy(models["transformer"]) if s.refit_rounds else models["transformer"]
+            )
+            loop, fresh[f"learned MPC, seed {train_seed}"] = closed_loop_seed(
+                args, s, task, planner_model, c["fine"], train_view, val_view, others, test_td
+            )
+            loop["train_seed"] = train_seed
+            seconds[f"closed_loop_s{train_seed}"] = time.perf_counter() - t0
+            loops.append(loop)
+            write_json(
+                loop_path,
+                {"key": loop_key, "result": loop,
+                 "provenance": provenance({"key": loop_key}, device=args.device, quick=args.quick)},
+            )  # fmt: skip
         per_seed.append(
             {
                 "train_seed": train_seed,
@@ -439,17 +486,11 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             figures.append(plots.plot_trajectory(true, pair, path, task.obs_names, task.dt, title))
     if args.closed_loop:
         t0 = time.perf_counter()
-        # The first training seed's transformer plans (its refit rounds fine-tune it).
-        fine = configs(args, env_id, train_seeds[0])["fine"]
-        model, views = models["transformer"], (train_view, val_view)
-        others = {
-            k: v for k, v in models.items() if k not in ("transformer", "transformer_smooth_l1")
-        }
-        report["closed_loop"], cl_figs = closed_loop(
-            args, s, task, model, fine, *views, fig_dir, others, test_td
-        )
-        seconds["closed_loop"] = time.perf_counter() - t0
-        figures += cl_figs
+        reference = reference_loops(args, s, task, runs_dir, data_key, fresh)
+        seconds["closed_loop_reference"] = time.perf_counter() - t0
+        report["closed_loop"] = summarize_loops(s, task, loops, reference)
+        if args.plots:
+            figures += closed_loop_figures(env_id, task, loops, reference, fresh, fig_dir)
     report["seconds"] = seconds
     report["figures"] = [str(p) for p in figures]
     report["provenance"] = provenance(
@@ -488,15 +529,28 @@ def flat_across_seeds(per_seed: list[dict[str, Any]]) -> dict[str, dict[str, Any
     return out
 
 
-def closed_loop(args, s, task, model, fine, train_view, val_view, fig_dir, others, test_td):
-    """6. MPC through the learned transformer on the real env, against random actions, after
-    ``s.refit_rounds`` plan-collect-refit rounds (which fine-tune ``model`` in place with the
-    train config ``fine``); then every model's open-loop error on the planner's own
-    closed-loop episodes ("on_policy"), next to that on the random-action test set."""
-    env_id, plan_task = task.env_id, task
-    if s.height_weight:  # Acrobot: the planner sees a shaped reward, the real env scores
-        plan_task = dataclasses.replace(task, height_weight=s.height_weight)
-    env = ModelBasedEnv(model, plan_task, device=args.device, real_context=s.real_context)
+def closed_loop_settings(s: System) -> dict[str, Any]:
+    """What a system's closed loop runs, flat: the planner by name and its settings, the
+    real context, the reset seeds, the episode length, the shaping and the refit rounds."""
+    settings = {"planner": planner_kind(s.planner), **dataclasses.asdict(s.planner)}
+    return settings | {k: getattr(s, k) for k in ("real_context", "seeds", "max_steps",
+                                                  "height_weight", "refit_rounds",
+                                                  "refit_episodes")}  # fmt: skip
+
+
+def _plan_task(s: System, task: Any) -> Any:
+    # Acrobot: the planner sees a shaped reward; the real env scores the episode.
+    return dataclasses.replace(task, height_weight=s.height_weight) if s.height_weight else task
+
+
+def closed_loop_seed(args, s, task, model, fine, train_view, val_view, others, test_td):
+    """6. MPC through one training seed's transformer on the real env from the reset seeds
+    ``s.seeds``, after ``s.refit_rounds`` plan-collect-refit rounds (which fine-tune ``model``
+    in place with the train config ``fine``: pass a copy to keep it); then every model's open-loop error on the
+    planner's own closed-loop episodes ("on_policy"), next to that on the random-action test
+    set. Returns the summary and the :class:`ClosedLoopResult`."""
+    env_id = task.env_id
+    env = ModelBasedEnv(model, _plan_task(s, task), device=args.device, real_context=s.real_context)
     policy = make_planner(s.planner, env)
     rounds, seconds, t0 = [], {}, time.perf_counter()
     scored = {"transformer": model} | others
@@ -515,10 +569,6 @@ def closed_loop(args, s, task, model, fine, train_view, val_view, fig_dir, other
         env_id, policy, s.seeds, s.max_steps, progress=args.progress, num_envs=args.num_envs
     )
     seconds["learned_episodes"] = time.perf_counter() - t0
-    rand = RandomPolicy(task, seed=args.seed)
-    random = run_closed_loop(
-        env_id, rand, s.seeds, s.max_steps, progress=False, num_envs=args.num_envs
-    )
     if s.refit_rounds:
         scored["transformer (refit on planner data)"] = model.eval()
     # Open-loop error on the planner's own states, against that on random-action data.
@@ -535,33 +585,100 @@ def closed_loop(args, s, task, model, fine, train_view, val_view, fig_dir, other
         )  # fmt: skip
         on_policy_scores[name] = {m: {k: r[k] for k in keys} for m, r in res.items()}
     seconds["on_policy_evaluate"] = time.perf_counter() - t0
-    # What the closed loop ran, flat (the planner by name and its settings); the system's
-    # whole tree is in the provenance.
-    settings = {"planner": planner_kind(s.planner), **dataclasses.asdict(s.planner)}
-    settings |= {k: getattr(s, k) for k in ("real_context", "seeds", "max_steps", "height_weight",
-                                            "refit_rounds", "refit_episodes")}  # fmt: skip
     out = {
-        "settings": settings | {"refit": dataclasses.asdict(fine)},
-        "success": task.success_rule,
-        "on_policy": on_policy_scores | {"valid_horizon_steps": horizon},
         "learned": learned.summary() | {"planner": policy.settings()},
-        "random": random.summary(),
+        "on_policy": on_policy_scores | {"valid_horizon_steps": horizon},
         "refit_rounds": rounds,
         "seconds": seconds,
     }
-    if not args.plots:
-        return out, []
-    returns = {"learned MPC": learned.returns, "random": random.returns}
+    return out, learned
+
+
+def reference_loops(args, s, task, runs_dir, data_key, fresh) -> dict[str, Any]:
+    """The references every planning seed is compared with, on the same reset seeds: the same
+    planner through the task's exact dynamics where it has them, and random actions. Written
+    to ``closed_loop_reference.json`` and resumed from it; results run here join ``fresh``."""
+    path = runs_dir / "closed_loop_reference.json"
+    key = json_safe(data_key | {"closed_loop": closed_loop_settings(s), "num_envs": args.num_envs})
+    done = _read_run(path, key)
+    if done is not None:
+        print(f"closed loop references: from {path}", flush=True)
+        return done["result"]
+    controllers: dict[str, Any] = {"random": RandomPolicy(task, seed=args.seed)}
+    exact = task.exact_dynamics()
+    if exact is not None:
+        env = ModelBasedEnv(exact, _plan_task(s, task), device=args.device)
+        controllers = {"exact MPC": make_planner(s.planner, env)} | controllers
+    out: dict[str, Any] = {"exact": None}
+    for name, controller in controllers.items():
+        res = run_closed_loop(
+            task.env_id, controller, s.seeds, s.max_steps, progress=args.progress and name != "random",
+            num_envs=args.num_envs,
+        )  # fmt: skip
+        out["exact" if name == "exact MPC" else name] = res.summary()
+        fresh[name] = res
+    write_json(
+        path,
+        {"key": key, "result": out,
+         "provenance": provenance({"key": key}, device=args.device, quick=args.quick)},
+    )  # fmt: skip
+    return out
+
+
+def summarize_loops(s, task, loops, reference) -> dict[str, Any]:
+    """The closed-loop section: each planning seed's loop, the references, the mean return
+    and success rate over the planning seeds with their 95 % CI, and learned − exact return
+    paired by reset seed: per planning seed, and for the mean over planning seeds."""
+    out: dict[str, Any] = {
+        "settings": closed_loop_settings(s) | {"refit": dataclasses.asdict(s.refit)},
+        "success": task.success_rule,
+        "train_seeds": [r["train_seed"] for r in loops],
+        "per_seed": loops,
+        **reference,
+    }
+    if not loops:
+        return out
+    rows = [
+        {
+            "models": {
+                "learned": {k: r["learned"][k] for k in ("mean", "success_rate", "ms_per_env_step")}
+            }
+        }
+        for r in loops
+    ]
+    out["across_seeds"] = across_seeds(rows)["learned"]
+    exact = reference.get("exact")
+    if exact is not None and len(exact["returns"]) > 1:
+        # Returns are negative on Pendulum: exact / learned >= 0.98 is "within 2 % of exact".
+        seed_mean = np.mean([r["learned"]["returns"] for r in loops], axis=0)
+        out["paired_learned_minus_exact"] = {
+            "per_seed": {
+                str(r["train_seed"]): paired_difference(r["learned"]["returns"], exact["returns"])
+                for r in loops
+            },
+            "seed_mean": paired_difference(seed_mean, exact["returns"]),
+            "exact_over_learned": exact["mean"] / float(seed_mean.mean()),
+        }
+    return out
+
+
+def closed_loop_figures(env_id, task, loops, reference, fresh, fig_dir) -> list[Path]:
+    """Every episode's return per controller, the first planning seed's refit rounds, and the
+    progress of the episodes run in this process (resumed loops keep no episodes)."""
+    returns = {f"learned, seed {r['train_seed']}": r["learned"]["returns"] for r in loops}
+    if reference.get("exact") is not None:
+        returns["exact MPC"] = reference["exact"]["returns"]
+    returns["random"] = reference["random"]["returns"]
     title = f"{env_id}: closed-loop return on the real env"
     figures = [plots.plot_returns(returns, fig_dir / "closed_loop_returns.png", title)]
-    if rounds:
-        per_round = {f"round {r['round']}": r["returns"] for r in rounds}
-        per_round["evaluation"] = learned.returns
-        title = f"{env_id}: return before each refit, then of the evaluation episodes"
+    if loops and loops[0]["refit_rounds"]:
+        per_round = {f"round {r['round']}": r["returns"] for r in loops[0]["refit_rounds"]}
+        per_round["evaluation"] = loops[0]["learned"]["returns"]
+        title = f"{env_id}: return before each refit, then of the evaluation episodes (seed {loops[0]['train_seed']})"
         figures.append(plots.plot_returns(per_round, fig_dir / "refit_rounds.png", title))
-    results = {"learned MPC": learned, "random": random}
-    figures.append(plots.plot_progress(task, results, fig_dir / "closed_loop_episodes.png"))
-    return out, figures
+    if fresh:
+        figures.append(plots.plot_progress(task, fresh, fig_dir / "closed_loop_episodes.png"))
+    return figures
 
 
 def tables(report: dict) -> str:
@@ -588,17 +705,29 @@ def tables(report: dict) -> str:
         return "\n".join(lines)
     head = ("system", "controller", "mean return", "success rate", "ms/step", "episodes")
     lines += ["", row(*head), row(*["---"] * 6)]
+    rate = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
+    paired_lines = []
     for env_id, r in report["systems"].items():
-        for name in ("learned", "random") if "closed_loop" in r else ():
-            c = r["closed_loop"][name]
-            cells = f"{c['mean']:.1f}", f"{c['success_rate']:.2f}", fmt(c["ms_per_step"])
+        cl = r.get("closed_loop") or {}
+        controllers = [(f"learned (training seed {p['train_seed']})", p["learned"])
+                       for p in cl.get("per_seed", [])]  # fmt: skip
+        controllers += [(name, cl[name]) for name in ("exact", "random") if cl.get(name)]
+        for name, c in controllers:
+            cells = f"{c['mean']:.1f}", rate(c["success_rate"]), fmt(c["ms_per_step"])
             lines.append(row(env_id, name, *cells, len(c["returns"])))
-    # On-policy: the same metric on the planner's closed-loop episodes, then on random data.
+        for seed, p in (cl.get("paired_learned_minus_exact") or {}).get("per_seed", {}).items():
+            paired_lines.append(f"{env_id}: learned (training seed {seed}) - exact, paired by "
+                                f"reset seed: {p['mean']:+.1f} (95 % CI {p['low']:+.1f} to "
+                                f"{p['high']:+.1f})")  # fmt: skip
+    lines += ["", *paired_lines] if paired_lines else []
+    # On-policy: the same metric on the planner's closed-loop episodes, then on random data
+    # (the first planning seed's).
     head = ("system", "model", "MSE@1 planner / random", "MSE@10 planner / random",
             "MSE@30 planner / random", "valid horizon planner / random")  # fmt: skip
     lines += ["", row(*head), row(*["---"] * 6)]
     for env_id, r in report["systems"].items():
-        scores = r.get("closed_loop", {}).get("on_policy")
+        loops = (r.get("closed_loop") or {}).get("per_seed") or [{}]
+        scores = loops[0].get("on_policy")
         for name in scores["planner_episodes"] if scores else ():
             on, off = scores["planner_episodes"][name], scores["random_test"][name]
             keys = ("mse_1", "mse_10", "mse_30", "valid_horizon")

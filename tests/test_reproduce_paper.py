@@ -39,12 +39,13 @@ def check_system(system: dict, seeds: int = 1) -> None:
     for metrics in system["models"].values():
         assert MODEL_KEYS <= set(metrics)
         assert {f"{k}_ci95" for k in MODEL_KEYS - {"params"}} <= set(metrics)
-    for name in ("learned", "random"):
-        summary = system["closed_loop"][name]
+    cl = system["closed_loop"]
+    assert [r["train_seed"] for r in cl["per_seed"]] == cl["train_seeds"] != []
+    for summary in [r["learned"] for r in cl["per_seed"]] + [cl["random"]]:
         assert CLOSED_LOOP_KEYS <= set(summary)
         assert len(summary["returns"]) == seeds
         assert 0.0 <= summary["success_rate"] <= 1.0
-    assert isinstance(system["closed_loop"]["success"], str)
+    assert isinstance(cl["success"], str)
 
 
 # Per system, the values of the hand-written parser the nested configs replaced (the one
@@ -163,13 +164,14 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
             "--no-progress", "--pendulum.train.no-progress", "--num-starts", "32",
             "--train-seeds", "0-1", "--ensemble-seeds", "0", "--ensemble-members", "2",
             "--mlp-hidden", "32", "--mlp-layers", "1", "--pendulum.model.n-layer", "1",
-            "--pendulum.model.n-head", "2", "--pendulum.model.n-embd", "32"]  # fmt: skip
+            "--pendulum.model.n-head", "2", "--pendulum.model.n-embd", "32",
+            "--pendulum.seeds", "0-1"]  # fmt: skip
     args = parse_args(rp.Args, argv, presets=rp.PRESETS)
     report = rp.main(args)
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk == json.loads(json.dumps(report))
     system = on_disk["systems"]["Pendulum-v1"]
-    check_system(system)
+    check_system(system, seeds=2)
     # Two training seeds: a mean with an interval, from the per-seed values it reports.
     tf = system["models"]["transformer"]
     assert tf["seeds"] == 2 and len(tf["mse_1_per_seed"]) == 2
@@ -190,13 +192,30 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
     assert settings["train"]["lr"] == args.pendulum.train.lr
     assert settings["world_model"]["n_embd"] == 32 and settings["ensembles"]["batch_size"] == 1024
     assert settings["precision"] == "fp32" and on_disk["code_version"]
-    assert system["closed_loop"]["refit_rounds"] == []
-    # Every model is also scored on the planner's own closed-loop episodes.
-    on_policy = system["closed_loop"]["on_policy"]
+    # Each training seed's transformer plans; Pendulum has exact dynamics to pair them with.
+    cl = system["closed_loop"]
+    assert cl["train_seeds"] == [0, 1] and cl["per_seed"][0]["refit_rounds"] == []
+    assert cl["exact"]["returns"] and len(cl["exact"]["returns"]) == 2
+    paired = cl["paired_learned_minus_exact"]
+    for seed, loop in zip(("0", "1"), cl["per_seed"], strict=True):
+        diffs = [
+            a - b for a, b in zip(loop["learned"]["returns"], cl["exact"]["returns"], strict=True)
+        ]
+        assert paired["per_seed"][seed]["mean"] == pytest.approx(sum(diffs) / 2)
+    assert cl["across_seeds"]["mean"]["values"] == [r["learned"]["mean"] for r in cl["per_seed"]]
+    # Every model of that seed is also scored on the planner's own closed-loop episodes.
+    on_policy = cl["per_seed"][0]["on_policy"]
     for data in ("planner_episodes", "random_test"):
-        assert set(on_policy[data]) == {"transformer", "pets_ensemble", "constant", "zero_delta"}
+        assert set(on_policy[data]) == {"transformer", "pets_ensemble", "transformer_ensemble",
+                                        "constant", "zero_delta"}  # fmt: skip
         assert on_policy[data]["transformer"]["mse_1"] > 0
-    assert system["closed_loop"]["learned"]["episode_steps"] == [15]
+    assert set(cl["per_seed"][1]["on_policy"]["random_test"]) == {"transformer", "constant",
+                                                                   "zero_delta"}  # fmt: skip
+    assert cl["per_seed"][0]["learned"]["episode_steps"] == [15, 15]
+    runs = tmp_path / "runs" / "Pendulum-v1"
+    assert {p.name for p in runs.glob("closed_loop_*.json")} == {
+        "closed_loop_seed0.json", "closed_loop_seed1.json", "closed_loop_reference.json"
+    }  # fmt: skip
     figures = tmp_path / "Pendulum-v1" / "figures"
     for name in (
         "trajectory.png",
@@ -247,7 +266,9 @@ def test_tiny_all_systems_then_rerun_one(tmp_path):
         check_system(system)
         assert not any(c["reused"] for c in system["per_seed"][0]["checkpoints"].values())
         assert (out / env_id / "figures" / "trajectory.png").stat().st_size > 0
-    assert len(report["systems"]["HalfCheetah-v5"]["closed_loop"]["refit_rounds"]) == 1
+    assert (
+        len(report["systems"]["HalfCheetah-v5"]["closed_loop"]["per_seed"][0]["refit_rounds"]) == 1
+    )
     assert (out / "HalfCheetah-v5" / "figures" / "refit_rounds.png").exists()
 
     # Rerun one system: its checkpoints are reused and the other systems' entries are kept.
@@ -257,9 +278,33 @@ def test_tiny_all_systems_then_rerun_one(tmp_path):
     assert set(report2["systems"]) == set(report["systems"])
     for env_id in ("Pendulum-v1", "HalfCheetah-v5"):
         assert report2["systems"][env_id] == report["systems"][env_id]
+    # Every result and closed loop is on file: nothing trains, plans or scores again.
     acrobot, before = report2["systems"]["Acrobot-v1"], report["systems"]["Acrobot-v1"]
-    assert all(c["reused"] for r in acrobot["per_seed"] for c in r["checkpoints"].values())
-    assert "transformer (training seed 0): reused" in again.stdout
-    assert "pets_ensemble (training seed 2): reused" in again.stdout
-    assert acrobot["seconds"]["train_transformer_s0"] == 0.0
+    for name in ("transformer", "pets_ensemble", "closed loop"):
+        assert f"{name} (training seed 0): from" in again.stdout
+    assert "closed loop references: from" in again.stdout
     assert acrobot["models"] == before["models"]
+    assert acrobot["closed_loop"]["per_seed"] == before["closed_loop"]["per_seed"]
+
+
+def test_closed_loop_summary_pairs_every_seed_with_exact():
+    loops = [
+        {"train_seed": k, "learned": {"mean": sum(r) / 3, "success_rate": 1.0,
+                                      "ms_per_env_step": 1.0, "returns": r}}
+        for k, r in ((0, [-130.0, -120.0, -150.0]), (1, [-140.0, -126.0, -154.0]))
+    ]  # fmt: skip
+    exact = {"mean": -135.0, "returns": [-131.0, -124.0, -150.0]}
+    out = rp.summarize_loops(rp.tiny().pendulum, rp.get_task("Pendulum-v1"), loops,
+                             {"exact": exact, "random": {"returns": []}})  # fmt: skip
+    paired = out["paired_learned_minus_exact"]
+    assert paired["per_seed"]["0"]["mean"] == pytest.approx(1.0)
+    assert paired["per_seed"]["1"]["mean"] == pytest.approx(-5.0)
+    assert paired["seed_mean"]["mean"] == pytest.approx(-2.0)  # the seeds' mean, paired
+    assert paired["exact_over_learned"] == pytest.approx(-135.0 / -136.66666, rel=1e-6)
+    mean = out["across_seeds"]["mean"]
+    assert mean["values"] == [loops[0]["learned"]["mean"], loops[1]["learned"]["mean"]]
+    assert mean["ci95"] > 0 and out["train_seeds"] == [0, 1]
+    # Without exact dynamics (Acrobot) there is nothing to pair with.
+    no_exact = rp.summarize_loops(rp.tiny().acrobot, rp.get_task("Acrobot-v1"), loops,
+                                  {"exact": None, "random": {"returns": []}})  # fmt: skip
+    assert "paired_learned_minus_exact" not in no_exact and no_exact["exact"] is None
