@@ -35,3 +35,30 @@ def load_script():
         return module
 
     return load
+
+
+@pytest.fixture
+def random_store():
+    """``random_store(n, t, obs_dim, action_dim)``: an in-memory store of ``n`` episodes of
+    ``t`` steps of seeded Gaussian noise, for tests that need data but no env."""
+    from tensordict import TensorDict
+
+    from tdm_mbrl.data import EpisodeStore
+
+    def make(n: int, t: int, obs_dim: int, action_dim: int) -> EpisodeStore:
+        g = torch.Generator().manual_seed(0)
+        obs = torch.randn(n, t + 1, obs_dim, generator=g)
+        steps = TensorDict(
+            {
+                "observation": obs[:, :-1],
+                "action": torch.randn(n, t, action_dim, generator=g),
+                ("next", "observation"): obs[:, 1:],
+                "episode": torch.arange(n)[:, None].expand(n, t),
+            },
+            batch_size=[n, t],
+        ).reshape(-1)
+        store = EpisodeStore.in_memory(obs_dim=obs_dim, action_dim=action_dim)
+        store.extend(steps)
+        return store
+
+    return make

@@ -15,7 +15,7 @@ from tdm_mbrl.baselines import (
     MLPEnsemble,
     ProbabilisticEnsemble,
 )
-from tdm_mbrl.data import MASK_KEY, EpisodeStore
+from tdm_mbrl.data import MASK_KEY
 from tdm_mbrl.dynamics import DynamicsModel, load_checkpoint
 from tdm_mbrl.loss import WorldModelLoss
 from tdm_mbrl.train import TrainConfig
@@ -200,24 +200,13 @@ def test_each_member_is_clipped_on_its_own():
             torch.testing.assert_close(got[name], p.grad)
 
 
-def store_of(n: int = 8, t: int = 6) -> EpisodeStore:
-    g = torch.Generator().manual_seed(0)
-    obs = torch.randn(n, t + 1, OBS, generator=g)
-    steps = TensorDict(
-        {
-            "observation": obs[:, :-1],
-            "action": torch.randn(n, t, ACT, generator=g),
-            ("next", "observation"): obs[:, 1:],
-            "episode": torch.arange(n)[:, None].expand(n, t),
-        },
-        batch_size=[n, t],
-    ).reshape(-1)
-    store = EpisodeStore.in_memory(obs_dim=OBS, action_dim=ACT)
-    store.extend(steps)
-    return store
+@pytest.fixture
+def store_of(random_store):
+    """``store_of(n=8, t=6)``: noise episodes of this file's dimensions."""
+    return lambda n=8, t=6: random_store(n, t, OBS, ACT)
 
 
-def test_members_differ_by_their_bootstrap_and_training_seed():
+def test_members_differ_by_their_bootstrap_and_training_seed(store_of):
     store = store_of()
     cfg = TrainConfig(steps=3, batch_size=8, val_every=3, warmup_steps=1, progress=False)
     one = MLPDynamics(OBS, ACT, hidden=8, layers=1)

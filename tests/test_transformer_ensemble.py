@@ -11,7 +11,7 @@ from tensordict import TensorDict
 
 from tdm_mbrl.baselines import MLPEnsemble
 from tdm_mbrl.cache import train_or_load
-from tdm_mbrl.data import MASK_KEY, EpisodeStore
+from tdm_mbrl.data import MASK_KEY
 from tdm_mbrl.dynamics import DynamicsModel, load_checkpoint
 from tdm_mbrl.evaluate import horizon_errors, paper_protocol
 from tdm_mbrl.loss import WorldModelLoss
@@ -51,21 +51,10 @@ def history(b: int = 2, t: int = 3) -> tuple[torch.Tensor, torch.Tensor, torch.T
     return torch.randn(b, t, OBS, generator=g), torch.randn(b, t - 1, ACT, generator=g), mask
 
 
-def store_of(n: int = 8, t: int = 10) -> EpisodeStore:
-    g = torch.Generator().manual_seed(0)
-    obs = torch.randn(n, t + 1, OBS, generator=g)
-    steps = TensorDict(
-        {
-            "observation": obs[:, :-1],
-            "action": torch.randn(n, t, ACT, generator=g),
-            ("next", "observation"): obs[:, 1:],
-            "episode": torch.arange(n)[:, None].expand(n, t),
-        },
-        batch_size=[n, t],
-    ).reshape(-1)
-    store = EpisodeStore.in_memory(obs_dim=OBS, action_dim=ACT)
-    store.extend(steps)
-    return store
+@pytest.fixture
+def store_of(random_store):
+    """``store_of(n=8, t=10)``: noise episodes of this file's dimensions."""
+    return lambda n=8, t=10: random_store(n, t, OBS, ACT)
 
 
 def test_members_start_from_their_own_seeds():
@@ -89,7 +78,7 @@ def test_members_start_from_their_own_seeds():
     assert TransformerEnsemble(CFG, members=2).init_seeds == first and first[0] != first[1]
 
 
-def test_each_member_trains_on_its_own_bootstrap_resample_with_its_own_seed(monkeypatch):
+def test_each_member_trains_on_its_own_bootstrap_resample_with_its_own_seed(monkeypatch, store_of):
     import tdm_mbrl.transformer_ensemble as module
 
     runs = []
@@ -289,7 +278,7 @@ def test_from_members_keeps_each_members_predictions():
         TransformerEnsemble.from_members([members[0], other])
 
 
-def test_train_or_load_reuses_the_ensemble(tmp_path):
+def test_train_or_load_reuses_the_ensemble(tmp_path, store_of):
     store = store_of(6, 8)
 
     def run(seed: int):
@@ -318,7 +307,7 @@ def test_planners_plan_through_it():
     assert td["action"].shape == (1,) and bool(td["action"].isfinite().all())
 
 
-def test_clear_errors():
+def test_clear_errors(store_of):
     with pytest.raises(ValueError, match="members >= 1"):
         TransformerEnsemble(CFG, members=0)
     with pytest.raises(ValueError, match="heads"):
