@@ -395,7 +395,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             run_path.parent.mkdir(parents=True, exist_ok=True)
             write_json(
                 run_path,
-                {"key": key, "result": results[name], "checkpoint": checkpoints[name],
+                {"key": key, "result": on_file(results[name]), "checkpoint": checkpoints[name],
                  "train_seconds": train_s,
                  "provenance": provenance({"key": key}, device=args.device, quick=args.quick)},
             )  # fmt: skip
@@ -497,6 +497,14 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         {"args": args, "system": s}, device=args.device, quick=args.quick
     )  # per system: the systems of one results.json may come from different runs
     return report
+
+
+def on_file(result: dict[str, Any]) -> dict[str, Any]:
+    """A model's scores as its result file keeps them: everything the tables and figures read,
+    without the rollouts themselves (``paper``'s ``pred``, ``true`` and ``mask``: megabytes
+    per model, which the figures redraw from the models)."""
+    paper = {k: v for k, v in result["paper"].items() if k not in ("pred", "true", "mask")}
+    return result | {"paper": paper}
 
 
 def _read_run(path: Path, key: Any) -> dict[str, Any] | None:

@@ -138,6 +138,10 @@ def test_each_result_is_a_file_and_a_rerun_resumes_from_them(tmp_path, capsys):
     assert runs == ["pets_ensemble_seed0.json", "transformer_ensemble_seed0.json",
                     "transformer_seed0.json", "transformer_seed1.json",
                     "transformer_smooth_l1_seed0.json"]  # fmt: skip
+    # A file keeps what the tables and figures read, not the rollouts themselves.
+    kept = json.loads((tmp_path / "runs" / "Pendulum-v1" / "transformer_seed0.json").read_text())
+    assert {"per_traj", "step_mse"} <= set(kept["result"]["paper"])
+    assert not {"pred", "true", "mask"} & set(kept["result"]["paper"])
     # The tiny preset's transformer ensemble (2 members) on the ensemble seeds only.
     te = system["models"]["transformer_ensemble"]
     assert te["seeds"] == 1 and te["params"] == 2 * tf["params"]
@@ -297,10 +301,10 @@ def test_closed_loop_summary_pairs_every_seed_with_exact():
     out = rp.summarize_loops(rp.tiny().pendulum, rp.get_task("Pendulum-v1"), loops,
                              {"exact": exact, "random": {"returns": []}})  # fmt: skip
     paired = out["paired_learned_minus_exact"]
-    assert paired["per_seed"]["0"]["mean"] == pytest.approx(1.0)
-    assert paired["per_seed"]["1"]["mean"] == pytest.approx(-5.0)
-    assert paired["seed_mean"]["mean"] == pytest.approx(-2.0)  # the seeds' mean, paired
-    assert paired["exact_over_learned"] == pytest.approx(-135.0 / -136.66666, rel=1e-6)
+    assert paired["per_seed"]["0"]["mean"] == pytest.approx(5 / 3)  # (1 + 4 + 0) / 3
+    assert paired["per_seed"]["1"]["mean"] == pytest.approx(-5.0)  # (-9 - 2 - 4) / 3
+    assert paired["seed_mean"]["mean"] == pytest.approx(-5 / 3)  # the seeds' mean, paired
+    assert paired["exact_over_learned"] == pytest.approx(-135.0 / (-410 / 3))
     mean = out["across_seeds"]["mean"]
     assert mean["values"] == [loops[0]["learned"]["mean"], loops[1]["learned"]["mean"]]
     assert mean["ci95"] > 0 and out["train_seeds"] == [0, 1]
