@@ -323,7 +323,6 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     first: dict[str, Any] = {}  # the first training seed's models, histories and results
     for i, train_seed in enumerate(train_seeds):
         c = configs(args, env_id, train_seed)
-        ens = c["ens"]
         runs = {"transformer": c["train"]}
         if s.loss_comparison and i == 0:  # Fig. 5, on the first training seed
             runs["transformer_smooth_l1"] = c["smooth_l1"]
@@ -333,14 +332,21 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
                 runs["mlp_ensemble"] = c["mlp"]
             if s.transformer_ensemble:  # every member on the transformer's own schedule
                 runs["transformer_ensemble"] = c["train"]
+        # Every run's model (its initial weights are part of its key) and its result's key.
+        built: dict[str, tuple[Any, dict[str, Any], Any, torch.Tensor]] = {}
+        for name, run_cfg in runs.items():
+            torch.manual_seed(train_seed)
+            model, extra = build_model(name, s, c, wm_cfg, dims, train_seed)
+            key = json_safe(data_key | {"model": model.config_dict(), "train": run_cfg.key_dict()})
+            # Each run trains from the RNG state right after its own build, as if built alone.
+            built[name] = (model, extra, key, torch.get_rng_state())
         # The first seed's models draw the figures; each planning seed's transformer plans
         # (and its other models score the planner's episodes) unless its loop is on file.
         loop_path = runs_dir / f"closed_loop_seed{train_seed}.json"
         loop_key = json_safe(
-            data_key | {"model": TransformerWorldModel(wm_cfg).config_dict(),
-                        "train": c["train"].key_dict(), "fine": c["fine"].key_dict(),
-                        "closed_loop": closed_loop_settings(s), "num_envs": args.num_envs,
-                        "scored": sorted(runs)}
+            data_key | {"runs": {name: b[2] for name, b in built.items()},
+                        "fine": c["fine"].key_dict(), "closed_loop": closed_loop_settings(s),
+                        "num_envs": args.num_envs}
         )  # fmt: skip
         plan_here = args.closed_loop and train_seed in plan_seeds
         loop_done = _read_run(loop_path, loop_key) if plan_here else None
@@ -350,21 +356,8 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             # Each (system, model, seed) result is its own file, written when it is scored:
             # a run cut short resumes from the files, and they can be committed as they land.
             run_path = runs_dir / f"{name}_seed{train_seed}.json"
-            torch.manual_seed(train_seed)  # the initial weights are part of the cache key
-            extra: dict[str, Any] = {}
-            if name == "pets_ensemble":
-                model = ProbabilisticEnsemble(**c["pets_ens"], **dims)
-                extra = {"fit": ProbabilisticEnsemble.fit, "method": "pets_ensemble"}
-            elif name == "mlp_ensemble":
-                model = MLPEnsemble(**ens, **dims)
-                extra = {"fit": MLPEnsemble.fit, "method": "bootstrap_ensemble"}
-            elif name == "transformer_ensemble":
-                # Member i initializes from seed train_seed * E + i.
-                model = TransformerEnsemble(wm_cfg, members=s.transformer_ensemble, seed=train_seed)
-                extra = {"fit": TransformerEnsemble.fit, "method": "transformer_ensemble"}
-            else:
-                model = TransformerWorldModel(wm_cfg)
-            key = json_safe(data_key | {"model": model.config_dict(), "train": run_cfg.key_dict()})
+            model, extra, key, rng = built[name]
+            torch.set_rng_state(rng)
             done = _read_run(run_path, key)
             if done is not None and not need_models:
                 print(f"{name} (training seed {train_seed}): from {run_path}", flush=True)
@@ -459,7 +452,8 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             "train": dataclasses.asdict(s.train) | {"seed": "the training seed"},
             "precision": "bf16 autocast" if s.train.bf16 else "fp32",
             "ensembles": c["ens"] | {"batch_size": c["mlp"].batch_size},
-            "pets": c["pets_ens"] | {"train": dataclasses.asdict(args.pets)},
+            "pets": c["pets_ens"]
+            | {"train": dataclasses.asdict(args.pets) | {"seed": "the training seed"}},
             "transformer_ensemble": s.transformer_ensemble,
             "num_starts": args.num_starts,
         },
@@ -497,6 +491,34 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         {"args": args, "system": s}, device=args.device, quick=args.quick
     )  # per system: the systems of one results.json may come from different runs
     return report
+
+
+def build_model(
+    name: str,
+    s: System,
+    c: dict[str, Any],
+    wm_cfg: WorldModelConfig,
+    dims: dict[str, int],
+    train_seed: int,
+) -> tuple[Any, dict[str, Any]]:
+    """The untrained model of run ``name`` (from the global RNG, which the caller seeds) and
+    the ``train_or_load`` arguments that train it."""
+    if name == "pets_ensemble":
+        return ProbabilisticEnsemble(**c["pets_ens"], **dims), {
+            "fit": ProbabilisticEnsemble.fit,
+            "method": "pets_ensemble",
+        }
+    if name == "mlp_ensemble":
+        return MLPEnsemble(**c["ens"], **dims), {
+            "fit": MLPEnsemble.fit,
+            "method": "bootstrap_ensemble",
+        }
+    if name == "transformer_ensemble":  # members from tdm_mbrl.seeds.member_seed(train_seed)
+        return TransformerEnsemble(wm_cfg, members=s.transformer_ensemble, seed=train_seed), {
+            "fit": TransformerEnsemble.fit,
+            "method": "transformer_ensemble",
+        }
+    return TransformerWorldModel(wm_cfg), {}  # fmt: skip
 
 
 def on_file(result: dict[str, Any]) -> dict[str, Any]:
@@ -638,7 +660,8 @@ def summarize_loops(s, task, loops, reference) -> dict[str, Any]:
     and success rate over the planning seeds with their 95 % CI, and learned − exact return
     paired by reset seed: per planning seed, and for the mean over planning seeds."""
     out: dict[str, Any] = {
-        "settings": closed_loop_settings(s) | {"refit": dataclasses.asdict(s.refit)},
+        "settings": closed_loop_settings(s)
+        | {"refit": dataclasses.asdict(s.refit) | {"seed": "the training seed + 1"}},
         "success": task.success_rule,
         "train_seeds": [r["train_seed"] for r in loops],
         "per_seed": loops,
@@ -755,6 +778,14 @@ def main(args: Args) -> dict[str, Any]:
             f"--ensemble-seeds {args.ensemble_seeds!r} must be a subset of --train-seeds "
             f"{args.train_seeds!r}"
         )
+    for env_id in env_ids:  # before anything trains: a transformer ensemble's limits
+        s = args.system(env_id)
+        if s.transformer_ensemble and s.train.kstep:
+            raise ValueError(
+                f"--{ENV_IDS[env_id]}.transformer-ensemble {s.transformer_ensemble} trains on "
+                f"one-step losses: it cannot take --{ENV_IDS[env_id]}.train.kstep "
+                f"{s.train.kstep} (set one of them to 0)"
+            )
     torch.set_num_threads(args.threads)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -205,14 +205,19 @@ def across_seeds(
     """Per model and metric over training seeds: each run's value, their mean and the 95 %
     CI half-width (:func:`mean_ci95`). ``runs`` holds one ``{"models": {name: metrics}}``
     per seed; a model counts the seeds that ran it, in first-seen order. ``keys``: the
-    metrics (None: every key of the first run); one that is not a number in every run (a
-    per-trajectory list, say) is left out.
+    metrics (None: every key of the first run). A seed whose value is not a number (a
+    diverged run's missing metric, a NaN stored as null) is left out of that metric, whose
+    ``values`` are then fewer; a metric with no number at all (a per-trajectory list) is
+    left out.
 
     Example:
         >>> runs = [{"models": {"m": {"mse_1": v}}} for v in (1.0, 2.0, 3.0)]
         >>> s = across_seeds(runs)["m"]["mse_1"]
         >>> s["values"], s["mean"], round(s["ci95"], 3)
         ([1.0, 2.0, 3.0], 2.0, 2.484)
+        >>> runs[1]["models"]["m"] = {"error": "diverged"}
+        >>> across_seeds(runs)["m"]["mse_1"]["values"]
+        [1.0, 3.0]
     """
     out: dict[str, dict[str, dict[str, Any]]] = {}
     names = {name: None for r in runs for name in r["models"]}  # first-seen order
@@ -220,7 +225,8 @@ def across_seeds(
         ran = [r["models"][name] for r in runs if name in r["models"]]
         for key in ran[0] if keys is None else keys:
             values = [m.get(key) for m in ran]
-            if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            values = [v for v in values if isinstance(v, int | float) and not isinstance(v, bool)]
+            if values:
                 mean, half = mean_ci95(values)
                 out.setdefault(name, {})[key] = {"values": values, "mean": mean, "ci95": half}
     return out

@@ -9,6 +9,10 @@ Reset seeds (what ``env.reset(seed=...)`` gets) live in ranges that never meet:
   (:func:`refit_round_seeds`);
 - :data:`DATA_SEED_BASE` and up (10^9+): every trajectory :func:`~tdm_mbrl.envs.collect`
   records (:func:`data_reset_seed`).
+
+Training seeds (a model's initial weights and its windows) are small integers, one per reported
+model; the members of an ensemble of models draw theirs from :func:`member_seed`, a range no
+single model's training seed uses.
 """
 
 from __future__ import annotations
@@ -23,7 +27,9 @@ __all__ = [
     "PLAN_SEED_OFFSET",
     "TRAIN_SEED_OFFSET",
     "TRAIN_SEED_STRIDE",
+    "MEMBER_SEED_OFFSET",
     "data_reset_seed",
+    "member_seed",
     "parse_seeds",
     "refit_round_seeds",
     "seed_list",
@@ -42,6 +48,24 @@ TRAIN_SEED_OFFSET = 10_000
 TRAIN_SEED_STRIDE = 1000
 #: The planner rounds of ``benchmarks/pets_loop.py`` start here, apart from its data seeds.
 PLAN_SEED_OFFSET = 20_000
+#: Ensemble members' training seeds start here, above every single model's training seed.
+MEMBER_SEED_OFFSET = 10**7
+
+
+def member_seed(seed: int, members: int, i: int) -> int:
+    """The training seed of member ``i`` of an ensemble of ``members`` models trained with
+    ``seed``: ``MEMBER_SEED_OFFSET + members * seed + i``. Ensembles of different seeds share
+    no member seed, and no member shares a seed (its initial weights, its windows) with the
+    single model of any training seed, so an ensemble's members are not copies of the
+    single models it is compared with.
+
+    Example:
+        >>> member_seed(0, 5, 1), member_seed(1, 5, 0)
+        (10000001, 10000005)
+    """
+    if not 0 <= i < members:
+        raise ValueError(f"member index {i} outside an ensemble of {members}")
+    return MEMBER_SEED_OFFSET + members * int(seed) + i
 
 
 def parse_seeds(spec: str) -> list[int]:

@@ -24,6 +24,7 @@ from tdm_mbrl.baselines import MLPEnsemble, _EpisodeWeights
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.normalizer import Normalizer
+from tdm_mbrl.seeds import member_seed
 from tdm_mbrl.train import TrainConfig, train_world_model, validation_split
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -38,8 +39,9 @@ class TransformerEnsemble(DynamicsModel):
     config: their mean for one-step predictions and open-loop scoring, trajectory sampling for
     planning.
 
-    - Initialization: member ``i`` is built from its own seed (``seed * E + i`` with ``seed``,
-      else a seed drawn from the global torch RNG), kept in :attr:`init_seeds`.
+    - Initialization: member ``i`` is built from its own seed
+      (:func:`~tdm_mbrl.seeds.member_seed` of ``seed`` with ``seed``, else a seed drawn from
+      the global torch RNG), kept in :attr:`init_seeds`.
     - Training (:meth:`fit`): member ``i`` trains on its own bootstrap resample of the
       training episodes (:meth:`bootstrap_counts`, as :class:`~tdm_mbrl.baselines.MLPEnsemble`
       draws it), applied as per-window episode weights through ``train_world_model``'s
@@ -103,7 +105,7 @@ class TransformerEnsemble(DynamicsModel):
         if seed is None:  # from the global RNG, so torch.manual_seed before still decides them
             self.init_seeds = [int(s) for s in torch.randint(2**62, (e,))]
         else:
-            self.init_seeds = [int(seed) * e + i for i in range(e)]
+            self.init_seeds = [member_seed(seed, e, i) for i in range(e)]
         built = []
         for s in self.init_seeds:
             # Each member's init from its own seed alone, leaving the global RNG as it was.
@@ -216,10 +218,12 @@ class TransformerEnsemble(DynamicsModel):
 
     @classmethod
     def from_config_dict(cls, config: dict[str, Any]) -> TransformerEnsemble:
+        if config.keys() != {"members", "model"}:
+            raise TypeError(
+                f"a TransformerEnsemble config holds 'members' and 'model'; got {sorted(config)}"
+            )
         config = dict(config)
         model = config.pop("model")
-        if config.keys() != {"members"}:
-            raise TypeError(f"unknown TransformerEnsemble config fields {sorted(config)}")
         return cls(WorldModelConfig(**model), members=config["members"])
 
     # ------------------------------------------------------------------ training
@@ -237,8 +241,9 @@ class TransformerEnsemble(DynamicsModel):
         ``data`` and ``val_data`` are what ``train_world_model`` takes; without ``val_data``
         a store's held-out episodes are split off once, with ``cfg.seed``, so every member
         validates on the same episodes. Member ``i`` trains with ``cfg`` and its own seed,
-        ``cfg.seed * E + i`` (its windows and validation draws; ensembles of different
-        training seeds share no member seed), each its full ``cfg.steps``; its
+        :func:`~tdm_mbrl.seeds.member_seed` of ``cfg.seed`` (its windows and validation
+        draws; no single model and no other ensemble trains with it), each its full
+        ``cfg.steps``; its
         ``checkpoint_dir`` and ``log_dir`` are ``member{i}`` folders of ``cfg``'s, and
         ``logger`` is given to every member's run.
 
@@ -271,7 +276,7 @@ class TransformerEnsemble(DynamicsModel):
         for i, member in enumerate(self.members):
             member_cfg = dataclasses.replace(
                 cfg,
-                seed=cfg.seed * e + i,
+                seed=member_seed(cfg.seed, e, i),
                 checkpoint_dir=_member_dir(cfg.checkpoint_dir, i),
                 log_dir=_member_dir(cfg.log_dir, i),
             )
@@ -291,7 +296,9 @@ class TransformerEnsemble(DynamicsModel):
             "members": histories,
             "train_loss": _mean_curve([h["train_loss"] for h in histories]),
             "val_loss": _mean_curve([h["val_loss"] for h in histories]),
-            "steps": histories[0].get("steps"),
+            # Members stop at their own steps under early stopping: the most any member took
+            # (the mean curves end with the member that stopped first).
+            "steps": max((h.get("steps") or 0) for h in histories),
             "seconds": sum(h.get("seconds", 0.0) for h in histories),
             "kept": cfg.keep,
         }

@@ -141,3 +141,25 @@ def test_seed_helpers_live_in_one_module_and_keep_their_old_names():
     assert seeds.train_seed_start(2) == 12_000
     assert seeds.refit_round_seeds(2, 3) == [[10_000, 10_001, 10_002], [10_003, 10_004, 10_005]]
     assert 10_000 <= seeds.train_seed_start(999, seeds.PLAN_SEED_OFFSET) < seeds.DATA_SEED_BASE
+
+
+@dataclass
+class _TwoSchedules:
+    """A constant-lr preset next to a cosine one."""
+
+    constant: TrainConfig = field(default_factory=lambda: TrainConfig.mbrl_lib_pets("cartpole"))
+    cosine: TrainConfig = field(default_factory=TrainConfig)
+
+
+@pytest.mark.parametrize("lr", [1e-3, 1e-5], ids=["raised", "lowered"])
+def test_a_constant_lr_preset_stays_constant_at_the_given_lr(lr):
+    from tdm_mbrl.train import lr_at
+
+    args = parse_args(_TwoSchedules, ["--constant.lr", str(lr), "--cosine.lr", "3e-3"])
+    assert (args.constant.lr, args.constant.min_lr) == (lr, lr)
+    assert lr_at(0, args.constant) == lr_at(10**6, args.constant) == lr
+    # A cosine schedule keeps its floor; a floor given with the lr is kept as given.
+    assert (args.cosine.lr, args.cosine.min_lr) == (3e-3, 1e-5)
+    given = parse_args(_TwoSchedules, ["--constant.lr", "1e-3", "--constant.min-lr", "1e-4"])
+    assert (given.constant.lr, given.constant.min_lr) == (1e-3, 1e-4)
+    assert parse_args(_TwoSchedules, []).constant == TrainConfig.mbrl_lib_pets("cartpole")

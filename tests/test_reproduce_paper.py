@@ -312,3 +312,11 @@ def test_closed_loop_summary_pairs_every_seed_with_exact():
     no_exact = rp.summarize_loops(rp.tiny().acrobot, rp.get_task("Acrobot-v1"), loops,
                                   {"exact": None, "random": {"returns": []}})  # fmt: skip
     assert "paired_learned_minus_exact" not in no_exact and no_exact["exact"] is None
+
+
+def test_a_transformer_ensemble_with_a_kstep_loss_is_refused_before_training(tmp_path):
+    args = parse_args(rp.Args, ["--preset", "tiny", "--envs", "Acrobot-v1", "--out-dir",
+                                str(tmp_path), "--acrobot.train.kstep", "2"], presets=rp.PRESETS)  # fmt: skip
+    with pytest.raises(ValueError, match="--acrobot.transformer-ensemble 2 trains on one-step"):
+        rp.main(args)
+    assert not any(tmp_path.iterdir())  # nothing collected, nothing trained

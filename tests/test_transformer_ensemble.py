@@ -15,6 +15,7 @@ from tdm_mbrl.data import MASK_KEY
 from tdm_mbrl.dynamics import DynamicsModel, load_checkpoint
 from tdm_mbrl.evaluate import horizon_errors, paper_protocol
 from tdm_mbrl.loss import WorldModelLoss
+from tdm_mbrl.seeds import MEMBER_SEED_OFFSET, member_seed
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.transformer_ensemble import TransformerEnsemble, _WeightedMember
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
@@ -59,15 +60,17 @@ def store_of(random_store):
 
 def test_members_start_from_their_own_seeds():
     ens = TransformerEnsemble(CFG, members=3, seed=2)
-    assert ens.init_seeds == [6, 7, 8]
+    assert ens.init_seeds == [member_seed(2, 3, i) for i in range(3)]
+    # No member starts where a single model of a small training seed starts.
+    assert min(ens.init_seeds) >= MEMBER_SEED_OFFSET
     weights = [torch.cat([p.flatten() for p in m.parameters()]) for m in ens.members]
     for i in range(3):
         for j in range(i):
             assert not torch.equal(weights[i], weights[j])
     # A member's weights depend on its seed alone, not on the global RNG or the others.
     torch.manual_seed(123)
-    again = TransformerEnsemble(CFG, members=2, seed=2)  # seeds 4 and 5
-    torch.manual_seed(4)
+    again = TransformerEnsemble(CFG, members=2, seed=2)
+    torch.manual_seed(member_seed(2, 2, 0))
     alone = TransformerWorldModel(CFG)
     for a, b in zip(again.member(0).parameters(), alone.parameters(), strict=True):
         assert torch.equal(a, b)
@@ -94,7 +97,7 @@ def test_each_member_trains_on_its_own_bootstrap_resample_with_its_own_seed(monk
     before = [m.state_dict()["head.weight"].clone() for m in ens.members]
     cfg = TrainConfig(**{**TRAIN.__dict__, "seed": 1})
     history = ens.fit(store, cfg)
-    assert [r[2].seed for r in runs] == [3, 4, 5]  # cfg.seed * E + i
+    assert [r[2].seed for r in runs] == [member_seed(1, 3, i) for i in range(3)]
     train, val = runs[0][1], runs[0][3]
     assert all(r[1] is train and r[3] is val for r in runs)  # one split for every member
     # The MLP ensembles' draw: member i's counts from the generator seeded 1 * 3 + i.
