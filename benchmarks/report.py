@@ -1097,7 +1097,7 @@ def against_transformer(d: Json) -> list[str]:
 
 
 def render_reproduce_paper(rs: Mapping[str, Json], page: Page) -> list[str]:
-    d = next(iter(rs.values()))
+    d = rs["reproduce_paper/results.json"]
     lines = paper_table(d) + against_transformer(d)
     for env, sysd in d["systems"].items():
         lines += closed_loop_lines(env, sysd.get("closed_loop"))
@@ -1113,11 +1113,34 @@ def first_loop(cl: Json | None) -> Json:
     return cl["per_seed"][0] if cl.get("per_seed") else cl
 
 
+def render_run_files(rs: Mapping[str, Json], page: Page) -> list[str]:
+    rows: dict[tuple[str, str], list[str]] = {}
+    for rel, d in rs.items():
+        env, stem = Path(rel).parts[-2], Path(rel).stem
+        name, _, seed = stem.rpartition("_seed")
+        what = name if seed.isdigit() else stem  # closed_loop_reference has no seed
+        row = rows.setdefault((env, what), [])
+        row.append(f"{seed if seed.isdigit() else '–'} (`{code_version(d) or '?'}`)")
+    table_rows = [[env, what, ", ".join(v)] for (env, what), v in rows.items()]
+    return [*table(["system", "result", "training seeds (code version)"], table_rows), ""]
+
+
 def closed_loop_lines(env: str, cl: Json | None) -> list[str]:
     if not cl:
         return []
+    earlier = cl.get("carried_over_from")
+    note = (
+        [f"> **{env}'s closed loop was not rerun** with its open loop: it is the run of code "
+         f"version `{earlier}`.", ""]
+        if earlier else []
+    )  # fmt: skip
     if "per_seed" in cl:
-        return seeded_closed_loop_lines(env, cl)
+        return note + seeded_closed_loop_lines(env, cl)
+    return note + single_closed_loop_lines(env, cl)
+
+
+def single_closed_loop_lines(env: str, cl: Json) -> list[str]:
+    """The closed loop of one training seed's transformer (before the per-seed loops)."""
     s, lines = cl["settings"], []
     on = cl.get("on_policy")
     if on:
@@ -1560,15 +1583,23 @@ SECTIONS: tuple[Section, ...] = (
         ("examples/reproduce_paper.py", *MODEL, "tdm_mbrl/baselines.py", "tdm_mbrl/evaluate.py",
          "tdm_mbrl/transformer_ensemble.py", *PLANNING),
         render_reproduce_paper,
-        ("python examples/reproduce_paper.py --envs Pendulum-v1 --threads 1 --no-closed-loop --ensemble-seeds 0",
-         "python examples/reproduce_paper.py --envs Acrobot-v1 --threads 1 --no-closed-loop --ensemble-seeds 0",
-         "python examples/reproduce_paper.py --envs HalfCheetah-v5 --threads 1 --halfcheetah.refit-rounds 1 --ensemble-seeds 0"),
+        ("python examples/reproduce_paper.py --envs Pendulum-v1 --threads 1",
+         "python examples/reproduce_paper.py --envs Acrobot-v1 --threads 1 --acrobot.transformer-ensemble 0",
+         "python examples/reproduce_paper.py --envs HalfCheetah-v5 --threads 1 --no-closed-loop"),
         "The paper-size transformer against PETS's probabilistic ensemble and the constant and "
         "zero-delta floors, per system, on held-out trajectories; cells are the mean ± the "
         "95 % half-width over training seeds (a model with one seed has no interval). Run "
         "one after another into one `--out-dir`, the commands fill one `results.json`, system "
         "by system. \"paper median (reported)\" is the paper's own value read off its "
         "histograms.",
+    ),
+    Section(
+        "results", "Reproducing the paper: the per-run files", ("reproduce_paper/runs/*/*.json",),
+        ("examples/reproduce_paper.py",), render_run_files,
+        intro="What `results.json` above was merged from: each (system, model, training seed) "
+        "result and each closed loop, written when it was scored; a rerun with the same "
+        "settings takes them from there.",
+        provenance=False,
     ),
     Section(
         "results", "Speed", ("train.json", "imagine.json", "imagine_k512.json", "collect.json"),

@@ -742,6 +742,8 @@ def tables(report: dict) -> str:
         cl = r.get("closed_loop") or {}
         controllers = [(f"learned (training seed {p['train_seed']})", p["learned"])
                        for p in cl.get("per_seed", [])]  # fmt: skip
+        if "per_seed" not in cl and cl.get("learned"):  # one seed's loop, before per-seed loops
+            controllers.append(("learned", cl["learned"]))
         controllers += [(name, cl[name]) for name in ("exact", "random") if cl.get(name)]
         for name, c in controllers:
             cells = f"{c['mean']:.1f}", rate(c["success_rate"]), fmt(c["ms_per_step"])
@@ -798,7 +800,21 @@ def main(args: Args) -> dict[str, Any]:
             print(f"{results_path} is not valid JSON; starting a new one")
     for env_id in env_ids:
         print(f"== {env_id}", flush=True)
-        report["systems"][env_id] = json_safe(run_system(args, env_id, out))
+        before = report["systems"].get(env_id) or {}
+        system = json_safe(run_system(args, env_id, out))
+        if not args.closed_loop and before.get("closed_loop"):
+            # The open loop alone was rerun: the system keeps its earlier closed loop, named
+            # as such with the code version that ran it, and that loop's figures.
+            version = (before.get("provenance") or {}).get("code_version") or before.get(
+                "code_version", report.get("code_version")
+            )
+            system["closed_loop"] = before["closed_loop"] | {
+                "carried_over_from": before["closed_loop"].get("carried_over_from", version)
+            }
+            loop_figures = ("closed_loop_", "refit_rounds")
+            system["figures"] += [f for f in before.get("figures", [])
+                                  if Path(f).name.startswith(loop_figures)]  # fmt: skip
+        report["systems"][env_id] = system
         report.update(
             threads=args.threads, device=args.device, torch=torch.__version__,
             code_version=code_version(),

@@ -146,11 +146,23 @@ def test_each_result_is_a_file_and_a_rerun_resumes_from_them(tmp_path, capsys):
     te = system["models"]["transformer_ensemble"]
     assert te["seeds"] == 1 and te["params"] == 2 * tf["params"]
     assert system["settings"]["transformer_ensemble"] == 2
+    # An earlier closed loop in results.json (a run with --closed-loop): a rerun of the open
+    # loop alone keeps it, named as the earlier run's.
+    merged = json.loads((tmp_path / "results.json").read_text())
+    loop = {"mean": -1.0, "success_rate": 0.0, "ms_per_step": 1.0, "returns": [-1.0]}
+    earlier = {"settings": {}, "learned": loop, "random": loop, "on_policy": None}
+    merged["systems"]["Pendulum-v1"]["closed_loop"] = earlier
+    merged["systems"]["Pendulum-v1"]["provenance"]["code_version"] = "abc123"
+    merged["systems"]["Pendulum-v1"]["figures"] = ["f/closed_loop_returns.png", "f/trajectory.png"]
+    (tmp_path / "results.json").write_text(json.dumps(merged))
     capsys.readouterr()
     rerun = rp.main(parse_args(rp.Args, argv, presets=rp.PRESETS))
     log = capsys.readouterr().out
     assert "transformer (training seed 1): from" in log and "trained" not in log
     assert rerun["systems"]["Pendulum-v1"]["models"] == json.loads(json.dumps(system["models"]))
+    kept = rerun["systems"]["Pendulum-v1"]
+    assert kept["closed_loop"] == earlier | {"carried_over_from": "abc123"}
+    assert kept["figures"] == ["f/closed_loop_returns.png"]  # --no-plots: the loop's figure only
     # A changed setting (here the training steps) is run again, not read back.
     # (Without the transformer ensemble and the smooth-L1 run: they resume by the same files.)
     only = ["--pendulum.transformer-ensemble", "0", "--pendulum.no-loss-comparison"]
