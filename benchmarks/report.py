@@ -1211,7 +1211,8 @@ def seeded_closed_loop_lines(env: str, cl: Json) -> list[str]:
     planner = f"{s['planner'].upper()}, horizon {s['horizon']}, {s['num_samples']} samples"
     lines += [
         f"{env} closed loop on the real env from reset seeds {s['seeds']} ({planner}, "
-        f"{s['max_steps'] or 'the env limit of'} steps, refit rounds: {s['refit_rounds']}; "
+        f"{str(s['max_steps']) + ' steps' if s['max_steps'] else 'episodes to the env limit'}, "
+        f"refit rounds: {s['refit_rounds']}; "
         f"success: {cl.get('success', '–')}); the ± is the 95 % CI over training seeds:",
         "",
         *table(header, rows),
