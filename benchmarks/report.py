@@ -1114,15 +1114,13 @@ def first_loop(cl: Json | None) -> Json:
 
 
 def render_run_files(rs: Mapping[str, Json], page: Page) -> list[str]:
-    rows: dict[tuple[str, str], list[str]] = {}
+    rows = []
     for rel, d in rs.items():
         env, stem = Path(rel).parts[-2], Path(rel).stem
         name, _, seed = stem.rpartition("_seed")
-        what = name if seed.isdigit() else stem  # closed_loop_reference has no seed
-        row = rows.setdefault((env, what), [])
-        row.append(f"{seed if seed.isdigit() else '–'} (`{code_version(d) or '?'}`)")
-    table_rows = [[env, what, ", ".join(v)] for (env, what), v in rows.items()]
-    return [*table(["system", "result", "training seeds (code version)"], table_rows), ""]
+        what, seed = (name, seed) if seed.isdigit() else (stem, "–")  # the references: no seed
+        rows.append([env, what, seed, f"`{code_version(d) or '?'}`", f"`{rel}`"])
+    return [*table(["system", "result", "training seed", "code version", "file"], rows), ""]
 
 
 def closed_loop_lines(env: str, cl: Json | None) -> list[str]:
