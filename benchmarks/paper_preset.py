@@ -37,7 +37,7 @@ from pathlib import Path
 import torch
 
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.data import json_safe, write_json
+from tdm_mbrl.data import json_safe, read_result, write_json
 from tdm_mbrl.envs import collect
 from tdm_mbrl.evaluate import METRIC_KEYS, across_seeds, evaluate_models
 from tdm_mbrl.provenance import provenance
@@ -170,8 +170,8 @@ def main(args: Args) -> dict:
              **{n: asdict(getattr(args, n)) for n in names}}
         )  # fmt: skip
         path = Path(args.results_dir) / f"seed{train_seed}.json" if args.results_dir else None
-        done = json.loads(path.read_text()) if path is not None and path.exists() else None
-        if done is not None and done.get("key") == key:
+        done = read_result(path, key) if path is not None else None
+        if done is not None:
             print(f"training seed {train_seed}: from {path}", file=sys.stderr, flush=True)
             per_seed.append(done["result"])
             continue

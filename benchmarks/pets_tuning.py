@@ -49,7 +49,7 @@ from tqdm.auto import tqdm
 
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.baselines import ProbabilisticEnsemble
-from tdm_mbrl.data import fit_normalizer, json_safe, write_json
+from tdm_mbrl.data import fit_normalizer, json_safe, read_result, write_json
 from tdm_mbrl.envs import collect
 from tdm_mbrl.evaluate import evaluate_models
 from tdm_mbrl.provenance import provenance
@@ -206,17 +206,6 @@ def choose(results: dict[str, dict[str, Any]], tie_rtol: float) -> str:
     return min(tied, key=lambda n: (results[n]["scores"]["mse_10"], results[n]["scores"]["mse_1"]))
 
 
-def _read_point(path: Path, key: dict) -> dict[str, Any] | None:
-    """The point's JSON when it was made with ``key`` (anything else runs again)."""
-    if not path.exists():
-        return None
-    try:
-        done = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return None  # write_json never leaves a partial file: a hand-edited one reruns
-    return done if done.get("key") == key else None
-
-
 def run_point(
     args: Args,
     name: str,
@@ -232,7 +221,7 @@ def run_point(
     model = ProbabilisticEnsemble(**model_kwargs, **dims)
     train = {k: v for k, v in cfg.key_dict().items() if k not in _NOT_IN_KEY}
     key = json_safe(data["key"] | {"model": model.config_dict(), "train": train})
-    done = _read_point(path, key)
+    done = read_result(path, key)
     if done is not None:
         return done | {"reused": True}
     t0 = time.perf_counter()

@@ -44,7 +44,14 @@ from tdm_mbrl.baselines import ConstantModel, MLPEnsemble, ProbabilisticEnsemble
 from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.controllers import RandomPolicy, make_planner, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
-from tdm_mbrl.data import EpisodeStore, code_version, fit_normalizer, json_safe, write_json
+from tdm_mbrl.data import (
+    EpisodeStore,
+    code_version,
+    fit_normalizer,
+    json_safe,
+    read_result,
+    write_json,
+)
 from tdm_mbrl.envs import ModelBasedEnv, collect, get_task
 from tdm_mbrl.evaluate import (
     METRIC_KEYS,
@@ -349,7 +356,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
                         "num_envs": args.num_envs}
         )  # fmt: skip
         plan_here = args.closed_loop and train_seed in plan_seeds
-        loop_done = _read_run(loop_path, loop_key) if plan_here else None
+        loop_done = read_result(loop_path, loop_key) if plan_here else None
         need_models = (i == 0 and args.plots) or (plan_here and loop_done is None)
         models, histories, checkpoints, results = {}, {}, {}, {}
         for name, run_cfg in runs.items():
@@ -358,7 +365,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             run_path = runs_dir / f"{name}_seed{train_seed}.json"
             model, extra, key, rng = built[name]
             torch.set_rng_state(rng)
-            done = _read_run(run_path, key)
+            done = read_result(run_path, key)
             if done is not None and not need_models:
                 print(f"{name} (training seed {train_seed}): from {run_path}", flush=True)
                 results[name], checkpoints[name] = done["result"], done["checkpoint"]
@@ -529,18 +536,6 @@ def on_file(result: dict[str, Any]) -> dict[str, Any]:
     return result | {"paper": paper}
 
 
-def _read_run(path: Path, key: Any) -> dict[str, Any] | None:
-    """The result file of one (system, model, seed) if it was made with the settings ``key``
-    (anything else is run again and overwrites it)."""
-    if not path.exists():
-        return None
-    try:
-        done = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return None  # written by write_json, so never partial; a hand-edited file reruns
-    return done if done.get("key") == key else None
-
-
 def flat_across_seeds(per_seed: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per model: :func:`~tdm_mbrl.evaluate.across_seeds` flattened into the table's keys:
     each metric's mean over the seeds that ran it, ``"<metric>_ci95"`` (NaN for one seed),
@@ -630,7 +625,7 @@ def reference_loops(args, s, task, runs_dir, data_key, fresh) -> dict[str, Any]:
     to ``closed_loop_reference.json`` and resumed from it; results run here join ``fresh``."""
     path = runs_dir / "closed_loop_reference.json"
     key = json_safe(data_key | {"closed_loop": closed_loop_settings(s), "num_envs": args.num_envs})
-    done = _read_run(path, key)
+    done = read_result(path, key)
     if done is not None:
         print(f"closed loop references: from {path}", flush=True)
         return done["result"]

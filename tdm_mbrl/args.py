@@ -56,16 +56,21 @@ REGISTRY = ConstructorRegistry()
 _in_rule: list[bool] = []  # set while the rule asks tyro's own rules for the plain spec
 
 
+def _plain_spec(info: StructTypeInfo) -> Any:
+    """tyro's own spec of ``info``, without the project's rules (which it would ask again)."""
+    _in_rule.append(True)
+    try:
+        return ConstructorRegistry.get_struct_spec(info)
+    finally:
+        _in_rule.pop()
+
+
 @REGISTRY.struct_rule
 def _data_fields_are_not_flags(info: StructTypeInfo) -> StructConstructorSpec | None:
     hidden = DATA_FIELDS.get(info.type) if isinstance(info.type, type) else None
     if hidden is None or _in_rule:
         return None
-    _in_rule.append(True)
-    try:
-        spec = ConstructorRegistry.get_struct_spec(info)  # tyro's own dataclass rule
-    finally:
-        _in_rule.pop()
+    spec = _plain_spec(info)
     if not isinstance(spec, StructConstructorSpec):
         return spec
     fields = tuple(
@@ -88,11 +93,7 @@ def _constant_lr_follows_lr(info: StructTypeInfo) -> StructConstructorSpec | Non
         return None
     if default.min_lr != default.lr:
         return None
-    _in_rule.append(True)
-    try:
-        spec = ConstructorRegistry.get_struct_spec(info)  # tyro's own dataclass rule
-    finally:
-        _in_rule.pop()
+    spec = _plain_spec(info)
     if not isinstance(spec, StructConstructorSpec):
         return spec
 

@@ -144,6 +144,20 @@ def write_json(path: str | Path, obj: Mapping) -> None:
     os.replace(tmp, path)
 
 
+def read_result(path: str | Path, key: Any) -> dict[str, Any] | None:
+    """The result JSON at ``path`` if it was made with the settings ``key`` (its ``"key"``
+    entry), else None: a missing file, another key or a file that is not JSON (write_json
+    never leaves a partial one, so a hand-edited file) means the run is done again."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        done = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None
+    return done if isinstance(done, dict) and done.get("key") == key else None
+
+
 def _read_json(path: Path) -> dict:
     """The JSON object in ``path`` (a ValueError naming the file if it is not one)."""
     try:
