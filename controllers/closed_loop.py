@@ -58,6 +58,16 @@ class ClosedLoopResult:
         """The steps ``[T]`` of episode ``i`` (the one reset with ``seeds[i]``)."""
         return self.episodes[self.episodes["episode"] == i]
 
+    def progress(self) -> list[np.ndarray]:
+        """Per episode, the task's progress signal over its visited states x_0..x_T
+        (:meth:`~tdm_mbrl.envs.Task.progress`), ``(T + 1,)`` each: what a result file keeps
+        to redraw the episodes without them."""
+        task = self.task or get_task(self.env_id)
+        return [
+            task.progress(self.episode(i)).detach().cpu().numpy().ravel()
+            for i in range(len(self.seeds))
+        ]
+
     def summary(self) -> dict[str, Any]:
         """Mean, median, std and min return, median ms per step (a call's latency) and per
         env-step (a call's time over the envs it acted for), the list of returns, each

@@ -3,12 +3,14 @@ control each real env by planning through the learned transformer.
 
 Per system: collect random-action trajectories, split by trajectory; train the transformer
 (on Pendulum also with smooth L1, Fig. 5), PETS's ensemble of 7 Gaussian MLPs on the same
-data (mbrl-lib's training, tuned on held-out data: ``--pets.*``) and, on Acrobot, an ensemble
-of 5 transformers (each member trained as the transformer is); score them, the constant and the zero-delta predictor open loop on held-out trajectories;
-redraw the paper's figures in ``<out>/<env>/figures``; then run MPC through the transformer on
-the real env against random actions (MPPI; CEM over relaxed one-hot actions on
-Acrobot; on HalfCheetah after plan-collect-refit rounds). Models are reused from
-``<out>/<env>/models`` when nothing that made them changed. Writes ``<out>/results.json``.
+data (mbrl-lib's training: on Pendulum and Acrobot its cartpole setting at the lr tuned on
+held-out data, on HalfCheetah its own halfcheetah setting) and, on Acrobot, an ensemble of 5
+transformers (each member trained as the transformer is); score them, the constant and the
+zero-delta predictor open loop on held-out trajectories; redraw the paper's figures in
+``<out>/<env>/figures``; then run MPC through the transformer on the real env against random
+actions (MPPI; CEM over relaxed one-hot actions on Acrobot; on HalfCheetah after
+plan-collect-refit rounds). Models are reused from ``<out>/<env>/models`` when nothing that
+made them changed. Writes ``<out>/results.json``.
 
     python examples/reproduce_paper.py                          # default budget, 2 CPU cores
     python examples/reproduce_paper.py --envs Acrobot-v1        # one system (keeps the others)
@@ -19,8 +21,8 @@ Each system's settings are the library's dataclasses, nested under its name (``p
 ``acrobot``, ``halfcheetah``): ``--acrobot.model.*`` (WorldModelConfig), ``--acrobot.train.*``
 (TrainConfig of the transformer; the deterministic ensemble trains on the same schedule with
 ``train.batch_size * model.context_length`` transitions per step), ``--acrobot.refit.*``
-(TrainConfig of the refit rounds), ``--acrobot.planner.*`` (CEMSettings on Acrobot, MPPISettings
-elsewhere), next to its budget (``--acrobot.num-trajectories``, ``--acrobot.seeds``, ...).
+(TrainConfig of the refit rounds), ``--acrobot.pets.*`` (TrainConfig of PETS's ensemble),
+``--acrobot.planner.*`` (CEMSettings on Acrobot, MPPISettings elsewhere), next to its budget (``--acrobot.num-trajectories``, ``--acrobot.seeds``, ...).
 """
 
 from __future__ import annotations
@@ -106,6 +108,18 @@ class System:
     """also train with smooth L1 (the paper's Fig. 5)"""
     transformer_ensemble: int = 0
     """members of the transformer ensemble (0: none); each member trains with train, its full steps, on its own bootstrap resample; it trains on --ensemble-seeds"""
+    pets: TrainConfig = field(default_factory=lambda: tuned_pets())
+    """PETS's training (seed: each training seed), stopped early on validation"""
+
+
+def tuned_pets(setting: str = "cartpole", **overrides: Any) -> TrainConfig:
+    """mbrl-lib's PETS training ``setting`` with early stopping (patience 4 validations, every
+    250 steps, at most 10k steps). The cartpole setting runs at the lr 2.5e-4 (constant) that
+    ``benchmarks/pets_tuning.py`` chose on held-out data (data and training seed 1000)."""
+    lr = {"lr": 2.5e-4} if setting == "cartpole" else {}
+    return TrainConfig.mbrl_lib_pets(
+        setting, steps=10_000, val_every=250, patience=4, progress=False, **lr | overrides
+    )
 
 
 def _dims(env_id: str) -> dict[str, int]:
@@ -144,6 +158,7 @@ def halfcheetah() -> System:
         refit=TrainConfig(steps=1000, batch_size=64, val_every=250, warmup_steps=50, lr=3e-4),
         planner=MPPISettings(horizon=10, num_samples=200, temperature=0.3, noise_sigma=0.3),
         real_context=1, seeds="0-2", max_steps=1000, refit_rounds=6,
+        pets=tuned_pets("halfcheetah"),  # mbrl-lib's own HalfCheetah setting, not tuned here
     )  # fmt: skip
 
 
@@ -172,12 +187,6 @@ class Args:
     """members of the deterministic ensemble"""
     pets_members: int = 7
     """members of PETS's probabilistic ensemble (mbrl-lib's 7)"""
-    pets: TrainConfig = field(
-        default_factory=lambda: TrainConfig.mbrl_lib_pets(
-            "cartpole", lr=2.5e-4, steps=10_000, val_every=250, patience=4, progress=False
-        )
-    )
-    """PETS's training on every system (seed: each training seed): mbrl-lib's cartpole setting at the lr that benchmarks/pets_tuning.py chose on held-out data (data and training seed 1000), stopped early on validation"""
     mlp_hidden: int = 200
     """width of each ensemble member (PETS: 200)"""
     mlp_layers: int = 4
@@ -236,11 +245,10 @@ def tiny() -> Args:
             refit=dataclasses.replace(s.refit, steps=5, warmup_steps=5, val_every=10),
             planner=planner, seeds="0", max_steps=15, refit_rounds=min(s.refit_rounds, 1),
             transformer_ensemble=2,
+            pets=dataclasses.replace(s.pets, steps=10, val_every=5, patience=1),
         )  # fmt: skip
 
-    base = _presets(shrink)
-    pets = dataclasses.replace(base.pets, steps=10, val_every=5, patience=1)
-    return dataclasses.replace(base, pets=pets, pets_members=2, quick=True)
+    return dataclasses.replace(_presets(shrink), pets_members=2, quick=True)
 
 
 def paper_scale() -> Args:
@@ -270,7 +278,7 @@ def configs(args: Args, env_id: str, train_seed: int) -> dict[str, Any]:
         "model": s.model,
         "train": train,
         "smooth_l1": dataclasses.replace(train, loss="smooth_l1"),
-        "pets": dataclasses.replace(args.pets, seed=train_seed),
+        "pets": dataclasses.replace(s.pets, seed=train_seed),
         "mlp": flat,
         "fine": dataclasses.replace(s.refit, seed=train_seed + 1),
         "planner": s.planner,
@@ -326,7 +334,6 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     )
     per_seed: list[dict[str, Any]] = []
     loops: list[dict[str, Any]] = []  # per planning seed: its closed loop's summary
-    fresh: dict[str, Any] = {}  # closed-loop results run in this process, for the figures
     first: dict[str, Any] = {}  # the first training seed's models, histories and results
     for i, train_seed in enumerate(train_seeds):
         c = configs(args, env_id, train_seed)
@@ -419,7 +426,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             planner_model = (
                 copy.deepcopy(models["transformer"]) if s.refit_rounds else models["transformer"]
             )
-            loop, fresh[f"learned MPC, seed {train_seed}"] = closed_loop_seed(
+            loop = closed_loop_seed(
                 args, s, task, planner_model, c["fine"], train_view, val_view, others, test_td
             )
             loop["train_seed"] = train_seed
@@ -460,7 +467,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             "precision": "bf16 autocast" if s.train.bf16 else "fp32",
             "ensembles": c["ens"] | {"batch_size": c["mlp"].batch_size},
             "pets": c["pets_ens"]
-            | {"train": dataclasses.asdict(args.pets) | {"seed": "the training seed"}},
+            | {"train": dataclasses.asdict(s.pets) | {"seed": "the training seed"}},
             "transformer_ensemble": s.transformer_ensemble,
             "num_starts": args.num_starts,
         },
@@ -487,11 +494,11 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             figures.append(plots.plot_trajectory(true, pair, path, task.obs_names, task.dt, title))
     if args.closed_loop:
         t0 = time.perf_counter()
-        reference = reference_loops(args, s, task, runs_dir, data_key, fresh)
+        reference = reference_loops(args, s, task, runs_dir, data_key)
         seconds["closed_loop_reference"] = time.perf_counter() - t0
         report["closed_loop"] = summarize_loops(s, task, loops, reference)
         if args.plots:
-            figures += closed_loop_figures(env_id, task, loops, reference, fresh, fig_dir)
+            figures += closed_loop_figures(env_id, task, loops, reference, fig_dir)
     report["seconds"] = seconds
     report["figures"] = [str(p) for p in figures]
     report["provenance"] = provenance(
@@ -573,7 +580,7 @@ def closed_loop_seed(args, s, task, model, fine, train_view, val_view, others, t
     ``s.seeds``, after ``s.refit_rounds`` plan-collect-refit rounds (which fine-tune ``model``
     in place with the train config ``fine``: pass a copy to keep it); then every model's open-loop error on the
     planner's own closed-loop episodes ("on_policy"), next to that on the random-action test
-    set. Returns the summary and the :class:`ClosedLoopResult`."""
+    set. Returns the summary, with the episodes' progress traces (:func:`traces`)."""
     env_id = task.env_id
     env = ModelBasedEnv(model, _plan_task(s, task), device=args.device, real_context=s.real_context)
     policy = make_planner(s.planner, env)
@@ -611,18 +618,24 @@ def closed_loop_seed(args, s, task, model, fine, train_view, val_view, others, t
         on_policy_scores[name] = {m: {k: r[k] for k in keys} for m, r in res.items()}
     seconds["on_policy_evaluate"] = time.perf_counter() - t0
     out = {
-        "learned": learned.summary() | {"planner": policy.settings()},
+        "learned": learned.summary() | {"planner": policy.settings(), "progress": traces(learned)},
         "on_policy": on_policy_scores | {"valid_horizon_steps": horizon},
         "refit_rounds": rounds,
         "seconds": seconds,
     }
-    return out, learned
+    return out
 
 
-def reference_loops(args, s, task, runs_dir, data_key, fresh) -> dict[str, Any]:
+def traces(result: Any) -> list[list[float]]:
+    """A closed loop's per-episode progress traces as a result file keeps them (4 decimals:
+    they only redraw the episodes figure)."""
+    return [np.round(t, 4).tolist() for t in result.progress()]
+
+
+def reference_loops(args, s, task, runs_dir, data_key) -> dict[str, Any]:
     """The references every planning seed is compared with, on the same reset seeds: the same
-    planner through the task's exact dynamics where it has them, and random actions. Written
-    to ``closed_loop_reference.json`` and resumed from it; results run here join ``fresh``."""
+    planner through the task's exact dynamics where it has them, and random actions, each with
+    its progress traces. Written to ``closed_loop_reference.json`` and resumed from it."""
     path = runs_dir / "closed_loop_reference.json"
     key = json_safe(data_key | {"closed_loop": closed_loop_settings(s), "num_envs": args.num_envs})
     done = read_result(path, key)
@@ -640,8 +653,7 @@ def reference_loops(args, s, task, runs_dir, data_key, fresh) -> dict[str, Any]:
             task.env_id, controller, s.seeds, s.max_steps, progress=args.progress and name != "random",
             num_envs=args.num_envs,
         )  # fmt: skip
-        out["exact" if name == "exact MPC" else name] = res.summary()
-        fresh[name] = res
+        out["exact" if name == "exact MPC" else name] = res.summary() | {"progress": traces(res)}
     write_json(
         path,
         {"key": key, "result": out,
@@ -654,13 +666,15 @@ def summarize_loops(s, task, loops, reference) -> dict[str, Any]:
     """The closed-loop section: each planning seed's loop, the references, the mean return
     and success rate over the planning seeds with their 95 % CI, and learned − exact return
     paired by reset seed: per planning seed, and for the mean over planning seeds."""
+    # The progress traces stay in the loop files, which the episodes figure reads.
+    bare = lambda r: r and {k: v for k, v in r.items() if k != "progress"}  # noqa: E731
     out: dict[str, Any] = {
         "settings": closed_loop_settings(s)
         | {"refit": dataclasses.asdict(s.refit) | {"seed": "the training seed + 1"}},
         "success": task.success_rule,
         "train_seeds": [r["train_seed"] for r in loops],
-        "per_seed": loops,
-        **reference,
+        "per_seed": [r | {"learned": bare(r["learned"])} for r in loops],
+        **{name: bare(r) for name, r in reference.items()},
     }
     if not loops:
         return out
@@ -688,13 +702,16 @@ def summarize_loops(s, task, loops, reference) -> dict[str, Any]:
     return out
 
 
-def closed_loop_figures(env_id, task, loops, reference, fresh, fig_dir) -> list[Path]:
-    """Every episode's return per controller, the first planning seed's refit rounds, and the
-    progress of the episodes run in this process (resumed loops keep no episodes)."""
+def closed_loop_figures(env_id, task, loops, reference, fig_dir) -> list[Path]:
+    """Every episode's return per controller, the first planning seed's refit rounds, and every
+    episode's progress from the traces on file (a loop written before they were kept has
+    none: it is left out of that figure)."""
     returns = {f"learned, seed {r['train_seed']}": r["learned"]["returns"] for r in loops}
-    if reference.get("exact") is not None:
-        returns["exact MPC"] = reference["exact"]["returns"]
-    returns["random"] = reference["random"]["returns"]
+    progress = {f"learned, seed {r['train_seed']}": r["learned"].get("progress") for r in loops}
+    for name, label in (("exact", "exact MPC"), ("random", "random")):
+        if reference.get(name) is not None:
+            returns[label] = reference[name]["returns"]
+            progress[label] = reference[name].get("progress")
     title = f"{env_id}: closed-loop return on the real env"
     figures = [plots.plot_returns(returns, fig_dir / "closed_loop_returns.png", title)]
     if loops and loops[0]["refit_rounds"]:
@@ -702,8 +719,10 @@ def closed_loop_figures(env_id, task, loops, reference, fresh, fig_dir) -> list[
         per_round["evaluation"] = loops[0]["learned"]["returns"]
         title = f"{env_id}: return before each refit, then of the evaluation episodes (seed {loops[0]['train_seed']})"
         figures.append(plots.plot_returns(per_round, fig_dir / "refit_rounds.png", title))
-    if fresh:
-        figures.append(plots.plot_progress(task, fresh, fig_dir / "closed_loop_episodes.png"))
+    progress = {name: p for name, p in progress.items() if p}
+    if any(name.startswith("learned") for name in progress):
+        path = fig_dir / "closed_loop_episodes.png"
+        figures.append(plots.plot_progress(task, progress, path))
     return figures
 
 

@@ -86,7 +86,7 @@ def _data_fields_are_not_flags(info: StructTypeInfo) -> StructConstructorSpec | 
 def _constant_lr_follows_lr(info: StructTypeInfo) -> StructConstructorSpec | None:
     """A default TrainConfig that holds its lr (``min_lr == lr``: the paper's and mbrl-lib's
     presets) still holds it when a flag changes only ``lr``: :meth:`TrainConfig.override`'s
-    rule, so ``--pets.lr 1e-3`` is a constant 1e-3, not a cosine from 1e-3 to the old lr. (A
+    rule, so ``--acrobot.pets.lr 1e-3`` is a constant 1e-3, not a cosine from 1e-3 to the old lr. (A
     ``--*.min-lr`` equal to the default's own is read as not given.)"""
     default = info.default
     if info.type is not TrainConfig or _in_rule or not isinstance(default, TrainConfig):

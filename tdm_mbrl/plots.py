@@ -400,13 +400,16 @@ def plot_progress(
 
     Args:
         task: the :class:`~tdm_mbrl.envs.Task` the episodes ran on.
-        results: ``{controller: ClosedLoopResult}`` (anything with ``seeds`` and ``episode(i)``);
-            episodes may differ in length.
+        results: ``{controller: ClosedLoopResult}`` (anything with ``progress()``), or
+            ``{controller: [trace, ...]}``, one progress trace per episode as
+            ``ClosedLoopResult.progress`` gives them (a result file's); episodes may differ in
+            length.
     """
     fig, ax = plt.subplots(figsize=(8, 4))
     for k, (name, res) in enumerate(results.items()):
-        for i in range(len(res.seeds)):
-            y = _np(task.progress(res.episode(i))).ravel()  # x_0..x_T
+        traces = res.progress() if hasattr(res, "progress") else res
+        for i, trace in enumerate(traces):
+            y = _np(trace).ravel()  # x_0..x_T
             time, _ = _time_axis(y.size, task.dt, start=0)
             ax.plot(time, y, color=f"C{k}", lw=1, alpha=0.7, label=name if i == 0 else None)
     goal = task.progress_goal

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -103,6 +104,11 @@ def test_plot_progress_draws_the_task_signal_of_every_episode(tmp_path, monkeypa
     assert ylabel == "tip height" and len(lines) == 3  # two episodes and the goal line
     np.testing.assert_allclose(lines[0], task.tip_height(task_states(res.episode(0))).numpy())
     assert set(lines[2]) == {task.goal_height}
+    # A result file's traces (JSON lists) draw the same lines as the episodes themselves.
+    traces = json.loads(json.dumps([t.tolist() for t in res.progress()]))
+    plots.plot_progress(task, {"random": traces}, tmp_path / "q.png")
+    for a, b in zip(drawn[1][1], lines, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
 
 
 def task_states(episode):

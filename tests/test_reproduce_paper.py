@@ -93,9 +93,13 @@ def test_each_system_builds_the_configs_it_always_built(env_id, preset):
     c = rp.configs(args, env_id, train_seed=2)
     assert c["model"] == model and c["planner"] == planner
     assert c["train"] == TrainConfig(**{**vars(train), "seed": 2})
-    # PETS: mbrl-lib's training at the lr tuned on held-out data, the same on every system.
-    pets = TrainConfig.mbrl_lib_pets("cartpole", lr=2.5e-4, steps=10_000, val_every=250,
-                                     patience=4, progress=False, seed=2)  # fmt: skip
+    # PETS: mbrl-lib's cartpole training at the lr tuned on held-out data; on HalfCheetah,
+    # mbrl-lib's own halfcheetah setting (lr 2.8e-4, weight decay 1e-4, batch 32).
+    setting = {"lr": 2.5e-4} if env_id != "HalfCheetah-v5" else {}
+    pets = TrainConfig.mbrl_lib_pets("cartpole" if setting else "halfcheetah", steps=10_000,
+                                     val_every=250, patience=4, progress=False, seed=2,
+                                     **setting)  # fmt: skip
+    assert pets.lr == pets.min_lr == (2.5e-4 if setting else 2.8e-4)
     if preset == "tiny":
         pets = dataclasses.replace(pets, steps=10, val_every=5, patience=1)
     assert c["pets"] == pets
@@ -232,6 +236,13 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
     assert {p.name for p in runs.glob("closed_loop_*.json")} == {
         "closed_loop_seed0.json", "closed_loop_seed1.json", "closed_loop_reference.json"
     }  # fmt: skip
+    # The loop files keep each episode's progress trace (x_0..x_T), which redraws the episodes
+    # figure on a resumed run; results.json keeps the summaries without them.
+    loop = json.loads((runs / "closed_loop_seed0.json").read_text())["result"]["learned"]
+    assert [len(t) for t in loop["progress"]] == [16, 16] and "progress" not in cl["exact"]
+    assert "progress" not in cl["per_seed"][0]["learned"]
+    ref = json.loads((runs / "closed_loop_reference.json").read_text())["result"]
+    assert len(ref["exact"]["progress"]) == len(ref["random"]["progress"]) == 2
     figures = tmp_path / "Pendulum-v1" / "figures"
     for name in (
         "trajectory.png",
