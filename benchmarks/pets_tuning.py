@@ -169,18 +169,13 @@ def first_points(args: Args) -> dict[str, tuple[dict[str, int], TrainConfig]]:
 def neighbour_points(
     args: Args, best: str, point: tuple[dict[str, int], TrainConfig]
 ) -> dict[str, tuple[dict[str, int], TrainConfig]]:
-    """``best``'s setting with its lr (and a constant schedule's floor) times and divided by
-    ``args.lr_factor``."""
+    """``best``'s setting with its lr times and divided by ``args.lr_factor`` (a constant
+    schedule stays constant; a cosine keeps its floor)."""
     model, cfg = point
-    out = {}
-    for tag, factor in (("x", args.lr_factor), ("div", 1.0 / args.lr_factor)):
-        lr = cfg.lr * factor
-        min_lr = lr if cfg.min_lr == cfg.lr else cfg.min_lr
-        out[f"{best}_lr_{tag}{args.lr_factor:g}"] = (
-            model,
-            dataclasses.replace(cfg, lr=lr, min_lr=min_lr),
-        )
-    return out
+    return {
+        f"{best}_lr_{tag}{args.lr_factor:g}": (model, dataclasses.replace(cfg, lr=cfg.lr * f))
+        for tag, f in (("x", args.lr_factor), ("div", 1.0 / args.lr_factor))
+    }
 
 
 def with_budget(args: Args, cfg: TrainConfig) -> TrainConfig:

@@ -329,7 +329,7 @@ def train_configs(
     heads = {} if known_reward else {"reward": True, "termination": True}
     model = dataclasses.replace(model, **(heads | given(model)))
     out = {"checkpoint_dir": str(args.out), "log_dir": str(args.out)}
-    train = train.override(**(given(train) | out))
+    train = dataclasses.replace(train, **(given(train) | out))
     return model, train
 
 

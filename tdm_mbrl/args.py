@@ -39,7 +39,6 @@ import tyro
 from tyro.constructors import ConstructorRegistry, StructConstructorSpec, StructTypeInfo
 
 from tdm_mbrl.seeds import parse_seeds as parse_seeds  # re-exported: its home is tdm_mbrl.seeds
-from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import WorldModelConfig
 
 __all__ = ["DATA_FIELDS", "REGISTRY", "check_dims", "parse_args", "parse_seeds"]
@@ -80,30 +79,6 @@ def _data_fields_are_not_flags(info: StructTypeInfo) -> StructConstructorSpec | 
         for f in spec.fields
     )
     return StructConstructorSpec(instantiate=spec.instantiate, fields=fields)
-
-
-@REGISTRY.struct_rule
-def _constant_lr_follows_lr(info: StructTypeInfo) -> StructConstructorSpec | None:
-    """A default TrainConfig that holds its lr (``min_lr == lr``: the paper's and mbrl-lib's
-    presets) still holds it when a flag changes only ``lr``: :meth:`TrainConfig.override`'s
-    rule, so ``--acrobot.pets.lr 1e-3`` is a constant 1e-3, not a cosine from 1e-3 to the old lr. (A
-    ``--*.min-lr`` equal to the default's own is read as not given.)"""
-    default = info.default
-    if info.type is not TrainConfig or _in_rule or not isinstance(default, TrainConfig):
-        return None
-    if default.min_lr != default.lr:
-        return None
-    spec = _plain_spec(info)
-    if not isinstance(spec, StructConstructorSpec):
-        return spec
-
-    def instantiate(*args: Any, **kwargs: Any) -> Any:
-        lr, min_lr = kwargs.get("lr", default.lr), kwargs.get("min_lr", default.min_lr)
-        if lr != default.lr and min_lr == default.min_lr:
-            kwargs["min_lr"] = lr
-        return spec.instantiate(*args, **kwargs)
-
-    return StructConstructorSpec(instantiate=instantiate, fields=spec.fields)
 
 
 def parse_args(

@@ -37,7 +37,9 @@ class TrainConfig:
     batch_size: int = 64  # windows per step
     window: int | None = None  # steps per window; None: the model's context_length
     lr: float = 1e-3  # peak learning rate
-    min_lr: float = 1e-5  # floor of the cosine decay
+    # Floor of the cosine decay; None: no decay, the lr holds at lr after the warm-up (the
+    # paper's and mbrl-lib's presets), whatever lr is set to.
+    min_lr: float | None = 1e-5
     warmup_steps: int = 100
     weight_decay: float = 1e-4
     betas: tuple[float, float] = (0.9, 0.95)
@@ -65,24 +67,21 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         # A floor above the peak would make the "decay" climb to min_lr, silently.
-        if self.min_lr > self.lr:
+        if self.min_lr is not None and self.min_lr > self.lr:
             raise ValueError(
                 f"TrainConfig: min_lr={self.min_lr:g} is above lr={self.lr:g}; the cosine "
-                "schedule would climb from lr to min_lr (set min_lr = lr for a constant lr)"
+                "schedule would climb from lr to min_lr (min_lr=None holds the lr constant)"
             )
 
-    def override(self, **changes: object) -> TrainConfig:
-        """:func:`dataclasses.replace`, except that a config that holds its lr
-        (``min_lr == lr``: the presets' constant schedule) still holds it when only ``lr``
-        changes: the floor follows the new peak instead of staying at the old lr.
+    @property
+    def floor_lr(self) -> float:
+        """The lr at the end of the schedule: ``min_lr``, or ``lr`` itself for a constant one.
 
         Example:
-            >>> TrainConfig(lr=1e-3, min_lr=1e-3).override(lr=3e-4).min_lr
-            0.0003
+            >>> TrainConfig(lr=1e-3, min_lr=None).floor_lr, TrainConfig(lr=1e-3).floor_lr
+            (0.001, 1e-05)
         """
-        if "lr" in changes and "min_lr" not in changes and self.min_lr == self.lr:
-            changes = changes | {"min_lr": changes["lr"]}
-        return replace(self, **changes)
+        return self.lr if self.min_lr is None else self.min_lr
 
     def key_dict(self) -> dict[str, Any]:
         """The fields as a dict for cache and result keys: :func:`dataclasses.asdict`
@@ -95,6 +94,8 @@ class TrainConfig:
             (False, 3)
         """
         out = asdict(self)
+        # A constant lr was written as min_lr == lr before None meant it: it keys as that.
+        out["min_lr"] = self.floor_lr
         for name, unused in KEYED_ONLY_WHEN_USED.items():
             if unused(self):
                 del out[name]
@@ -122,7 +123,7 @@ class TrainConfig:
 
         The paper names no scheduler. Its code base is Decision Transformer's, whose
         ``LambdaLR(lambda s: min((s + 1) / warmup, 1))`` warms up linearly over 10,000 steps
-        and then holds the lr: that is this preset (``min_lr = lr`` holds it). Over 600 steps
+        and then holds the lr: that is this preset (``min_lr=None`` holds it). Over 600 steps
         the lr then climbs from 1e-5 to 6e-3 and never reaches 0.1;
         ``paper(warmup_steps=0)`` is the constant lr 0.1 that the table alone suggests.
 
@@ -135,13 +136,13 @@ class TrainConfig:
             steps=600,
             batch_size=64,
             lr=0.1,
-            min_lr=0.1,
+            min_lr=None,
             warmup_steps=10_000,
             weight_decay=1e-4,
             betas=(0.9, 0.999),
             grad_clip=0.0,
         )
-        return base.override(**overrides)
+        return replace(base, **overrides)
 
     @classmethod
     def mbrl_lib_pets(cls, setting: str = "cartpole", **overrides: object) -> TrainConfig:
@@ -168,7 +169,7 @@ class TrainConfig:
             batch_size=own["batch_size"],
             window=1,
             lr=own["lr"],
-            min_lr=own["lr"],
+            min_lr=None,
             warmup_steps=0,
             weight_decay=own["weight_decay"],
             betas=(0.9, 0.999),
@@ -178,7 +179,7 @@ class TrainConfig:
             keep="best",
             patience=5,
         )
-        return base.override(**overrides)
+        return replace(base, **overrides)
 
 
 #: mbrl-lib's PETS model training per ``conf/overrides/pets_<name>.yaml``: ``model_lr``,
@@ -203,7 +204,8 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
         return cfg.lr * (step + 1) / cfg.warmup_steps
     span = max(1, cfg.steps - cfg.warmup_steps)
     progress = min(1.0, (step - cfg.warmup_steps) / span)
-    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress))
+    floor = cfg.floor_lr
+    return floor + 0.5 * (cfg.lr - floor) * (1.0 + math.cos(math.pi * progress))
 
 
 def _slice_len(buffer: Any) -> int:

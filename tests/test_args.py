@@ -155,11 +155,14 @@ class _TwoSchedules:
 def test_a_constant_lr_preset_stays_constant_at_the_given_lr(lr):
     from tdm_mbrl.train import lr_at
 
+    # The presets' constant schedule is min_lr=None: --*.lr moves the whole schedule.
     args = parse_args(_TwoSchedules, ["--constant.lr", str(lr), "--cosine.lr", "3e-3"])
-    assert (args.constant.lr, args.constant.min_lr) == (lr, lr)
+    assert (args.constant.lr, args.constant.min_lr) == (lr, None)
     assert lr_at(0, args.constant) == lr_at(10**6, args.constant) == lr
     # A cosine schedule keeps its floor; a floor given with the lr is kept as given.
     assert (args.cosine.lr, args.cosine.min_lr) == (3e-3, 1e-5)
     given = parse_args(_TwoSchedules, ["--constant.lr", "1e-3", "--constant.min-lr", "1e-4"])
     assert (given.constant.lr, given.constant.min_lr) == (1e-3, 1e-4)
+    held = parse_args(_TwoSchedules, ["--cosine.min-lr", "None"])
+    assert held.cosine.min_lr is None and lr_at(10**6, held.cosine) == held.cosine.lr
     assert parse_args(_TwoSchedules, []).constant == TrainConfig.mbrl_lib_pets("cartpole")

@@ -355,10 +355,10 @@ def test_train_configs_are_the_preset_plus_the_given_flags(preset, flags, known_
     heads = {} if known_reward else HEADS
     assert model == dataclasses.replace(lib_model, **(heads | model_flags))
     out = {"checkpoint_dir": "o", "log_dir": "o"}
-    # The library's override: a preset that holds its lr (paper) holds the given --lr.
-    assert train == lib_train.override(**train_flags, **out)
+    # A preset that holds its lr (paper: min_lr=None) holds the given --lr.
+    assert train == dataclasses.replace(lib_train, **train_flags, **out)
     if "lr" in train_flags:
-        assert train.lr == train_flags["lr"] and train.min_lr <= train.lr
+        assert train.lr == train_flags["lr"] and train.floor_lr <= train.lr
 
 
 def test_paper_preset_is_the_papers_model_and_training():

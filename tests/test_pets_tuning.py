@@ -47,7 +47,7 @@ def test_neighbours_step_the_lr_of_the_best_point(load_script):
     out = bench.neighbour_points(args, "mbrl_cartpole", points["mbrl_cartpole"])
     assert list(out) == ["mbrl_cartpole_lr_x3", "mbrl_cartpole_lr_div3"]
     up, down = (cfg for _, cfg in out.values())
-    assert (up.lr, up.min_lr) == (3 * 7.5e-4, 3 * 7.5e-4)  # a constant lr stays constant
+    assert (up.lr, up.floor_lr) == (3 * 7.5e-4, 3 * 7.5e-4)  # a constant lr stays constant
     assert abs(down.lr - 2.5e-4) < 1e-12 and down.batch_size == 256
     untuned = bench.neighbour_points(args, "untuned", points["untuned"])
     assert [cfg.min_lr for _, cfg in untuned.values()] == [1e-5, 1e-5]  # the cosine's floor

@@ -99,7 +99,7 @@ def test_each_system_builds_the_configs_it_always_built(env_id, preset):
     pets = TrainConfig.mbrl_lib_pets("cartpole" if setting else "halfcheetah", steps=10_000,
                                      val_every=250, patience=4, progress=False, seed=2,
                                      **setting)  # fmt: skip
-    assert pets.lr == pets.min_lr == (2.5e-4 if setting else 2.8e-4)
+    assert pets.lr == pets.floor_lr == (2.5e-4 if setting else 2.8e-4)
     if preset == "tiny":
         pets = dataclasses.replace(pets, steps=10, val_every=5, patience=1)
     assert c["pets"] == pets

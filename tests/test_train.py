@@ -262,6 +262,14 @@ def test_schedule_and_paper_preset():
     # A floor above the peak would turn the cosine decay into a climb.
     with pytest.raises(ValueError, match="min_lr=0.01 is above lr=0.001"):
         TrainConfig(lr=1e-3, min_lr=1e-2)
+    # min_lr=None holds the lr after the warm-up at whatever lr is set, and keys as the
+    # min_lr == lr it was written as before (cached runs resume).
+    held = TrainConfig(lr=3e-4, min_lr=None, warmup_steps=0, steps=100)
+    assert lr_at(0, held) == lr_at(99, held) == 3e-4 and held.floor_lr == 3e-4
+    assert (
+        held.key_dict() == TrainConfig(lr=3e-4, min_lr=3e-4, warmup_steps=0, steps=100).key_dict()
+    )
+    assert paper.min_lr is None and TrainConfig.paper(lr=0.01).floor_lr == 0.01
 
 
 def test_smooth_l1_loss_option():
