@@ -1096,9 +1096,28 @@ def against_transformer(d: Json) -> list[str]:
     return ["Each other model against the transformer's interval:", "", *table(header, rows)]
 
 
+def pets_training_lines(d: Json) -> list[str]:
+    """Per system, the training its PETS ensemble ran with (``settings.pets.train``)."""
+    rows = []
+    for env, sysd in d["systems"].items():
+        t = ((sysd.get("settings") or {}).get("pets") or {}).get("train")
+        if not t:
+            continue
+        floor = t.get("min_lr")
+        schedule = "constant" if floor is None or floor == t["lr"] else f"cosine to {g(floor)}"
+        stop = f"patience {t['patience']}" if t.get("patience") else "–"
+        rows.append([env, g(t["lr"]), schedule, g(t["weight_decay"]), t["batch_size"],
+                     t["steps"], stop])  # fmt: skip
+    if not rows:
+        return []
+    header = ["system", "PETS lr", "schedule", "weight decay", "batch (transitions)",
+              "max steps", "early stopping (validations)"]  # fmt: skip
+    return ["", "PETS's training per system:", "", *table(header, rows)]
+
+
 def render_reproduce_paper(rs: Mapping[str, Json], page: Page) -> list[str]:
     d = rs["reproduce_paper/results.json"]
-    lines = paper_table(d) + against_transformer(d)
+    lines = paper_table(d) + pets_training_lines(d) + against_transformer(d)
     for env, sysd in d["systems"].items():
         lines += closed_loop_lines(env, sysd.get("closed_loop"))
         lines += page.figure_list(sysd.get("figures") or [], f"Figures, {env}")
