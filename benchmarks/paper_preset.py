@@ -150,6 +150,20 @@ def run_seed(args: Args, names: list[str], train_seed: int, train, val, test) ->
     return out
 
 
+def seed_key(args: Args, names: list[str], train_seed: int) -> dict:
+    """What a seed's file must match to be reused: everything but the run's own plumbing.
+    (Each setting's train config keys with every field, as these keys were first written.)"""
+    settings = {
+        n: {"model": asdict(getattr(args, n).model),
+            "train": getattr(args, n).train.key_dict(every_field=True)}
+        for n in names
+    }  # fmt: skip
+    return json_safe(
+        {"seed_of_data": args.seed, "train_seed": train_seed, "names": names,
+         "num_trajectories": args.num_trajectories, "num_starts": args.num_starts, **settings}
+    )  # fmt: skip
+
+
 def main(args: Args) -> dict:
     torch.set_num_threads(args.threads)
     store = collect("Pendulum-v1", args.num_trajectories, seed=args.seed, path=args.data_path)
@@ -163,12 +177,7 @@ def main(args: Args) -> dict:
     seeds = parse_seeds(args.train_seeds)
     per_seed = []
     for train_seed in seeds:
-        # What a seed's file must match to be reused: everything but the run's own plumbing.
-        key = json_safe(
-            {"seed_of_data": args.seed, "train_seed": train_seed, "names": names,
-             "num_trajectories": args.num_trajectories, "num_starts": args.num_starts,
-             **{n: asdict(getattr(args, n)) for n in names}}
-        )  # fmt: skip
+        key = seed_key(args, names, train_seed)
         path = Path(args.results_dir) / f"seed{train_seed}.json" if args.results_dir else None
         done = read_result(path, key) if path is not None else None
         if done is not None:

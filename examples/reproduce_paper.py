@@ -181,6 +181,8 @@ class Args:
     """training seeds (initial weights, windows, bootstrap draws) of every learned model, on the one dataset and split of --seed; tables give the mean and 95 % CI over them"""
     ensemble_seeds: str | None = None
     """training seeds of the ensembles (the MLP ones and the transformer ensemble), a subset of --train-seeds (None: all of them); an ensemble costs its members' training, so on a small machine it may get fewer seeds"""
+    transformer_ensemble_seeds: str | None = None
+    """training seeds of the transformer ensemble, a subset of the ensemble seeds (None: all of them); it costs its members' training, five transformers' on Acrobot"""
     closed_loop_seeds: str | None = None
     """training seeds whose transformer plans in the closed loop, a subset of --train-seeds (None: all of them); the table gives the mean over them and each one's paired difference against exact dynamics where the task has them"""
     ensemble_members: int = 5
@@ -316,6 +318,11 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     ensemble_seeds = (
         train_seeds if args.ensemble_seeds is None else parse_seeds(args.ensemble_seeds)
     )
+    te_seeds = (
+        ensemble_seeds
+        if args.transformer_ensemble_seeds is None
+        else parse_seeds(args.transformer_ensemble_seeds)
+    )
     # One obs_var for every model's normalized error (the training split's, which is what each
     # model's fitted normalizer holds), so a model scored alone scores as it does with others.
     obs_var = fit_normalizer(train_view).obs_std.detach().float().cpu() ** 2
@@ -344,7 +351,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             runs["pets_ensemble"] = c["pets"]
             if args.deterministic_ensemble:
                 runs["mlp_ensemble"] = c["mlp"]
-            if s.transformer_ensemble:  # every member on the transformer's own schedule
+            if s.transformer_ensemble and train_seed in te_seeds:  # the transformer's schedule
                 runs["transformer_ensemble"] = c["train"]
         # Every run's model (its initial weights are part of its key) and its result's key.
         built: dict[str, tuple[Any, dict[str, Any], Any, torch.Tensor]] = {}
@@ -457,6 +464,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         "train_steps": s.train.steps,
         "train_seeds": train_seeds,
         "ensemble_seeds": ensemble_seeds,
+        "transformer_ensemble_seeds": te_seeds if s.transformer_ensemble else [],
         "models": flat_across_seeds(per_seed),
         "per_seed": per_seed,
         "settings": {
@@ -787,12 +795,20 @@ def main(args: Args) -> dict[str, Any]:
     for env_id in env_ids or [args.envs]:
         if env_id not in ENV_IDS:
             raise ValueError(f"--envs: unknown env id {env_id!r}; known: {', '.join(ENV_IDS)}")
-    if args.ensemble_seeds is not None and not set(parse_seeds(args.ensemble_seeds)) <= set(
-        parse_seeds(args.train_seeds)
-    ):
+    train_seeds = set(parse_seeds(args.train_seeds))
+    ensemble_seeds = (
+        train_seeds if args.ensemble_seeds is None else parse_seeds(args.ensemble_seeds)
+    )
+    if not set(ensemble_seeds) <= train_seeds:
         raise ValueError(
             f"--ensemble-seeds {args.ensemble_seeds!r} must be a subset of --train-seeds "
             f"{args.train_seeds!r}"
+        )
+    te = args.transformer_ensemble_seeds
+    if te is not None and not set(parse_seeds(te)) <= set(ensemble_seeds):
+        raise ValueError(
+            f"--transformer-ensemble-seeds {te!r} must be a subset of the ensemble seeds "
+            f"{sorted(ensemble_seeds)}"
         )
     for env_id in env_ids:  # before anything trains: a transformer ensemble's limits
         s = args.system(env_id)

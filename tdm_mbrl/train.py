@@ -83,21 +83,23 @@ class TrainConfig:
         """
         return self.lr if self.min_lr is None else self.min_lr
 
-    def key_dict(self) -> dict[str, Any]:
+    def key_dict(self, every_field: bool = False) -> dict[str, Any]:
         """The fields as a dict for cache and result keys: :func:`dataclasses.asdict`
         without the fields that were added after keys were first written while they change
         nothing (:data:`KEYED_ONLY_WHEN_USED`), so that a config that does not use them keys
-        exactly as it did before they existed.
+        exactly as it did before they existed. ``every_field`` keeps them (for keys that were
+        first written with every field). A constant lr (``min_lr=None``) keys as
+        ``min_lr == lr``, as it was written before ``None`` meant it.
 
         Example:
             >>> "patience" in TrainConfig().key_dict(), TrainConfig(patience=3).key_dict()["patience"]
             (False, 3)
+            >>> TrainConfig(lr=3e-4, min_lr=None).key_dict(every_field=True)["min_lr"]
+            0.0003
         """
-        out = asdict(self)
-        # A constant lr was written as min_lr == lr before None meant it: it keys as that.
-        out["min_lr"] = self.floor_lr
+        out = asdict(self) | {"min_lr": self.floor_lr}
         for name, unused in KEYED_ONLY_WHEN_USED.items():
-            if unused(self):
+            if unused(self) and not every_field:
                 del out[name]
         return out
 

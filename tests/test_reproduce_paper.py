@@ -268,6 +268,12 @@ def test_ensemble_seeds_outside_the_training_seeds_are_a_clear_error(tmp_path):
                                train_seeds="0-1", ensemble_seeds="2", progress=False)  # fmt: skip
     with pytest.raises(ValueError, match="--ensemble-seeds '2' must be a subset"):
         rp.main(args)
+    # The transformer ensemble's seeds are a subset of the ensemble seeds (by default all).
+    args = dataclasses.replace(args, ensemble_seeds="1", transformer_ensemble_seeds="0-1")
+    with pytest.raises(ValueError, match=r"--transformer-ensemble-seeds '0-1' must be a subset of "
+                                         r"the ensemble seeds \[1\]"):  # fmt: skip
+        rp.main(args)
+    assert not any(tmp_path.iterdir())  # refused before anything ran
 
 
 def test_unknown_env_is_a_clear_error(tmp_path):
