@@ -326,16 +326,9 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     # One obs_var for every model's normalized error (the training split's, which is what each
     # model's fitted normalizer holds), so a model scored alone scores as it does with others.
     obs_var = fit_normalizer(train_view).obs_std.detach().float().cpu() ** 2
-    eval_kw = {
-        "num_starts": args.num_starts, "valid_horizon_steps": min(100, s.episode_steps),
-        "seed": args.seed, "obs_var": obs_var, "details": True,
-    }  # fmt: skip
+    eval_kw = evaluation(args, s) | {"obs_var": obs_var, "details": True}
     runs_dir = (Path(args.results_dir) if args.results_dir else out / "runs") / env_id
-    data_key = {
-        "env": env_id, "data_seed": args.seed, "num_trajectories": s.num_trajectories,
-        "episode_steps": s.episode_steps, "split": [1.0 - val - test, val, test],
-        "evaluation": {k: v for k, v in eval_kw.items() if k not in ("obs_var", "details")},
-    }  # fmt: skip
+    dkey = data_key(args, env_id)
     plan_seeds = (
         train_seeds if args.closed_loop_seeds is None else parse_seeds(args.closed_loop_seeds)
     )
@@ -344,28 +337,29 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     first: dict[str, Any] = {}  # the first training seed's models, histories and results
     for i, train_seed in enumerate(train_seeds):
         c = configs(args, env_id, train_seed)
-        runs = {"transformer": c["train"]}
+        names = ["transformer"]
         if s.loss_comparison and i == 0:  # Fig. 5, on the first training seed
-            runs["transformer_smooth_l1"] = c["smooth_l1"]
+            names.append("transformer_smooth_l1")
         if train_seed in ensemble_seeds:
-            runs["pets_ensemble"] = c["pets"]
+            names.append("pets_ensemble")
             if args.deterministic_ensemble:
-                runs["mlp_ensemble"] = c["mlp"]
-            if s.transformer_ensemble and train_seed in te_seeds:  # the transformer's schedule
-                runs["transformer_ensemble"] = c["train"]
+                names.append("mlp_ensemble")
+            if s.transformer_ensemble and train_seed in te_seeds:
+                names.append("transformer_ensemble")
+        runs = {name: c[RUN_CONFIG[name]] for name in names}
         # Every run's model (its initial weights are part of its key) and its result's key.
         built: dict[str, tuple[Any, dict[str, Any], Any, torch.Tensor]] = {}
         for name, run_cfg in runs.items():
             torch.manual_seed(train_seed)
             model, extra = build_model(name, s, c, wm_cfg, dims, train_seed)
-            key = json_safe(data_key | {"model": model.config_dict(), "train": run_cfg.key_dict()})
+            key = run_key(dkey, model, run_cfg)
             # Each run trains from the RNG state right after its own build, as if built alone.
             built[name] = (model, extra, key, torch.get_rng_state())
         # The first seed's models draw the figures; each planning seed's transformer plans
         # (and its other models score the planner's episodes) unless its loop is on file.
         loop_path = runs_dir / f"closed_loop_seed{train_seed}.json"
         loop_key = json_safe(
-            data_key | {"runs": {name: b[2] for name, b in built.items()},
+            dkey | {"runs": {name: b[2] for name, b in built.items()},
                         "fine": c["fine"].key_dict(), "closed_loop": closed_loop_settings(s),
                         "num_envs": args.num_envs}
         )  # fmt: skip
@@ -502,7 +496,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             figures.append(plots.plot_trajectory(true, pair, path, task.obs_names, task.dt, title))
     if args.closed_loop:
         t0 = time.perf_counter()
-        reference = reference_loops(args, s, task, runs_dir, data_key)
+        reference = reference_loops(args, s, task, runs_dir, dkey)
         seconds["closed_loop_reference"] = time.perf_counter() - t0
         report["closed_loop"] = summarize_loops(s, task, loops, reference)
         if args.plots:
@@ -513,6 +507,41 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         {"args": args, "system": s}, device=args.device, quick=args.quick
     )  # per system: the systems of one results.json may come from different runs
     return report
+
+
+#: Each run's train config: its key in :func:`configs` (every member of the transformer
+#: ensemble on the transformer's own schedule).
+RUN_CONFIG = {"transformer": "train", "transformer_smooth_l1": "smooth_l1",
+              "pets_ensemble": "pets", "mlp_ensemble": "mlp", "transformer_ensemble": "train"}  # fmt: skip
+
+
+def evaluation(args: Args, s: System) -> dict[str, Any]:
+    """The open-loop evaluation's settings (:func:`~tdm_mbrl.evaluate.evaluate_models`)."""
+    return {"num_starts": args.num_starts, "valid_horizon_steps": min(100, s.episode_steps),
+            "seed": args.seed}  # fmt: skip
+
+
+def data_key(args: Args, env_id: str) -> dict[str, Any]:
+    """What every result of system ``env_id`` shares in its key: the data, its split and the
+    evaluation."""
+    s = args.system(env_id)
+    val, test = s.train.val_fraction, args.test_fraction
+    return {
+        "env": env_id, "data_seed": args.seed, "num_trajectories": s.num_trajectories,
+        "episode_steps": s.episode_steps, "split": [1.0 - val - test, val, test],
+        "evaluation": evaluation(args, s),
+    }  # fmt: skip
+
+
+def run_key(dkey: dict[str, Any], model: Any, train: TrainConfig) -> dict[str, Any]:
+    """The key of one (system, model, training seed) result file: the data key, the model's
+    config and its training (the training seed included)."""
+    return json_safe(dkey | {"model": model.config_dict(), "train": train.key_dict()})
+
+
+def reference_key(args: Args, s: System, dkey: dict[str, Any]) -> dict[str, Any]:
+    """The key of a system's closed-loop references (exact dynamics, random actions)."""
+    return json_safe(dkey | {"closed_loop": closed_loop_settings(s), "num_envs": args.num_envs})
 
 
 def build_model(
@@ -640,12 +669,12 @@ def traces(result: Any) -> list[list[float]]:
     return [np.round(t, 4).tolist() for t in result.progress()]
 
 
-def reference_loops(args, s, task, runs_dir, data_key) -> dict[str, Any]:
+def reference_loops(args, s, task, runs_dir, dkey) -> dict[str, Any]:
     """The references every planning seed is compared with, on the same reset seeds: the same
     planner through the task's exact dynamics where it has them, and random actions, each with
     its progress traces. Written to ``closed_loop_reference.json`` and resumed from it."""
     path = runs_dir / "closed_loop_reference.json"
-    key = json_safe(data_key | {"closed_loop": closed_loop_settings(s), "num_envs": args.num_envs})
+    key = reference_key(args, s, dkey)
     done = read_result(path, key)
     if done is not None:
         print(f"closed loop references: from {path}", flush=True)

@@ -349,3 +349,32 @@ def test_a_transformer_ensemble_with_a_kstep_loss_is_refused_before_training(tmp
     with pytest.raises(ValueError, match="--acrobot.transformer-ensemble 2 trains on one-step"):
         rp.main(args)
     assert not any(tmp_path.iterdir())  # nothing collected, nothing trained
+
+
+COMMITTED = ROOT / "benchmarks" / "results" / "reproduce_paper" / "runs"
+
+
+@pytest.mark.parametrize("env_id", list(rp.ENV_IDS))
+def test_the_committed_result_files_resume_under_the_default_settings(env_id):
+    # A default run reads each committed (model, training seed) file and the references back
+    # instead of training again: their keys are what this code computes.
+    import torch
+
+    args, task = rp.Args(), rp.get_task(env_id)
+    s, dkey = args.system(env_id), rp.data_key(args, env_id)
+    dims = {"obs_dim": task.obs_dim, "action_dim": task.action_dim}
+    files = sorted((COMMITTED / env_id).glob("*.json"))
+    if not files:
+        pytest.skip(f"no committed result files for {env_id}")
+    for path in files:
+        on_file = json.loads(path.read_text())["key"]
+        if path.stem == "closed_loop_reference":
+            assert rp.reference_key(args, s, dkey) == on_file
+            continue
+        name, _, seed = path.stem.rpartition("_seed")
+        if name == "closed_loop":  # keyed by every model of its seed: see the resume test
+            continue
+        c = rp.configs(args, env_id, int(seed))
+        torch.manual_seed(int(seed))
+        model, _ = rp.build_model(name, s, c, s.model, dims, int(seed))
+        assert rp.run_key(dkey, model, c[rp.RUN_CONFIG[name]]) == on_file, path.name
