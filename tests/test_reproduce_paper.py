@@ -122,11 +122,13 @@ def test_each_system_builds_the_configs_it_always_built(env_id, preset):
     assert s.transformer_ensemble == members
 
 
+# Episodes of 60 steps: every open-loop metric still has its horizon (30 steps), at a
+# third of the evaluation's cost.
 TINY_PENDULUM = ["--preset", "tiny", "--envs", "Pendulum-v1", "--no-progress",
-    "--pendulum.train.no-progress", "--num-starts", "32", "--train-seeds", "0-1",
-    "--ensemble-seeds", "0", "--ensemble-members", "2", "--mlp-hidden", "32", "--mlp-layers", "1",
-    "--pendulum.model.n-layer", "1", "--pendulum.model.n-head", "2",
-    "--pendulum.model.n-embd", "32"]  # fmt: skip
+    "--pendulum.episode-steps", "60", "--pendulum.train.no-progress", "--num-starts", "32",
+    "--train-seeds", "0-1", "--ensemble-seeds", "0", "--ensemble-members", "2",
+    "--mlp-hidden", "32", "--mlp-layers", "1", "--pendulum.model.n-layer", "1",
+    "--pendulum.model.n-head", "2", "--pendulum.model.n-embd", "32"]  # fmt: skip
 
 
 def test_each_result_is_a_file_and_a_rerun_resumes_from_them(tmp_path, capsys):
