@@ -114,12 +114,12 @@ class System:
 
 def tuned_pets(setting: str = "cartpole", **overrides: Any) -> TrainConfig:
     """mbrl-lib's PETS training ``setting`` with early stopping (patience 4 validations, every
-    250 steps, at most 10k steps). The cartpole setting runs at the lr 2.5e-4 (constant) that
-    ``benchmarks/pets_tuning.py`` chose on held-out data (data and training seed 1000)."""
+    250 steps, at most 10k steps: 2.56M transitions at the cartpole setting's batch of 256).
+    The cartpole setting runs at the lr 2.5e-4 (constant) that ``benchmarks/pets_tuning.py``
+    chose on held-out data (data and training seed 1000)."""
+    base = {"steps": 10_000, "val_every": 250, "patience": 4, "progress": False}
     lr = {"lr": 2.5e-4} if setting == "cartpole" else {}
-    return TrainConfig.mbrl_lib_pets(
-        setting, steps=10_000, val_every=250, patience=4, progress=False, **lr | overrides
-    )
+    return TrainConfig.mbrl_lib_pets(setting, **base | lr | overrides)
 
 
 def _dims(env_id: str) -> dict[str, int]:
@@ -158,7 +158,10 @@ def halfcheetah() -> System:
         refit=TrainConfig(steps=1000, batch_size=64, val_every=250, warmup_steps=50, lr=3e-4),
         planner=MPPISettings(horizon=10, num_samples=200, temperature=0.3, noise_sigma=0.3),
         real_context=1, seeds="0-2", max_steps=1000, refit_rounds=6,
-        pets=tuned_pets("halfcheetah"),  # mbrl-lib's own HalfCheetah setting, not tuned here
+        # mbrl-lib's own HalfCheetah setting (not tuned here). Its batch is 32 transitions, so
+        # 10k steps are under 2 passes over the 190k training transitions, and the validation
+        # loss still fell at the cap: 30k steps (about 5 passes), validated every 500.
+        pets=tuned_pets("halfcheetah", steps=30_000, val_every=500),
     )  # fmt: skip
 
 
