@@ -56,8 +56,10 @@ class Setting:
     """its training"""
 
 
-# Whole 200-step Pendulum-v1 trajectories (context 200), 600 steps of 64, validation every 100.
-_RUN = dict(steps=600, val_every=100, progress=False)
+# Whole 200-step Pendulum-v1 trajectories (context 200), 600 steps of 64, validation every 100;
+# each setting's training shows its tqdm bar (the paper's interleaved 400-token windows make a
+# step seconds long on a CPU: the first setting had not finished after 29 minutes at 1 thread).
+_RUN = dict(steps=600, val_every=100)
 
 
 @dataclass
