@@ -1069,7 +1069,9 @@ def paper_table(d: Json) -> list[str]:
 
 
 def against_transformer(d: Json) -> list[str]:
-    """Each single-seed model's figure against the transformer's interval."""
+    """Each other model against the transformer: a model with one seed by where its figure lies
+    against the transformer's interval, a model with several by whether the two intervals
+    overlap (the comparison the targets name)."""
     rows = []
     for env, sysd in d["systems"].items():
         t = sysd["models"].get("transformer")
@@ -1078,22 +1080,20 @@ def against_transformer(d: Json) -> list[str]:
                 continue
             for label, k in (("paper median", "paper_median"), ("MSE@1", "mse_1"),
                              ("MSE@10", "mse_10"), ("MSE@30", "mse_30")):  # fmt: skip
-                rows.append(
-                    [
-                        env,
-                        name,
-                        label,
-                        pm(t[k], t.get(f"{k}_ci95")),
-                        g(m[k]),
-                        f"{m[k] / t[k]:.3g}" if t[k] else "–",
-                        in_interval(m[k], t[k], t.get(f"{k}_ci95")),
-                    ]
-                )
+                ci, mine = t.get(f"{k}_ci95"), m.get(f"{k}_ci95")
+                if m.get("seeds", 1) > 1 and ci is not None and mine is not None:
+                    apart = m[k] + mine < t[k] - ci or m[k] - mine > t[k] + ci
+                    side = "below" if m[k] < t[k] else "above"
+                    where = f"{side}, intervals apart" if apart else "intervals overlap"
+                else:
+                    where = in_interval(m[k], t[k], ci)
+                rows.append([env, name, label, pm(t[k], ci), pm(m[k], mine),
+                             f"{m[k] / t[k]:.3g}" if t[k] else "–", where])  # fmt: skip
     if not rows:
         return []
-    header = ["system", "model", "metric", "transformer", "model", "model ÷ transformer",
-              "model in the transformer's interval?"]  # fmt: skip
-    return ["Each other model against the transformer's interval:", "", *table(header, rows)]
+    header = ["system", "model", "metric", "transformer", "model", "model ÷ transformer (means)",
+              "model against the transformer"]  # fmt: skip
+    return ["Each other model against the transformer (lower is better):", "", *table(header, rows)]
 
 
 def pets_training_lines(d: Json) -> list[str]:
