@@ -216,6 +216,7 @@ def noisy_linear_system(n: int = 48, t: int = 20, sigma: float = 0.05, seed: int
     )
 
 
+@pytest.mark.slow  # a learning or benchmark run: the default suite keeps to 90 s
 def test_gaussian_member_learns_the_noise_it_is_trained_on():
     torch.manual_seed(0)
     sigma = 0.05

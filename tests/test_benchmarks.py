@@ -129,6 +129,7 @@ def pets_loop_args(bench, **changes):
     )
 
 
+@pytest.mark.slow  # a learning or benchmark run: the default suite keeps to 90 s
 def test_pets_loop_counts_real_steps_and_compares_with_exact(load_script):
     bench = load_script("benchmarks", "pets_loop")
     args = pets_loop_args(bench, seeds="0-1", eval_seeds="0-1", random_episodes=2, rounds=1,

@@ -225,6 +225,7 @@ def test_median_trajectory_picks_the_median_error_and_rolls_every_model_out():
     assert set(preds) == set(models) and preds["zero_delta"].shape == (30, 3)
 
 
+@pytest.mark.slow  # a learning or benchmark run: the default suite keeps to 90 s
 def test_open_loop_benchmark_smoke(tmp_path, capsys, load_script):
     import json
     from pathlib import Path

@@ -54,6 +54,7 @@ def small_model(**heads) -> TransformerWorldModel:
     return TransformerWorldModel(cfg)
 
 
+@pytest.mark.slow  # a learning or benchmark run: the default suite keeps to 90 s
 def test_heads_learn_a_toy_reward_and_termination():
     torch.manual_seed(0)
     store = toy_store()

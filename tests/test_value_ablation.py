@@ -15,6 +15,10 @@ from tdm_mbrl import TransformerWorldModel
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers.mbpo import SACAgent
 
+# Each test trains a world model and an agent for the ablation benchmark: slow (make slow);
+# plan_with_value itself is tested in the default suite (test_value_planning.py).
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 # plan_with_value's --preset quick, cut to one seed of two 10-step episodes (a random one,
 # then the planner's), evaluated from two starts after each.
