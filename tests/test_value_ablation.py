@@ -16,7 +16,7 @@ from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers.mbpo import SACAgent
 
 # Each test trains a world model and an agent for the ablation benchmark: slow (make slow);
-# plan_with_value itself is tested in the default suite (test_value_planning.py).
+# the value-guided planner itself is tested in the default suite (test_value_planning.py).
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
