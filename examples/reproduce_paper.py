@@ -107,7 +107,7 @@ class System:
     loss_comparison: bool = False
     """also train with smooth L1 (the paper's Fig. 5)"""
     transformer_ensemble: int = 0
-    """members of the transformer ensemble (0: none); each member trains with train, its full steps, on its own bootstrap resample; it trains on --ensemble-seeds"""
+    """members of the transformer ensemble (0: none); each member trains with train, its full steps, on its own bootstrap resample; it trains on --transformer-ensemble-seeds"""
     pets: TrainConfig = field(default_factory=lambda: tuned_pets())
     """PETS's training (seed: each training seed), stopped early on validation"""
 
@@ -317,15 +317,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     wm_cfg = check_dims(s.model, store.obs_dim, store.action_dim)
     dims = {"obs_dim": store.obs_dim, "action_dim": store.action_dim}
     test_td = test_view.episodes()
-    train_seeds = parse_seeds(args.train_seeds)
-    ensemble_seeds = (
-        train_seeds if args.ensemble_seeds is None else parse_seeds(args.ensemble_seeds)
-    )
-    te_seeds = (
-        ensemble_seeds
-        if args.transformer_ensemble_seeds is None
-        else parse_seeds(args.transformer_ensemble_seeds)
-    )
+    train_seeds, ensemble_seeds, te_seeds = seed_sets(args)
     # One obs_var for every model's normalized error (the training split's, which is what each
     # model's fitted normalizer holds), so a model scored alone scores as it does with others.
     obs_var = fit_normalizer(train_view).obs_std.detach().float().cpu() ** 2
@@ -510,6 +502,15 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         {"args": args, "system": s}, device=args.device, quick=args.quick
     )  # per system: the systems of one results.json may come from different runs
     return report
+
+
+def seed_sets(args: Args) -> tuple[list[int], list[int], list[int]]:
+    """The training seeds, the ensembles' seeds (default: all training seeds) and the
+    transformer ensemble's (default: all ensemble seeds)."""
+    train = parse_seeds(args.train_seeds)
+    ensembles = train if args.ensemble_seeds is None else parse_seeds(args.ensemble_seeds)
+    te = args.transformer_ensemble_seeds
+    return train, ensembles, ensembles if te is None else parse_seeds(te)
 
 
 #: Each run's train config: its key in :func:`configs` (every member of the transformer
@@ -827,20 +828,16 @@ def main(args: Args) -> dict[str, Any]:
     for env_id in env_ids or [args.envs]:
         if env_id not in ENV_IDS:
             raise ValueError(f"--envs: unknown env id {env_id!r}; known: {', '.join(ENV_IDS)}")
-    train_seeds = set(parse_seeds(args.train_seeds))
-    ensemble_seeds = (
-        train_seeds if args.ensemble_seeds is None else parse_seeds(args.ensemble_seeds)
-    )
-    if not set(ensemble_seeds) <= train_seeds:
+    train_seeds, ensemble_seeds, te_seeds = seed_sets(args)
+    if not set(ensemble_seeds) <= set(train_seeds):
         raise ValueError(
             f"--ensemble-seeds {args.ensemble_seeds!r} must be a subset of --train-seeds "
             f"{args.train_seeds!r}"
         )
-    te = args.transformer_ensemble_seeds
-    if te is not None and not set(parse_seeds(te)) <= set(ensemble_seeds):
+    if not set(te_seeds) <= set(ensemble_seeds):
         raise ValueError(
-            f"--transformer-ensemble-seeds {te!r} must be a subset of the ensemble seeds "
-            f"{sorted(ensemble_seeds)}"
+            f"--transformer-ensemble-seeds {args.transformer_ensemble_seeds!r} must be a "
+            f"subset of the ensemble seeds {sorted(ensemble_seeds)}"
         )
     for env_id in env_ids:  # before anything trains: a transformer ensemble's limits
         s = args.system(env_id)
