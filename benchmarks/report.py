@@ -1068,32 +1068,54 @@ def paper_table(d: Json) -> list[str]:
     return table(header, rows)
 
 
-def against_transformer(d: Json) -> list[str]:
-    """Each other model against the transformer: a model with one seed by where its figure lies
-    against the transformer's interval, a model with several by whether the two intervals
-    overlap (the comparison the targets name)."""
+#: The pairs of the open-loop targets besides the transformer's: (model, reference).
+ENSEMBLE_PAIRS = (("transformer_ensemble", "mlp_ensemble"),)
+
+
+def against(d: Json, reference: str, names: Sequence[str] | None = None) -> list[Json]:
+    """Models ``names`` (None: every model but ``reference`` and the floors) against
+    ``reference``, per system and metric: a model with one seed by where its figure lies
+    against the reference's interval, one with several by whether the two intervals overlap
+    (the comparison the targets name)."""
     rows = []
     for env, sysd in d["systems"].items():
-        t = sysd["models"].get("transformer")
+        ref = sysd["models"].get(reference)
         for name, m in sysd["models"].items():
-            if t is None or name in ("transformer", "constant", "zero_delta"):
+            skip = (name == reference or name in ("constant", "zero_delta") if names is None
+                    else name not in names)  # fmt: skip
+            if ref is None or skip:
                 continue
             for label, k in (("paper median", "paper_median"), ("MSE@1", "mse_1"),
                              ("MSE@10", "mse_10"), ("MSE@30", "mse_30")):  # fmt: skip
-                ci, mine = t.get(f"{k}_ci95"), m.get(f"{k}_ci95")
+                ci, mine = ref.get(f"{k}_ci95"), m.get(f"{k}_ci95")
                 if m.get("seeds", 1) > 1 and ci is not None and mine is not None:
-                    apart = m[k] + mine < t[k] - ci or m[k] - mine > t[k] + ci
-                    side = "below" if m[k] < t[k] else "above"
+                    apart = m[k] + mine < ref[k] - ci or m[k] - mine > ref[k] + ci
+                    side = "below" if m[k] < ref[k] else "above"
                     where = f"{side}, intervals apart" if apart else "intervals overlap"
                 else:
-                    where = in_interval(m[k], t[k], ci)
-                rows.append([env, name, label, pm(t[k], ci), pm(m[k], mine),
-                             f"{m[k] / t[k]:.3g}" if t[k] else "–", where])  # fmt: skip
-    if not rows:
-        return []
-    header = ["system", "model", "metric", "transformer", "model", "model ÷ transformer (means)",
-              "model against the transformer"]  # fmt: skip
-    return ["Each other model against the transformer (lower is better):", "", *table(header, rows)]
+                    where = in_interval(m[k], ref[k], ci)
+                rows.append([env, name, label, pm(ref[k], ci), pm(m[k], mine),
+                             f"{m[k] / ref[k]:.3g}" if ref[k] else "–", where])  # fmt: skip
+    return rows
+
+
+def against_lines(d: Json) -> list[str]:
+    """Each other model against the transformer, then each pair of ``ENSEMBLE_PAIRS``."""
+    lines = []
+    rows = against(d, "transformer")
+    if rows:
+        header = ["system", "model", "metric", "transformer", "model",
+                  "model ÷ transformer (means)", "model against the transformer"]  # fmt: skip
+        lines += ["Each other model against the transformer (lower is better):", "",
+                  *table(header, rows)]  # fmt: skip
+    for name, reference in ENSEMBLE_PAIRS:
+        rows = against(d, reference, (name,))
+        if rows:
+            header = ["system", "model", "metric", reference, "model",
+                      f"model ÷ {reference} (means)", f"model against {reference}"]  # fmt: skip
+            lines += [f"`{name}` against `{reference}` (lower is better):", "",
+                      *table(header, rows)]  # fmt: skip
+    return lines
 
 
 def pets_training_lines(d: Json) -> list[str]:
@@ -1117,7 +1139,7 @@ def pets_training_lines(d: Json) -> list[str]:
 
 def render_reproduce_paper(rs: Mapping[str, Json], page: Page) -> list[str]:
     d = rs["reproduce_paper/results.json"]
-    lines = paper_table(d) + pets_training_lines(d) + against_transformer(d)
+    lines = paper_table(d) + pets_training_lines(d) + against_lines(d)
     for env, sysd in d["systems"].items():
         lines += closed_loop_lines(env, sysd.get("closed_loop"))
         lines += page.figure_list(sysd.get("figures") or [], f"Figures, {env}")

@@ -80,6 +80,27 @@ def test_claim_wording(report):
     assert report.in_interval(1.0, 5.0, None) == "no interval (one seed)"
 
 
+def test_models_are_compared_by_interval_overlap(report):
+    def model(mean, ci, seeds=3):
+        return (
+            {"seeds": seeds}
+            | {k: mean for k in ("paper_median", "mse_1", "mse_10", "mse_30")}
+            | {f"{k}_ci95": ci for k in ("paper_median", "mse_1", "mse_10", "mse_30")}
+        )
+
+    d = {"systems": {"Acrobot-v1": {"models": {
+        "transformer": model(1.0, 0.1), "mlp_ensemble": model(0.5, 0.1),
+        "transformer_ensemble": model(0.55, 0.1), "constant": model(9.0, 0.0),
+    }}}}  # fmt: skip
+    rows = report.against(d, "transformer")
+    assert {r[1] for r in rows} == {"mlp_ensemble", "transformer_ensemble"}  # no floors
+    assert all(r[-1] == "below, intervals apart" for r in rows)
+    pair = report.against(d, "mlp_ensemble", ("transformer_ensemble",))
+    assert len(pair) == 4 and all(r[-1] == "intervals overlap" for r in pair)
+    text = "\n".join(report.against_lines(d))
+    assert "`transformer_ensemble` against `mlp_ensemble`" in text
+
+
 def test_unknown_family_is_shown_as_key_values(report):
     page = report.Page("docs/results.md", set())
     lines = report.render_generic(
