@@ -1547,7 +1547,7 @@ SECTIONS: tuple[Section, ...] = (
         "HalfCheetah PETS batch.",
     ),
     Section(
-        "results", "PETS tuned on held-out data", ("pets_tuning/pendulum.json", "pets_tuning/pendulum/*.json"),
+        "results", "PETS tuned on held-out data", ("pets_tuning/*.json", "pets_tuning/*/*.json"),
         ("benchmarks/pets_tuning.py", "tdm_mbrl/baselines.py", "tdm_mbrl/train.py",
          "tdm_mbrl/loss.py", "tdm_mbrl/evaluate.py"),
         render_pets_tuning,
