@@ -1072,7 +1072,7 @@ def paper_table(d: Json) -> list[str]:
 ENSEMBLE_PAIRS = (("transformer_ensemble", "mlp_ensemble"),)
 
 
-def against(d: Json, reference: str, names: Sequence[str] | None = None) -> list[Json]:
+def against(d: Json, reference: str, names: Sequence[str] | None = None) -> list[list[str]]:
     """Models ``names`` (None: every model but ``reference`` and the floors) against
     ``reference``, per system and metric: a model with one seed by where its figure lies
     against the reference's interval, one with several by whether the two intervals overlap
@@ -1081,8 +1081,10 @@ def against(d: Json, reference: str, names: Sequence[str] | None = None) -> list
     for env, sysd in d["systems"].items():
         ref = sysd["models"].get(reference)
         for name, m in sysd["models"].items():
-            skip = (name == reference or name in ("constant", "zero_delta") if names is None
-                    else name not in names)  # fmt: skip
+            if names is None:  # every model but the reference and the floors
+                skip = name == reference or name in ("constant", "zero_delta")
+            else:
+                skip = name not in names
             if ref is None or skip:
                 continue
             for label, k in (("paper median", "paper_median"), ("MSE@1", "mse_1"),
