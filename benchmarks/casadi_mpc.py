@@ -6,9 +6,10 @@ first predicted state against the state Gymnasium actually reaches.
 
     python benchmarks/casadi_mpc.py --seeds 100 --variants first,stuck,always   # tune: 1000-1099
     python benchmarks/casadi_mpc.py --seed-start 0 --variants default          # report: 0-99
-    python benchmarks/casadi_mpc.py --seeds 2 --max-steps 50    # smoke run
+    python benchmarks/casadi_mpc.py --seeds 2 --max-steps 50 --quick    # smoke run
 
-The last stdout line is one JSON object: {"args": ..., "variants": {name: figures}}.
+The last stdout line is one JSON object: {"args": ..., "variants": {name: figures},
+"provenance"}.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import torch
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers import run_closed_loop
 from tdm_mbrl.controllers.casadi_mpc import CasadiPendulumMPC
+from tdm_mbrl.provenance import provenance
 
 # Name -> constructor overrides on top of the defaults below.
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -78,6 +80,8 @@ class Args:
     """show a tqdm bar per variant"""
     per_seed: bool = False
     """also report every episode's return"""
+    quick: bool = False
+    """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
 
 
 def parse_overrides(text: str) -> dict[str, Any]:
@@ -167,6 +171,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for name in names:
         result["variants"][name] = run_variant(name, args)
         print(name, json.dumps(result["variants"][name]), file=sys.stderr)
+    result["provenance"] = provenance({"args": args}, quick=args.quick)
     print(json.dumps(result))
     return result
 

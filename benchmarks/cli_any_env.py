@@ -27,8 +27,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.evaluate import mean_ci95
+from tdm_mbrl.provenance import provenance
 from tdm_mbrl.seeds import parse_seeds
 
 
@@ -48,6 +51,8 @@ class Args:
     """flags of `python -m tdm_mbrl train` for every training seed (its --help lists them); pass them with '=': --train-flags='--steps 100 --n-layer 1'"""
     threads: int = 2
     """torch threads of each command (OMP_NUM_THREADS)"""
+    quick: bool = False
+    """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
 
 
 def cli(*argv: str, threads: int) -> dict:
@@ -71,6 +76,7 @@ def _mean_ci(values: list[float | None]) -> dict[str, float | int | None]:
 
 
 def main(args: Args) -> dict:
+    torch.set_num_threads(args.threads)  # the machine's fingerprint at the commands' threads
     t0 = time.perf_counter()
     out = Path(args.out_dir)
     data = out / f"{args.env}_n{args.num_trajectories}_h{args.horizon}"
@@ -101,6 +107,7 @@ def main(args: Args) -> dict:
         "threads": args.threads,
         "runs": runs,
         "wall_s": time.perf_counter() - t0,
+        "provenance": provenance({"args": args}, quick=args.quick),
     }
     print(json.dumps(result))
     return result

@@ -10,7 +10,7 @@ or loaded from the train-or-load cache under ``<out_dir>/models`` when that exac
     python benchmarks/closed_loop.py --seeds 0-99 --num-envs 1        # the same, one env at a time
     python benchmarks/closed_loop.py --checkpoint outputs/closed_loop/models/TransformerWorldModel-<hash>.pt
     python benchmarks/closed_loop.py --seeds 0-1 --max-steps 20 --train-trajectories 8 \\
-        --train.steps 5 --train.warmup-steps 0 --train.val-every 1     # smoke run
+        --train.steps 5 --train.warmup-steps 0 --train.val-every 1 --quick  # smoke run
 
 Settings are the library's, nested: ``--mppi.*`` (MPPISettings) and ``--cem.*`` (CEMSettings),
 shared by the exact and the learned planner; ``--model.*`` (WorldModelConfig; its dimensions are
@@ -27,7 +27,8 @@ Last stdout line: JSON ``{"env", "seeds", "threads", "num_envs", "wall_s", "sett
 "episodes_per_s", "wall_s", ["serial_episodes_per_s", "speedup", "serial_max_abs_diff"]}}}``;
 ``ms_per_step`` is the time of one call for all the envs; a controller's ``wall_s`` is its
 batched run alone, the top-level ``wall_s`` includes the serial checks. ``"paired_learned_minus_exact"``
-gives, per planner, the mean paired return difference with a 95 % bootstrap interval.
+gives, per planner, the mean paired return difference with a 95 % bootstrap interval, and
+``"provenance"`` the configuration, code version and machine speed.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from tdm_mbrl.controllers import RandomPolicy, make_planner, run_closed_loop
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect, get_task
 from tdm_mbrl.evaluate import paired_difference
+from tdm_mbrl.provenance import provenance
 from tdm_mbrl.seeds import parse_seeds
 
 CONTROLLERS = ("mppi_exact", "mppi_learned", "cem_exact", "cem_learned", "random")
@@ -88,6 +90,8 @@ class Args:
     """torch.set_num_threads"""
     progress: bool = True
     """tqdm bars on stderr"""
+    quick: bool = False
+    """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
     mppi: MPPISettings = field(default_factory=lambda: MPPISettings(noise_sigma=2.0))
     """both MPPI planners (exact and learned)"""
     cem: CEMSettings = field(default_factory=lambda: CEMSettings(noise_sigma=1.0))
@@ -172,6 +176,7 @@ def main(args: Args) -> dict[str, Any]:
         for p in ("mppi", "cem")
         if f"{p}_learned" in ctl and f"{p}_exact" in ctl and len(seeds) > 1
     }
+    result["provenance"] = provenance({"args": args}, args.device, quick=args.quick)
     return result
 
 

@@ -28,6 +28,7 @@ import torch
 
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.envs import collect, get_task
+from tdm_mbrl.provenance import provenance
 
 
 @dataclass
@@ -44,6 +45,8 @@ class Args:
     """measurements of each method, interleaved"""
     threads: int = 2
     """torch threads"""
+    quick: bool = False
+    """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
 
 
 def plain_loop(env_id: str, num_trajectories: int, horizon: int) -> None:
@@ -101,6 +104,7 @@ def main(argv: list[str]) -> dict:
             "ratio": round(collect_rate / plain_rate, 3),
         }
     result["threads"] = args.threads
+    result["provenance"] = provenance({"args": args}, quick=args.quick)
     return result
 
 

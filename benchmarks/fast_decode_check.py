@@ -19,7 +19,8 @@ from pathlib import Path
 import torch
 
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.data import EpisodeStore, code_version, json_safe, write_json
+from tdm_mbrl.data import EpisodeStore, json_safe, write_json
+from tdm_mbrl.provenance import provenance
 from tdm_mbrl.world_model import TransformerWorldModel
 
 
@@ -41,6 +42,8 @@ class Args:
     """torch.set_num_threads"""
     out: str = "benchmarks/results/fast_decode/halfcheetah.json"
     """the result JSON ('' for none)"""
+    quick: bool = False
+    """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
 
 
 def main(args: Args) -> dict:
@@ -81,7 +84,7 @@ def main(args: Args) -> dict:
         "horizon": h,
         "shifts": rows,
         "threads": torch.get_num_threads(),
-        "code_version": code_version(),
+        "provenance": provenance({"args": args}, quick=args.quick),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
     if args.out:

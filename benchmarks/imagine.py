@@ -5,7 +5,7 @@ history, in the same run, and must agree to float tolerance. Last stdout line: J
 ``{"cache_ms": .., "recompute_ms": .., "speedup": .., ...}``.
 
     python benchmarks/imagine.py --history 4 --horizon 3 --num-samples 8 \
-        --model.context-length 6 --model.n-layer 1 --model.n-embd 16 --repeats 1   # smoke run
+        --model.context-length 6 --model.n-layer 1 --model.n-embd 16 --repeats 1 --quick   # smoke run
 
 The model is a WorldModelConfig, nested (``--model.*``); its window must hold the history and
 every imagined step (``model.context_length >= history + horizon - 1``), so the cache never
@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from tdm_mbrl.args import parse_args
+from tdm_mbrl.provenance import provenance
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 
@@ -43,6 +44,8 @@ class Args:
     """torch device"""
     seed: int = 0
     """seed of the random weights and inputs"""
+    quick: bool = False
+    """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
     model: WorldModelConfig = field(
         # The paper's size; Pendulum-v1's dimensions (no flags); a window of history + horizon - 1
         default_factory=lambda: WorldModelConfig(obs_dim=3, action_dim=1, context_length=61)
@@ -98,6 +101,7 @@ def main(args: Args) -> dict:
         "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
         "params": model.num_params(),
         "args": asdict(args),
+        "provenance": provenance({"args": args}, device, quick=args.quick),
     }
     return result
 

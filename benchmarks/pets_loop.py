@@ -45,6 +45,7 @@ from tdm_mbrl.controllers import MPPI, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect, get_task
 from tdm_mbrl.evaluate import mean_ci95, paired_difference
+from tdm_mbrl.provenance import provenance
 from tdm_mbrl.seeds import PLAN_SEED_OFFSET, parse_seeds, refit_round_seeds, train_seed_start
 
 ENV_ID = "Pendulum-v1"
@@ -76,6 +77,8 @@ class Args:
     """evaluation envs run at once"""
     threads: int = 2
     """torch.set_num_threads"""
+    quick: bool = False
+    """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
     model: WorldModelConfig = field(
         # Pendulum-v1's dimensions (no flags)
         default_factory=lambda: WorldModelConfig(
@@ -169,6 +172,7 @@ def main(args: Args) -> dict:
         "settings": dataclasses.asdict(args),
         "runs": runs,
         "wall_s": time.perf_counter() - t0,
+        "provenance": provenance({"args": args}, quick=args.quick),
     }
     print(json.dumps(result))
     return result

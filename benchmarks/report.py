@@ -1308,7 +1308,7 @@ def render_speed(rs: Mapping[str, Json], page: Page) -> list[str]:
             )  # fmt: skip
     c = rs.get("collect.json")
     if c:
-        envs = [k for k, v in c.items() if isinstance(v, Mapping)]
+        envs = [k for k, v in c.items() if isinstance(v, Mapping) and k != "provenance"]
         rows.append(
             ["`benchmarks/collect.py` (`collect` against a plain 1-process Gymnasium loop)",
              "; ".join(f"{e} {c[e]['collect_traj_per_s']:.0f} vs {c[e]['plain_traj_per_s']:.0f} "

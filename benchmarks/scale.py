@@ -38,6 +38,7 @@ import torch.multiprocessing as mp
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.data import EpisodeStore, write_json
 from tdm_mbrl.envs import collect
+from tdm_mbrl.provenance import provenance
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -58,6 +59,8 @@ class Args:
     """torch threads of the single-process runs (each DDP rank gets threads // 2)"""
     collect_workers: int = 2
     """processes for data collection"""
+    quick: bool = False
+    """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
     out_dir: str = "outputs/scale"
     """datasets go here"""
     model: WorldModelConfig = field(
@@ -207,6 +210,7 @@ def main(args: Args) -> dict:
         "ddp_compares": f"2 gloo ranks x {max(1, args.threads // 2)} thread against "
         f"1 process x {args.threads} threads, global batch {args.ddp.batch_size}",
         "args": asdict(args),
+        "provenance": provenance({"args": args}, quick=args.quick),
     }
 
 

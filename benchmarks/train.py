@@ -7,7 +7,7 @@ draws its windows from an in-memory ``EpisodeStore`` and runs ``WorldModelLoss``
 "matmul_flops": .., "ratio": .., ...}``.
 
     python benchmarks/train.py --train.batch-size 4 --model.context-length 8 \
-        --model.n-layer 1 --model.n-embd 16 --train.steps 2           # smoke run
+        --model.n-layer 1 --model.n-embd 16 --train.steps 2 --quick   # smoke run
 
 Settings are the library's, nested: ``--model.*`` (WorldModelConfig) and ``--train.*``
 (TrainConfig: ``steps`` timed steps of ``batch_size`` windows with its optimizer settings;
@@ -26,6 +26,7 @@ from tensordict import TensorDict
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.loss import WorldModelLoss
+from tdm_mbrl.provenance import provenance
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -38,6 +39,8 @@ class Args:
     """torch.set_num_threads"""
     device: str = "cpu"
     """torch device"""
+    quick: bool = False
+    """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
     seed: int = 0
     """seed of the initial weights and of the windows"""
     # The paper's size (the defaults); Pendulum-v1's dimensions (no flags)
@@ -150,6 +153,7 @@ def main(args: Args) -> dict:
             "ratio": achieved / peak,
         }
     result.update(result["fp32"])
+    result["provenance"] = provenance({"args": args}, args.device, quick=args.quick)
     return result
 
 

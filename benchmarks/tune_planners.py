@@ -7,10 +7,10 @@ mean return and pairs each with the best one, seed by seed.
 
     python benchmarks/tune_planners.py                     # the default grid, ~2 min
     python benchmarks/tune_planners.py --seeds 1000-1003 --max-steps 20 --temperatures 0.2 \\
-        --noise-sigmas 2.0 --cem-noise-sigmas 1.0           # smoke run
+        --noise-sigmas 2.0 --cem-noise-sigmas 1.0 --quick   # smoke run
 
 The last stdout line is one JSON object: {"seeds", "threads", "mppi": [...], "cem": [...],
-"defaults": {...}}; each list entry has the setting, "mean_return", "ci95" and
+"defaults": {...}, "provenance"}; each list entry has the setting, "mean_return", "ci95" and
 "minus_best" (the paired difference against the best setting, with its bootstrap CI).
 """
 
@@ -32,6 +32,7 @@ import closed_loop  # noqa: E402  (the benchmark next to this one)
 
 from tdm_mbrl.args import parse_args  # noqa: E402
 from tdm_mbrl.evaluate import mean_ci95, paired_difference  # noqa: E402
+from tdm_mbrl.provenance import provenance  # noqa: E402
 
 
 @dataclass
@@ -48,6 +49,8 @@ class Args:
     """steps per episode (default: 200)"""
     threads: int = 2
     """torch.set_num_threads"""
+    quick: bool = False
+    """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
 
 
 def floats(text: str) -> list[float]:
@@ -70,7 +73,7 @@ def run(args: Args, planner: str, **settings: float) -> dict[str, Any]:
     ``noise_sigma``)."""
     base = closed_loop.Args(
         seeds=args.seeds, controllers=f"{planner}_exact", max_steps=args.max_steps,
-        serial_seeds=0, threads=args.threads, progress=False,
+        serial_seeds=0, threads=args.threads, progress=False, quick=args.quick,
     )  # fmt: skip
     changes = {k.removeprefix(f"{planner}_"): v for k, v in settings.items()}
     nested = {planner: dataclasses.replace(getattr(base, planner), **changes)}
@@ -96,6 +99,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         },
         "mppi": rank(mppi),
         "cem": rank(cem),
+        "provenance": provenance({"args": args}, quick=args.quick),
     }
     for name in ("mppi", "cem"):
         best = report[name][0]

@@ -62,6 +62,7 @@ from tdm_mbrl.data import EpisodeStore, json_safe, write_json
 from tdm_mbrl.envs import get_task
 from tdm_mbrl.evaluate import mean_ci95
 from tdm_mbrl.plots import plot_learning_curve
+from tdm_mbrl.provenance import provenance
 from tdm_mbrl.seeds import TRAIN_SEED_OFFSET, TRAIN_SEED_STRIDE, parse_seeds, train_seed_start
 
 
@@ -255,6 +256,7 @@ def main(args: Args) -> dict:
         "wall_s": time.perf_counter() - t0,
         "args": dataclasses.asdict(args),
         "runs": runs,
+        "provenance": provenance({"args": args}, quick=args.quick),
     }
     write_json(out / "results.json", result)
     summary = {k: result[k] for k in ("env", "real_steps", "ms_per_action", "wall_s")}

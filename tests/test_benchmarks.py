@@ -56,9 +56,11 @@ def test_closed_loop_batched_against_serial(tmp_path, load_script):
         serial_seeds=2,
         out_dir=str(tmp_path),
         progress=False,
+        quick=True,
     )
     report = bench.main(args)
     assert report["num_envs"] == 2 and report["wall_s"] > 0
+    assert report["provenance"]["config"]["args"]["seeds"] == "0-2"
     for summary in report["controllers"].values():
         assert len(summary["returns"]) == 3
         assert summary["episodes_per_s"] > 0 and summary["speedup"] > 0
@@ -69,13 +71,14 @@ def test_closed_loop_batched_against_serial(tmp_path, load_script):
 def test_tune_planners_ranks_a_tiny_grid(load_script, capsys):
     bench = load_script("benchmarks", "tune_planners")
     argv = ["--seeds", "1000-1001", "--max-steps", "4", "--temperatures", "0.2", "--noise-sigmas",
-            "1.0,2.0", "--cem-noise-sigmas", "1.0", "--threads", "1"]  # fmt: skip
+            "1.0,2.0", "--cem-noise-sigmas", "1.0", "--threads", "1", "--quick"]  # fmt: skip
     report = bench.main(argv)
     assert [len(report[p]) for p in ("mppi", "cem")] == [2, 1]
     assert report["defaults"] == {
         "mppi": {"temperature": 0.2, "noise_sigma": 2.0}, "cem": {"cem_noise_sigma": 1.0}
     }  # fmt: skip
     assert {"temperature", "noise_sigma", "mean_return", "minus_best"} <= set(report["mppi"][0])
+    assert report["provenance"]["config"]["args"]["seeds"] == "1000-1001"
 
 
 def test_plan_latency_reports_the_flop_ratio(load_script):
@@ -105,16 +108,19 @@ def test_plan_latency_reports_the_flop_ratio(load_script):
 def test_imagine_and_train_benchmarks_run_at_tiny_sizes(load_script):
     imagine = load_script("benchmarks", "imagine")
     argv = ["--history", "4", "--horizon", "3", "--num-samples", "8", "--model.context-length",
-            "6", "--model.n-layer", "1", "--model.n-embd", "16", "--repeats", "1", "--threads", "1"]  # fmt: skip
+            "6", "--model.n-layer", "1", "--model.n-embd", "16", "--repeats", "1", "--threads", "1", "--quick"]  # fmt: skip
     report = imagine.main(parse_args(imagine.Args, argv))
     assert report["max_abs_diff"] < 1e-3 and report["args"]["model"]["context_length"] == 6
+    # A smoke run records the quick fingerprint of the machine, marked as such.
+    assert report["provenance"]["machine"]["matmul_size"] == 512
     with pytest.raises(ValueError, match="pass --model.context-length 69"):
         imagine.main(parse_args(imagine.Args, ["--history", "40"]))  # 40 + 30 - 1 > 61
     train = load_script("benchmarks", "train")
     argv = ["--train.batch-size", "4", "--model.context-length", "8", "--model.n-layer", "1",
-            "--model.n-embd", "16", "--train.steps", "2", "--threads", "1"]  # fmt: skip
+            "--model.n-embd", "16", "--train.steps", "2", "--threads", "1", "--quick"]  # fmt: skip
     report = train.main(parse_args(train.Args, argv))
     assert report["tokens_per_s"] > 0 and report["args"]["train"]["steps"] == 2
+    assert report["provenance"]["config"]["args"]["train"]["steps"] == 2
 
 
 def pets_loop_args(bench, **changes):
@@ -125,6 +131,7 @@ def pets_loop_args(bench, **changes):
         train=TrainConfig(**TrainConfig.schedule(5), progress=False),
         refit=TrainConfig(**TrainConfig.schedule(3), progress=False),
         planner=dataclasses.replace(base.planner, horizon=5, num_samples=16),
+        quick=True,
         **changes,
     )
 
