@@ -1553,7 +1553,8 @@ SECTIONS: tuple[Section, ...] = (
         ("benchmarks/pets_tuning.py", "tdm_mbrl/baselines.py", "tdm_mbrl/train.py",
          "tdm_mbrl/loss.py", "tdm_mbrl/evaluate.py"),
         render_pets_tuning,
-        ("python benchmarks/pets_tuning.py --threads 1",),
+        ("python benchmarks/pets_tuning.py --threads 1",
+         "python benchmarks/pets_tuning.py --threads 1 --env Acrobot-v1 --num-trajectories 1000 --episode-steps 500"),
         "PETS's probabilistic ensemble with mbrl-lib's settings (its cartpole and HalfCheetah "
         "PETS configs: members of 4×200 SiLU, log-variance bounds [−10, 0.5], Adam at a "
         "constant lr), the setting the comparisons ran with before, and lr neighbours of "

@@ -115,8 +115,9 @@ class System:
 def tuned_pets(setting: str = "cartpole", **overrides: Any) -> TrainConfig:
     """mbrl-lib's PETS training ``setting`` with early stopping (patience 4 validations, every
     250 steps, at most 10k steps: 2.56M transitions at the cartpole setting's batch of 256).
-    The cartpole setting runs at the lr 2.5e-4 (constant) that ``benchmarks/pets_tuning.py``
-    chose on held-out data (data and training seed 1000)."""
+    The cartpole setting runs at the lr (constant) that ``benchmarks/pets_tuning.py`` chose on
+    the system's held-out data (data and training seed 1000): 2.5e-4 on Pendulum, the default
+    here; a system tuned to another lr passes it (Acrobot)."""
     base = {"steps": 10_000, "val_every": 250, "patience": 4, "progress": False}
     lr = {"lr": 2.5e-4} if setting == "cartpole" else {}
     return TrainConfig.mbrl_lib_pets(setting, **base | lr | overrides)
@@ -147,6 +148,9 @@ def acrobot() -> System:
         refit=TrainConfig(steps=1000, batch_size=32, val_every=250, warmup_steps=50, lr=3e-4),
         planner=CEMSettings(horizon=25, num_samples=100, iterations=2, num_elites=10),
         real_context=1, seeds="0-9", height_weight=1.0, transformer_ensemble=5,
+        # pets_tuning's choice on Acrobot's held-out data (pets_tuning/acrobot.json): mbrl-lib's
+        # cartpole lr times 3; Pendulum's 2.5e-4 scored 13x its one-step error there.
+        pets=tuned_pets(lr=2.25e-3),
     )  # fmt: skip
 
 

@@ -93,15 +93,17 @@ def test_each_system_builds_the_configs_it_always_built(env_id, preset):
     c = rp.configs(args, env_id, train_seed=2)
     assert c["model"] == model and c["planner"] == planner
     assert c["train"] == TrainConfig(**{**vars(train), "seed": 2})
-    # PETS: mbrl-lib's cartpole training at the lr tuned on held-out data; on HalfCheetah,
-    # mbrl-lib's own halfcheetah setting (lr 2.8e-4, weight decay 1e-4, batch 32).
-    # HalfCheetah's batch of 32 gets 30k steps (about 5 passes over its training data).
-    setting = {"lr": 2.5e-4, "steps": 10_000, "val_every": 250}
+    # PETS: mbrl-lib's cartpole training at the lr tuned on each system's held-out data
+    # (benchmarks/pets_tuning.py: Pendulum 2.5e-4, Acrobot 2.25e-3); on HalfCheetah, mbrl-lib's
+    # own halfcheetah setting (lr 2.8e-4, weight decay 1e-4, batch 32), with 30k steps for its
+    # batch of 32 (about 5 passes over its training data).
+    lr = {"Pendulum-v1": 2.5e-4, "Acrobot-v1": 2.25e-3, "HalfCheetah-v5": 2.8e-4}[env_id]
+    setting = {"lr": lr, "steps": 10_000, "val_every": 250}
     if env_id == "HalfCheetah-v5":
         setting = {"steps": 30_000, "val_every": 500}
     pets = TrainConfig.mbrl_lib_pets("halfcheetah" if env_id == "HalfCheetah-v5" else "cartpole",
                                      patience=4, progress=False, seed=2, **setting)  # fmt: skip
-    assert pets.lr == pets.floor_lr == (2.8e-4 if env_id == "HalfCheetah-v5" else 2.5e-4)
+    assert pets.lr == pets.floor_lr == lr
     if preset == "tiny":
         pets = dataclasses.replace(pets, steps=10, val_every=5, patience=1)
     assert c["pets"] == pets
