@@ -1617,9 +1617,8 @@ SECTIONS: tuple[Section, ...] = (
         "results", "Any Gymnasium env from the CLI", ("cli_any_env_hopper.json",),
         ("benchmarks/cli_any_env.py", "tdm_mbrl/__main__.py", "tdm_mbrl/heads.py", *MODEL,
          "tdm_mbrl/evaluate.py"),
-        render_cli, ("python benchmarks/cli_any_env.py",),
+        render_cli, ("python benchmarks/cli_any_env.py --threads 1",),
         "An env with no built-in task: the model learns reward and termination heads too.",
-        EARLIER_RULE,
     ),
     Section(
         "results", "Reproducing the paper", ("reproduce_paper/results.json",),
