@@ -608,28 +608,42 @@ def render_paper_preset(rs: Mapping[str, Json], page: Page) -> list[str]:
 def render_closed_loop(rs: Mapping[str, Json], page: Page) -> list[str]:
     batched = next(d for d in rs.values() if d["num_envs"] > 1)
     serial = next((d for d in rs.values() if d["num_envs"] == 1), None)
+    # A one-env run is compared only when it planned with the same model in the same code;
+    # otherwise the serial columns are the batched run's own one-env check of its first seeds.
+    other = None
+    if serial is not None and (
+        serial.get("checkpoint") != batched.get("checkpoint")
+        or code_version(serial) != code_version(batched)
+    ):
+        other, serial = serial, None
     n, s = batched["num_envs"], flat_args(batched["settings"])
+    first = next(iter(batched["controllers"].values())).get("serial_seeds")
     lines = [
         f"Seeds {s['seeds']}, the main job's {s['n_layer']}x{s['n_embd']} model "
         f"(real context {s['real_context']}), the same planner settings for exact and learned "
         f"dynamics; {n} real envs in lockstep, every planner planning for all of them in one "
-        "pass; the serial columns are the `--num-envs 1` run.",
+        "pass; the serial columns are "
+        + (
+            "the `--num-envs 1` run."
+            if serial
+            else f"the same run's one-env-at-a-time episodes of seeds {first}."
+        ),
         "",
     ]
     rows = []
     for name, c in batched["controllers"].items():
         sc = serial["controllers"].get(name) if serial else None
-        diff = (
-            max(abs(a - b) for a, b in zip(c["returns"], sc["returns"], strict=True))
-            if sc
-            else None
-        )
+        if sc:
+            diff = max(abs(a - b) for a, b in zip(c["returns"], sc["returns"], strict=True))
+            one_env, ratio = sc["episodes_per_s"], c["episodes_per_s"] / sc["episodes_per_s"]
+        else:
+            diff, one_env, ratio = (c.get(k) for k in ("serial_max_abs_diff",
+                                                       "serial_episodes_per_s", "speedup"))  # fmt: skip
         rows.append(
             [name, f1(c["mean"]), f1(c["median"]), f1(c["std"]), f1(c["min"]),
              f1(sc["ms_per_step"]) if sc else "–", f2(c["ms_per_env_step"]),
-             g(sc["episodes_per_s"]) if sc else "–", g(c["episodes_per_s"]),
-             f"{c['episodes_per_s'] / sc['episodes_per_s']:.3g}x" if sc else "–",
-             g(diff, 2) if diff is not None else "–"]
+             g(one_env) if one_env else "–", g(c["episodes_per_s"]),
+             f"{ratio:.3g}x" if ratio else "–", g(diff, 2) if diff is not None else "–"]
         )  # fmt: skip
     header = ["controller", "mean", "median", "std", "worst", "ms/step, 1 env",
               f"ms/env-step, {n} envs", "episodes/s, 1 env", f"episodes/s, {n} envs",
@@ -641,6 +655,17 @@ def render_closed_loop(rs: Mapping[str, Json], page: Page) -> list[str]:
         f"({batched['wall_s']:.0f} s with the same-run serial checks"
         + (f"), {serial['wall_s']:.0f} s one env at a time." if serial else ").")
     )
+    if other is not None:
+        lines.append(
+            f"- The `--num-envs 1` run planned with another model (`{other.get('checkpoint')}`, "
+            f"code version {code_version(other) or 'not recorded'}), so it is not compared "
+            "here. Its mean returns and ms/step: "
+            + "; ".join(
+                f"{k} {f1(c['mean'])}, {f1(c['ms_per_step'])} ms"
+                for k, c in other["controllers"].items()
+            )
+            + "."
+        )
     for name in ("mppi", "cem"):
         p = batched.get("paired_learned_minus_exact", {}).get(name)
         if p:
@@ -1522,8 +1547,6 @@ SECTIONS: tuple[Section, ...] = (
         ("benchmarks/closed_loop.py", *MODEL, *PLANNING), render_closed_loop,
         ("python benchmarks/closed_loop.py --seeds 0-99", "python benchmarks/closed_loop.py --seeds 0-99 --num-envs 1"),
         "",
-        EARLIER_RULE + "; its evaluation starts were also reset seeds of its model's training "
-        "data, so the comparison is not held out (the main job is)",
     ),
     Section(
         "results", "Planning speed",

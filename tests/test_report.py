@@ -101,6 +101,29 @@ def test_models_are_compared_by_interval_overlap(report):
     assert "`transformer_ensemble` against `mlp_ensemble`" in text
 
 
+def test_closed_loop_pairs_a_serial_run_only_with_its_own_model(report):
+    def run(num_envs, checkpoint, returns):
+        c = {"mean": -1.0, "median": -1.0, "std": 0.0, "min": -2.0, "ms_per_step": 9.0,
+             "ms_per_env_step": 1.0, "episodes_per_s": 4.0, "wall_s": 1.0, "returns": returns,
+             "serial_seeds": [0, 1], "serial_episodes_per_s": 2.0, "speedup": 2.0,
+             "serial_max_abs_diff": 0.0}  # fmt: skip
+        settings = {"seeds": "0-1", "n_layer": 2, "n_embd": 64, "real_context": 8}
+        return {"num_envs": num_envs, "checkpoint": checkpoint, "settings": settings,
+                "controllers": {"mppi_learned": c}, "wall_s": 2.0}  # fmt: skip
+
+    page = report.Page("docs/results.md", set())
+    same = report.render_closed_loop(
+        {"a.json": run(2, "m.pt", [-1.0, -3.0]), "b.json": run(1, "m.pt", [-1.5, -3.0])}, page
+    )
+    assert "the `--num-envs 1` run." in same[0] and any("| 0.5 |" in x for x in same)
+    other = report.render_closed_loop(
+        {"a.json": run(2, "m.pt", [-1.0, -3.0]), "b.json": run(1, "old.pt", [-9.0, -9.0])}, page
+    )
+    # Another model's one-env run is named, not differenced against this run's returns.
+    assert "episodes of seeds [0, 1]" in other[0] and any("| 0 |" in x for x in other)
+    assert any("planned with another model (`old.pt`" in x for x in other)
+
+
 def test_unknown_family_is_shown_as_key_values(report):
     page = report.Page("docs/results.md", set())
     lines = report.render_generic(
