@@ -21,7 +21,7 @@ import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
@@ -49,6 +49,7 @@ if TYPE_CHECKING:
 __all__ = [
     "AGENT_FORMAT",
     "ANCHORS",
+    "Branches",
     "TRANSITION_KEYS",
     "EpisodeAssembler",
     "SACAgent",
@@ -328,6 +329,8 @@ class SACAgent:
         if value is not None and value not in REDUCTIONS:
             raise ValueError(f"value must be one of {', '.join(REDUCTIONS)} or None, got {value!r}")
         objective = objective if objective is not None else ObjectiveSettings()
+        if objective.gamma is None:  # the critics' discount, so that V is in reward units
+            objective = dataclasses.replace(objective, gamma=self.settings.gamma)
         return make_planner(
             settings,
             env,
@@ -445,6 +448,15 @@ class EpisodeAssembler:
         return 0 if self._pending is None else int(self._pending.batch_size[0])
 
 
+class Branches(NamedTuple):
+    """What :func:`branch_rollouts` imagined."""
+
+    transitions: TensorDict
+    """the kept steps, flat ``[S]``, in :data:`TRANSITION_KEYS`"""
+    cut: int
+    """branches a non-finite prediction ended (that step and the ones after it dropped)"""
+
+
 @torch.no_grad()
 def branch_rollouts(
     env: ModelBasedEnv,
@@ -453,15 +465,19 @@ def branch_rollouts(
     num: int,
     horizon: int,
     generator: torch.Generator,
-) -> TensorDict:
+) -> Branches:
     """``num`` imagined rollouts of ``horizon`` steps under ``policy``, branched from real
     states of ``store`` with their real history (the model's context window), as flat
     transitions in :data:`TRANSITION_KEYS`.
 
     ``env``'s batch must be ``[num]`` (or empty). Each branch starts at a uniformly drawn real
     step, with the steps before it in its episode as the model's context
-    (:meth:`ModelBasedEnv.state_from_window`). The policy samples (exploration on), and a
-    branch's steps after its first predicted termination are dropped.
+    (:meth:`ModelBasedEnv.state_from_window`). The policy samples (exploration on). A branch
+    keeps its steps up to and including its first predicted termination. A step the env
+    truncated (``ModelBasedEnv(nonfinite="truncate")``: the model predicted something
+    non-finite) is no transition at all: it and the rest of its branch are dropped, with
+    neither a reward nor a terminal transition stored, and :attr:`Branches.cut` counts those
+    branches.
 
     Example:
         >>> from tdm_mbrl.envs.pendulum import PendulumDynamics
@@ -471,8 +487,9 @@ def branch_rollouts(
         >>> env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1", context_length=4,
         ...                     batch_size=[8])
         >>> actor, _, _ = make_sac("Pendulum-v1", hidden=16)
-        >>> branch_rollouts(env, store, actor, 8, 5, torch.Generator().manual_seed(0)).shape
-        torch.Size([40])
+        >>> out = branch_rollouts(env, store, actor, 8, 5, torch.Generator().manual_seed(0))
+        >>> out.transitions.shape, out.cut
+        (torch.Size([40]), 0)
     """
     if horizon < 1 or num < 1:
         raise ValueError(f"num and horizon must be >= 1, got {num} and {horizon}")
@@ -485,13 +502,17 @@ def branch_rollouts(
     with set_exploration_type(ExplorationType.RANDOM):
         for _ in range(horizon):
             td = env.step(policy(td))
-            steps.append(td.select(*TRANSITION_KEYS))
+            steps.append(td.select(*TRANSITION_KEYS, ("next", "truncated")))
             td = step_mdp(td)
     td = torch.stack(steps, dim=1)  # [num, H]
-    done = td.get(("next", "done")).reshape(num, -1)
-    # Steps up to and including a branch's first termination are its episode.
-    alive = (done.to(torch.int64).cumsum(-1) - done.to(torch.int64)) == 0
-    return td[alive]
+    ended = td.get(("next", "terminated")).reshape(num, -1).to(torch.int64)
+    cut = td.get(("next", "truncated")).reshape(num, -1)
+    # Steps up to and including a branch's first termination are its episode; a truncated
+    # step (a non-finite prediction) and everything after it are not.
+    alive = (ended.cumsum(-1) - ended) == 0
+    cuts = cut & alive
+    alive &= cuts.to(torch.int64).cumsum(-1) == 0
+    return Branches(td.exclude(("next", "truncated"))[alive], int(cuts.any(-1).sum()))
 
 
 def transitions(batch: TensorDictBase) -> TensorDict:

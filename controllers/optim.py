@@ -18,7 +18,7 @@ no Python loop over samples and no host synchronisation.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Any, Self
 
@@ -239,6 +239,23 @@ class _SamplingOptimizer:
         for b in chosen:
             self._mean[b].copy_(self.initial_action.expand(self.horizon, self.action_dim))
             self._generators[b].manual_seed(self._seeds[b])
+
+    def state_dict(self) -> dict[str, Any]:
+        """What the next :meth:`optimize` depends on besides its objective: the number of
+        problems, their seeds, warm starts and generator states (for a loop's checkpoint)."""
+        return {
+            "batch_size": self.batch_size,
+            "seeds": list(self._seeds),
+            "mean": self._mean.detach().cpu().clone(),
+            "generators": [g.get_state() for g in self._generators],
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Continue from :meth:`state_dict`: the next call optimizes as the saved one would."""
+        self.resize(state["batch_size"], seeds=state["seeds"])
+        self._mean.copy_(state["mean"])
+        for gen, saved in zip(self._generators, state["generators"], strict=True):
+            gen.set_state(saved)
 
     def settings(self) -> dict[str, Any]:
         """Constructor settings as plain Python values (for reports)."""

@@ -54,17 +54,21 @@ class ObjectiveSettings:
         ObjectiveSettings(gamma=0.99, prior_samples=8)
     """
 
-    gamma: float = 1.0  # discount of the imagined rewards and the terminal value
+    # discount of the imagined rewards and the terminal value; None: the agent's own discount
+    # where the value is an agent's critics (SACAgent.planner: V is in the units of rewards
+    # discounted that way), else 1 (the plain sum)
+    gamma: float | None = None
     # candidates (of num_samples) that are the prior's sequences, where a prior is given: the
     # first is its deterministic sequence, the others drawn with noise (TD-MPC2: 24 of 512)
     prior_samples: int = 1
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if self.gamma is not None and not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1] or None, got {self.gamma}")
         if self.prior_samples < 0:
             raise ValueError(f"prior_samples must be >= 0, got {self.prior_samples}")
-        self.gamma, self.prior_samples = float(self.gamma), int(self.prior_samples)
+        self.gamma = None if self.gamma is None else float(self.gamma)
+        self.prior_samples = int(self.prior_samples)
 
 
 def _one_hot_argmax(action: Tensor) -> Tensor:
@@ -247,7 +251,7 @@ class PlanningPolicy(_ActionPolicy):
         env: ModelBasedEnv,
         optimizer: MPPIOptimizer | CEMOptimizer,
         *,
-        gamma: float = ObjectiveSettings.gamma,
+        gamma: float | None = ObjectiveSettings.gamma,
         value: Value | None = None,
         prior: Prior | None = None,
         prior_samples: int = ObjectiveSettings.prior_samples,
@@ -273,7 +277,8 @@ class PlanningPolicy(_ActionPolicy):
         self.task = task
         self.optimizer = optimizer
         self.horizon = optimizer.horizon
-        self.gamma, self.value = objective.gamma, value
+        self.gamma = 1.0 if objective.gamma is None else objective.gamma
+        self.value = value
         self.prior = prior
         self.prior_samples = objective.prior_samples if prior is not None else 0
         self._postprocess = _one_hot_argmax if task.discrete else _identity
@@ -291,6 +296,54 @@ class PlanningPolicy(_ActionPolicy):
     @property
     def seed(self) -> int:
         return self.optimizer.seed
+
+    def state_dict(self, *args: Any, **kwargs: Any) -> dict[str, Any]:  # type: ignore[override]
+        """Everything the next action depends on besides the env's model and the value and
+        prior callables (which are saved with their owners): the episodes' envs and seeds,
+        the optimizer's warm starts and generators, the noise and prior generators and the
+        real context, so a planner restored mid-episode acts as this one would
+        (:class:`~tdm_mbrl.resume.LoopCheckpoint`). A planner has no weights of its own."""
+
+        def plain(x: Any) -> Any:
+            if isinstance(x, TensorDictBase):
+                return {"tensordict": x.to_dict(), "batch_size": list(x.batch_size)}
+            return None if x is None else x.detach().cpu().clone()
+
+        return {
+            "num_envs": self._num_envs,
+            "seeds": self._seeds,
+            "optimizer": self.optimizer.state_dict(),
+            "noise_seeds": list(self._noise_seeds),
+            "prior_seeds": list(self._prior_seeds),
+            "noise": [g.get_state() for g in self._noise_generators],
+            "prior": [g.get_state() for g in self._prior_generators],
+            "context": plain(self._state),
+            "last_action": plain(self._last_action),
+            "fresh": plain(self._fresh),
+            "last_plan": plain(self.last_plan),
+            "plan_horizon": self.env._plan_horizon,  # what the env's real context follows
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any], *args: Any, **kwargs: Any) -> None:  # type: ignore[override]
+        """Continue from :meth:`state_dict`."""
+        dev = self._device
+
+        def tensor(x: Any) -> Any:
+            if isinstance(x, Mapping):
+                return TensorDict(x["tensordict"], batch_size=x["batch_size"], device=dev)
+            return None if x is None else x.to(dev)
+
+        self._num_envs, self._seeds = state["num_envs"], state["seeds"]
+        self.optimizer.load_state_dict(state["optimizer"])
+        self._noise_seeds, self._prior_seeds = state["noise_seeds"], state["prior_seeds"]
+        self._noise_generators, self._prior_generators = [], []
+        for gens, saved in ((self._noise_generators, "noise"), (self._prior_generators, "prior")):
+            for s in state[saved]:
+                gens.append(torch.Generator(device=dev))
+                gens[-1].set_state(s)
+        self._state, self._last_action = tensor(state["context"]), tensor(state["last_action"])
+        self._fresh, self.last_plan = tensor(state["fresh"]), tensor(state["last_plan"])
+        self.env._plan_horizon = state["plan_horizon"]
 
     def reset(
         self, envs: Tensor | Sequence[bool] | None = None, seeds: Sequence[int] | None = None

@@ -26,7 +26,7 @@ from tdm_mbrl.envs.tasks import Task, get_task
 OBSERVATION_KEY = "observation"
 HISTORY_KEYS = ("history_observation", "history_action", "history_mask")
 #: What a non-finite prediction does (see :class:`ModelBasedEnv`).
-NONFINITE = ("-inf", "terminate", "raise")
+NONFINITE = ("-inf", "truncate", "raise")
 #: Where the reward comes from (see :class:`ModelBasedEnv`).
 REWARDS = ("auto", "task", "model")
 STATE_KEYS = (OBSERVATION_KEY, *HISTORY_KEYS)
@@ -69,9 +69,13 @@ class ModelBasedEnv(ModelBasedEnvBase):
             agent's training env); empty by default, which accepts states of any batch.
         nonfinite: what a non-finite prediction in :meth:`step` does (:meth:`imagine`, the
             planners' path, always scores it ``-inf``). ``"-inf"``: its reward is ``-inf``
-            (right for ranking candidates; it poisons value targets). ``"terminate"``: the
-            step ends the episode (terminated, reward ``task.terminal_reward``) and the next
-            observation is the current one, so everything stays finite (for RL agents).
+            (right for ranking candidates; it poisons value targets). ``"truncate"``: the
+            step ends the episode as truncated (``("next", "truncated")`` True, not
+            terminated), with reward 0 and the current observation as the next one, so
+            everything stays finite; such a step is not a transition of the model and must
+            not be learned from (:func:`~tdm_mbrl.controllers.mbpo.branch_rollouts` drops it
+            and counts the branches it cut). A terminal transition would teach an agent that
+            the states where the model diverges end the episode with a good reward.
             ``"raise"``: a ValueError.
         grad: let :meth:`step` keep gradients through the model (e.g. to backpropagate an
             imagined return); :meth:`imagine`, the planners' path, never does.
@@ -158,7 +162,10 @@ class ModelBasedEnv(ModelBasedEnvBase):
         )
         self.action_spec = Bounded(low, high, (*batch, act_dim), device=device)
         self.reward_spec = Unbounded((*batch, 1), device=device)
-        self.done_spec = Categorical(2, (*batch, 1), device=device, dtype=torch.bool)
+        flag = Categorical(2, (*batch, 1), device=device, dtype=torch.bool)
+        self.done_spec = Composite(
+            done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=batch
+        )
         self._gym_env: Any = None
         self._next_seed: int | None = 0
 
@@ -300,22 +307,24 @@ class ModelBasedEnv(ModelBasedEnvBase):
 
     def _settle(
         self, obs: Tensor, action: Tensor, next_obs: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """``next_obs``, reward and termination of a step, non-finite predictions handled as
-        ``nonfinite`` says."""
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``next_obs``, reward, termination and truncation of a step, non-finite predictions
+        handled as ``nonfinite`` says."""
         bad = ~torch.isfinite(next_obs).all(-1)  # (*B,)
         if self.nonfinite == "raise" and bool(bad.any()):
             raise ValueError(
                 f"the model predicted a non-finite next observation for {int(bad.sum())} of "
                 f"{bad.numel()} states (ModelBasedEnv(nonfinite='raise'))"
             )
-        if self.nonfinite == "terminate":
+        truncate = self.nonfinite == "truncate"
+        if truncate:
             next_obs = torch.where(bad.unsqueeze(-1), obs, next_obs)
         reward, terminated = self._score(obs, action, next_obs)
-        if self.nonfinite == "terminate":
-            reward = torch.where(bad, torch.full_like(reward, self.task.terminal_reward), reward)
-            terminated = terminated | bad
-        return next_obs, reward, terminated
+        if not truncate:
+            return next_obs, reward, terminated, torch.zeros_like(terminated)
+        bad = bad | ~torch.isfinite(reward)  # a learned reward can fail on its own
+        reward = reward.masked_fill(bad, 0.0)
+        return next_obs, reward, terminated & ~bad, bad
 
     # ------------------------------------------------------------------ TorchRL API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
@@ -331,6 +340,7 @@ class ModelBasedEnv(ModelBasedEnvBase):
         done = torch.zeros(*batch, 1, dtype=torch.bool, device=self.device)
         out.set("done", done)
         out.set("terminated", done.clone())
+        out.set("truncated", done.clone())
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -348,11 +358,12 @@ class ModelBasedEnv(ModelBasedEnvBase):
             window_obs, window_act, window[2][..., -w:].reshape(-1, w)
         )[:, -1].reshape(obs.shape)  # (*B, O)
         hist = self._drop_oldest(window)
-        next_obs, reward, terminated = self._settle(obs, action, next_obs)
+        next_obs, reward, terminated, truncated = self._settle(obs, action, next_obs)
         out = self._state(next_obs, hist, batch)
         out.set("reward", reward.unsqueeze(-1))
         out.set("terminated", terminated.unsqueeze(-1))
-        out.set("done", terminated.unsqueeze(-1).clone())
+        out.set("truncated", truncated.unsqueeze(-1))
+        out.set("done", (terminated | truncated).unsqueeze(-1))
         return out
 
     def _set_seed(self, seed: int | None) -> None:

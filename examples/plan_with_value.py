@@ -69,6 +69,7 @@ from tdm_mbrl.envs.tasks import Task
 from tdm_mbrl.evaluate import mean_ci95
 from tdm_mbrl.plots import plot_learning_curve
 from tdm_mbrl.provenance import config_tree, provenance
+from tdm_mbrl.resume import LoopCheckpoint, ResumeError
 from tdm_mbrl.seeds import parse_seeds, train_seed_start
 
 CURVES = ("planner", "actor")
@@ -94,6 +95,9 @@ class Args:
     """steps per real episode, training and evaluation (at most the env's time limit)"""
     eval_every: int = 400
     """real steps between evaluations"""
+    checkpoint_every: int = 0
+    """real steps between checkpoints of the whole loop (<out-dir>/state/seed<k>/loop.pt),
+    besides the one after every evaluation; 0: after evaluations only"""
     refit_every: int = 400
     """real steps between refits"""
     branches: int = 400
@@ -102,6 +106,8 @@ class Args:
     """steps per imagined rollout"""
     model_buffer: int = 100_000
     """imagined transitions kept"""
+    real_buffer: int = 100_000
+    """real transitions kept (a seed can be continued to this many real steps and keep all)"""
     value_reduce: str = "min"
     """the critics' reduction in the value: min or mean"""
     threads: int = 2
@@ -112,10 +118,8 @@ class Args:
         default_factory=lambda: MPPISettings(horizon=5, num_samples=128, temperature=1.0)
     )
     """the planner (its seed: the training seed)"""
-    objective: ObjectiveSettings = field(
-        default_factory=lambda: ObjectiveSettings(gamma=0.99, prior_samples=8)
-    )
-    """the planner's discount and policy-prior candidates"""
+    objective: ObjectiveSettings = field(default_factory=lambda: ObjectiveSettings(prior_samples=8))
+    """the planner's discount (default: the agent's) and policy-prior candidates"""
     model: WorldModelConfig = field(
         default_factory=lambda: WorldModelConfig(
             obs_dim=3, action_dim=1, context_length=16, n_layer=2, n_embd=64
@@ -163,6 +167,21 @@ def quick() -> Args:
 PRESETS = {"quick": quick}
 
 
+#: The parts of the loop's time that ``cost_s`` splits it into (seconds, summed over the run).
+COST_PARTS = ("random", "planner", "refit", "branches", "sac", "eval_planner", "eval_actor",
+              "checkpoint")  # fmt: skip
+
+
+def resume_settings(args: Args, seed: int) -> dict:
+    """What a seed's checkpoint must agree on to be resumed: every setting but the seed list,
+    the threads, the out-dir, the checkpoint interval and the step budget (so a finished seed
+    can be continued to more real steps)."""
+    kept = dataclasses.replace(
+        args, seeds="", threads=0, out_dir="", checkpoint_every=0, real_steps=0
+    )
+    return {"seed": seed, "args": config_tree(kept)}
+
+
 def train_seed(args: Args, task: Task, seed: int, eval_seeds: list[int]) -> dict:
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -171,8 +190,8 @@ def train_seed(args: Args, task: Task, seed: int, eval_seeds: list[int]) -> dict
     model_config = agent_model_config(args.model, task)
     first_fit, refit = (dataclasses.replace(c, seed=seed) for c in (args.first_fit, args.refit))
     model = TransformerWorldModel(model_config)
-    # Branches for the agent: non-finite predictions end a branch instead of poisoning targets.
-    branch_env = agent_env(model, task, batch_size=[args.branches], nonfinite="terminate")
+    # Branches for the agent: a non-finite prediction cuts its branch (nothing is stored).
+    branch_env = agent_env(model, task, batch_size=[args.branches], nonfinite="truncate")
     planner = agent.planner(  # MPPI + the critics' value + the actor's sequences
         dataclasses.replace(args.planner, seed=seed),
         agent_env(model, task),
@@ -180,50 +199,108 @@ def train_seed(args: Args, task: Task, seed: int, eval_seeds: list[int]) -> dict
         value=args.value_reduce,
     )
     store = EpisodeStore.in_memory(task.obs_dim, task.action_dim, {"env_id": task.env_id})
-    real_rb = ReplayBuffer(storage=LazyTensorStorage(args.real_steps))
+    real_rb = ReplayBuffer(storage=LazyTensorStorage(args.real_buffer))
     model_rb = ReplayBuffer(storage=LazyTensorStorage(args.model_buffer))
-    next_reset = train_seed_start(seed)  # this training seed's own reset seeds, in order
+    # Everything the loop changes as it goes: a checkpoint holds it all.
+    parts = {"world_model": model, "sac_loss": agent.loss, "sac_optimizer": agent.optimizer,
+             "real_buffer": real_rb, "model_buffer": model_rb, "store": store,
+             "branch_generator": gen, "planner": planner}  # fmt: skip
+    loop = {
+        "steps": 0,
+        "last_refit": 0,
+        "next_eval": args.init_random_steps,
+        "next_checkpoint": args.checkpoint_every,
+        "next_reset": train_seed_start(seed),  # this training seed's own reset seeds, in order
+        "curve": [],
+        "cut_branches": 0,
+        "cost_s": dict.fromkeys(COST_PARTS, 0.0),
+        "checkpoints": [],
+        "resumed_at": [],
+    }
+    ckpt = LoopCheckpoint(Path(args.out_dir) / "state" / f"seed{seed}", resume_settings(args, seed))
+    if ckpt.exists():
+        loop = ckpt.load(parts)
+        if loop["steps"] > args.real_steps:
+            raise ResumeError(
+                f"cannot resume from {ckpt.path}: it is at {loop['steps']} real steps, past "
+                f"--real-steps {args.real_steps}; ask for at least that many"
+            )
+        loop["resumed_at"].append(loop["steps"])
+        print(f"seed {seed}: resumed at {loop['steps']} real steps from {ckpt.path}", flush=True)
+    cost = loop["cost_s"]
+
+    def timed(part: str, fn, *a, **kw):
+        t0 = time.perf_counter()
+        out = fn(*a, **kw)
+        cost[part] += time.perf_counter() - t0
+        return out
 
     def play(policy) -> int:
-        nonlocal next_reset
-        episode = rollout(task, policy, [next_reset], max_steps=args.episode_steps)
-        next_reset += 1
+        episode = rollout(task, policy, [loop["next_reset"]], max_steps=args.episode_steps)
+        loop["next_reset"] += 1
         store.extend(episode)
         real_rb.extend(transitions(episode))
         return int(episode.batch_size[0])
 
-    curve: list[dict] = []
-    steps, last_refit, next_eval = 0, 0, args.init_random_steps
-    bar = tqdm(total=args.real_steps, desc=f"{task.env_id} seed {seed}", unit="step")
-    while steps < args.real_steps:
-        random_phase = steps < args.init_random_steps
-        n = play("random" if random_phase else planner)
-        steps += n
-        bar.update(n)
-        if steps < args.init_random_steps:
-            continue
-        if last_refit == 0 or steps - last_refit >= args.refit_every:
-            cfg = first_fit if last_refit == 0 else refit  # later refits keep the normalizer
-            train_world_model(model, store, cfg, val_data=store)
+    def learn(n: int) -> None:
+        """Refit on schedule, branch from real states, update the agent."""
+        if loop["last_refit"] == 0 or loop["steps"] - loop["last_refit"] >= args.refit_every:
+            cfg = first_fit if loop["last_refit"] == 0 else refit  # refits keep the normalizer
+            timed("refit", train_world_model, model, store, cfg, val_data=store)
             model.eval()
-            last_refit = steps
-        model_rb.extend(
-            branch_rollouts(branch_env, store, actor, args.branches, args.rollout_horizon, gen)
-        )
-        agent.update(real_rb, model_rb, n)
-        if steps >= next_eval or steps >= args.real_steps:
-            point = {"steps": steps}
-            for name, policy in zip(CURVES, (planner, actor), strict=True):
-                returns = evaluate_returns(task, policy, eval_seeds, args.episode_steps)
-                point[name] = {"mean": float(np.mean(returns)), "returns": returns}
-            curve.append(point)
-            next_eval = steps + args.eval_every
-            bar.set_postfix(planner=f"{point['planner']['mean']:.1f}")
+            loop["last_refit"] = loop["steps"]
+        branches = timed("branches", branch_rollouts, branch_env, store, actor, args.branches,
+                         args.rollout_horizon, gen)  # fmt: skip
+        model_rb.extend(branches.transitions)
+        loop["cut_branches"] += branches.cut
+        timed("sac", agent.update, real_rb, model_rb, n)
+
+    def evaluate() -> None:
+        point = {"steps": loop["steps"]}
+        for name, policy in zip(CURVES, (planner, actor), strict=True):
+            returns = timed(
+                f"eval_{name}", evaluate_returns, task, policy, eval_seeds, args.episode_steps
+            )
+            point[name] = {"mean": float(np.mean(returns)), "returns": returns}
+        point["cut_branches"] = loop["cut_branches"]
+        loop["curve"].append(point)
+        loop["next_eval"] = loop["steps"] + args.eval_every
+        bar.set_postfix(planner=f"{point['planner']['mean']:.1f}")
+
+    def checkpoint() -> None:
+        written = timed("checkpoint", ckpt.save, parts, loop)  # draws no random numbers
+        loop["checkpoints"].append({"steps": loop["steps"], **written})
+        loop["next_checkpoint"] = loop["steps"] + args.checkpoint_every
+
+    bar = tqdm(total=args.real_steps, initial=loop["steps"], desc=f"{task.env_id} seed {seed}",
+               unit="step")  # fmt: skip
+    while loop["steps"] < args.real_steps:
+        random_phase = loop["steps"] < args.init_random_steps
+        n = timed("random" if random_phase else "planner", play,
+                  "random" if random_phase else planner)  # fmt: skip
+        loop["steps"] += n
+        bar.update(n)
+        evaluated = False
+        if loop["steps"] >= args.init_random_steps:
+            learn(n)
+            if loop["steps"] >= loop["next_eval"] or loop["steps"] >= args.real_steps:
+                evaluate()
+                evaluated = True
+        # Between episodes, after an evaluation (and every checkpoint_every real steps if
+        # set): the loop's whole state, so that the same command continues from here.
+        every = args.checkpoint_every and loop["steps"] >= loop["next_checkpoint"]
+        if evaluated or every:
+            checkpoint()
     bar.close()
     return {
         "seed": seed,
-        "curve": curve,
+        "curve": loop["curve"],
         "planner_settings": planner.settings(),
+        "real_steps": loop["steps"],
+        "cost_s": cost,
+        "cut_branches": loop["cut_branches"],
+        "checkpoints": loop["checkpoints"],
+        "resumed_at": loop["resumed_at"],
         "models": save_models(args, model, agent, seed),
     }
 
@@ -256,7 +333,9 @@ def main(args: Args) -> dict:
     prov = provenance(args, quick=args.quick)  # the machine's speed, measured once
     # A seed's result is reused when it was made with these settings (any --seeds): seeds
     # can run as separate one-thread processes, then one call over all of them draws the curve.
-    key = config_tree(dataclasses.replace(args, seeds="", threads=0, out_dir=""))
+    key = config_tree(
+        dataclasses.replace(args, seeds="", threads=0, out_dir="", checkpoint_every=0)
+    )
     runs = []
     for s in seeds:
         path = out / "results" / f"seed{s}.json"
@@ -268,13 +347,13 @@ def main(args: Args) -> dict:
                 print(f"seed {s}: from {path}", flush=True)
                 runs.append(done)
                 continue
-        t_seed = time.perf_counter()
         run = train_seed(args, task, s, eval_seeds)
         run |= {
             "env": task.env_id,
             "eval_seeds": args.eval_seeds,
             "train_reset_seeds": f"from {train_seed_start(s)} on",
-            "wall_s": time.perf_counter() - t_seed,
+            # The loop's own time over every process that ran it (cost_s), kills excluded.
+            "wall_s": sum(run["cost_s"].values()),
             "provenance": prov,
             "key": key,
         }
@@ -311,4 +390,7 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(parse_args(Args, description=__doc__, presets=PRESETS))
+    try:
+        main(parse_args(Args, description=__doc__, presets=PRESETS))
+    except ResumeError as e:  # one line, nothing touched
+        raise SystemExit(f"error: {e}") from None

@@ -702,6 +702,38 @@ class EpisodeStore:
             self.commit()
         return new_ids
 
+    def state_dict(self) -> dict[str, Any]:
+        """The store's contents as tensors, for a loop's checkpoint
+        (:class:`~tdm_mbrl.resume.LoopCheckpoint`): its metadata, every step and every
+        episode's start, length and tag. Of an in-memory store only: a store on disk is its
+        own checkpoint (:meth:`open` it again), and a view has no contents of its own."""
+        if self.path is not None or self._subset is not None:
+            raise ValueError("state_dict is for an in-memory store; a store on disk is reopened")
+        n, e = self._num_steps, self._num_episodes
+        return {
+            "meta": json.dumps(self.meta),
+            "steps": {k: torch.from_numpy(a[:n].copy()) for k, a in self._arrays.items()},
+            "episodes": {k: torch.from_numpy(a[:e].copy()) for k, a in self._episodes.items()},
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Replace this in-memory store's contents with :meth:`state_dict`'s."""
+        if self.path is not None or self._subset is not None or not self.writable:
+            raise ValueError("load_state_dict is for a writable in-memory store")
+        meta = json.loads(state["meta"])
+        if (meta["obs_dim"], meta["action_dim"]) != (self.obs_dim, self.action_dim):
+            raise ValueError(
+                f"the saved store holds obs_dim={meta['obs_dim']}, action_dim="
+                f"{meta['action_dim']}; this one {self.obs_dim}, {self.action_dim}"
+            )
+        self.meta = meta
+        self._arrays = {k: v.numpy().copy() for k, v in state["steps"].items()}
+        self._episodes = {k: v.numpy().copy() for k, v in state["episodes"].items()}
+        self._num_steps = int(next(iter(self._arrays.values())).shape[0])
+        self._num_episodes = int(self._episodes["start"].shape[0])
+        self._reserve(max(1, self._num_steps), max(1, self._num_episodes))
+        self._window_index = None
+
     @staticmethod
     def _flag(steps: TensorDictBase, name: str, n: int) -> np.ndarray:
         value = steps.get(("next", name), None)

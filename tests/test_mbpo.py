@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 import pytest
@@ -24,7 +25,7 @@ from tdm_mbrl.controllers.mbpo import (
     make_sac,
 )
 from tdm_mbrl.controllers.optim import MPPISettings
-from tdm_mbrl.controllers.policy import ObjectiveSettings
+from tdm_mbrl.controllers.policy import ObjectiveSettings, make_planner
 from tdm_mbrl.controllers.value import SACValue
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import ModelBasedEnv, get_task
@@ -91,10 +92,48 @@ def test_branch_rollouts_stop_at_the_first_termination(push, kept):
     store = EpisodeStore.in_memory(3, 1)
     store.extend(rollout("Pendulum-v1", "random", "0-2", max_steps=30))
     env = ModelBasedEnv(PendulumDynamics(), task, context_length=4, batch_size=[6])
-    out = branch_rollouts(env, store, _Script(push), 6, 5, torch.Generator().manual_seed(0))
-    assert out.batch_size == (6 * kept,)
+    out, cut = branch_rollouts(env, store, _Script(push), 6, 5, torch.Generator().manual_seed(0))
+    assert out.batch_size == (6 * kept,) and cut == 0
     assert set(TRANSITION_KEYS) <= set(out.keys(include_nested=True))
     assert int(out["next", "done"].sum()) == (6 if push < 5 else 0)
+
+
+class _DivergesAboveOne(PendulumDynamics):
+    """The exact pendulum, except that a torque above 1 gives a NaN prediction."""
+
+    def predict_next(self, obs, action, mask=None):
+        exact = super().predict_next(obs, action, mask)
+        return torch.where(action.abs() > 1, math.nan, exact)
+
+
+class _PushAt:
+    """Torque 0.5, except 1.5 (a NaN prediction) at step ``at`` of branches ``rows``."""
+
+    def __init__(self, at: int, rows: slice) -> None:
+        self.at, self.rows, self.t = at, rows, 0
+
+    def __call__(self, td):
+        action = torch.full((*td.batch_size, 1), 0.5)
+        if self.t == self.at:
+            action[self.rows] = 1.5
+        self.t += 1
+        return td.set("action", action)
+
+
+def test_branch_rollouts_drop_what_a_nonfinite_prediction_cut():
+    store = EpisodeStore.in_memory(3, 1)
+    store.extend(rollout("Pendulum-v1", "random", "0-2", max_steps=30))
+    env = ModelBasedEnv(
+        _DivergesAboveOne(), "Pendulum-v1", context_length=4, batch_size=[6], nonfinite="truncate"
+    )
+    gen = torch.Generator().manual_seed(0)
+    out, cut = branch_rollouts(env, store, _PushAt(2, slice(0, 4)), 6, 5, gen)
+    # Four branches lose their third step and the rest; the other two keep all five.
+    assert cut == 4 and out.batch_size == (4 * 2 + 2 * 5,)
+    # Nothing of a cut step is stored: no terminal transition, no reward, no NaN.
+    assert not out["next", "done"].any() and not out["next", "terminated"].any()
+    assert torch.isfinite(out["next", "observation"]).all()
+    assert (out["action"] == 0.5).all()
 
 
 def test_branch_rollouts_start_from_real_states_with_their_history():
@@ -102,7 +141,7 @@ def test_branch_rollouts_start_from_real_states_with_their_history():
     store.extend(rollout("Pendulum-v1", "random", "0-1", max_steps=30))
     env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1", context_length=4, batch_size=[16])
     actor, _, _ = make_sac("Pendulum-v1", hidden=16)
-    out = branch_rollouts(env, store, actor, 16, 1, torch.Generator().manual_seed(1))
+    out = branch_rollouts(env, store, actor, 16, 1, torch.Generator().manual_seed(1)).transitions
     real = store.steps["observation"]
     # Every branch starts at a stored real state, and the exact dynamics step it exactly.
     assert all(bool((real == o).all(-1).any()) for o in out["observation"])
@@ -178,7 +217,7 @@ def test_agent_env_imagines_the_models_reward_where_it_has_a_head():
     small = WorldModelConfig(obs_dim=3, action_dim=1, context_length=4, n_layer=1, n_embd=16)
     for heads, learned in (({}, False), ({"termination": True}, False), ({"reward": True}, True)):
         model = TransformerWorldModel(dataclasses.replace(small, **heads))
-        env = agent_env(model, "Pendulum-v1", batch_size=[2], nonfinite="terminate")
+        env = agent_env(model, "Pendulum-v1", batch_size=[2], nonfinite="truncate")
         assert env.batch_size == (2,) and env.learned_reward is learned, heads
 
 
@@ -275,6 +314,17 @@ def test_sac_agent_planner_switches_the_value_and_the_prior():
             assert planner.prior.actor is agent.actor
     with pytest.raises(ValueError, match="value must be one of"):
         agent.planner(settings, env, value="max")
+
+
+@pytest.mark.parametrize("objective", [None, ObjectiveSettings(prior_samples=2)])
+def test_sac_agent_planner_discounts_as_its_critics_do(objective):
+    agent = SACAgent("Pendulum-v1", SACSettings(hidden=16, gamma=0.95))
+    env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1")
+    planner = agent.planner(MPPISettings(horizon=3, num_samples=8), env, objective)
+    assert planner.gamma == 0.95 == agent.loss.value_estimator.gamma
+    # Without an agent, an unset discount is the plain sum of rewards.
+    plain = make_planner(MPPISettings(horizon=3, num_samples=8), env, gamma=None)
+    assert plain.gamma == 1.0
 
 
 # Under -m slow: the example end to end takes seconds of SACLoss overhead per seed; its

@@ -462,7 +462,7 @@ def test_batched_env_passes_specs_and_draws_a_start_per_env():
     assert len({tuple(x.tolist()) for x in starts}) == 4  # four different gym resets
 
 
-@pytest.mark.parametrize("nonfinite", ["-inf", "terminate", "raise"])
+@pytest.mark.parametrize("nonfinite", ["-inf", "truncate", "raise"])
 def test_nonfinite_predictions_do_what_was_chosen(nonfinite):
     env = ModelBasedEnv(NaNAboveOne(), "Pendulum-v1", nonfinite=nonfinite)
     state = state_of(env, torch.stack([pendulum_obs(0.3), pendulum_obs(-0.3)]))
@@ -473,11 +473,12 @@ def test_nonfinite_predictions_do_what_was_chosen(nonfinite):
         return
     nxt = env.step(state)["next"]
     reward, terminated = nxt["reward"][:, 0], nxt["terminated"][:, 0]
-    assert torch.isfinite(reward[0]) and not terminated[0]
+    truncated, done = nxt["truncated"][:, 0], nxt["done"][:, 0]
+    assert torch.isfinite(reward[0]) and not terminated[0] and not truncated[0] and not done[0]
     if nonfinite == "-inf":
-        assert reward[1] == -math.inf
-    else:  # an episode that ends, with finite values throughout (safe for value targets)
-        assert terminated[1] and reward[1] == env.task.terminal_reward
+        assert reward[1] == -math.inf and not truncated[1]
+    else:  # the episode is cut, not ended: no terminal transition, finite values throughout
+        assert truncated[1] and done[1] and not terminated[1] and reward[1] == 0.0
         assert torch.equal(nxt["observation"][1], state["observation"][1])
     with pytest.raises(ValueError, match="nonfinite must be one of"):
         ModelBasedEnv(NaNAboveOne(), "Pendulum-v1", nonfinite="nan")

@@ -1,0 +1,217 @@
+"""Runs that survive interruption: the agent loops checkpoint everything and a SIGKILLed run,
+started again with the same command, ends with the curve of an uninterrupted one."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from tdm_mbrl.controllers.mbpo import SACAgent, SACSettings
+from tdm_mbrl.controllers.optim import MPPISettings
+from tdm_mbrl.controllers.policy import ObjectiveSettings
+from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.envs import ModelBasedEnv
+from tdm_mbrl.envs.pendulum import PendulumDynamics
+from tdm_mbrl.envs.real import rollout
+from tdm_mbrl.resume import LoopCheckpoint, ResumeError
+
+ROOT = Path(__file__).resolve().parents[1]
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SIGKILL")
+
+
+# ----------------------------------------------------------------------------- the pieces
+
+
+def test_a_checkpoint_restores_parts_loop_values_and_every_random_stream(tmp_path):
+    torch.manual_seed(0)
+    np.random.seed(0)
+    net = nn.Sequential(nn.Linear(3, 4), nn.Dropout(0.5))
+    net.eval()
+    opt = torch.optim.Adam(net.parameters(), lr=0.1)
+    net[0].weight.sum().backward()
+    opt.step()
+    gen = torch.Generator().manual_seed(5)
+    ckpt = LoopCheckpoint(tmp_path / "state" / "seed0", {"lr": 0.1, "model": {"n": 4}})
+    written = ckpt.save({"net": net, "opt": opt, "gen": gen}, {"steps": 7, "curve": [1.5]})
+    assert written["bytes"] == (tmp_path / "state" / "seed0" / "loop.pt").stat().st_size
+    expected = (torch.rand(3), np.random.rand(), torch.rand(2, generator=gen))
+
+    torch.manual_seed(1)  # a fresh process: other weights, other streams
+    np.random.seed(1)
+    net2 = nn.Sequential(nn.Linear(3, 4), nn.Dropout(0.5))
+    opt2 = torch.optim.Adam(net2.parameters(), lr=0.1)
+    gen2 = torch.Generator()
+    loop = LoopCheckpoint(ckpt.directory, {"lr": 0.1, "model": {"n": 4}}).load(
+        {"net": net2, "opt": opt2, "gen": gen2}
+    )
+    assert loop == {"steps": 7, "curve": [1.5]}
+    assert torch.equal(net2[0].weight, net[0].weight) and not net2.training
+    assert opt2.state_dict()["state"][0]["step"] == 1
+    got = (torch.rand(3), np.random.rand(), torch.rand(2, generator=gen2))
+    assert torch.equal(got[0], expected[0]) and got[1] == expected[1]
+    assert torch.equal(got[2], expected[2])
+
+
+def test_other_settings_or_parts_refuse_to_resume_and_change_nothing(tmp_path):
+    net = nn.Linear(2, 1)
+    LoopCheckpoint(tmp_path, {"sac": {"utd": 5}, "env": "A"}).save({"net": net}, {})
+    fresh = nn.Linear(2, 1)
+    before = fresh.weight.clone()
+    with pytest.raises(ResumeError, match=r"other settings \(sac.utd: 5 -> 2\)"):
+        LoopCheckpoint(tmp_path, {"sac": {"utd": 2}, "env": "A"}).load({"net": fresh})
+    with pytest.raises(ResumeError, match="holds the parts"):
+        LoopCheckpoint(tmp_path, {"sac": {"utd": 5}, "env": "A"}).load({"other": fresh})
+    assert torch.equal(fresh.weight, before)
+    (tmp_path / "loop.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ResumeError, match="unreadable"):
+        LoopCheckpoint(tmp_path, {}).load({"net": fresh})
+
+
+def test_an_in_memory_store_round_trips_through_its_state():
+    store = EpisodeStore.in_memory(3, 1, {"env_id": "Pendulum-v1"}, capacity=8)
+    store.extend(rollout("Pendulum-v1", "random", "0-2", max_steps=15))
+    store.extend(rollout("Pendulum-v1", "random", "3", max_steps=9), tag=1)
+    again = EpisodeStore.in_memory(3, 1)
+    again.load_state_dict(store.state_dict())
+    assert again.identity() == store.identity()
+    assert (again.starts.tolist(), again.tags.tolist()) == (store.starts.tolist(), [0, 0, 0, 1])
+    assert (again.steps == store.steps).all()
+    gen = (torch.Generator().manual_seed(0), torch.Generator().manual_seed(0))
+    a, b = (s.sample_windows(6, 4, g) for s, g in zip((store, again), gen, strict=True))
+    assert (a == b).all()
+    again.extend(rollout("Pendulum-v1", "random", "4", max_steps=5))  # still growable
+    assert again.num_episodes == 5 and again.num_steps == 59
+    with pytest.raises(ValueError, match="in-memory"):
+        store.subset([0]).state_dict()
+
+
+def test_a_planner_restored_mid_episode_acts_as_the_saved_one():
+    agent = SACAgent("Pendulum-v1", SACSettings(hidden=16))
+    settings = MPPISettings(horizon=4, num_samples=16, seed=3)
+
+    def planner():
+        env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1", context_length=6)
+        return agent.planner(settings, env, ObjectiveSettings(prior_samples=2))
+
+    obs = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.5]])
+    saved, restored = planner(), planner()
+    saved.reset(seeds=[3, 4])
+    for _ in range(3):  # mid-episode: a context, a warm start and used generators
+        action = saved(TensorDict({"observation": obs}, [2]))["action"]
+        obs = obs + 0.1 * action.sum(-1, keepdim=True)
+    restored.load_state_dict(saved.state_dict())
+    for _ in range(3):
+        a = saved(TensorDict({"observation": obs}, [2]))["action"]
+        b = restored(TensorDict({"observation": obs}, [2]))["action"]
+        assert torch.equal(a, b)
+        obs = obs + 0.1 * a.sum(-1, keepdim=True)
+
+
+# ----------------------------------------------------------------------------- kill tests
+
+# plan_with_value's smoke run, one seed, a checkpoint after every 20-step episode.
+PWV = ["examples/plan_with_value.py", "--preset", "quick", "--seeds", "0", "--threads", "1",
+       "--checkpoint-every", "20"]  # fmt: skip
+
+
+def _run(argv: list[str], out: Path, kill_after: float | None = None) -> dict:
+    """Run the example; with ``kill_after``, SIGKILL it that many seconds after its first
+    checkpoint appears. Returns its exit code and the seconds from that checkpoint to the
+    seed's result (or the kill)."""
+    first, result = out / "state" / "seed0" / "loop.pt", out / "results" / "seed0.json"
+    env = os.environ | {"PYTHONUNBUFFERED": "1"}
+    with open(out.with_suffix(".log"), "ab") as log:
+        proc = subprocess.Popen(
+            [sys.executable, *argv, "--out-dir", str(out)],
+            cwd=ROOT,
+            stdout=log,
+            stderr=log,
+            env=env,
+            start_new_session=True,  # its own group: a kill reaches every process it made
+        )
+        t_first = t_result = None
+        while proc.poll() is None:
+            if t_first is None and first.exists():
+                t_first = time.monotonic()
+            if t_result is None and result.exists():
+                t_result = time.monotonic()
+            if t_first is not None and kill_after is not None:
+                if time.monotonic() - t_first >= kill_after:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    break
+            time.sleep(0.005)
+        code = proc.wait(timeout=600)
+    end = t_result or time.monotonic()
+    return {"code": code, "after_first_checkpoint": None if t_first is None else end - t_first}
+
+
+def _curve(out: Path) -> list:
+    run = json.loads((out / "results" / "seed0.json").read_text())
+    return run, [(p["steps"], p["planner"]["returns"], p["actor"]["returns"]) for p in run["curve"]]
+
+
+def _kill_and_resume(tmp_path: Path, argv: list[str], fractions: list[float]) -> list[int]:
+    ref_out = tmp_path / "ref"
+    ref = _run(argv, ref_out)
+    assert ref["code"] == 0, ref_out.with_suffix(".log").read_text()[-3000:]
+    ref_run, ref_curve = _curve(ref_out)
+    assert ref_run["resumed_at"] == [] and len(ref_curve) >= 2
+    killed_at = []
+    for i, fraction in enumerate(fractions):
+        out = tmp_path / f"k{i}"
+        r = _run(argv, out, kill_after=fraction * ref["after_first_checkpoint"])
+        assert r["code"] == -signal.SIGKILL, f"ended before the kill: {r}"
+        assert not (out / "results" / "seed0.json").exists()
+        state = torch.load(out / "state" / "seed0" / "loop.pt", weights_only=True)  # whole
+        killed_at.append(state["loop"]["steps"])
+        assert not list((out / "state" / "seed0").glob(".*.tmp"))  # stray: the next save's
+        r = _run(argv, out)  # the same command again
+        assert r["code"] == 0, out.with_suffix(".log").read_text()[-3000:]
+        run, curve = _curve(out)
+        assert run["resumed_at"] == [killed_at[-1]], "it did not continue from the checkpoint"
+        assert curve == ref_curve, f"killed at {killed_at[-1]} steps: the curves differ"
+        assert run["cut_branches"] == ref_run["cut_branches"]
+    print(f"\nkilled at real steps {killed_at}; every resumed curve equals the uninterrupted one")
+    return killed_at
+
+
+@linux_only
+def test_a_killed_plan_with_value_seed_resumes_to_the_same_curve(tmp_path):
+    fraction = float(np.random.default_rng(34).uniform(0.0, 0.6))
+    _kill_and_resume(tmp_path, PWV, [fraction])
+
+
+@linux_only
+@pytest.mark.slow
+def test_plan_with_value_killed_at_random_points_resumes_to_the_same_curve(tmp_path):
+    fractions = np.random.default_rng(35).uniform(0.0, 0.8, size=5).tolist()
+    _kill_and_resume(tmp_path, PWV, fractions)
+
+
+@linux_only
+def test_a_changed_setting_refuses_to_resume_in_one_line(tmp_path):
+    out = tmp_path / "run"
+    r = _run(PWV, out, kill_after=0.0)
+    assert r["code"] == -signal.SIGKILL
+    proc = subprocess.run(
+        [sys.executable, *PWV, "--sac.utd", "2", "--out-dir", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode != 0
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: cannot resume from") and "sac.utd: 1 -> 2" in last
+    assert "Traceback" not in proc.stderr
