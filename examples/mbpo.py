@@ -62,7 +62,8 @@ from tdm_mbrl.data import EpisodeStore, json_safe, write_json
 from tdm_mbrl.envs import get_task
 from tdm_mbrl.evaluate import mean_ci95
 from tdm_mbrl.plots import plot_learning_curve
-from tdm_mbrl.provenance import provenance
+from tdm_mbrl.provenance import config_tree, provenance
+from tdm_mbrl.resume import LoopCheckpoint, ResumeError, rng_state, set_rng_state
 from tdm_mbrl.seeds import TRAIN_SEED_OFFSET, TRAIN_SEED_STRIDE, parse_seeds, train_seed_start
 
 
@@ -88,12 +89,18 @@ class Args:
     """real steps between evaluations"""
     refit_every: int = 250
     """real steps between refits"""
+    checkpoint_every: int = 0
+    """real steps between checkpoints of the whole loop (<out-dir>/state/seed<k>/loop.pt),
+    besides the one after every evaluation; 0: after evaluations only. A checkpoint waits
+    for the end of the episode under way"""
     branches: int = 1000
     """imagined rollouts per collector batch"""
     rollout_horizon: int = 5
     """steps per imagined rollout"""
     model_buffer: int = 100_000
     """imagined transitions kept"""
+    real_buffer: int = 100_000
+    """real transitions kept (a seed can be continued to this many real steps and keep all)"""
     threads: int = 2
     """torch.set_num_threads"""
     logger: str = "csv"
@@ -153,6 +160,21 @@ def make_env(task, seed: int) -> TransformedEnv:
     return env
 
 
+def gym_rng(env: TransformedEnv) -> str:
+    """The state of the gym env's own random stream (what its resets draw from), as JSON."""
+    return json.dumps(env.base_env._env.unwrapped.np_random.bit_generator.state)
+
+
+def resume_settings(args: Args, seed: int) -> dict:
+    """What a seed's checkpoint must agree on to be resumed: every setting but the seed list,
+    the threads, the out-dir, the checkpoint interval, the logger and the step budget (so a
+    finished seed can be continued to more real steps)."""
+    kept = dataclasses.replace(
+        args, seeds="", threads=0, out_dir="", checkpoint_every=0, real_steps=0, logger=""
+    )
+    return {"seed": seed, "args": config_tree(kept)}
+
+
 def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
     # One TorchRL logger per training seed, made before seeding so that it changes no draw.
     logger = None
@@ -166,13 +188,36 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
     model_config = agent_model_config(args.model, task)
     first_fit, refit = (dataclasses.replace(c, seed=seed) for c in (args.first_fit, args.refit))
     model = TransformerWorldModel(model_config)
-    model_env = agent_env(model, task, batch_size=[args.branches], nonfinite="terminate")
+    # A non-finite prediction cuts its branch (nothing is stored).
+    model_env = agent_env(model, task, batch_size=[args.branches], nonfinite="truncate")
     store = EpisodeStore.in_memory(task.obs_dim, task.action_dim, {"env_id": task.env_id})
-    real_rb = ReplayBuffer(storage=LazyTensorStorage(args.real_steps))
+    real_rb = ReplayBuffer(storage=LazyTensorStorage(args.real_buffer))
     model_rb = ReplayBuffer(storage=LazyTensorStorage(args.model_buffer))
     assembler = EpisodeAssembler()
+    parts = {"world_model": model, "sac_loss": agent.loss, "sac_optimizer": agent.optimizer,
+             "real_buffer": real_rb, "model_buffer": model_rb, "store": store,
+             "branch_generator": gen}  # fmt: skip
+    loop = {"steps": 0, "fitted": False, "last_refit": 0, "curve": [], "cut_branches": 0,
+            "next_checkpoint": args.checkpoint_every, "checkpoints": [], "resumed_at": []}  # fmt: skip
+    ckpt = LoopCheckpoint(Path(args.out_dir) / "state" / f"seed{seed}", resume_settings(args, seed))
+    env = make_env(task, train_seed_start(seed))
+    if ckpt.exists():
+        loop = ckpt.load(parts)
+        if loop["steps"] > args.real_steps:
+            raise ResumeError(
+                f"cannot resume from {ckpt.path}: it is at {loop['steps']} real steps, past "
+                f"--real-steps {args.real_steps}; ask for at least that many"
+            )
+        loop["resumed_at"].append(loop["steps"])
+        print(f"seed {seed}: resumed at {loop['steps']} real steps from {ckpt.path}", flush=True)
+        # A checkpoint is taken between episodes, once the collector has reset its env for
+        # the next one; a fresh env replays the resets of the episodes played so far (the
+        # collector makes the last one), so the next episode starts where it would have.
+        for _ in range(store.num_episodes):
+            env.reset()
+    rng = rng_state()  # what the collector's construction might draw must change nothing
     collector = Collector(
-        make_env(task, train_seed_start(seed)),
+        env,
         actor,
         frames_per_batch=args.frames_per_batch,
         total_frames=args.real_steps,
@@ -180,39 +225,71 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
         exploration_type=ExplorationType.RANDOM,
         auto_register_policy_transforms=False,  # the actor is Markov: it needs no transforms
     )
-    curve, steps, fitted, last_refit = [], 0, False, 0
-    bar = tqdm(total=args.real_steps, desc=f"{task.env_id} seed {seed}", unit="step")
+    if loop["resumed_at"]:
+        collector.load_state_dict(loop["collector"])  # frames so far, trajectory ids
+        if gym_rng(env) != loop["gym_rng"]:
+            raise ResumeError(
+                f"cannot resume from {ckpt.path}: {task.env_id} draws random numbers outside "
+                "its resets, so its episodes cannot be replayed exactly; start the seed over"
+            )
+    set_rng_state(rng)
+
+    def checkpoint() -> None:
+        loop.update(collector=collector.state_dict(), gym_rng=gym_rng(env))
+        loop["checkpoints"].append({"steps": loop["steps"], **ckpt.save(parts, loop)})
+        loop["next_checkpoint"] = loop["steps"] + args.checkpoint_every
+
+    bar = tqdm(total=args.real_steps, initial=loop["steps"], desc=f"{task.env_id} seed {seed}",
+               unit="step")  # fmt: skip
+    due = False  # a checkpoint waits for the end of an episode
     for batch in collector:
         n = batch.numel()
-        steps += n
+        loop["steps"] += n
+        steps = loop["steps"]
         bar.update(n)
         real_rb.extend(transitions(batch))
         finished = assembler.add(batch)
         if finished.numel():
             store.extend(finished)
         if steps >= args.init_random_steps and store.num_episodes >= 1:
-            if not fitted or steps - last_refit >= args.refit_every:
-                cfg = refit if fitted else first_fit  # later refits keep the normalizer
+            if not loop["fitted"] or steps - loop["last_refit"] >= args.refit_every:
+                cfg = refit if loop["fitted"] else first_fit  # later refits keep the normalizer
                 train_world_model(model, store, cfg, val_data=store, logger=logger)
                 model.eval()
-                fitted, last_refit = True, steps
-            model_rb.extend(
-                branch_rollouts(model_env, store, actor, args.branches, args.rollout_horizon, gen)
+                loop["fitted"], loop["last_refit"] = True, steps
+            branches = branch_rollouts(
+                model_env, store, actor, args.branches, args.rollout_horizon, gen
             )
+            model_rb.extend(branches.transitions)
+            loop["cut_branches"] += branches.cut
             losses = agent.update(real_rb, model_rb, n)
             if logger is not None:
                 for key, value in losses.items():
                     logger.log_scalar(f"sac/{key}", value, step=steps)
+                logger.log_scalar("model/cut_branches", loop["cut_branches"], step=steps)
             collector.update_policy_weights_()
         if steps % args.eval_every == 0 or steps == args.real_steps:
             returns = evaluate_returns(task, actor, eval_seeds)
-            curve.append({"steps": steps, "mean": float(np.mean(returns)), "returns": returns})
+            loop["curve"].append({"steps": steps, "mean": float(np.mean(returns)),
+                                  "returns": returns, "cut_branches": loop["cut_branches"]})  # fmt: skip
             if logger is not None:
-                logger.log_scalar("eval/return", curve[-1]["mean"], step=steps)
-            bar.set_postfix(eval=f"{curve[-1]['mean']:.1f}")
+                logger.log_scalar("eval/return", loop["curve"][-1]["mean"], step=steps)
+            bar.set_postfix(eval=f"{loop['curve'][-1]['mean']:.1f}")
+            due = True
+        due = due or bool(args.checkpoint_every and steps >= loop["next_checkpoint"])
+        if due and assembler.pending_steps == 0:
+            checkpoint()
+            due = False
     bar.close()
     collector.shutdown()
-    return {"seed": seed, "curve": curve, "ms_per_action": action_timer(actor, task)}
+    return {
+        "seed": seed,
+        "curve": loop["curve"],
+        "cut_branches": loop["cut_branches"],
+        "checkpoints": loop["checkpoints"],
+        "resumed_at": loop["resumed_at"],
+        "ms_per_action": action_timer(actor, task),
+    }
 
 
 def main(args: Args) -> dict:
@@ -266,4 +343,7 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(parse_args(Args, description=__doc__, presets=PRESETS))
+    try:
+        main(parse_args(Args, description=__doc__, presets=PRESETS))
+    except ResumeError as e:  # one line, nothing touched
+        raise SystemExit(f"error: {e}") from None

@@ -123,13 +123,23 @@ def test_a_planner_restored_mid_episode_acts_as_the_saved_one():
 # plan_with_value's smoke run, one seed, a checkpoint after every 20-step episode.
 PWV = ["examples/plan_with_value.py", "--preset", "quick", "--seeds", "0", "--threads", "1",
        "--checkpoint-every", "20"]  # fmt: skip
+# mbpo's smoke run (a TorchRL collector), one seed of three 200-step episodes, evaluated and
+# checkpointed at the end of each.
+MBPO = ["examples/mbpo.py", "--preset", "quick", "--seeds", "0", "--threads", "1",
+        "--logger", "", "--real-steps", "600", "--init-random-steps", "200",
+        "--eval-every", "200"]  # fmt: skip
+
+
+def _result(argv: list[str], out: Path) -> Path:
+    name = "results/seed0.json" if "plan_with_value" in argv[0] else "results.json"
+    return out / name
 
 
 def _run(argv: list[str], out: Path, kill_after: float | None = None) -> dict:
     """Run the example; with ``kill_after``, SIGKILL it that many seconds after its first
     checkpoint appears. Returns its exit code and the seconds from that checkpoint to the
     seed's result (or the kill)."""
-    first, result = out / "state" / "seed0" / "loop.pt", out / "results" / "seed0.json"
+    first, result = out / "state" / "seed0" / "loop.pt", _result(argv, out)
     env = os.environ | {"PYTHONUNBUFFERED": "1"}
     with open(out.with_suffix(".log"), "ab") as log:
         proc = subprocess.Popen(
@@ -156,8 +166,13 @@ def _run(argv: list[str], out: Path, kill_after: float | None = None) -> dict:
     return {"code": code, "after_first_checkpoint": None if t_first is None else end - t_first}
 
 
-def _curve(out: Path) -> list:
-    run = json.loads((out / "results" / "seed0.json").read_text())
+def _curve(argv: list[str], out: Path) -> tuple[dict, list]:
+    """The seed's run and its evaluation curve: the planner's and the actor's returns
+    (plan_with_value) or the actor's (mbpo) at every point."""
+    run = json.loads(_result(argv, out).read_text())
+    if "runs" in run:  # mbpo's results.json
+        run = run["runs"][0]
+        return run, [(p["steps"], p["returns"]) for p in run["curve"]]
     return run, [(p["steps"], p["planner"]["returns"], p["actor"]["returns"]) for p in run["curve"]]
 
 
@@ -165,20 +180,20 @@ def _kill_and_resume(tmp_path: Path, argv: list[str], fractions: list[float]) ->
     ref_out = tmp_path / "ref"
     ref = _run(argv, ref_out)
     assert ref["code"] == 0, ref_out.with_suffix(".log").read_text()[-3000:]
-    ref_run, ref_curve = _curve(ref_out)
+    ref_run, ref_curve = _curve(argv, ref_out)
     assert ref_run["resumed_at"] == [] and len(ref_curve) >= 2
     killed_at = []
     for i, fraction in enumerate(fractions):
         out = tmp_path / f"k{i}"
         r = _run(argv, out, kill_after=fraction * ref["after_first_checkpoint"])
         assert r["code"] == -signal.SIGKILL, f"ended before the kill: {r}"
-        assert not (out / "results" / "seed0.json").exists()
+        assert not _result(argv, out).exists()
         state = torch.load(out / "state" / "seed0" / "loop.pt", weights_only=True)  # whole
         killed_at.append(state["loop"]["steps"])
         assert not list((out / "state" / "seed0").glob(".*.tmp"))  # stray: the next save's
         r = _run(argv, out)  # the same command again
         assert r["code"] == 0, out.with_suffix(".log").read_text()[-3000:]
-        run, curve = _curve(out)
+        run, curve = _curve(argv, out)
         assert run["resumed_at"] == [killed_at[-1]], "it did not continue from the checkpoint"
         assert curve == ref_curve, f"killed at {killed_at[-1]} steps: the curves differ"
         assert run["cut_branches"] == ref_run["cut_branches"]
@@ -197,6 +212,19 @@ def test_a_killed_plan_with_value_seed_resumes_to_the_same_curve(tmp_path):
 def test_plan_with_value_killed_at_random_points_resumes_to_the_same_curve(tmp_path):
     fractions = np.random.default_rng(35).uniform(0.0, 0.8, size=5).tolist()
     _kill_and_resume(tmp_path, PWV, fractions)
+
+
+@linux_only
+def test_a_killed_mbpo_seed_resumes_to_the_same_curve(tmp_path):
+    fraction = float(np.random.default_rng(36).uniform(0.0, 0.6))
+    _kill_and_resume(tmp_path, MBPO, [fraction])
+
+
+@linux_only
+@pytest.mark.slow
+def test_mbpo_killed_at_random_points_resumes_to_the_same_curve(tmp_path):
+    fractions = np.random.default_rng(37).uniform(0.0, 0.8, size=4).tolist()
+    _kill_and_resume(tmp_path, MBPO, fractions)
 
 
 @linux_only
