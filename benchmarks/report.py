@@ -8,12 +8,16 @@ file. A JSON no renderer knows is shown as a key/value table under "Other result
 under ``benchmarks/results/`` is silently left out, and files there without a JSON behind them
 are listed as not reported.
 
-A section names the source files it measures. A JSON is marked stale when it records no code
-version, when its version is ``-dirty``, or when a later commit than the recorded one touched
-what the section measures (read-only ``git``; "unknown" without git).
+The pages are a pure function of the committed JSON: each figure shows the code version and,
+where its run recorded one, the command that produced it. Whether the working tree has moved
+on from a figure is a listing, not part of the pages: a record's ``provenance.measured`` names
+every project file its process imported with the file's hash, and ``--stale`` lists the
+records whose files differ now. A record without that entry is "provenance unknown"; for it
+the listing falls back on its section's hand-named files and ``git log`` where git is there.
 
     python benchmarks/report.py            # write the pages
     python benchmarks/report.py --check    # exit 1, naming the first page out of date
+    python benchmarks/report.py --stale    # the figures the working tree has outdated, and why
 
 No torch import: the check runs in a test in well under a second.
 """
@@ -23,6 +27,7 @@ from __future__ import annotations
 import argparse
 import ast
 import functools
+import hashlib
 import json
 import math
 import os
@@ -321,10 +326,52 @@ def machine_speed(data: Mapping[str, Any]) -> float | None:
 FRESHNESS = {True: "fresh", False: "**stale**", None: "**freshness unknown**"}
 
 
-def source_line(rel: str, data: Json, measures: tuple[str, ...]) -> str:
-    """One source JSON with its provenance and whether it is stale, and why."""
-    fresh, why = freshness(code_version(data), measures)
-    return f"- `{RESULTS}/{rel}` ({machine_line(data)}): {FRESHNESS[fresh]}: {why}."
+def recorded_command(data: Mapping[str, Any]) -> str | None:
+    prov = data.get("provenance")
+    return prov.get("command") if isinstance(prov, Mapping) else None
+
+
+def source_line(rel: str, data: Json) -> str:
+    """One source JSON with its provenance: code version, machine and recorded command."""
+    cmd = recorded_command(data)
+    made = f"recorded command: `{cmd}`" if cmd else "no recorded command"
+    return f"- `{RESULTS}/{rel}` ({machine_line(data)}): {made}."
+
+
+def file_hash(rel: str) -> str | None:
+    path = ROOT / rel
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16] if path.is_file() else None
+
+
+def staleness(data: Mapping[str, Any], measures: tuple[str, ...]) -> tuple[bool | None, str]:
+    """``(fresh, why)`` of one record against the working tree: by the hashes of the files it
+    measured where it recorded them, else (provenance unknown) by :func:`freshness`."""
+    prov = data.get("provenance") if isinstance(data.get("provenance"), Mapping) else {}
+    measured = prov.get("measured")
+    if not isinstance(measured, Mapping):
+        fresh, why = freshness(code_version(data), measures)
+        return fresh, f"provenance unknown (no measured files recorded); by git: {why}"
+    changed = sorted(rel for rel, h in measured.items() if file_hash(rel) != h)
+    if changed:
+        return False, f"changed since: {', '.join(f'`{c}`' for c in changed)}"
+    return True, f"all {len(measured)} files it measured are unchanged"
+
+
+def stale_lines() -> list[str]:
+    """``--stale``: every result JSON that the working tree has outdated (or cannot tell)."""
+    sections = {p: sec for sec in SECTIONS for p in sec.paths()}
+    lines = []
+    for rel in result_files():
+        try:
+            data = load(rel)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            lines.append(f"{RESULTS}/{rel}: not valid JSON")
+            continue
+        measures = sections[rel].measures if rel in sections else ()
+        fresh, why = staleness(data if isinstance(data, Mapping) else {}, measures)
+        if fresh is not True:
+            lines.append(f"{RESULTS}/{rel}: {FRESHNESS[fresh].strip('*')}: {why}")
+    return lines
 
 
 def section_lines(section: Section, page: Page) -> list[str]:
@@ -346,10 +393,9 @@ def section_lines(section: Section, page: Page) -> list[str]:
     if section.intro:
         lines += [section.intro, ""]
     if section.provenance:
-        lines += [f"Measures {', '.join(f'`{m}`' for m in section.measures)}.", ""]
         if section.stale:
             lines += [f"> **Stale**: {section.stale}.", ""]
-        lines += [source_line(p, data[p], section.measures) for p in paths] + [""]
+        lines += [source_line(p, data[p]) for p in paths] + [""]
     lines += [*broken, ""] if broken else []
     try:
         lines += section.render(data, page)
@@ -1760,7 +1806,7 @@ def other_lines(page: Page) -> list[str]:
         lines += ["## Other results", "",
                   "JSONs no renderer of this page knows, as key/value tables.", ""]  # fmt: skip
         # An unknown family may measure anything in the library.
-        lines += [source_line(rel, load(rel), ("tdm_mbrl/", *PLANNING)) for rel in rest]
+        lines += [source_line(rel, load(rel)) for rel in rest]
         lines += ["", *render_generic({rel: load(rel) for rel in rest}, page)]
     if broken:
         lines += ["## Not rendered", "", *broken, ""]
@@ -1769,7 +1815,12 @@ def other_lines(page: Page) -> list[str]:
 
 def unreported(linked: set[str]) -> list[str]:
     base = ROOT / RESULTS
-    files = sorted(p.relative_to(ROOT).as_posix() for p in base.rglob("*") if p.is_file())
+    # A run's resumable state (<out-dir>/state/, see tdm_mbrl.resume) is no result.
+    files = sorted(
+        p.relative_to(ROOT).as_posix()
+        for p in base.rglob("*")
+        if p.is_file() and "state" not in p.relative_to(base).parts
+    )
     return [f for f in files if not f.endswith(".json") and f not in linked]
 
 
@@ -1807,15 +1858,13 @@ def headline() -> list[str]:
     if not (ROOT / RESULTS / rel).exists():
         return ["_No result of the main job is recorded._"]
     d = load(rel)
-    fresh, why = freshness(code_version(d), SECTIONS[0].measures)
     lines = [
         f"`make run` on {d['env']}, {len(d['seeds'])} real episodes per controller from the "
         f"same seeded starts ({d['args']['seeds']}), closed-loop return (higher is better):",
         "",
         *main_job_table(d),
         *main_job_claims(d),
-        f"From `{RESULTS}/{rel}` ({machine_line(d)})"
-        + ("." if fresh else f": {FRESHNESS[fresh]}: {why}."),
+        f"From `{RESULTS}/{rel}` ({machine_line(d)}).",
         "Everything else, with the command behind each figure: [docs/results.md](docs/results.md).",
     ]
     return lines
@@ -1842,7 +1891,14 @@ def out_of_date(pages: Mapping[str, str], root: Path = ROOT) -> str | None:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="exit 1 if a page is out of date")
+    parser.add_argument(
+        "--stale", action="store_true", help="list the figures the working tree has outdated"
+    )
     args = parser.parse_args(argv)
+    if args.stale:
+        lines = stale_lines()
+        print("\n".join(lines) if lines else "every figure's measured files are unchanged")
+        return 0
     pages = render_pages()
     if args.check:
         stale = out_of_date(pages)

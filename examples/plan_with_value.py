@@ -68,7 +68,7 @@ from tdm_mbrl.envs.real import rollout
 from tdm_mbrl.envs.tasks import Task
 from tdm_mbrl.evaluate import mean_ci95
 from tdm_mbrl.plots import plot_learning_curve
-from tdm_mbrl.provenance import config_tree, provenance
+from tdm_mbrl.provenance import config_tree, measured_files, provenance
 from tdm_mbrl.resume import LoopCheckpoint, ResumeError
 from tdm_mbrl.seeds import parse_seeds, train_seed_start
 
@@ -354,7 +354,7 @@ def main(args: Args) -> dict:
             "train_reset_seeds": f"from {train_seed_start(s)} on",
             # The loop's own time over every process that ran it (cost_s), kills excluded.
             "wall_s": sum(run["cost_s"].values()),
-            "provenance": prov,
+            "provenance": prov | {"measured": measured_files()},  # what it imported, all
             "key": key,
         }
         write_json(path, run)

@@ -9,7 +9,7 @@ Example:
     >>> from tdm_mbrl.train import TrainConfig
     >>> p = provenance({"train": TrainConfig(steps=10)}, quick=True)
     >>> sorted(p)
-    ['code_version', 'config', 'device', 'machine', 'threads', 'torch']
+    ['code_version', 'command', 'config', 'device', 'machine', 'measured', 'threads', 'torch']
     >>> p["config"]["train"]["steps"], p["machine"]["matmul_size"]
     (10, 512)
 """
@@ -18,10 +18,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import platform
+import shlex
 import statistics
+import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -84,15 +88,65 @@ def config_tree(config: Any) -> Any:
     return json_safe(config) if isinstance(config, float) else config
 
 
+#: The project's root: the folder that holds ``tdm_mbrl/``, ``envs/``, ``examples/``...
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def command(argv: Sequence[str] | None = None) -> str:
+    """The command that started this process, as one pasteable line run from the project's
+    root: ``python examples/mbpo.py --env Hopper-v5`` for a script, ``python -m tdm_mbrl
+    train ...`` for the CLI.
+
+    Example:
+        >>> command([str(ROOT / "examples" / "mbpo.py"), "--env", "Hopper v5"])
+        "python examples/mbpo.py --env 'Hopper v5'"
+    """
+    argv = list(sys.argv if argv is None else argv)
+    script = Path(argv[0]).resolve() if argv and argv[0] else None
+    if script is not None and script.is_relative_to(ROOT):
+        rel = script.relative_to(ROOT).as_posix()
+        head = ["-m", "tdm_mbrl"] if rel == "tdm_mbrl/__main__.py" else [rel]
+    else:
+        head = argv[:1]
+    return shlex.join(["python", *head, *argv[1:]])
+
+
+def measured_files() -> dict[str, str]:
+    """The project's source files this process has imported (the script run included), each
+    with the SHA-256 of its contents (16 hex digits): what a result measured. A figure is
+    stale once one of them differs in the working tree (``benchmarks/report.py --stale``).
+
+    Example:
+        >>> files = measured_files()
+        >>> "tdm_mbrl/provenance.py" in files, len(files["tdm_mbrl/provenance.py"])
+        (True, 16)
+    """
+    out = {}
+    for module in list(sys.modules.values()):
+        path = getattr(module, "__file__", None)
+        if not path or not path.endswith(".py"):
+            continue
+        path = Path(path).resolve()
+        if not path.is_relative_to(ROOT) or ".venv" in path.parts or not path.is_file():
+            continue
+        rel = path.relative_to(ROOT).as_posix()
+        out[rel] = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    return dict(sorted(out.items()))
+
+
 def provenance(config: Any = None, device: str | torch.device = "cpu", quick: bool = False) -> dict:
     """The provenance entry of a result JSON: ``config`` (the full configuration tree),
-    ``code_version`` (``-dirty`` when the tree had uncommitted changes), ``torch``,
-    ``threads``, ``device`` and ``machine`` (:func:`machine_speed`)."""
+    ``code_version`` (``-dirty`` when the tree had uncommitted changes), the ``command`` that
+    ran (:func:`command`), ``torch``, ``threads``, ``device``, ``machine``
+    (:func:`machine_speed`) and ``measured`` (:func:`measured_files`: call it once the work
+    is done, or refresh that entry then, so that late imports count)."""
     return {
         "config": config_tree(config) if config is not None else None,
         "code_version": code_version(),
+        "command": command(),
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "device": str(device),
         "machine": machine_speed(quick),
+        "measured": measured_files(),
     }

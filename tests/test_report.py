@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -142,3 +145,56 @@ def test_check_runs_without_torch():
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+# What a source export (git archive, a release tarball) leaves out of a checkout.
+_NOT_EXPORTED = {".git", ".venv", "outputs", "data", ".pytest_cache", ".ruff_cache"}
+
+
+def _export(dest: Path) -> Path:
+    """A copy of the project without git history (and without local build outputs)."""
+
+    def ignore(folder: str, names: list[str]) -> set[str]:
+        top = Path(folder) == ROOT
+        return {n for n in names if (top and n in _NOT_EXPORTED) or n == "__pycache__"} | {
+            n for n in names if n.endswith(".pt")
+        }
+
+    shutil.copytree(ROOT, dest, ignore=ignore)
+    return dest
+
+
+def _report(cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "benchmarks/report.py", *args],
+        cwd=cwd, capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+
+
+def test_the_pages_check_without_git_history_and_after_an_unrelated_change(tmp_path):
+    copy = _export(tmp_path / "export")
+    assert not (copy / ".git").exists()
+    first = _report(copy, "--check")
+    assert first.returncode == 0, first.stdout + first.stderr
+    # A code change that touches no JSON and no page leaves the pages as they are.
+    model = copy / "tdm_mbrl" / "world_model.py"
+    model.write_text(model.read_text() + "# a comment\n")
+    again = _report(copy, "--check")
+    assert again.returncode == 0, again.stdout + again.stderr
+
+
+def test_stale_lists_the_records_whose_measured_files_changed(tmp_path):
+    copy = _export(tmp_path / "export")
+    digest = lambda rel: hashlib.sha256((copy / rel).read_bytes()).hexdigest()[:16]  # noqa: E731
+    measured = {rel: digest(rel) for rel in ("tdm_mbrl/world_model.py", "tdm_mbrl/train.py")}
+    record = copy / "benchmarks" / "results" / "probe" / "record.json"
+    record.parent.mkdir()
+    record.write_text(json.dumps({"provenance": {"code_version": "abc", "measured": measured}}))
+    listed = lambda: [  # noqa: E731
+        x for x in _report(copy, "--stale").stdout.splitlines() if "probe/record.json" in x
+    ]
+    assert listed() == []  # every file it measured is as it was
+    model = copy / "tdm_mbrl" / "world_model.py"
+    model.write_text(model.read_text() + "# a comment\n")
+    (line,) = listed()
+    assert "changed since: `tdm_mbrl/world_model.py`" in line and "train.py" not in line
