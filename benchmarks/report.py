@@ -992,6 +992,76 @@ def render_plan_with_value(rs: Mapping[str, Json], page: Page) -> list[str]:
     return lines
 
 
+def overlap(a: float, ha: float | None, b: float, hb: float | None) -> str:
+    """How two independent 95 % intervals lie, as the end of a sentence."""
+    if ha is None or hb is None:
+        return " (one of them is a single seed: no interval)."
+    if a - ha <= b + hb and b - hb <= a + ha:
+        return "; the two 95 % intervals overlap: not distinguishable at these seeds."
+    return "; the two 95 % intervals do not overlap."
+
+
+def render_plan_with_value_against_mbpo(rs: Mapping[str, Json], page: Page) -> list[str]:
+    """The value-guided planner's seeds beside the committed MBPO-style run on the same env and
+    the published anchors at the same real steps, with the comparisons worded from the data."""
+    runs = sorted(rs.values(), key=lambda r: r["seed"])
+    env, points = runs[0]["env"], min(len(r["curve"]) for r in runs)
+    steps = [runs[0]["curve"][i]["steps"] for i in range(points)]
+    per = {
+        name: [[r["curve"][i][name]["mean"] for r in runs] for i in range(points)]
+        for name in ("planner", "actor")
+    }
+    mbpo_rel = "mbpo/half_cheetah.json"
+    mbpo = load(mbpo_rel) if (ROOT / RESULTS / mbpo_rel).exists() else None
+    mbpo_at = {e["steps"]: e for e in mbpo["eval_returns"]} if mbpo and mbpo["env"] == env else {}
+    anchors = source_constants("controllers/mbpo.py").get("ANCHORS", {}).get(env, [])
+    seeds = " / ".join(str(r["seed"]) for r in runs)
+    rows = [
+        ["MPPI + value + prior", *(pm(*ci95(v), f1) for v in per["planner"])],
+        [f"  seeds {seeds}", *(" / ".join(f"{x:.0f}" for x in v) for v in per["planner"])],
+        ["SAC actor alone", *(pm(*ci95(v), f1) for v in per["actor"])],
+        [f"MBPO-style SAC (`{mbpo_rel}`)",
+         *(pm(mbpo_at[s]["mean"], mbpo_at[s]["ci95"], f1) if s in mbpo_at else "" for s in steps)],
+    ]  # fmt: skip
+    for label in sorted({a["label"] for a in anchors if a["steps"] in steps}):
+        at = {a["steps"]: a["return"] for a in anchors if a["label"] == label}
+        rows.append([f"{label} (published)", *(g(at[s], 4) if s in at else "" for s in steps)])
+    st = runs[0]["planner_settings"]
+    lines = [
+        f"Mean return over eval seeds {runs[0]['eval_seeds']} (never used in training), mean ± "
+        f"95 % CI over training seeds {seed_ranges([r['seed'] for r in runs])}, each "
+        f"{len(runs[0]['curve'][0]['planner']['returns'])} episodes; the planner: MPPI, "
+        f"H={st['horizon']}, N={st['num_samples']}, gamma {st.get('gamma', 1.0)}, "
+        f"{st.get('prior_samples', 0)} prior candidates:",
+        "",
+        *table(["real env steps", *(str(x) for x in steps)], rows),
+    ]
+    ahead = [
+        s for s, p, a in zip(steps, per["planner"], per["actor"], strict=True)
+        if ci95(p)[0] > ci95(a)[0]
+    ]  # fmt: skip
+    lines.append(
+        f"- The planner's mean is above its own actor's at {len(ahead)} of {len(steps)} points"
+        + (f" ({', '.join(map(str, ahead))})." if ahead else ".")
+    )
+    last = steps[-1]
+    if last in mbpo_at:
+        mean, half = ci95(per["planner"][-1])
+        ref = mbpo_at[last]
+        lines.append(
+            f"- At {last} real steps: planner {pm(mean, half, f1)}, MBPO-style "
+            f"{pm(ref['mean'], ref['ci95'], f1)}: the planner's mean is "
+            f"{'at or above' if mean >= ref['mean'] else 'below'} MBPO's"
+            + (overlap(mean, half, ref["mean"], ref.get("ci95")))
+        )
+    walls = [r["wall_s"] for r in runs]
+    lines += [f"- One training seed's loop took {min(walls):.0f}–{max(walls):.0f} s.", ""]
+    curve = f"{RESULTS}/{Path(next(iter(rs))).parent.parent}/learning_curve.png"
+    if (ROOT / curve).exists():
+        lines += [page.figure(curve, "planner and actor learning curves", True), ""]
+    return lines
+
+
 def render_value_ablation(rs: Mapping[str, Json], page: Page) -> list[str]:
     lines: list[str] = []
     for rel, d in rs.items():
@@ -1641,6 +1711,16 @@ SECTIONS: tuple[Section, ...] = (
         "MPPI acting through the transformer with SAC's critics as the terminal value and the "
         "actor's sequences among its candidates, while the SAC agent learns from its episodes "
         "and imagined branches; both are evaluated from held-out reset seeds. Untuned defaults.",
+    ),
+    Section(
+        "results", "Planning with a learned value: HalfCheetah",
+        ("plan_with_value_halfcheetah/results/seed*.json",),
+        ("examples/plan_with_value.py", "controllers/", *MODEL, "envs/model_based.py"),
+        render_plan_with_value_against_mbpo,
+        intro="The value-guided planner on HalfCheetah-v4, like for like with the MBPO-style "
+        "run: 5000 random steps first, its agent's settings, 1000-step episodes, an "
+        "evaluation every 5000 real steps from held-out reset seeds. The planner is not tuned "
+        "(the Pendulum defaults). The command each seed ran is under its JSON.",
     ),
     Section(
         "results", "What the value buys: Pendulum", ("value_ablation/*.json",),

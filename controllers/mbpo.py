@@ -77,9 +77,21 @@ TRANSITION_KEYS = (
 #: Published returns to read a learning curve against, per env: each with the env version it
 #: was measured on, the real env steps it took, and the source.
 _HALF_CHEETAH = [
+    {"label": "MBPO (DHMBPO re-run)", "return": 5042.0, "steps": 25_000, "env": "HalfCheetah-v4"},
     {"label": "MBPO (DHMBPO re-run)", "return": 7948.0, "steps": 50_000, "env": "HalfCheetah-v4"},
+    {
+        "label": "TD-MPC2 (DHMBPO re-run)",
+        "return": 2512.0,
+        "steps": 25_000,
+        "env": "HalfCheetah-v4",
+    },
     {"label": "MBPO (DHMBPO re-run)", "return": 9563.0, "steps": 100_000, "env": "HalfCheetah-v4"},
-    {"label": "TD-MPC2", "return": 5139.0, "steps": 50_000, "env": "HalfCheetah-v4"},
+    {
+        "label": "TD-MPC2 (DHMBPO re-run)",
+        "return": 5139.0,
+        "steps": 50_000,
+        "env": "HalfCheetah-v4",
+    },
     {"label": "SAC", "return": 7000.0, "steps": 100_000, "env": "HalfCheetah-v4"},
     {"label": "PETS-CEM (mbbl)", "return": 2795.0, "steps": 200_000, "env": "mbbl HalfCheetah"},
 ]
