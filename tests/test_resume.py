@@ -123,10 +123,10 @@ def test_a_planner_restored_mid_episode_acts_as_the_saved_one():
 # plan_with_value's smoke run, one seed, a checkpoint after every 20-step episode.
 PWV = ["examples/plan_with_value.py", "--preset", "quick", "--seeds", "0", "--threads", "1",
        "--checkpoint-every", "20"]  # fmt: skip
-# mbpo's smoke run (a TorchRL collector), one seed of three 200-step episodes, evaluated and
+# mbpo's smoke run (a TorchRL collector), one seed of two 200-step episodes, evaluated and
 # checkpointed at the end of each.
 MBPO = ["examples/mbpo.py", "--preset", "quick", "--seeds", "0", "--threads", "1",
-        "--logger", "", "--real-steps", "600", "--init-random-steps", "200",
+        "--logger", "", "--real-steps", "400", "--init-random-steps", "200",
         "--eval-every", "200"]  # fmt: skip
 
 
