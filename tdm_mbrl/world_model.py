@@ -607,10 +607,10 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         """KV-cached rollout of ``N`` candidate sequences from each of ``B`` real histories.
 
         Each history is encoded once; each imagined step then costs one (or, interleaved, two)
-        token decodes of all ``B * N`` candidates against the cache. By default
-        (:attr:`shared_history`) the history's keys and values stay once per env, attended
-        by its N candidates as one matmul, and a candidate's cache holds only its imagined
-        tokens; the two segments' logits share one softmax, so this is attention over their
+        token decodes of all ``B * N`` candidates against the cache. By default each
+        candidate's cache holds its copy of the history. With :attr:`shared_history` the
+        history's keys and values stay once per env, attended by its N candidates as one
+        matmul, and a candidate's cache holds only its imagined tokens; the two segments' logits share one softmax, so this is attention over their
         concatenation. A history with no token before the imagined ones (``"step"``, T = 1)
         has nothing to share and uses the per-candidate cache.
         While history plus imagined steps fit in ``context_length`` this is exact. Beyond
