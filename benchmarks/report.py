@@ -189,23 +189,35 @@ def verdict(low: float, high: float) -> str:
 
 
 def ratio_claim(ratio: float, paired: Mapping[str, float] | None = None) -> str:
-    """The exact ÷ learned rule (returns are negative): >= 0.98 is within 2 % of exact."""
+    """The exact ÷ learned rule (returns are negative): >= 0.98 is within 2 % of exact; the
+    paired interval of learned − exact, where given, says on which side the difference is."""
+    unclear = paired is not None and paired["low"] <= 0.0 <= paired["high"]
     if ratio < 0.98:
-        return "below 0.98: learned more than 2 % worse than exact"
+        text = "below 0.98: learned more than 2 % worse than exact"
+        return text + (" by the means; the paired interval includes 0" if unclear else "")
+    if paired is not None and paired["low"] > 0.0:
+        return "≥ 0.98, and the paired interval excludes 0: learned above exact"
     text = "≥ 0.98: learned within 2 % of exact"
-    if ratio > 1.0 and paired is not None and paired["low"] <= 0.0 <= paired["high"]:
+    if ratio > 1.0 and unclear:
         text += " (a ratio above 1 is not evidence that learned is better: see the interval)"
     return text
 
 
-def in_interval(value: float, mean: float, ci: float | None, whose: str = "the") -> str:
+def in_interval(
+    value: float, mean: float, ci: float | None, whose: str = "the", seeds: int | None = None
+) -> str:
     """Where a single value lies against an interval (one that holds it is not
-    distinguishable from it, neither above nor below)."""
+    distinguishable from it, neither above nor below). With ``seeds`` (the runs behind
+    ``ci``, a 95 % interval of their mean) the value is one more run's: it is compared with
+    the 95 % prediction interval of one run, ``ci * sqrt(seeds + 1)`` wide on each side."""
     if ci is None:
         return "no interval (one seed)"
+    kind = "interval"
+    if seeds is not None and seeds > 1:
+        ci, kind = ci * math.sqrt(seeds + 1), "prediction interval for one seed"
     if mean - ci <= value <= mean + ci:
-        return f"inside {whose} interval: not distinguishable"
-    return f"{'above' if value > mean + ci else 'below'} {whose} interval"
+        return f"inside {whose} {kind}: not distinguishable"
+    return f"{'above' if value > mean + ci else 'below'} {whose} {kind}"
 
 
 def seed_ranges(seeds: Iterable[int]) -> str:
@@ -1235,8 +1247,8 @@ def against(d: Json, reference: str, names: Sequence[str] | None = None) -> list
                     apart = m[k] + mine < ref[k] - ci or m[k] - mine > ref[k] + ci
                     side = "below" if m[k] < ref[k] else "above"
                     where = f"{side}, intervals apart" if apart else "intervals overlap"
-                else:
-                    where = in_interval(m[k], ref[k], ci)
+                else:  # one seed against the reference's runs
+                    where = in_interval(m[k], ref[k], ci, seeds=ref.get("seeds"))
                 rows.append([env, name, label, pm(ref[k], ci), pm(m[k], mine),
                              f"{m[k] / ref[k]:.3g}" if ref[k] else "–", where])  # fmt: skip
     return rows

@@ -198,3 +198,20 @@ def test_stale_lists_the_records_whose_measured_files_changed(tmp_path):
     model.write_text(model.read_text() + "# a comment\n")
     (line,) = listed()
     assert "changed since: `tdm_mbrl/world_model.py`" in line and "train.py" not in line
+
+
+def test_ratio_claim_is_two_sided(report):
+    assert "learned above exact" in report.ratio_claim(1.5, {"low": 5.0, "high": 9.0})
+    assert "within 2 %" in report.ratio_claim(1.01, {"low": -1.0, "high": 2.0})
+    assert "not evidence" in report.ratio_claim(1.01, {"low": -1.0, "high": 2.0})
+    worse = report.ratio_claim(0.9, {"low": -3.0, "high": 1.0})
+    assert "more than 2 % worse" in worse and "includes 0" in worse
+
+
+def test_one_seed_is_judged_by_the_prediction_interval_of_one_seed(report):
+    # A 3-seed mean 0.00412 ± 0.00377: one more seed at 0.00827 lies outside the interval of
+    # the mean but inside the prediction interval for one seed (± 0.00377 * 2).
+    assert report.in_interval(0.00827, 0.00412, 0.00377).startswith("above the interval")
+    got = report.in_interval(0.00827, 0.00412, 0.00377, seeds=3)
+    assert got == "inside the prediction interval for one seed: not distinguishable"
+    assert report.in_interval(0.02, 0.00412, 0.00377, seeds=3).startswith("above")
