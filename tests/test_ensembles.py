@@ -192,12 +192,21 @@ def test_each_member_is_clipped_on_its_own():
     for e, m in enumerate(members):
         for name, p in m.named_parameters():
             p.grad = member_grads(ens, e)[name].clone()
-    ens.clip_grad_norm_(0.05)
+    norms = [torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in m.parameters()]))
+             for m in members]  # fmt: skip
+    limit = float(min(norms) + max(norms)) / 2  # clips the largest member, not the smallest
+    assert float(min(norms)) < limit < float(max(norms))
+    ens.clip_grad_norm_(limit)
     for e, m in enumerate(members):
-        torch.nn.utils.clip_grad_norm_(m.parameters(), 0.05)
+        torch.nn.utils.clip_grad_norm_(m.parameters(), limit)
         got = member_grads(ens, e)
         for name, p in m.named_parameters():
             torch.testing.assert_close(got[name], p.grad)
+        after = torch.linalg.vector_norm(torch.stack([g.norm() for g in got.values()]))
+        if norms[e] > limit:  # clipping engaged: the member's norm is now the limit
+            torch.testing.assert_close(after, torch.tensor(limit), rtol=1e-4, atol=0)
+        else:  # untouched: a member is clipped by its own norm, not the ensemble's
+            torch.testing.assert_close(after, norms[e])
 
 
 @pytest.fixture

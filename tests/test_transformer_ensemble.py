@@ -101,8 +101,12 @@ def test_each_member_trains_on_its_own_bootstrap_resample_with_its_own_seed(monk
     train, val = runs[0][1], runs[0][3]
     assert all(r[1] is train and r[3] is val for r in runs)  # one split for every member
     # The MLP ensembles' draw: member i's counts from the generator seeded 1 * 3 + i.
-    counts = MLPEnsemble.bootstrap_counts(ens, train.num_episodes, 1)
-    torch.testing.assert_close(ens.bootstrap_counts(train.num_episodes, 1), counts)
+    n = train.num_episodes
+    draws = [torch.randint(n, (n,), generator=torch.Generator().manual_seed(1 * 3 + i))
+             for i in range(3)]  # fmt: skip
+    counts = torch.stack([torch.bincount(d, minlength=n) for d in draws]).float()
+    torch.testing.assert_close(ens.bootstrap_counts(n, 1), counts)
+    torch.testing.assert_close(MLPEnsemble.bootstrap_counts(ens, n, 1), counts)
     windows = train.sample_windows(6, 4, torch.Generator().manual_seed(0), keys=("episode",))
     ids = train._steps(train.starts, ("episode",)).get("episode").reshape(-1).long()
     position = {int(k): j for j, k in enumerate(ids)}

@@ -414,8 +414,14 @@ def test_sac_value_and_prior_plan_on_the_pendulum():
 
     actor, _, loss = make_sac("Pendulum-v1", hidden=16)
     obs = torch.randn(5, 3, generator=torch.Generator().manual_seed(0))
-    # The value is the critics' minimum at the actor's deterministic action.
-    td = TensorDict({"observation": obs, "action": ActorPrior(actor)(obs)}, [5])
+    # The value is the critics' minimum at the actor's deterministic action: what TorchRL's
+    # actor itself returns under ExplorationType.DETERMINISTIC (not ActorPrior's own).
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        mode = actor(TensorDict({"observation": obs}, [5]))["action"]
+    torch.testing.assert_close(ActorPrior(actor)(obs), mode)
+    td = TensorDict({"observation": obs, "action": mode}, [5])
     qs = []
     for i in range(2):
         with loss.qvalue_network_params[i].to_module(loss.qvalue_network):
