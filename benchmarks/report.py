@@ -1074,6 +1074,51 @@ def render_plan_with_value_against_mbpo(rs: Mapping[str, Json], page: Page) -> l
     return lines
 
 
+def render_loop_cost(rs: Mapping[str, Json], page: Page) -> list[str]:
+    """An agent loop's time by part (``cost_s`` of examples/plan_with_value.py), per 1000 real
+    steps of the phase each part belongs to, and per evaluation."""
+    lines: list[str] = []
+    for d in rs.values():
+        cost, steps = d["cost_s"], d["real_steps"]
+        config = d["provenance"]["config"]
+        random_steps = config["init_random_steps"]
+        acting = steps - random_steps  # the planner's training steps
+        # The agent learns after every episode from the one that ends the random phase on.
+        learning = acting + config["episode_steps"]
+        evals = len(d["curve"])
+        per = {
+            "random": ("random-action steps", random_steps),
+            "planner": ("planner steps (training episodes)", acting),
+            "refit": ("world-model fits (the first fit and the refits)", learning),
+            "branches": ("imagined branches", learning),
+            "sac": ("SAC updates", learning),
+            "checkpoint": ("checkpoints", learning),
+        }
+        rows = [[what, f1(cost[k]), f1(1000 * cost[k] / n) if n else "–"]
+                for k, (what, n) in per.items() if k in cost]  # fmt: skip
+        for k, what in (
+            ("eval_planner", "evaluation: planner"),
+            ("eval_actor", "evaluation: actor"),
+        ):
+            rows.append([what, f1(cost[k]), f"{f1(cost[k] / evals)} per evaluation"])
+        lines += [
+            f"{d['env']}, training seed {d['seed']} (a tuning seed), {steps} real steps of which "
+            f"{random_steps} random, {evals} evaluations of "
+            f"{len(d['curve'][0]['planner']['returns'])} episodes each:",
+            "",
+            *table(["part", "seconds", "seconds per 1000 of its steps"], rows),
+            "",
+        ]
+        sizes = d.get("checkpoints") or []
+        if sizes:
+            lines += [
+                f"- A checkpoint of the whole loop at {sizes[-1]['steps']} real steps: "
+                f"{sizes[-1]['bytes'] / 2**20:.1f} MiB, written in {sizes[-1]['seconds']:.2f} s.",
+                "",
+            ]
+    return lines
+
+
 def render_value_ablation(rs: Mapping[str, Json], page: Page) -> list[str]:
     lines: list[str] = []
     for rel, d in rs.items():
@@ -1733,6 +1778,13 @@ SECTIONS: tuple[Section, ...] = (
         "run: 5000 random steps first, its agent's settings, 1000-step episodes, an "
         "evaluation every 5000 real steps from held-out reset seeds. The planner is not tuned "
         "(the Pendulum defaults). The command each seed ran is under its JSON.",
+    ),
+    Section(
+        "results", "The agent loop's cost by part: HalfCheetah", ("loop_cost/*.json",),
+        ("examples/plan_with_value.py", "controllers/", *MODEL, "envs/model_based.py"),
+        render_loop_cost,
+        intro="The value-guided loop's time split by what it spends it on, from a short run "
+        "with the HalfCheetah settings on a tuning seed, timed alone on one thread.",
     ),
     Section(
         "results", "What the value buys: Pendulum", ("value_ablation/*.json",),
