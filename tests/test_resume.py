@@ -190,9 +190,10 @@ def _kill_and_resume(tmp_path: Path, argv: list[str], fractions: list[float]) ->
         assert not _result(argv, out).exists()
         state = torch.load(out / "state" / "seed0" / "loop.pt", weights_only=True)  # whole
         killed_at.append(state["loop"]["steps"])
-        assert not list((out / "state" / "seed0").glob(".*.tmp"))  # stray: the next save's
         r = _run(argv, out)  # the same command again
         assert r["code"] == 0, out.with_suffix(".log").read_text()[-3000:]
+        # A save the kill interrupted left a temporary file; the next save removed it.
+        assert not list((out / "state" / "seed0").glob(".*.tmp"))
         run, curve = _curve(argv, out)
         assert run["resumed_at"] == [killed_at[-1]], "it did not continue from the checkpoint"
         assert curve == ref_curve, f"killed at {killed_at[-1]} steps: the curves differ"
