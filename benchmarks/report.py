@@ -96,6 +96,12 @@ def source_constants(path: str) -> dict[str, Any]:
     return names
 
 
+def published_anchors(env_id: str) -> list[dict[str, Any]]:
+    """The published returns on ``env_id`` (``controllers/anchors.json``, read as data)."""
+    data = json.loads((ROOT / "controllers" / "anchors.json").read_text())
+    return data["anchors"].get(data["same_as"].get(env_id, env_id), [])
+
+
 def known_env_ids() -> list[str]:
     """The envs with a built-in task (exact reward), from ``envs/tasks.py``."""
     return list(source_constants("envs/tasks.py").get("_TASKS.keys", []))
@@ -927,8 +933,8 @@ def render_mbpo(rs: Mapping[str, Json], page: Page) -> list[str]:
     last = d["eval_returns"][-1]
     anchors, where = d.get("anchors") or [], "the run's JSON"
     if not anchors:
-        anchors = source_constants("controllers/mbpo.py").get("ANCHORS", {}).get(d["env"], [])
-        where = "`tdm_mbrl.controllers.mbpo.ANCHORS`; the JSON records none"
+        anchors = published_anchors(d["env"])
+        where = "`controllers/anchors.json`; the JSON records none"
     if anchors:
         lines.append(
             f"- Published returns ({where}) against the agent's {pm(last['mean'], last['ci95'], f1)}"
@@ -1026,7 +1032,7 @@ def render_plan_with_value_against_mbpo(rs: Mapping[str, Json], page: Page) -> l
     mbpo_rel = "mbpo/half_cheetah.json"
     mbpo = load(mbpo_rel) if (ROOT / RESULTS / mbpo_rel).exists() else None
     mbpo_at = {e["steps"]: e for e in mbpo["eval_returns"]} if mbpo and mbpo["env"] == env else {}
-    anchors = source_constants("controllers/mbpo.py").get("ANCHORS", {}).get(env, [])
+    anchors = published_anchors(env)
     seeds = " / ".join(str(r["seed"]) for r in runs)
     rows = [
         ["MPPI + value + prior", *(pm(*ci95(v), f1) for v in per["planner"])],

@@ -17,6 +17,7 @@ agent's critics as terminal value and its actor as policy prior). ``examples/mbp
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -48,7 +49,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "AGENT_FORMAT",
-    "ANCHORS",
+    "ANCHORS_FILE",
     "Branches",
     "TRANSITION_KEYS",
     "EpisodeAssembler",
@@ -59,6 +60,7 @@ __all__ = [
     "branch_rollouts",
     "evaluate_returns",
     "make_sac",
+    "published_anchors",
 ]
 
 #: The format tag of :meth:`SACAgent.save`'s file.
@@ -74,37 +76,30 @@ TRANSITION_KEYS = (
     ("next", "done"),
 )
 
-#: Published returns to read a learning curve against, per env: each with the env version it
-#: was measured on, the real env steps it took, and the source.
-_HALF_CHEETAH = [
-    {"label": "MBPO (DHMBPO re-run)", "return": 5042.0, "steps": 25_000, "env": "HalfCheetah-v4"},
-    {"label": "MBPO (DHMBPO re-run)", "return": 7948.0, "steps": 50_000, "env": "HalfCheetah-v4"},
-    {
-        "label": "TD-MPC2 (DHMBPO re-run)",
-        "return": 2512.0,
-        "steps": 25_000,
-        "env": "HalfCheetah-v4",
-    },
-    {"label": "MBPO (DHMBPO re-run)", "return": 9563.0, "steps": 100_000, "env": "HalfCheetah-v4"},
-    {
-        "label": "TD-MPC2 (DHMBPO re-run)",
-        "return": 5139.0,
-        "steps": 50_000,
-        "env": "HalfCheetah-v4",
-    },
-    {"label": "SAC", "return": 7000.0, "steps": 100_000, "env": "HalfCheetah-v4"},
-    {"label": "PETS-CEM (mbbl)", "return": 2795.0, "steps": 200_000, "env": "mbbl HalfCheetah"},
-]
-ANCHORS: dict[str, list[dict[str, Any]]] = {
-    "Pendulum-v1": [
-        {"label": "SB3 zoo TQC", "return": -151.0, "steps": 20_000, "env": "Pendulum-v1"},
-        {"label": "SB3 zoo SAC/TD3", "return": -157.0, "steps": 20_000, "env": "Pendulum-v1"},
-    ],
-    # v4 and v5 step identically (same observations and rewards from the same seed and
-    # actions); v5's built-in task keeps the x position in the observation.
-    "HalfCheetah-v4": _HALF_CHEETAH,
-    "HalfCheetah-v5": _HALF_CHEETAH,
-}
+#: Published returns to read learning curves against (see :func:`published_anchors`).
+ANCHORS_FILE = Path(__file__).with_name("anchors.json")
+
+
+def published_anchors(env_id: str, episode_steps: int | None = None) -> list[dict[str, Any]]:
+    """The published returns on ``env_id`` (:data:`ANCHORS_FILE`): each with its ``label``,
+    ``return``, the real env ``steps`` it took, the ``episode_steps`` of the episodes it is
+    the return of and the ``env`` version it was measured on. With ``episode_steps``, only
+    the anchors of episodes that long: a return over 20-step episodes is not comparable with
+    one over 200-step episodes.
+
+    Example:
+        >>> [a["return"] for a in published_anchors("Pendulum-v1", episode_steps=200)]
+        [-151.0, -157.0]
+        >>> published_anchors("Pendulum-v1", episode_steps=20), published_anchors("Hopper-v5")
+        ([], [])
+    """
+    data = json.loads(ANCHORS_FILE.read_text())
+    env_id = data["same_as"].get(env_id, env_id)
+    return [
+        a
+        for a in data["anchors"].get(env_id, [])
+        if episode_steps is None or a["episode_steps"] == episode_steps
+    ]
 
 
 def _check_continuous(task: Task) -> None:

@@ -47,7 +47,6 @@ from tqdm.auto import tqdm
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers.mbpo import (
-    ANCHORS,
     EpisodeAssembler,
     SACAgent,
     SACSettings,
@@ -56,6 +55,7 @@ from tdm_mbrl.controllers.mbpo import (
     agent_model_config,
     branch_rollouts,
     evaluate_returns,
+    published_anchors,
     transitions,
 )
 from tdm_mbrl.data import EpisodeStore, json_safe, write_json
@@ -306,7 +306,8 @@ def main(args: Args) -> dict:
         per_seed = [r["curve"][i]["mean"] for r in runs]
         mean, half = mean_ci95(per_seed)
         eval_returns.append({"steps": at, "mean": mean, "ci95": half, "per_seed": per_seed})
-    anchors = ANCHORS.get(task.env_id, [])
+    # Evaluation episodes run to the env's time limit.
+    anchors = published_anchors(task.env_id, episode_steps=task.max_episode_steps)
     plot_learning_curve(
         {
             "MBPO-style SAC in the transformer world model": {

@@ -51,13 +51,13 @@ from tqdm.auto import tqdm
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers.mbpo import (
-    ANCHORS,
     SACAgent,
     SACSettings,
     agent_env,
     agent_model_config,
     branch_rollouts,
     evaluate_returns,
+    published_anchors,
     transitions,
 )
 from tdm_mbrl.controllers.optim import MPPISettings
@@ -376,7 +376,7 @@ def main(args: Args) -> dict:
         summary_curves[name] = [
             {"steps": at, "mean": m, "ci95": h} for at, (m, h) in zip(points, stats, strict=True)
         ]
-    anchors = ANCHORS.get(task.env_id, [])
+    anchors = published_anchors(task.env_id, episode_steps=args.episode_steps)
     plot_learning_curve(curves, out / "learning_curve.png", anchors=anchors, env_id=task.env_id)
     summary = {
         "env": task.env_id,

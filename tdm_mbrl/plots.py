@@ -325,9 +325,9 @@ def plot_learning_curve(
 
     ``curves`` maps a label to ``{"steps": (P,), "mean": (P,), "ci95": (P,)}`` (half-widths;
     NaN draws no band) and optionally ``"per_seed": (P, S)``, drawn as thin lines. Each
-    anchor (``{"label", "return", "steps", "env"}``, e.g.
-    :data:`tdm_mbrl.controllers.mbpo.ANCHORS`) is a dashed reference line, labelled with the
-    steps it took and the env version it was measured on. The axis spans the seeds' returns
+    anchor (``{"label", "return", "steps", "env"}``, e.g. from
+    :func:`tdm_mbrl.controllers.mbpo.published_anchors`) is a dashed reference line, labelled
+    with the steps it took and the env version it was measured on. The axis spans the seeds' returns
     and the anchors, so a wide interval over few seeds does not flatten the curves.
     """
     fig, ax = plt.subplots(figsize=(7, 4.2))
