@@ -3,9 +3,35 @@
 from __future__ import annotations
 
 import importlib
+import logging
+import os
+import sys
 from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
+
+
+def _torchrl_logs_to_stderr() -> None:
+    """Send TorchRL's log lines ("Initialized LazyTensorStorage ...") to stderr, not stdout.
+
+    stdout carries only results here (the CLI's and the scripts' one JSON line). TorchRL's
+    handler writes to the stream that ``TORCHRL_CONSOLE_STREAM`` names when torchrl is
+    imported, stdout by default: the variable covers an import still to come (in child
+    processes too), and the handler itself one that already happened. A stream the user chose
+    with the variable is kept.
+    """
+    if "TORCHRL_CONSOLE_STREAM" in os.environ:
+        return
+    os.environ["TORCHRL_CONSOLE_STREAM"] = "stderr"
+    for handler in logging.getLogger("torchrl").handlers:  # none before torchrl is imported
+        if isinstance(handler, logging.StreamHandler) and handler.stream in (
+            sys.stdout,
+            sys.__stdout__,
+        ):
+            handler.setStream(sys.stderr)
+
+
+_torchrl_logs_to_stderr()
 
 if TYPE_CHECKING:  # so IDEs and type checkers see the lazy exports
     from tdm_mbrl.cache import train_or_load

@@ -1,11 +1,15 @@
 """What a new user met (the project's issue), for the points whose home is no other test file:
-the one mask key, and the evaluation's honesty on small data."""
+the one mask key, the evaluation's honesty on small data, stdout kept for results."""
 
 from __future__ import annotations
 
 import ast
+import os
+import subprocess
+import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from tdm_mbrl.data import MASK_KEY
@@ -49,3 +53,38 @@ def test_the_table_counts_the_test_episodes_and_warns_when_they_are_few():
     assert few.startswith("1 test episode\nwarning: only 1 test episode")
     assert enough.splitlines()[0] == "40 test episodes" and "warning" not in enough
     assert enough.splitlines()[1].split() == ["model", "paper", "median", "paper", "p90", "mse_1"]
+
+
+# A LazyTensorStorage's first write logs "Initialized LazyTensorStorage ..." at INFO.
+_STORAGE = """
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage
+LazyTensorStorage(4).set(0, TensorDict({"x": torch.zeros(2)}, []))
+print('{"result": 1}')
+"""
+
+
+@pytest.mark.parametrize(
+    "imports",
+    ["import tdm_mbrl", "import torchrl\nimport tdm_mbrl"],
+    ids=["tdm_mbrl first", "torchrl first"],
+)
+def test_torchrl_logs_go_to_stderr_and_stdout_keeps_the_result(imports):
+    """TorchRL's INFO lines went to stdout, before a script's JSON line."""
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("TORCHRL_CONSOLE_STREAM", "RL_LOGGING_LEVEL")
+    }
+    proc = subprocess.run(
+        [sys.executable, "-c", imports + _STORAGE],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout == '{"result": 1}\n'
+    assert "Initialized LazyTensorStorage" in proc.stderr  # the log is still there, on stderr
