@@ -35,14 +35,17 @@ def test_quick_start_runs_and_reruns_from_the_cache(tmp_path, monkeypatch):
     try:
         outputs = []
         for _ in range(2):
-            out = io.StringIO()
+            out, names = io.StringIO(), {"__name__": "__main__"}
             with contextlib.redirect_stdout(out):
-                exec(compile(quick_start(), "README.md", "exec"), {"__name__": "__main__"})
+                exec(compile(quick_start(), "README.md", "exec"), names)
             outputs.append(out.getvalue())
     finally:
         torch.set_num_threads(threads)
     assert outputs[0].startswith("trained") and outputs[1].startswith("loaded"), outputs
     assert outputs[0].splitlines()[-1] == outputs[1].splitlines()[-1]  # the same returns
+    # Its plans stay on the KV cache: the real history and the plan fit in the model's context.
+    env, mppi, model = names["env"], names["mppi"], names["model"]
+    assert env.real_context + mppi.horizon - 1 <= model.context_length
 
 
 def test_api_block_imports():
