@@ -201,6 +201,28 @@ KEYED_ONLY_WHEN_USED: dict[str, Callable[[TrainConfig], bool]] = {
 }
 
 
+#: Terminal steps below which a termination head's training data is too thin to learn from
+#: (:func:`train_world_model` warns): a head that saw one terminal step in 49,746 learns
+#: "never", and plans through it as if episodes never ended.
+MIN_TERMINAL_STEPS = 50
+
+
+def _warn_if_few_terminals(data: EpisodeStore) -> None:
+    """Warn where a termination head's training steps hold fewer than
+    :data:`MIN_TERMINAL_STEPS` terminal ones."""
+    terminated = data._steps(data._rows(), (TERMINATED_KEY,)).get(TERMINATED_KEY)
+    count = int(terminated.sum())
+    if count >= MIN_TERMINAL_STEPS:
+        return
+    warnings.warn(
+        f"train_world_model: the termination head sees only {count} terminal steps in the "
+        f"{data.num_steps} training steps (fewer than {MIN_TERMINAL_STEPS}), too few to learn "
+        "when an episode ends; collect more trajectories, or use another collection policy "
+        "that reaches the terminal states more often",
+        stacklevel=3,
+    )
+
+
 def lr_at(step: int, cfg: TrainConfig) -> float:
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
@@ -490,6 +512,10 @@ def train_world_model(
     (``context_length == 1``) may take longer windows: it predicts each step on its own.
     The loss is :class:`~tdm_mbrl.loss.WorldModelLoss` (the sum of its ``loss_*`` entries).
 
+    A termination head trained on a store with fewer than :data:`MIN_TERMINAL_STEPS` terminal
+    steps is warned about: it learns little more than "never" (a replay buffer's steps are not
+    counted).
+
     The model keeps the weights of the last step (``cfg.keep="last"``) or is given back the
     weights of the best validation loss (``cfg.keep="best"``); ``history["kept"]`` says which.
     It stays on its device unless ``cfg.device`` names one.
@@ -588,6 +614,9 @@ def train_world_model(
             "fit_normalizer=True",
             stacklevel=2,
         )
+    termination = model.heads is not None and model.heads.has_termination
+    if termination and not resuming and isinstance(data, EpisodeStore):
+        _warn_if_few_terminals(data)
     val_gen = torch.Generator().manual_seed(cfg.seed + 1)
     val_windows = _Windows(val_data, length, cfg, _train_keys(model))
     val_batch = [

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -133,3 +135,20 @@ def test_reward_model_overrides_a_known_task_reward():
         ModelBasedEnv(PendulumDynamics(), "Pendulum-v1", reward="model")
     with pytest.raises(ValueError, match="reward must be one of"):
         ModelBasedEnv(PendulumDynamics(), "Pendulum-v1", reward="exact")
+
+
+def test_a_termination_head_on_too_few_terminal_steps_warns():
+    """One terminal step in 49,746 trained a head that never fires, and it was switched on
+    silently."""
+    few, enough = toy_store(20, 10), toy_store(200, 40)  # 2 and 74 terminal steps
+    cfg = TrainConfig(steps=1, batch_size=4, warmup_steps=0, progress=False)
+    with pytest.warns(UserWarning, match="termination head sees only 2 terminal steps") as seen:
+        train_world_model(small_model(termination=True), few, cfg, val_data=few)
+    (message,) = [str(w.message) for w in seen if "termination head" in str(w.message)]
+    assert "only 2 terminal steps in the 197 training steps (fewer than 50)" in message
+    assert "collect more trajectories, or use another collection policy" in message
+    for model, store in ((small_model(termination=True), enough), (small_model(reward=True), few)):
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            train_world_model(model, store, cfg, val_data=store)
+        assert not [w for w in seen if "termination head" in str(w.message)]
