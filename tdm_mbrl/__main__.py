@@ -390,7 +390,7 @@ def _evaluate(args: argparse.Namespace) -> None:
 
     from tdm_mbrl.baselines import ConstantModel, ZeroDeltaModel
     from tdm_mbrl.data import write_json
-    from tdm_mbrl.evaluate import evaluate_models, format_results, head_errors
+    from tdm_mbrl.evaluate import evaluate_models, format_legend, format_results, head_errors
     from tdm_mbrl.world_model import TransformerWorldModel
 
     model = TransformerWorldModel.load(args.checkpoint, map_location=args.device).eval()
@@ -437,6 +437,7 @@ def _evaluate(args: argparse.Namespace) -> None:
         f"{args.checkpoint} on the test split of {args.data} (split seed {split_seed}), "
         f"open loop; JSON on stdout{where}",
         table,
+        format_legend(results),
     )
 
 

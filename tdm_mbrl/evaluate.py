@@ -50,6 +50,10 @@ METRIC_KEYS = (
 )
 
 
+#: The normalized error at which :func:`horizon_errors`' valid horizon ends.
+VALID_HORIZON_THRESHOLD = 0.1
+
+
 def _dataset_tensors(
     td: TensorDictBase, device: torch.device
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -322,7 +326,7 @@ def horizon_errors(
     max_horizon: int = 30,
     num_starts: int = 512,
     seed: int = 0,
-    threshold: float = 0.1,
+    threshold: float = VALID_HORIZON_THRESHOLD,
     valid_horizon_steps: int = 100,
     batch_size: int = 256,
     obs_var: Tensor | None = None,
@@ -458,7 +462,7 @@ def evaluate_models(
     valid_horizon_steps: int = 100,
     num_starts: int = 512,
     seed: int = 0,
-    threshold: float = 0.1,
+    threshold: float = VALID_HORIZON_THRESHOLD,
     paper_horizon: int | None = None,
     batch_size: int = 256,
     obs_var: Tensor | None = None,
@@ -536,6 +540,13 @@ _HEADINGS = {
 }
 
 
+def _columns(models: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The metrics :func:`format_results` shows, in :func:`evaluate_models`' order (one
+    ``mse_k`` per horizon asked for)."""
+    present = dict.fromkeys(k for m in models.values() for k in m)
+    return [k for k in present if k in METRIC_KEYS or k.startswith("mse_")]
+
+
 def _cell(value: Any) -> str:
     if value is None or (isinstance(value, float) and not np.isfinite(value)):
         return "-"
@@ -568,9 +579,7 @@ def format_results(
             f"percentiles over test episodes and need at least {MIN_TEST_EPISODES} (with one, "
             "median = mean = p90); collect more trajectories (the test split is 5% of them)"
         )
-    # The metrics in evaluate_models' order (one mse_k per horizon asked for).
-    present = dict.fromkeys(k for m in models.values() for k in m)
-    keys = [k for k in present if k in METRIC_KEYS or k.startswith("mse_")]
+    keys = _columns(models)
     rows = [["model", *(_HEADINGS.get(k, k) for k in keys)]]
     rows += [[name, *(_cell(m.get(k)) for k in keys)] for name, m in models.items()]
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
@@ -597,3 +606,79 @@ def format_results(
                 + f", terminal fraction {_cell(heads.get('terminal_fraction'))}"
             )
     return "\n".join(lines)
+
+
+#: What each column of :func:`format_results` measures and which way is better, worded from
+#: :func:`paper_protocol` and :func:`horizon_errors` (``{mse_k}``, ``{threshold}``: filled in).
+_LEGEND = {
+    "paper_median": "median over test trajectories of the MSE of the open-loop rollout of the "
+    "whole episode from x_0 (the paper's metric; a constant predictor scores about 5 on "
+    "Pendulum-v1); lower is better",
+    "paper_mean": "mean over test trajectories of that MSE; lower is better",
+    "paper_p90": "90th percentile over test trajectories of that MSE; lower is better",
+    "paper_frac_below_5": "share of test trajectories with that MSE below 5 (the paper's "
+    "reading); higher is better",
+    "mse_k": "MSE k steps ahead (k = {mse_k}), open loop from start points inside the test episodes "
+    "after their real history; lower is better",
+    "valid_horizon": "steps ahead until the error normalized by the observation variance "
+    "first exceeds {threshold}; higher is better",
+}
+
+
+def format_legend(
+    models: Mapping[str, Mapping[str, Any]],
+    reference: str = "constant",
+    threshold: float = VALID_HORIZON_THRESHOLD,
+) -> str:
+    """What the columns of :func:`format_results` (for the same ``models``) mean and which way
+    is better, one line per column. Where models and the ``reference`` (the constant
+    predictor) rank in opposite directions on the paper median and on ``mse_1``, one more line
+    says why that can happen. ``threshold``: that of the valid horizons shown.
+
+    Example:
+        >>> print(format_legend({"model": {"paper_median": 6.0, "mse_1": 0.01},
+        ...                      "constant": {"paper_median": 5.0, "mse_1": 0.9}}))
+        ... # doctest: +ELLIPSIS
+        paper median: median over test trajectories ...; lower is better
+        mse_1: MSE k steps ahead (k = 1), ...; lower is better
+        model beats constant on mse_1 but not on the paper median: the paper median is ...
+    """
+    keys = _columns(models)
+    mse = [k for k in keys if k.startswith("mse_")]
+    lines = []
+    for key in keys:
+        if key in mse:  # one line for every mse_k
+            if key == mse[0]:
+                k = ", ".join(m.removeprefix("mse_") for m in mse)
+                lines.append(f"{', '.join(mse)}: {_LEGEND['mse_k'].format(mse_k=k)}")
+        elif key in _LEGEND:
+            lines.append(f"{_HEADINGS[key]}: {_LEGEND[key].format(threshold=threshold)}")
+    ref = models.get(reference, {})
+    split: dict[bool, list[str]] = {}  # True: better on mse_1, worse on the paper median
+    for name, m in models.items():
+        paper, one = (_difference(m, ref, k) for k in ("paper_median", "mse_1"))
+        if name != reference and paper is not None and one is not None and paper * one < 0:
+            split.setdefault(one < 0, []).append(name)
+    clauses = [
+        f"{' and '.join(names)} {'beats' if len(names) == 1 else 'beat'} {reference} on "
+        + (
+            "mse_1 but not on the paper median"
+            if one_better
+            else "the paper median but not on mse_1"
+        )
+        for one_better, names in split.items()
+    ]
+    if clauses:
+        lines.append(
+            "; ".join(clauses) + ": the paper median is dominated by long-horizon drift (errors "
+            "compound over the whole open-loop episode), mse_1 by one-step accuracy"
+        )
+    return "\n".join(lines)
+
+
+def _difference(model: Mapping[str, Any], reference: Mapping[str, Any], key: str) -> float | None:
+    """``model[key] - reference[key]``, or None where either is not a finite number."""
+    a, b = model.get(key), reference.get(key)
+    if not all(isinstance(v, int | float) and np.isfinite(v) for v in (a, b)):
+        return None
+    return float(a - b)

@@ -557,6 +557,25 @@ def test_evaluate_prints_a_table_with_the_number_of_test_episodes_and_writes_jso
     assert "warning: only 1 test episode: the paper's median and p90" in err
     header = next(line for line in err.splitlines() if line.startswith("model "))
     assert "paper median" in header and "valid horizon" in header
+    # Under the table, a legend: what each column means and which way is better.
+    lines = err.splitlines()
+    legend = {x.split(": ", 1)[0]: x for x in lines[lines.index(header) + 4 :] if ": " in x}
+    for column, better in (
+        ("paper median", "lower"),
+        ("frac < 5", "higher"),
+        ("mse_1, mse_10, mse_30", "lower"),
+        ("valid horizon", "higher"),
+    ):
+        assert legend[column].endswith(f"; {better} is better"), legend
+    assert "a constant predictor scores about 5" in legend["paper median"]
+    assert set(printed) == {
+        "checkpoint",
+        "data",
+        "split_seed",
+        "test_episodes",
+        "test_steps",
+        "models",
+    }
 
 
 def test_collect_extends_a_store_and_an_interrupted_extension_resumes(

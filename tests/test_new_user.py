@@ -1,5 +1,5 @@
 """What a new user met (the project's issue), for the points whose home is no other test file:
-the one mask key, the evaluation's honesty on small data, stdout kept for results."""
+the one mask key, the evaluation's honesty on small data and its legend, stdout kept for results."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import torch
 
 from tdm_mbrl.data import MASK_KEY
 from tdm_mbrl.envs import rollout
-from tdm_mbrl.evaluate import format_results, head_errors
+from tdm_mbrl.evaluate import format_legend, format_results, head_errors
 from tdm_mbrl.loss import WorldModelLoss
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -53,6 +53,32 @@ def test_the_table_counts_the_test_episodes_and_warns_when_they_are_few():
     assert few.startswith("1 test episode\nwarning: only 1 test episode")
     assert enough.splitlines()[0] == "40 test episodes" and "warning" not in enough
     assert enough.splitlines()[1].split() == ["model", "paper", "median", "paper", "p90", "mse_1"]
+
+
+def test_the_legend_says_which_way_is_better_and_why_two_metrics_can_disagree():
+    constant = {"paper_median": 5.2, "paper_frac_below_5": 0.45, "mse_1": 1.5, "valid_horizon": 1}
+    model = {"paper_median": 9.0, "paper_frac_below_5": 0.2, "mse_1": 0.01, "valid_horizon": 12}
+    legend = format_legend({"transformer": model, "constant": constant}).splitlines()
+    assert [line.split(": ", 1)[0] for line in legend[:4]] == [
+        "paper median",
+        "frac < 5",
+        "mse_1",
+        "valid horizon",
+    ]
+    assert [line.rsplit("; ", 1)[1] for line in legend[:4]] == [
+        "lower is better",
+        "higher is better",
+        "lower is better",
+        "higher is better",
+    ]
+    assert legend[4] == (
+        "transformer beats constant on mse_1 but not on the paper median: the paper median is "
+        "dominated by long-horizon drift (errors compound over the whole open-loop episode), "
+        "mse_1 by one-step accuracy"
+    )
+    # Where both metrics rank the model the same way, there is nothing to explain.
+    agree = format_legend({"transformer": {**model, "paper_median": 1.0}, "constant": constant})
+    assert len(agree.splitlines()) == 4
 
 
 # A LazyTensorStorage's first write logs "Initialized LazyTensorStorage ..." at INFO.
