@@ -240,6 +240,21 @@ def _train(args: argparse.Namespace) -> None:
         distributed.cleanup()
 
 
+def _refuse_restart(last: Path) -> None:
+    """Refuse to train from step 0 into an ``--out`` whose ``last.pt`` holds a run: that would
+    write over its checkpoints."""
+    from tdm_mbrl.dynamics import load_checkpoint
+
+    try:
+        step = load_checkpoint(last).get("train_state", {}).get("step")
+    except ValueError:
+        step = None
+    held = f"a training run at step {step}" if isinstance(step, int) else "a training checkpoint"
+    raise ValueError(
+        f"{last} holds {held}: pass --resume to continue it, or another --out to start over"
+    )
+
+
 #: The trained model ``train`` leaves in ``--out``: the file to use.
 MODEL_FILE = "model.pt"
 
@@ -337,7 +352,7 @@ def _train_model(args: argparse.Namespace) -> dict:
     import torch
 
     from tdm_mbrl import distributed
-    from tdm_mbrl.cache import train_or_load
+    from tdm_mbrl.cache import cached_path, train_or_load
     from tdm_mbrl.world_model import TransformerWorldModel
 
     store = _read_store(args.data)
@@ -355,15 +370,15 @@ def _train_model(args: argparse.Namespace) -> dict:
     last = Path(args.out) / "last.pt"
     if cfg.resume and last.exists():
         _check_resumable(last, model)
-    model, info = train_or_load(
-        model,
-        train,
-        cfg,
-        args.out,
-        val_data=val,
-        split_seed=args.split_seed,
-        env_id=identity.get("env_id"),
-    )
+    entry = {"val_data": val, "split_seed": args.split_seed, "env_id": identity.get("env_id")}
+    # Only a run that trains (not one the cache holds) writes last.pt: over a run it would
+    # restart from step 0 without --resume, and with --resume it may have nothing to resume.
+    if cached_path(model, train, cfg, args.out, **entry) is None:
+        if last.exists() and not cfg.resume:
+            _refuse_restart(last)
+        if cfg.resume and not last.exists() and distributed.is_main():
+            _say(f"no checkpoint at {last}: starting from step 0")
+    model, info = train_or_load(model, train, cfg, args.out, **entry)
     history = info["history"] or {}
     checkpoint = info["path"]
     if distributed.is_main():

@@ -25,7 +25,7 @@ from tdm_mbrl.train import TrainConfig, train_world_model
 if TYPE_CHECKING:
     from torchrl.record.loggers import Logger
 
-__all__ = ["cache_key", "train_or_load"]
+__all__ = ["cache_key", "cached_path", "train_or_load"]
 
 # TrainConfig fields that never change the trained weights.
 _NOT_IN_KEY = ("checkpoint_dir", "log_dir", "progress", "resume", "device")
@@ -69,6 +69,53 @@ def cache_key(
             default=str,
         )
     )
+
+
+def _entry(
+    model: DynamicsModel,
+    data: EpisodeStore,
+    cfg: TrainConfig,
+    cache_dir: str | Path,
+    val_data: EpisodeStore | None,
+    extra: dict[str, Any],
+) -> tuple[dict, Path]:
+    """The key of this run and the path of its entry in ``cache_dir``."""
+    key = cache_key(model, data, cfg, val_data, **extra)
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    return key, Path(cache_dir) / f"{type(model).__name__}-{digest}.pt"
+
+
+def _load_entry(model: DynamicsModel, path: Path, key: dict) -> DynamicsModel | None:
+    """The model cached at ``path`` if it was trained under ``key``, else None."""
+    if not path.exists():
+        return None
+    cached = type(model).load(path, map_location=model.device)
+    return cached if cached.checkpoint_extra.get("cache_key") == key else None
+
+
+def cached_path(
+    model: DynamicsModel,
+    data: EpisodeStore,
+    cfg: TrainConfig,
+    cache_dir: str | Path,
+    val_data: EpisodeStore | None = None,
+    **extra: Any,
+) -> Path | None:
+    """The entry of ``cache_dir`` that :func:`train_or_load` would load for the same
+    arguments, or None where it would train (so a caller can check, before any training,
+    what training would write over).
+
+    Example:
+        >>> import tempfile
+        >>> from tdm_mbrl.envs import collect
+        >>> from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+        >>> store = collect("Pendulum-v1", 2, horizon=5, num_workers=1, progress=False)
+        >>> m = TransformerWorldModel(WorldModelConfig(3, 1, context_length=5, n_layer=1, n_embd=16))
+        >>> cached_path(m, store, TrainConfig(steps=1), tempfile.mkdtemp()) is None  # it would train
+        True
+    """
+    key, path = _entry(model, data, cfg, cache_dir, val_data, extra)
+    return path if _load_entry(model, path, key) is not None else None
 
 
 def train_or_load(
@@ -116,19 +163,16 @@ def train_or_load(
         >>> train_or_load(m, store, cfg, d)[1]["reused"]
         True
     """
-    key = cache_key(model, data, cfg, val_data, **extra)
-    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-    path = Path(cache_dir) / f"{type(model).__name__}-{digest}.pt"
-    if path.exists():
-        cached = type(model).load(path, map_location=model.device)
-        if cached.checkpoint_extra.get("cache_key") == key:
-            history = cached.checkpoint_extra.get("history")
-            return cached.eval(), {
-                "reused": True,
-                "path": str(path),
-                "history": history,
-                "key": key,
-            }
+    key, path = _entry(model, data, cfg, cache_dir, val_data, extra)
+    cached = _load_entry(model, path, key)
+    if cached is not None:
+        history = cached.checkpoint_extra.get("history")
+        return cached.eval(), {
+            "reused": True,
+            "path": str(path),
+            "history": history,
+            "key": key,
+        }
     log = {} if logger is None else {"logger": logger}
     history = (fit or train_world_model)(model, data, cfg, val_data, **log)
     model.save(path, cache_key=key, history=_jsonable(history))

@@ -604,3 +604,34 @@ def test_collect_extends_a_store_and_an_interrupted_extension_resumes(
     grown = EpisodeStore.open(out).steps
     for key in fresh.keys(include_nested=True, leaves_only=True):
         assert torch.equal(grown[key], fresh[key]), key
+
+
+def _stderr_lines(err: str) -> list[str]:
+    """stderr as its lines, tqdm's redrawn bars split off."""
+    return [x for x in err.replace("\r", "\n").splitlines() if x.strip()]
+
+
+def test_train_refuses_to_restart_over_a_run_without_resume(files, tmp_path, capsys):
+    """The same --out again without --resume restarted from step 0 over last.pt, silently."""
+    out, last = tmp_path / "out", tmp_path / "out" / "last.pt"
+    argv = ["train", "--data", str(files["store"]), "--out", str(out), *TINY, "--batch-size", "4"]
+    assert cli([*argv, "--steps", "2"]) == 0
+    before = last.read_bytes()
+    capsys.readouterr()
+    assert cli([*argv, "--steps", "4"]) == 2  # a run the cache does not hold: it would train
+    assert _stderr_lines(capsys.readouterr().err) == [
+        f"error: {last} holds a training run at step 2: pass --resume to continue it, "
+        "or another --out to start over"
+    ]
+    assert last.read_bytes() == before
+    assert cli([*argv, "--steps", "4", "--resume"]) == 0
+    assert TransformerWorldModel.load(last).checkpoint_extra["step"] == 4
+
+
+def test_resume_without_a_checkpoint_says_it_starts_from_step_0(files, tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["train", "--data", str(files["store"]), "--out", str(out), *TINY, "--resume"]
+    assert cli([*argv, "--batch-size", "4"]) == 0
+    assert f"no checkpoint at {out / 'last.pt'}: starting from step 0" in _stderr_lines(
+        capsys.readouterr().err
+    )
