@@ -3,7 +3,8 @@
 Each command prints its result as one line of JSON on stdout, for scripts, and what a person
 reads (sizes, the checkpoint to use, the table of metrics) on stderr. Every user error (an
 unknown env id, a missing or corrupt dataset, a bad checkpoint) ends the command with one
-line on stderr and exit code 2, never a traceback.
+line on stderr and exit code 2, never a traceback. Ctrl-C in ``train`` ends it with one line
+saying where it stopped and the command that continues it (``--resume``), and exit code 130.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import argparse
 import dataclasses
 import json
 import math
+import shlex
 import sys
 import warnings
 from collections.abc import Sequence
@@ -227,7 +229,10 @@ def _train(args: argparse.Namespace) -> None:
     # process); only the argument checks come first, and they fail alike on every rank.
     distributed.init_from_env()
     try:
-        result = _train_model(args)
+        try:
+            result = _train_model(args)
+        except KeyboardInterrupt as err:
+            raise _Interrupted(_interrupted(args, err) if distributed.is_main() else "") from None
         if distributed.is_main():  # one line of JSON, not one per rank
             print(json.dumps(result), flush=True)
             _say(
@@ -238,6 +243,37 @@ def _train(args: argparse.Namespace) -> None:
             )
     finally:
         distributed.cleanup()
+
+
+class _Interrupted(Exception):
+    """Ctrl-C in a command: :func:`main` prints the message (where to continue) and exits 130,
+    the shell's code for an interrupt, with no traceback."""
+
+
+def _again(args: argparse.Namespace) -> str:
+    """The command that was run, with ``--resume``: the one that continues it."""
+    argv = list(args.argv)
+    if "--resume" not in argv:
+        argv.append("--resume")
+    return shlex.join(["python", "-m", "tdm_mbrl", *argv])
+
+
+def _interrupted(args: argparse.Namespace, err: KeyboardInterrupt) -> str:
+    """The one line ``train`` ends with on Ctrl-C: where it stopped, and how to continue."""
+    from tdm_mbrl.train import TrainingInterrupted
+
+    last = Path(args.out) / "last.pt"
+    if not isinstance(err, TrainingInterrupted):  # before the first step, or after the last
+        return f"training interrupted; to continue: {_again(args)}"
+    if err.checkpoint_step is None:
+        return (
+            f"training interrupted at step {err.step} of {err.steps}, before its first "
+            f"checkpoint (--val-every); to start it again: {_again(args)}"
+        )
+    return (
+        f"training interrupted at step {err.step} of {err.steps}; to continue from step "
+        f"{err.checkpoint_step} ({last}): {_again(args)}"
+    )
 
 
 def _refuse_restart(last: Path) -> None:
@@ -457,7 +493,7 @@ def _evaluate(args: argparse.Namespace) -> None:
 
 
 #: Parsed attributes that are the parser's plumbing, not settings.
-_NOT_CONFIG = ("func", "subparser")
+_NOT_CONFIG = ("func", "subparser", "argv")
 
 
 class _Defaults(argparse.HelpFormatter):
@@ -673,12 +709,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     args, unknown = build_parser().parse_known_args(argv)
     if unknown:  # with the usage of the command they were given to, not the top level's
         args.subparser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # to say how to continue a run
     try:
         with warnings.catch_warnings():
             # The library's warnings (a clipped window, an unfitted normalizer) as one line
             # each, like the errors, without the source line Python adds.
             warnings.showwarning = _show_warning
             args.func(args)
+    except _Interrupted as err:
+        if str(err):
+            print(str(err), file=sys.stderr)
+        return 130
     except (ValueError, OSError, FloatingPointError) as err:
         # User errors (bad values, missing or corrupt files, unwritable paths, a diverged
         # run): one line, no traceback. Some messages quote a library's multi-line text.

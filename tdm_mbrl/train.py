@@ -201,6 +201,31 @@ KEYED_ONLY_WHEN_USED: dict[str, Callable[[TrainConfig], bool]] = {
 }
 
 
+class TrainingInterrupted(KeyboardInterrupt):
+    """A Ctrl-C (KeyboardInterrupt) in :func:`train_world_model`'s loop, saying where it stopped.
+
+    It is a KeyboardInterrupt, so code that handles one handles this one too.
+
+    Attributes:
+        step: optimizer steps done when it came.
+        steps: the run's step budget (``cfg.steps``).
+        checkpoint_step: the step of the ``last.pt`` that ``resume=True`` continues from
+            (one is written every ``val_every`` steps), or None where there is none yet.
+
+    Example:
+        >>> err = TrainingInterrupted(312, 3000, 250)
+        >>> isinstance(err, KeyboardInterrupt), str(err)
+        (True, 'training interrupted at step 312 of 3000 (last.pt holds step 250)')
+    """
+
+    def __init__(self, step: int, steps: int, checkpoint_step: int | None) -> None:
+        saved = (
+            "no last.pt yet" if checkpoint_step is None else f"last.pt holds step {checkpoint_step}"
+        )
+        super().__init__(f"training interrupted at step {step} of {steps} ({saved})")
+        self.step, self.steps, self.checkpoint_step = step, steps, checkpoint_step
+
+
 #: Terminal steps below which a termination head's training data is too thin to learn from
 #: (:func:`train_world_model` warns): a head that saw one terminal step in 49,746 learns
 #: "never", and plans through it as if episodes never ended.
@@ -640,6 +665,7 @@ def train_world_model(
     if stopping:  # the early-stopping state, checkpointed with the history
         history |= {"member_val_loss": [], "member_reference": None, "since_improved": 0}
     step = 0
+    saved_step = None  # the step last.pt holds, once this run has written or resumed from one
     run = _run_identity(cfg, data)
     if resuming:
         state = load_checkpoint(last_path, map_location=device)
@@ -657,7 +683,7 @@ def train_world_model(
         model.load_state_dict(state["state_dict"])
         optimizer.load_state_dict(train_state["optimizer"])
         gen.set_state(train_state["generator"])
-        step = int(train_state["step"])
+        step = saved_step = int(train_state["step"])
         history = train_state["history"]
     step_loss = loss_fn
     if world > 1:
@@ -716,60 +742,69 @@ def train_world_model(
         desc="train",
         dynamic_ncols=True,
     )
-    while step < cfg.steps and history.get("stopped_at") is None:
-        for group in optimizer.param_groups:
-            group["lr"] = lr_at(step, cfg)
-        batch = train_windows.sample(cfg.batch_size, gen, shard).to(device)
-        if window_weights is not None:
-            batch.set(loss_fn.tensor_keys.member_weight, window_weights(batch))
-        with autocast:
-            losses = step_loss(batch)
-            loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.grad_clip > 0:
-            clip = getattr(model, "clip_grad_norm_", None)  # an ensemble clips each member
-            if clip is not None:
-                clip(cfg.grad_clip)
-            else:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        optimizer.step()
-        step += 1
-        tokens += batch.numel() * world
-        loss_value = _global_mean(loss.detach(), world)
-        if not math.isfinite(loss_value):
-            raise FloatingPointError(f"training loss became {loss_value} at step {step}; lower lr")
-        history["train_loss"].append((step, loss_value))
-        if logger is not None:
-            logger.log_scalar("train_loss", loss_value, step)
-        bar.update(1)
-        if step % cfg.val_every == 0 or step == cfg.steps:
-            if stopping:
-                val, members = evaluate_members()
-                if _no_member_improved(history, members, cfg) and step < cfg.steps:
-                    history["stopped_at"] = step
-            else:
-                val = evaluate()
-            history["val_loss"].append((step, val))
+    try:
+        while step < cfg.steps and history.get("stopped_at") is None:
+            for group in optimizer.param_groups:
+                group["lr"] = lr_at(step, cfg)
+            batch = train_windows.sample(cfg.batch_size, gen, shard).to(device)
+            if window_weights is not None:
+                batch.set(loss_fn.tensor_keys.member_weight, window_weights(batch))
+            with autocast:
+                losses = step_loss(batch)
+                loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                clip = getattr(model, "clip_grad_norm_", None)  # an ensemble clips each member
+                if clip is not None:
+                    clip(cfg.grad_clip)
+                else:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimizer.step()
+            step += 1
+            tokens += batch.numel() * world
+            loss_value = _global_mean(loss.detach(), world)
+            if not math.isfinite(loss_value):
+                raise FloatingPointError(
+                    f"training loss became {loss_value} at step {step}; lower lr"
+                )
+            history["train_loss"].append((step, loss_value))
             if logger is not None:
-                logger.log_scalar("val_loss", val, step)
-            bar.set_postfix(loss=f"{loss_value:.2e}", val=f"{val:.2e}")
-            if val < history["best_val"]:
-                history["best_val"], history["best_step"] = val, step
-                if cfg.keep == "best":
-                    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                logger.log_scalar("train_loss", loss_value, step)
+            bar.update(1)
+            if step % cfg.val_every == 0 or step == cfg.steps:
+                if stopping:
+                    val, members = evaluate_members()
+                    if _no_member_improved(history, members, cfg) and step < cfg.steps:
+                        history["stopped_at"] = step
+                else:
+                    val = evaluate()
+                history["val_loss"].append((step, val))
+                if logger is not None:
+                    logger.log_scalar("val_loss", val, step)
+                bar.set_postfix(loss=f"{loss_value:.2e}", val=f"{val:.2e}")
+                if val < history["best_val"]:
+                    history["best_val"], history["best_step"] = val, step
+                    if cfg.keep == "best":
+                        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                    if ckpt_dir and main:
+                        model.save(best_path, step=step, val_loss=val)
                 if ckpt_dir and main:
-                    model.save(best_path, step=step, val_loss=val)
-            if ckpt_dir and main:
-                train_state = {
-                    "optimizer": optimizer.state_dict(),
-                    "generator": gen.get_state(),
-                    "step": step,
-                    "history": history,
-                    "run": run,
-                }
-                model.save(last_path, train_state=train_state, step=step)
-            distributed.barrier()  # no rank runs ahead of a checkpoint it could resume from
+                    train_state = {
+                        "optimizer": optimizer.state_dict(),
+                        "generator": gen.get_state(),
+                        "step": step,
+                        "history": history,
+                        "run": run,
+                    }
+                    model.save(last_path, train_state=train_state, step=step)
+                distributed.barrier()  # no rank runs ahead of a checkpoint it could resume from
+                if ckpt_dir:
+                    saved_step = step  # what last.pt holds now, on every rank
+    except KeyboardInterrupt:
+        # Ctrl-C: say where the run stopped and where a resumed run continues from.
+        bar.close()
+        raise TrainingInterrupted(step, cfg.steps, saved_step) from None
     bar.close()
     if main and history.get("stopped_at") is not None and cfg.progress:
         print(

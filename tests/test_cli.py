@@ -7,6 +7,7 @@ import argparse
 import dataclasses
 import json
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -634,4 +635,62 @@ def test_resume_without_a_checkpoint_says_it_starts_from_step_0(files, tmp_path,
     assert cli([*argv, "--batch-size", "4"]) == 0
     assert f"no checkpoint at {out / 'last.pt'}: starting from step 0" in _stderr_lines(
         capsys.readouterr().err
+    )
+
+
+def test_ctrl_c_in_train_ends_with_one_line_and_the_command_that_continues(
+    files, tmp_path, monkeypatch, capsys
+):
+    """Ctrl-C printed a 26-line traceback; now one line that says where training stopped and
+    the command that continues it, and exit code 130. Rerunning without --resume refuses."""
+    import tdm_mbrl.train
+
+    out, last = tmp_path / "out", tmp_path / "out" / "last.pt"
+    argv = ["train", "--data", str(files["store"]), "--out", str(out), *TINY]
+    argv += ["--steps", "5", "--val-every", "2", "--batch-size", "4"]
+    lr_at = tdm_mbrl.train.lr_at
+
+    def ctrl_c_at_step_3(step, cfg):
+        if step == 3:
+            raise KeyboardInterrupt
+        return lr_at(step, cfg)
+
+    monkeypatch.setattr(tdm_mbrl.train, "lr_at", ctrl_c_at_step_3)
+    capsys.readouterr()
+    assert cli(argv) == 130
+    printed, err = capsys.readouterr()
+    again = shlex.join(["python", "-m", "tdm_mbrl", *argv, "--resume"])
+    assert _stderr_lines(err)[-1] == (
+        f"training interrupted at step 3 of 5; to continue from step 2 ({last}): {again}"
+    )
+    assert "Traceback" not in err and printed == ""
+    monkeypatch.setattr(tdm_mbrl.train, "lr_at", lr_at)
+
+    # The same command again, without --resume, would restart from step 0 over last.pt.
+    before = last.read_bytes()
+    assert cli(argv) == 2
+    assert _stderr_lines(capsys.readouterr().err) == [
+        f"error: {last} holds a training run at step 2: pass --resume to continue it, "
+        "or another --out to start over"
+    ]
+    assert last.read_bytes() == before
+
+    # The command it printed continues the run to the end.
+    assert cli(shlex.split(again)[3:]) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["reused"] is False
+    assert TransformerWorldModel.load(last).checkpoint_extra["step"] == 5
+
+
+def test_ctrl_c_before_the_first_checkpoint_says_so(files, tmp_path, monkeypatch, capsys):
+    import tdm_mbrl.train
+
+    def ctrl_c(step, cfg):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tdm_mbrl.train, "lr_at", ctrl_c)
+    argv = ["train", "--data", str(files["store"]), "--out", str(tmp_path / "out"), *TINY]
+    assert cli(argv) == 130
+    assert _stderr_lines(capsys.readouterr().err)[-1] == (
+        "training interrupted at step 0 of 1, before its first checkpoint (--val-every); to "
+        f"start it again: {shlex.join(['python', '-m', 'tdm_mbrl', *argv, '--resume'])}"
     )
