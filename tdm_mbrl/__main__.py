@@ -546,6 +546,16 @@ _SIZES = (
 )
 
 
+def _add_threads(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads of this process (default: torch's own, one per core); give 1 "
+        "to each process when several share the machine",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m tdm_mbrl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -597,6 +607,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=1000,
         help="trajectories per commit to disk: an interruption loses at most this many",
     )
+    _add_threads(p)
     p.set_defaults(func=_collect, subparser=p)
 
     p = sub.add_parser(
@@ -677,6 +688,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--resume", action="store_true", default=None, help="continue from --out/last.pt"
     )
+    _add_threads(p)
     p.set_defaults(func=_train, subparser=p)
 
     p = sub.add_parser(
@@ -696,6 +708,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out", type=Path, default=None, help="also write the JSON to this file (default: none)"
     )
+    _add_threads(p)
     p.set_defaults(func=_evaluate, subparser=p)
     return parser
 
@@ -711,6 +724,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.subparser.error(f"unrecognized arguments: {' '.join(unknown)}")
     args.argv = list(sys.argv[1:] if argv is None else argv)  # to say how to continue a run
     try:
+        _at_least(args, 1, "threads")
+        if args.threads is not None:
+            import torch
+
+            torch.set_num_threads(args.threads)
         with warnings.catch_warnings():
             # The library's warnings (a clipped window, an unfitted normalizer) as one line
             # each, like the errors, without the source line Python adds.

@@ -187,6 +187,14 @@ CASES = {
         ["train", "--data", "{store}", "--out", "{broken}", *TINY, "--resume"],
         "last.pt is not a readable checkpoint",
     ),
+    "train zero threads": (
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--threads", "0"],
+        "--threads must be >= 1, got 0",
+    ),
+    "collect negative threads": (
+        [*COLLECT, "--threads", "-1", "--out", "{new}"],
+        "--threads must be >= 1, got -1",
+    ),
     "train out is a file": (
         ["train", "--data", "{store}", "--out", "{afile}", *TINY],
         "Not a directory|File exists",
@@ -694,3 +702,23 @@ def test_ctrl_c_before_the_first_checkpoint_says_so(files, tmp_path, monkeypatch
         "training interrupted at step 0 of 1, before its first checkpoint (--val-every); to "
         f"start it again: {shlex.join(['python', '-m', 'tdm_mbrl', *argv, '--resume'])}"
     )
+
+
+@pytest.mark.parametrize("command", ["collect", "train", "evaluate"])
+def test_threads_sets_torchs_threads_on_every_command(command, monkeypatch):
+    """--threads N is torch.set_num_threads(N) before the command runs; without it torch keeps
+    its own default."""
+    import tdm_mbrl.__main__
+
+    seen: list[int] = []
+    ran: list[list[int]] = []
+    monkeypatch.setattr(torch, "set_num_threads", seen.append)
+    monkeypatch.setattr(tdm_mbrl.__main__, f"_{command}", lambda args: ran.append(list(seen)))
+    argv = {
+        "collect": ["collect", "--out", "o"],
+        "train": ["train", "--data", "d", "--out", "o"],
+        "evaluate": ["evaluate", "--checkpoint", "c", "--data", "d"],
+    }[command]
+    assert cli([*argv, "--threads", "3"]) == 0
+    assert cli(argv) == 0
+    assert ran == [[3], [3]] and seen == [3]  # set before the command; not set without it
