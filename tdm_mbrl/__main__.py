@@ -3,7 +3,8 @@
 Each command prints its result as one line of JSON on stdout, for scripts, and what a person
 reads (sizes, the checkpoint to use, the table of metrics) on stderr. Every user error (an
 unknown env id, a missing or corrupt dataset, a bad checkpoint) ends the command with one
-line on stderr and exit code 2, never a traceback.
+line on stderr and exit code 2, never a traceback. Ctrl-C in ``train`` ends it with one line
+saying where it stopped and the command that continues it (``--resume``), and exit code 130.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import argparse
 import dataclasses
 import json
 import math
+import shlex
 import sys
 import warnings
 from collections.abc import Sequence
@@ -227,7 +229,10 @@ def _train(args: argparse.Namespace) -> None:
     # process); only the argument checks come first, and they fail alike on every rank.
     distributed.init_from_env()
     try:
-        result = _train_model(args)
+        try:
+            result = _train_model(args)
+        except KeyboardInterrupt as err:
+            raise _Interrupted(_interrupted(args, err) if distributed.is_main() else "") from None
         if distributed.is_main():  # one line of JSON, not one per rank
             print(json.dumps(result), flush=True)
             _say(
@@ -238,6 +243,52 @@ def _train(args: argparse.Namespace) -> None:
             )
     finally:
         distributed.cleanup()
+
+
+class _Interrupted(Exception):
+    """Ctrl-C in a command: :func:`main` prints the message (where to continue) and exits 130,
+    the shell's code for an interrupt, with no traceback."""
+
+
+def _again(args: argparse.Namespace) -> str:
+    """The command that was run, with ``--resume``: the one that continues it."""
+    argv = list(args.argv)
+    if "--resume" not in argv:
+        argv.append("--resume")
+    return shlex.join(["python", "-m", "tdm_mbrl", *argv])
+
+
+def _interrupted(args: argparse.Namespace, err: KeyboardInterrupt) -> str:
+    """The one line ``train`` ends with on Ctrl-C: where it stopped, and how to continue."""
+    from tdm_mbrl.train import TrainingInterrupted
+
+    last = Path(args.out) / "last.pt"
+    if not isinstance(err, TrainingInterrupted):  # before the first step, or after the last
+        return f"training interrupted; to continue: {_again(args)}"
+    if err.checkpoint_step is None:
+        return (
+            f"training interrupted at step {err.step} of {err.steps}, before its first "
+            f"checkpoint (--val-every); to start it again: {_again(args)}"
+        )
+    return (
+        f"training interrupted at step {err.step} of {err.steps}; to continue from step "
+        f"{err.checkpoint_step} ({last}): {_again(args)}"
+    )
+
+
+def _refuse_restart(last: Path) -> None:
+    """Refuse to train from step 0 into an ``--out`` whose ``last.pt`` holds a run: that would
+    write over its checkpoints."""
+    from tdm_mbrl.dynamics import load_checkpoint
+
+    try:
+        step = load_checkpoint(last).get("train_state", {}).get("step")
+    except ValueError:
+        step = None
+    held = f"a training run at step {step}" if isinstance(step, int) else "a training checkpoint"
+    raise ValueError(
+        f"{last} holds {held}: pass --resume to continue it, or another --out to start over"
+    )
 
 
 #: The trained model ``train`` leaves in ``--out``: the file to use.
@@ -337,7 +388,7 @@ def _train_model(args: argparse.Namespace) -> dict:
     import torch
 
     from tdm_mbrl import distributed
-    from tdm_mbrl.cache import train_or_load
+    from tdm_mbrl.cache import cached_path, train_or_load
     from tdm_mbrl.world_model import TransformerWorldModel
 
     store = _read_store(args.data)
@@ -355,15 +406,15 @@ def _train_model(args: argparse.Namespace) -> dict:
     last = Path(args.out) / "last.pt"
     if cfg.resume and last.exists():
         _check_resumable(last, model)
-    model, info = train_or_load(
-        model,
-        train,
-        cfg,
-        args.out,
-        val_data=val,
-        split_seed=args.split_seed,
-        env_id=identity.get("env_id"),
-    )
+    entry = {"val_data": val, "split_seed": args.split_seed, "env_id": identity.get("env_id")}
+    # Only a run that trains (not one the cache holds) writes last.pt: over a run it would
+    # restart from step 0 without --resume, and with --resume it may have nothing to resume.
+    if cached_path(model, train, cfg, args.out, **entry) is None:
+        if last.exists() and not cfg.resume:
+            _refuse_restart(last)
+        if cfg.resume and not last.exists() and distributed.is_main():
+            _say(f"no checkpoint at {last}: starting from step 0")
+    model, info = train_or_load(model, train, cfg, args.out, **entry)
     history = info["history"] or {}
     checkpoint = info["path"]
     if distributed.is_main():
@@ -390,7 +441,7 @@ def _evaluate(args: argparse.Namespace) -> None:
 
     from tdm_mbrl.baselines import ConstantModel, ZeroDeltaModel
     from tdm_mbrl.data import write_json
-    from tdm_mbrl.evaluate import evaluate_models, format_results, head_errors
+    from tdm_mbrl.evaluate import evaluate_models, format_legend, format_results, head_errors
     from tdm_mbrl.world_model import TransformerWorldModel
 
     model = TransformerWorldModel.load(args.checkpoint, map_location=args.device).eval()
@@ -437,11 +488,12 @@ def _evaluate(args: argparse.Namespace) -> None:
         f"{args.checkpoint} on the test split of {args.data} (split seed {split_seed}), "
         f"open loop; JSON on stdout{where}",
         table,
+        format_legend(results),
     )
 
 
 #: Parsed attributes that are the parser's plumbing, not settings.
-_NOT_CONFIG = ("func", "subparser")
+_NOT_CONFIG = ("func", "subparser", "argv")
 
 
 class _Defaults(argparse.HelpFormatter):
@@ -492,6 +544,16 @@ _SIZES = (
     "2M steps (~102 MB) on MountainCarContinuous-v0; collect says the size before it starts. "
     "For a first try: --num-trajectories 200."
 )
+
+
+def _add_threads(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads of this process (default: torch's own, one per core); give 1 "
+        "to each process when several share the machine",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -545,6 +607,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=1000,
         help="trajectories per commit to disk: an interruption loses at most this many",
     )
+    _add_threads(p)
     p.set_defaults(func=_collect, subparser=p)
 
     p = sub.add_parser(
@@ -625,6 +688,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--resume", action="store_true", default=None, help="continue from --out/last.pt"
     )
+    _add_threads(p)
     p.set_defaults(func=_train, subparser=p)
 
     p = sub.add_parser(
@@ -644,6 +708,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out", type=Path, default=None, help="also write the JSON to this file (default: none)"
     )
+    _add_threads(p)
     p.set_defaults(func=_evaluate, subparser=p)
     return parser
 
@@ -657,12 +722,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     args, unknown = build_parser().parse_known_args(argv)
     if unknown:  # with the usage of the command they were given to, not the top level's
         args.subparser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # to say how to continue a run
     try:
+        _at_least(args, 1, "threads")
+        if args.threads is not None:
+            import torch
+
+            torch.set_num_threads(args.threads)
         with warnings.catch_warnings():
             # The library's warnings (a clipped window, an unfitted normalizer) as one line
             # each, like the errors, without the source line Python adds.
             warnings.showwarning = _show_warning
             args.func(args)
+    except _Interrupted as err:
+        if str(err):
+            print(str(err), file=sys.stderr)
+        return 130
     except (ValueError, OSError, FloatingPointError) as err:
         # User errors (bad values, missing or corrupt files, unwritable paths, a diverged
         # run): one line, no traceback. Some messages quote a library's multi-line text.

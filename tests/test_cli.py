@@ -7,6 +7,7 @@ import argparse
 import dataclasses
 import json
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -185,6 +186,14 @@ CASES = {
     "train resumes a broken last.pt": (
         ["train", "--data", "{store}", "--out", "{broken}", *TINY, "--resume"],
         "last.pt is not a readable checkpoint",
+    ),
+    "train zero threads": (
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--threads", "0"],
+        "--threads must be >= 1, got 0",
+    ),
+    "collect negative threads": (
+        [*COLLECT, "--threads", "-1", "--out", "{new}"],
+        "--threads must be >= 1, got -1",
     ),
     "train out is a file": (
         ["train", "--data", "{store}", "--out", "{afile}", *TINY],
@@ -557,6 +566,25 @@ def test_evaluate_prints_a_table_with_the_number_of_test_episodes_and_writes_jso
     assert "warning: only 1 test episode: the paper's median and p90" in err
     header = next(line for line in err.splitlines() if line.startswith("model "))
     assert "paper median" in header and "valid horizon" in header
+    # Under the table, a legend: what each column means and which way is better.
+    lines = err.splitlines()
+    legend = {x.split(": ", 1)[0]: x for x in lines[lines.index(header) + 4 :] if ": " in x}
+    for column, better in (
+        ("paper median", "lower"),
+        ("frac < 5", "higher"),
+        ("mse_1, mse_10, mse_30", "lower"),
+        ("valid horizon", "higher"),
+    ):
+        assert legend[column].endswith(f"; {better} is better"), legend
+    assert "a constant predictor scores about 5" in legend["paper median"]
+    assert set(printed) == {
+        "checkpoint",
+        "data",
+        "split_seed",
+        "test_episodes",
+        "test_steps",
+        "models",
+    }
 
 
 def test_collect_extends_a_store_and_an_interrupted_extension_resumes(
@@ -585,3 +613,112 @@ def test_collect_extends_a_store_and_an_interrupted_extension_resumes(
     grown = EpisodeStore.open(out).steps
     for key in fresh.keys(include_nested=True, leaves_only=True):
         assert torch.equal(grown[key], fresh[key]), key
+
+
+def _stderr_lines(err: str) -> list[str]:
+    """stderr as its lines, tqdm's redrawn bars split off."""
+    return [x for x in err.replace("\r", "\n").splitlines() if x.strip()]
+
+
+def test_train_refuses_to_restart_over_a_run_without_resume(files, tmp_path, capsys):
+    """The same --out again without --resume restarted from step 0 over last.pt, silently."""
+    out, last = tmp_path / "out", tmp_path / "out" / "last.pt"
+    argv = ["train", "--data", str(files["store"]), "--out", str(out), *TINY, "--batch-size", "4"]
+    assert cli([*argv, "--steps", "2"]) == 0
+    before = last.read_bytes()
+    capsys.readouterr()
+    assert cli([*argv, "--steps", "4"]) == 2  # a run the cache does not hold: it would train
+    assert _stderr_lines(capsys.readouterr().err) == [
+        f"error: {last} holds a training run at step 2: pass --resume to continue it, "
+        "or another --out to start over"
+    ]
+    assert last.read_bytes() == before
+    assert cli([*argv, "--steps", "4", "--resume"]) == 0
+    assert TransformerWorldModel.load(last).checkpoint_extra["step"] == 4
+
+
+def test_resume_without_a_checkpoint_says_it_starts_from_step_0(files, tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["train", "--data", str(files["store"]), "--out", str(out), *TINY, "--resume"]
+    assert cli([*argv, "--batch-size", "4"]) == 0
+    assert f"no checkpoint at {out / 'last.pt'}: starting from step 0" in _stderr_lines(
+        capsys.readouterr().err
+    )
+
+
+def test_ctrl_c_in_train_ends_with_one_line_and_the_command_that_continues(
+    files, tmp_path, monkeypatch, capsys
+):
+    """Ctrl-C printed a 26-line traceback; now one line that says where training stopped and
+    the command that continues it, and exit code 130. Rerunning without --resume refuses."""
+    import tdm_mbrl.train
+
+    out, last = tmp_path / "out", tmp_path / "out" / "last.pt"
+    argv = ["train", "--data", str(files["store"]), "--out", str(out), *TINY]
+    argv += ["--steps", "5", "--val-every", "2", "--batch-size", "4"]
+    lr_at = tdm_mbrl.train.lr_at
+
+    def ctrl_c_at_step_3(step, cfg):
+        if step == 3:
+            raise KeyboardInterrupt
+        return lr_at(step, cfg)
+
+    monkeypatch.setattr(tdm_mbrl.train, "lr_at", ctrl_c_at_step_3)
+    capsys.readouterr()
+    assert cli(argv) == 130
+    printed, err = capsys.readouterr()
+    again = shlex.join(["python", "-m", "tdm_mbrl", *argv, "--resume"])
+    assert _stderr_lines(err)[-1] == (
+        f"training interrupted at step 3 of 5; to continue from step 2 ({last}): {again}"
+    )
+    assert "Traceback" not in err and printed == ""
+    monkeypatch.setattr(tdm_mbrl.train, "lr_at", lr_at)
+
+    # The same command again, without --resume, would restart from step 0 over last.pt.
+    before = last.read_bytes()
+    assert cli(argv) == 2
+    assert _stderr_lines(capsys.readouterr().err) == [
+        f"error: {last} holds a training run at step 2: pass --resume to continue it, "
+        "or another --out to start over"
+    ]
+    assert last.read_bytes() == before
+
+    # The command it printed continues the run to the end.
+    assert cli(shlex.split(again)[3:]) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["reused"] is False
+    assert TransformerWorldModel.load(last).checkpoint_extra["step"] == 5
+
+
+def test_ctrl_c_before_the_first_checkpoint_says_so(files, tmp_path, monkeypatch, capsys):
+    import tdm_mbrl.train
+
+    def ctrl_c(step, cfg):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(tdm_mbrl.train, "lr_at", ctrl_c)
+    argv = ["train", "--data", str(files["store"]), "--out", str(tmp_path / "out"), *TINY]
+    assert cli(argv) == 130
+    assert _stderr_lines(capsys.readouterr().err)[-1] == (
+        "training interrupted at step 0 of 1, before its first checkpoint (--val-every); to "
+        f"start it again: {shlex.join(['python', '-m', 'tdm_mbrl', *argv, '--resume'])}"
+    )
+
+
+@pytest.mark.parametrize("command", ["collect", "train", "evaluate"])
+def test_threads_sets_torchs_threads_on_every_command(command, monkeypatch):
+    """--threads N is torch.set_num_threads(N) before the command runs; without it torch keeps
+    its own default."""
+    import tdm_mbrl.__main__
+
+    seen: list[int] = []
+    ran: list[list[int]] = []
+    monkeypatch.setattr(torch, "set_num_threads", seen.append)
+    monkeypatch.setattr(tdm_mbrl.__main__, f"_{command}", lambda args: ran.append(list(seen)))
+    argv = {
+        "collect": ["collect", "--out", "o"],
+        "train": ["train", "--data", "d", "--out", "o"],
+        "evaluate": ["evaluate", "--checkpoint", "c", "--data", "d"],
+    }[command]
+    assert cli([*argv, "--threads", "3"]) == 0
+    assert cli(argv) == 0
+    assert ran == [[3], [3]] and seen == [3]  # set before the command; not set without it
