@@ -1608,6 +1608,18 @@ def render_seeds(rs: Mapping[str, Json], page: Page) -> list[str]:
     for rel in sorted(r for r in rs if r.startswith("mbpo/")):
         row(rel, lambda d: d["eval_seeds"], f"reported: the {rs[rel]['env']} agent's evaluations")
         row(rel, lambda d: d["train_reset_seeds"], f"the {rs[rel]['env']} agent's training resets")
+    for rel in sorted(r for r in rs if r.startswith("plan_with_value_") and "/results/" in r):
+        env = rs[rel]["env"]
+        row(
+            rel,
+            lambda d: d["eval_seeds"],
+            f"reported: the {env} value-guided planner's and actor's evaluations",
+        )
+        row(rel, lambda d: d["train_reset_seeds"],
+            f"the {env} value-guided run's training resets (its seed {rs[rel]['seed']})")  # fmt: skip
+    for rel in sorted(r for r in rs if r.startswith("value_ablation/")):
+        row(rel, lambda d: seed_ranges(d["setup"]["eval_seeds"]),
+            "the value ablation's starts: disjoint from the run's reported ones")  # fmt: skip
     row("reproduce_paper/results.json",
         lambda d: "; ".join(f"{e} {sd['closed_loop']['settings']['seeds']}"
                             for e, sd in d["systems"].items() if sd.get("closed_loop")),
@@ -1907,7 +1919,8 @@ SECTIONS: tuple[Section, ...] = (
         ("mppi_pendulum/results.json", "closed_loop_pendulum.json", "casadi.json",
          "casadi_tune.json", "tune_planners.json", "pets_loop_pendulum.json", "mbpo/*.json",
          "reproduce_paper/results.json", "acrobot_investigation/context8_results.json",
-         "open_loop_pendulum_seeds.json"),
+         "open_loop_pendulum_seeds.json", "plan_with_value_*/results/seed*.json",
+         "value_ablation/*.json"),
         ("envs/real.py",), render_seeds, (),
         "Settings are tuned on seeds that are never reported, evaluation starts are never "
         "training starts, and every comparison is on held-out data. Each row is read from the "
