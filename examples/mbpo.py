@@ -62,7 +62,7 @@ from tdm_mbrl.data import EpisodeStore, json_safe, write_json
 from tdm_mbrl.envs import get_task
 from tdm_mbrl.evaluate import mean_ci95
 from tdm_mbrl.plots import plot_learning_curve
-from tdm_mbrl.provenance import config_tree, provenance
+from tdm_mbrl.provenance import provenance
 from tdm_mbrl.resume import LoopCheckpoint, ResumeError, rng_state, set_rng_state
 from tdm_mbrl.seeds import TRAIN_SEED_OFFSET, TRAIN_SEED_STRIDE, parse_seeds, train_seed_start
 
@@ -165,14 +165,16 @@ def gym_rng(env: TransformedEnv) -> str:
     return json.dumps(env.base_env._env.unwrapped.np_random.bit_generator.state)
 
 
-def resume_settings(args: Args, seed: int) -> dict:
-    """What a seed's checkpoint must agree on to be resumed: every setting but the seed list,
-    the threads, the out-dir, the checkpoint interval, the logger and the step budget (so a
-    finished seed can be continued to more real steps)."""
-    kept = dataclasses.replace(
-        args, seeds="", threads=0, out_dir="", checkpoint_every=0, real_steps=0, logger=""
-    )
-    return {"seed": seed, "args": config_tree(kept)}
+#: The settings a seed's checkpoint may differ in (set to these values before comparing):
+#: none changes the loop's results, and the step budget may grow.
+RESUME_IGNORES = {
+    "seeds": "",
+    "threads": 0,
+    "out_dir": "",
+    "checkpoint_every": 0,
+    "real_steps": 0,
+    "logger": "",
+}
 
 
 def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
@@ -199,17 +201,10 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
              "branch_generator": gen}  # fmt: skip
     loop = {"steps": 0, "fitted": False, "last_refit": 0, "curve": [], "cut_branches": 0,
             "next_checkpoint": args.checkpoint_every, "checkpoints": [], "resumed_at": []}  # fmt: skip
-    ckpt = LoopCheckpoint(Path(args.out_dir) / "state" / f"seed{seed}", resume_settings(args, seed))
+    ckpt = LoopCheckpoint.for_seed(args.out_dir, seed, args, RESUME_IGNORES)
     env = make_env(task, train_seed_start(seed))
-    if ckpt.exists():
-        loop = ckpt.load(parts)
-        if loop["steps"] > args.real_steps:
-            raise ResumeError(
-                f"cannot resume from {ckpt.path}: it is at {loop['steps']} real steps, past "
-                f"--real-steps {args.real_steps}; ask for at least that many"
-            )
-        loop["resumed_at"].append(loop["steps"])
-        print(f"seed {seed}: resumed at {loop['steps']} real steps from {ckpt.path}", flush=True)
+    loop = ckpt.resume(parts, loop, args.real_steps)
+    if loop["resumed_at"]:
         # A checkpoint is taken between episodes, once the collector has reset its env for
         # the next one; a fresh env replays the resets of the episodes played so far (the
         # collector makes the last one), so the next episode starts where it would have.

@@ -172,14 +172,9 @@ COST_PARTS = ("random", "planner", "refit", "branches", "sac", "eval_planner", "
               "checkpoint")  # fmt: skip
 
 
-def resume_settings(args: Args, seed: int) -> dict:
-    """What a seed's checkpoint must agree on to be resumed: every setting but the seed list,
-    the threads, the out-dir, the checkpoint interval and the step budget (so a finished seed
-    can be continued to more real steps)."""
-    kept = dataclasses.replace(
-        args, seeds="", threads=0, out_dir="", checkpoint_every=0, real_steps=0
-    )
-    return {"seed": seed, "args": config_tree(kept)}
+#: The settings a seed's checkpoint may differ in (set to these values before comparing):
+#: none changes the loop's results, and the step budget may grow.
+RESUME_IGNORES = {"seeds": "", "threads": 0, "out_dir": "", "checkpoint_every": 0, "real_steps": 0}
 
 
 def train_seed(args: Args, task: Task, seed: int, eval_seeds: list[int]) -> dict:
@@ -217,16 +212,8 @@ def train_seed(args: Args, task: Task, seed: int, eval_seeds: list[int]) -> dict
         "checkpoints": [],
         "resumed_at": [],
     }
-    ckpt = LoopCheckpoint(Path(args.out_dir) / "state" / f"seed{seed}", resume_settings(args, seed))
-    if ckpt.exists():
-        loop = ckpt.load(parts)
-        if loop["steps"] > args.real_steps:
-            raise ResumeError(
-                f"cannot resume from {ckpt.path}: it is at {loop['steps']} real steps, past "
-                f"--real-steps {args.real_steps}; ask for at least that many"
-            )
-        loop["resumed_at"].append(loop["steps"])
-        print(f"seed {seed}: resumed at {loop['steps']} real steps from {ckpt.path}", flush=True)
+    ckpt = LoopCheckpoint.for_seed(args.out_dir, seed, args, RESUME_IGNORES)
+    loop = ckpt.resume(parts, loop, args.real_steps)
     cost = loop["cost_s"]
 
     def timed(part: str, fn, *a, **kw):

@@ -19,7 +19,9 @@ restored last, after every part is built and loaded.
 
 from __future__ import annotations
 
+import dataclasses
 import random
+import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -166,9 +168,41 @@ class LoopCheckpoint:
         self.settings = settings
         self.path = self.directory / "loop.pt"
 
+    @classmethod
+    def for_seed(
+        cls, out_dir: str | Path, seed: int, args: Any, ignore: Mapping[str, Any]
+    ) -> LoopCheckpoint:
+        """Training seed ``seed``'s checkpoint of a script's loop, ``<out_dir>/state/seed<k>``,
+        resumed only with the same seed and the same ``args`` (a dataclass) but for the fields
+        in ``ignore``, which are set to the values given there before comparing: those that do
+        not change the loop's results (threads, out-dir, the checkpoint interval) and the step
+        budget, so that a finished seed can be continued to more steps."""
+        from tdm_mbrl.provenance import config_tree  # provenance imports the data layer
+
+        kept = config_tree(dataclasses.replace(args, **ignore))
+        return cls(Path(out_dir) / "state" / f"seed{seed}", {"seed": seed, "args": kept})
+
     def exists(self) -> bool:
         """Whether there is a checkpoint to resume from."""
         return self.path.is_file()
+
+    def resume(
+        self, parts: Mapping[str, Any], loop: dict[str, Any], max_steps: int
+    ) -> dict[str, Any]:
+        """``loop`` (a fresh loop's values) where there is no checkpoint; else :meth:`load`
+        into ``parts`` and return the saved loop's values, with its ``steps`` appended to
+        ``resumed_at``. Refuses a checkpoint past ``max_steps`` (the run's step budget)."""
+        if not self.exists():
+            return loop
+        loop = self.load(parts)
+        if loop["steps"] > max_steps:
+            raise ResumeError(
+                f"cannot resume from {self.path}: it is at {loop['steps']} steps, past the "
+                f"{max_steps} asked for; ask for at least that many"
+            )
+        loop["resumed_at"].append(loop["steps"])
+        print(f"resumed at {loop['steps']} steps from {self.path}", file=sys.stderr, flush=True)
+        return loop
 
     def save(self, parts: Mapping[str, Any], loop: Mapping[str, Any]) -> dict[str, float]:
         """Write ``parts``' states, ``loop`` and the global random streams to :attr:`path`
