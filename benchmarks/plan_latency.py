@@ -18,19 +18,15 @@ replaced (``ms_per_step_generic``), and, with ``--compile``, the folded decode u
 ``torch.compile`` (with its compile time). Weights are random: the time does not depend on
 them.
 
-``layouts`` sets the two cache layouts of ``imagine`` against each other in the same run, for
-each model, ``--layout-envs`` env counts and ``--layout-horizons`` horizons at the planner's N:
-the shared real history (its keys and values computed once per env and attended by all N
-candidates, ``shared_history = True``) against a copy of it in every candidate's cache (the
-default). The two alternate call by call, so drift of a busy machine hits
-both alike. Each entry has both medians (``ms_shared``, ``ms_per_candidate``), their
-``speedup``, the call's ``gflop`` (the same arithmetic in both layouts) and each layout's
-achieved GFLOP/s as a fraction of ``peak_matmul_gflops``: a (2048, 2048) fp32 matmul on the
-device, measured in the same run (on a CPU, the fingerprint of :mod:`tdm_mbrl.provenance`).
+The ``imagine`` entry times ``imagine`` alone, for each model, ``--imagine-envs`` env counts and
+``--imagine-horizons`` horizons at the planner's N. Each entry has the median (``ms``), the
+call's ``gflop``, its achieved GFLOP/s and their fraction of ``peak_matmul_gflops``: a
+(2048, 2048) fp32 matmul on the device, measured in the same run (on a CPU, the fingerprint of
+:mod:`tdm_mbrl.provenance`).
 
     python benchmarks/plan_latency.py                     # both models, ~2 minutes on 2 cores
     python benchmarks/plan_latency.py --steps 3 --models 2x64 --num-envs 2 \
-        --layout-envs 1,2 --layout-horizons 2,3  # smoke run
+        --imagine-envs 1,2 --imagine-horizons 2,3  # smoke run
     python benchmarks/plan_latency.py --sweep 1,2,5,10,25,50 --figure plan_cost.png
 
 The planner's settings are MPPISettings, nested (``--planner.num-samples``, ``--planner.horizon``);
@@ -38,13 +34,13 @@ the two models are :data:`MODELS`.
 
 ``ms_per_env_step_batched_by_horizon`` times the batched step at the ``--horizons`` too, with
 the same N (a short plan ended by a terminal value against the example's H=20). ``profile``
-runs ``torch.profiler`` over ``imagine`` at ``--num-envs`` envs and each layout horizon, for
+runs ``torch.profiler`` over ``imagine`` at ``--num-envs`` envs and each ``--imagine-horizons`` horizon, for
 the ``--profile`` models: each op group's share of the time (the linear layers' GEMMs, the
 attention's batched matmuls over each candidate's cache, softmax, GELU, layer norm, cache
 writes and zeroing) and the GEMM groups' own GFLOP/s against the peak.
 
 Last stdout line: JSON ``{"threads", "device", "settings", "models": {name: {...}},
-"peak_matmul_gflops", "layouts": {name: {"<envs>x<H>": {...}}}, "provenance"}``.
+"peak_matmul_gflops", "imagine": {name: {"<envs>x<H>": {...}}}, "provenance"}``.
 """
 
 from __future__ import annotations
@@ -93,10 +89,10 @@ class Args:
     """with --sweep: write the plot of ms per env-step against env count here"""
     threads: int = 2
     """torch.set_num_threads"""
-    layout_envs: str = "1,50"
-    """env counts of the shared-history against per-candidate comparison ('': skip it)"""
-    layout_horizons: str = "5,20"
-    """horizons of that comparison (N is planner.num_samples)"""
+    imagine_envs: str = "1,50"
+    """env counts at which ``imagine`` alone is timed ('': skip it)"""
+    imagine_horizons: str = "5,20"
+    """horizons at which ``imagine`` alone is timed (N is planner.num_samples)"""
     device: str = "cpu"
     """torch device"""
     seed: int = 0
@@ -106,7 +102,7 @@ class Args:
     horizons: str = "5"
     """further horizons of the batched step, beside planner.horizon: ms per env-step at each, same N"""
     profile: str = "2x64"
-    """models whose ``imagine`` at --num-envs envs and each --layout-horizons horizon is profiled ('': none)"""
+    """models whose ``imagine`` at --num-envs envs and each --imagine-horizons horizon is profiled ('': none)"""
     quick: bool = False
     """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
 
@@ -228,53 +224,42 @@ def measure(name: str, args: Args, device: torch.device) -> dict[str, Any]:
     return out
 
 
-def compare_layouts(
+def time_imagine(
     name: str, args: Args, device: torch.device, peak: float
 ) -> dict[str, dict[str, Any]]:
-    """``imagine`` of N candidates per env on the shared real history against a copy of the
-    history per candidate, per env count and horizon: ms medians over ``args.steps`` calls
-    of each (after one untimed call of each), alternating, and the fraction of ``peak``.
-
-    Both layouts do the same arithmetic (every candidate's query meets every history key);
-    the shared one skips copying the history into B * N caches and attends it as one dense
-    matmul per env."""
+    """``imagine`` of N candidates per env, per env count and horizon: the ms median over
+    ``args.steps`` calls (after one untimed call, which allocates and folds) and the fraction
+    of ``peak``."""
     cfg, n, real = MODELS[name], args.planner.num_samples, args.real_context
     torch.manual_seed(args.seed)
     model = TransformerWorldModel(cfg).to(device).eval()
     sync = torch.cuda.synchronize if device.type == "cuda" else lambda: None
     out: dict[str, dict[str, Any]] = {}
-    for envs in (int(x) for x in args.layout_envs.split(",")):
-        for h in (int(x) for x in args.layout_horizons.split(",")):
+    for envs in (int(x) for x in args.imagine_envs.split(",")):
+        for h in (int(x) for x in args.imagine_horizons.split(",")):
             g = torch.Generator().manual_seed(args.seed)
             obs = torch.randn(envs, real, cfg.obs_dim, generator=g).to(device)
             act = torch.randn(envs, real - 1, cfg.action_dim, generator=g).to(device)
             actions = torch.randn(envs, n, h, cfg.action_dim, generator=g).to(device)
-            times: dict[bool, list[float]] = {True: [], False: []}
+            times: list[float] = []
             for i in range(args.steps + 1):
-                for shared in (True, False) if i % 2 else (False, True):  # ABBA: no order bias
-                    model.shared_history = shared
-                    sync()
-                    t0 = time.perf_counter()
-                    with torch.no_grad():
-                        model.imagine(obs, act, actions)
-                    sync()
-                    if i > 0:  # the first call of each allocates and folds
-                        times[shared].append((time.perf_counter() - t0) * 1e3)
-            model.shared_history = False  # the default again
+                sync()
+                t0 = time.perf_counter()
+                with torch.no_grad():
+                    model.imagine(obs, act, actions)
+                sync()
+                if i > 0:  # the first call allocates and folds
+                    times.append((time.perf_counter() - t0) * 1e3)
             gflop = envs * model_flops(cfg, n, h, real) / 1e9
-            ms = {shared: statistics.median(t) for shared, t in times.items()}
+            ms = statistics.median(times)
             out[f"{envs}x{h}"] = {
                 "envs": envs,
                 "horizon": h,
                 "num_samples": n,
                 "gflop": gflop,
-                "ms_shared": ms[True],
-                "ms_per_candidate": ms[False],
-                "speedup": ms[False] / ms[True],
-                "gflops_shared": gflop / (ms[True] / 1e3),
-                "gflops_per_candidate": gflop / (ms[False] / 1e3),
-                "peak_fraction_shared": gflop / (ms[True] / 1e3) / peak,
-                "peak_fraction_per_candidate": gflop / (ms[False] / 1e3) / peak,
+                "ms": ms,
+                "gflops": gflop / (ms / 1e3),
+                "peak_fraction": gflop / (ms / 1e3) / peak,
             }
     return out
 
@@ -304,7 +289,7 @@ def profile_imagine(
     torch.manual_seed(args.seed)
     model = TransformerWorldModel(cfg).to(device).eval()
     out: dict[str, dict[str, Any]] = {}
-    for h in (int(x) for x in args.layout_horizons.split(",")):
+    for h in (int(x) for x in args.imagine_horizons.split(",")):
         g = torch.Generator().manual_seed(args.seed)
         obs = torch.randn(b, real, cfg.obs_dim, generator=g).to(device)
         act = torch.randn(b, real - 1, cfg.action_dim, generator=g).to(device)
@@ -364,14 +349,14 @@ def main(args: Args) -> dict[str, Any]:
     for name in names:
         result["models"][name] = measure(name, args, device)
         print(name, json.dumps(result["models"][name]), flush=True)
-    if args.layout_envs and args.layout_horizons:
+    if args.imagine_envs and args.imagine_horizons:
         peak = peak_matmul_gflops(device, args.quick)
         result["peak_matmul_gflops"] = peak
-        result["layouts"] = {}
+        result["imagine"] = {}
         for name in names:
-            result["layouts"][name] = compare_layouts(name, args, device, peak)
-            print(name, "layouts", json.dumps(result["layouts"][name]), flush=True)
-    if profiled and args.num_envs > 0 and args.layout_horizons:
+            result["imagine"][name] = time_imagine(name, args, device, peak)
+            print(name, "imagine", json.dumps(result["imagine"][name]), flush=True)
+    if profiled and args.num_envs > 0 and args.imagine_horizons:
         peak = result.get("peak_matmul_gflops") or peak_matmul_gflops(device, args.quick)
         result["profile"] = {}
         for name in profiled:

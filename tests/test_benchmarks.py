@@ -84,20 +84,20 @@ def test_tune_planners_ranks_a_tiny_grid(load_script, capsys):
 def test_plan_latency_reports_the_flop_ratio(load_script):
     bench = load_script("benchmarks", "plan_latency")
     planner = MPPISettings(horizon=5, num_samples=8, noise_sigma=2.0)
-    args = bench.Args(models="2x64", steps=2, num_envs=2, planner=planner, layout_envs="1,2",
-                      layout_horizons="3", horizons="2", quick=True)  # fmt: skip
+    args = bench.Args(models="2x64", steps=2, num_envs=2, planner=planner, imagine_envs="1,2",
+                      imagine_horizons="3", horizons="2", quick=True)  # fmt: skip
     report = bench.main(args)
     one = report["models"]["2x64"]
-    # Shared against per-candidate history, timed in the same run at each env count.
-    layouts = report["layouts"]["2x64"]
-    assert set(layouts) == {"1x3", "2x3"} and report["peak_matmul_gflops"] > 0
-    assert all(v["ms_shared"] > 0 and v["ms_per_candidate"] > 0 for v in layouts.values())
+    # imagine alone at each env count, against the same run's peak matmul.
+    imagine = report["imagine"]["2x64"]
+    assert set(imagine) == {"1x3", "2x3"} and report["peak_matmul_gflops"] > 0
+    assert all(v["ms"] > 0 and 0 < v["peak_fraction"] for v in imagine.values())
     assert one["params"] == 100611
     # FLOPs per step: close to 2 * linear params * tokens, plus attention.
     assert 2 * 98304 * 8 * 5 < one["gflop_per_step"] * 1e9 < 2 * 100611 * 8 * 5 * 1.5
     assert one["achieved_flops"] > 0 and 0 < one["ratio"] < 1
     assert one["ms_per_env_step_batched"] > 0 and one["ms_per_step_generic"] > 0
-    # The same N at a shorter horizon, and where imagine's time goes at each layout horizon.
+    # The same N at a shorter horizon, and where imagine's time goes at each imagine horizon.
     assert set(one["ms_per_env_step_batched_by_horizon"]) == {2, 5}
     groups = report["profile"]["2x64"]["2x3"]["groups"]
     assert abs(sum(g["share"] for g in groups.values()) - 1) < 1e-6
