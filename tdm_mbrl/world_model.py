@@ -136,12 +136,6 @@ def _imagined_positions(last_pos: Tensor, h: int) -> Tensor:
     return last_pos + torch.arange(h, device=last_pos.device)
 
 
-def _additive_mask(visible: Tensor, dtype: torch.dtype) -> Tensor:
-    """0 where ``visible``, -inf elsewhere: a mask to add to attention logits."""
-    zeros = torch.zeros(visible.shape, device=visible.device, dtype=dtype)
-    return zeros.masked_fill(~visible, float("-inf"))
-
-
 def _causal_mask(tok_mask: Tensor) -> Tensor:
     """Boolean mask ``(B, 1, S, S)`` of causal attention over tokens ``tok_mask`` ``(B, S)``
     (True: real): query j sees the real tokens <= j, and itself, so no row is all masked."""
@@ -153,48 +147,9 @@ def _causal_mask(tok_mask: Tensor) -> Tensor:
 
 def _causal_bias(tok_mask: Tensor, dtype: torch.dtype) -> Tensor:
     """:func:`_causal_mask` as an additive mask, 0 where visible and -inf elsewhere."""
-    return _additive_mask(_causal_mask(tok_mask), dtype)
-
-
-@dataclass
-class _History:
-    """The real history of each of B envs, shared by its N candidates: keys and values computed
-    once per env (not once per candidate), and the mask of its padding."""
-
-    kv: list[tuple[Tensor, Tensor]]  # per layer: keys, values (B, h, P, hd)
-    bias: Tensor  # (B, 1, 1, P): 0 at real tokens, -inf at padding
-
-
-def _attend_shared(
-    q: Tensor,
-    k: Tensor,
-    v: Tensor,
-    hist: tuple[Tensor, Tensor],
-    hist_bias: Tensor,
-    cache: tuple[Tensor, Tensor],
-    slot: int,
-    bias: Tensor,
-) -> Tensor:
-    """Attention of one new token per candidate over its env's history and its own imagined
-    tokens: ``(B, h, N, hd)``.
-
-    ``q, k, v`` ``(B, h, N, hd)``, q already scaled; ``hist`` the env's keys and values
-    ``(B, h, P, hd)`` with its mask ``hist_bias`` ``(B, 1, 1, P)``; ``cache`` the candidates'
-    imagined keys and values ``(B, h, N, S, hd)``, whose ``slot`` the new token fills, with the
-    new token's mask over it, ``bias`` (broadcastable to ``(B, h, N, S)``). The logits of both
-    segments go through one softmax, the history first: exactly attention over a cache that
-    holds the history and then the imagined tokens.
-    """
-    kh, vh = hist
-    kc, vc = cache
-    kc[:, :, :, slot] = k
-    vc[:, :, :, slot] = v
-    att_h = q @ kh.transpose(-1, -2)  # (B, h, N, P): an env's N queries in one dense matmul
-    att_c = (q.unsqueeze(-2) @ kc.transpose(-1, -2)).squeeze(-2)  # (B, h, N, S): its own
-    att = torch.softmax(torch.cat([att_h + hist_bias, att_c + bias], dim=-1), dim=-1)
-    p = kh.shape[2]
-    y = att[..., :p] @ vh  # (B, h, N, hd)
-    return y + (att[..., None, p:] @ vc).squeeze(-2)
+    visible = _causal_mask(tok_mask)
+    zeros = torch.zeros(visible.shape, device=visible.device, dtype=dtype)
+    return zeros.masked_fill(~visible, float("-inf"))
 
 
 class CausalSelfAttention(nn.Module):
@@ -241,20 +196,9 @@ class CausalSelfAttention(nn.Module):
         return self._out(y), (k, v)
 
     def decode(
-        self,
-        x: Tensor,
-        rope: Rope,
-        cache: tuple[Tensor, Tensor],
-        n: int,
-        bias: Tensor,
-        hist: tuple[Tensor, Tensor, Tensor] | None = None,
+        self, x: Tensor, rope: Rope, cache: tuple[Tensor, Tensor], n: int, bias: Tensor
     ) -> Tensor:
         """Attend from new tokens at cache slots ``[n, n+T)`` to every slot of the cache.
-
-        With ``hist`` (keys, values and mask of each env's real history, see
-        :func:`_attend_shared`) ``x`` is one token per candidate ``(B * N, 1, D)`` and
-        ``cache`` ``(B, h, N, S, hd)`` holds only the candidates' imagined tokens.
-        Otherwise (the per-candidate layout):
 
         ``cache`` holds preallocated, zero-initialised buffers of keys and values
         ``(M, h, S, hd)``, filled in place (a contiguous write per new token). ``bias``
@@ -265,11 +209,6 @@ class CausalSelfAttention(nn.Module):
         is several times faster than the fused kernel or slicing the filled part.
         """
         q, k, v = self._qkv(x, rope)  # (M, h, T, hd)
-        if hist is not None:
-            b, m = hist[0].shape[0], x.shape[0]
-            q, k, v = (z.reshape(b, m // b, self.n_head, -1).transpose(1, 2) for z in (q, k, v))
-            y = _attend_shared(q * self.head_dim**-0.5, k, v, hist[:2], hist[2], cache, n, bias)
-            return self.resid_dropout(self.c_proj(y.transpose(1, 2).reshape(m, 1, -1)))
         t = x.shape[1]
         kc, vc = cache
         kc[:, :, n : n + t] = k
@@ -312,15 +251,9 @@ class Block(nn.Module):
         return x + self.mlp(self.ln_2(x)), kv
 
     def decode(
-        self,
-        x: Tensor,
-        rope: Rope,
-        cache: tuple[Tensor, Tensor],
-        n: int,
-        bias: Tensor,
-        hist: tuple[Tensor, Tensor, Tensor] | None = None,
+        self, x: Tensor, rope: Rope, cache: tuple[Tensor, Tensor], n: int, bias: Tensor
     ) -> Tensor:
-        x = x + self.attn.decode(self.ln_1(x), rope, cache, n, bias, hist)
+        x = x + self.attn.decode(self.ln_1(x), rope, cache, n, bias)
         return x + self.mlp(self.ln_2(x))
 
 
@@ -392,12 +325,6 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
     #: Decode imagined steps of the ``"step"`` layout with folded weights (the fast path);
     #: False runs the generic per-block decode, which gives the same values more slowly.
     fold_decode: bool = True
-    #: Share each env's real history among its candidates: its keys and values are computed
-    #: once per env and attended by all N candidates; a candidate's cache holds only its
-    #: imagined tokens. False (the default) copies the history into every candidate's cache;
-    #: both give the same values. Off by default because on CPU the shared layout's extra
-    #: small ops cost more than the copy saves (``benchmarks/plan_latency.py`` times both).
-    shared_history: bool = False
 
     def __init__(self, config: WorldModelConfig, normalizer: Normalizer | None = None) -> None:
         super().__init__()
@@ -606,18 +533,14 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
     def _imagine(self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
         """KV-cached rollout of ``N`` candidate sequences from each of ``B`` real histories.
 
-        Each history is encoded once; each imagined step then costs one (or, interleaved, two)
-        token decodes of all ``B * N`` candidates against the cache. By default each
-        candidate's cache holds its copy of the history. With :attr:`shared_history` the
-        history's keys and values stay once per env, attended by its N candidates as one
-        matmul, and a candidate's cache holds only its imagined tokens; the two segments' logits share one softmax, so this is attention over their
-        concatenation. A history with no token before the imagined ones (``"step"``, T = 1)
-        has nothing to share and uses the per-candidate cache.
+        Each history is encoded once and its keys and values copied into the cache of each of
+        its candidates; each imagined step then costs one (or, interleaved, two) token decodes
+        of all ``B * N`` candidates against the cache.
         While history plus imagined steps fit in ``context_length`` this is exact. Beyond
         that, every further step re-encodes the last ``context_length`` steps, which is what
         the model's semantics require (once the window slides, the history's first steps drop
-        out and every kept token's keys change), one history per candidate in either layout, so
-        the result equals :meth:`DynamicsModel._imagine` in all cases.
+        out and every kept token's keys change), one history per candidate, so the result
+        equals :meth:`DynamicsModel._imagine` in all cases.
         """
         b, t, _ = obs.shape
         _, n, h, a = actions.shape
@@ -699,32 +622,23 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         )  # (B, P)
         hist_kv = self._encode_history(obs, action, step_pos, hist_mask) if prefix_tokens else []
         hd, dev, dt = cfg.n_embd // cfg.n_head, obs.device, obs.dtype
-        hist = None
-        if self.shared_history and prefix_tokens > 0:
-            # Shared layout: each env's history stays where it was encoded, once; a candidate's
-            # cache holds only its imagined slots, where query j sees slots <= j.
-            hist = _History(hist_kv, _additive_mask(hist_mask[:, None, None, :], dt))
-            slots, first_slot = h * tps, 0
-            bias = _causal_bias(mask.new_ones(1, slots), dt)  # (1, 1, S, S), for every history
-            shape = (b, cfg.n_head, n, slots, hd)  # (B, h, N, S, hd)
-        else:
-            # Per-candidate layout: every candidate's cache holds its own copy of its history,
-            # then its imagined slots. bias[:, :, j] is the additive mask of the query in slot j:
-            # it sees real slots <= j. It is per history (B), broadcast over its N candidates.
-            slots, first_slot = prefix_tokens + h * tps, prefix_tokens
-            bias = _causal_bias(torch.cat([hist_mask, mask.new_ones(b, h * tps)], dim=1), dt)
-            shape = (m, cfg.n_head, slots, hd)  # (M, h, S, hd)
+        # Every candidate's cache holds its own copy of its history, then its imagined slots.
+        # bias[:, :, j] is the additive mask of the query in slot j: it sees real slots <= j.
+        # It is per history (B), broadcast over its N candidates.
+        slots, first_slot = prefix_tokens + h * tps, prefix_tokens
+        bias = _causal_bias(torch.cat([hist_mask, mask.new_ones(b, h * tps)], dim=1), dt)
+        shape = (m, cfg.n_head, slots, hd)  # (M, h, S, hd)
         caches = [
             (torch.zeros(shape, device=dev, dtype=dt), torch.zeros(shape, device=dev, dtype=dt))
             for _ in self.blocks
         ]
-        if hist is None and prefix_tokens > 0:  # copy each history into its N caches
+        if prefix_tokens > 0:  # copy each history into its N caches
             for (kc, vc), (kb, vb) in zip(caches, hist_kv, strict=True):
                 kc.view(b, n, *kc.shape[1:])[:, :, :, :prefix_tokens] = kb[:, None]
                 vc.view(b, n, *vc.shape[1:])[:, :, :, :prefix_tokens] = vb[:, None]
         if tps == 1 and self.fold_decode and not (self.training and cfg.dropout > 0):
             return self._decode_folded(
-                obs[:, -1], last_pos, actions, caches, bias[:, 0, first_slot:], prefix_tokens, hist
+                obs[:, -1], last_pos, actions, caches, bias[:, 0, first_slot:], prefix_tokens
             )
         # Positions of all imagined steps at once, one row per candidate.
         step_p = _imagined_positions(last_pos, h).repeat_interleave(n, dim=0)  # (M, H)
@@ -750,7 +664,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             if wpe is not None:
                 tok = tok + wpe[:, k : k + 1]
             rope = _step_rope(rope_u, k)
-            y = self._decode(tok, rope, caches, slot, bias[:, :, slot : slot + 1], hist)
+            y = self._decode(tok, rope, caches, slot, bias[:, :, slot : slot + 1])
             slot += 1
             cur = cur + self.normalizer.denorm_delta(self.head(self.ln_f(y))[:, 0])  # (M, O)
             preds.append(cur)
@@ -759,7 +673,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
                 if wpe is not None:
                     tok = tok + wpe[:, k + 1 : k + 2]
                 rope = _step_rope(rope_x, k + 1)
-                self._decode(tok, rope, caches, slot, bias[:, :, slot : slot + 1], hist)
+                self._decode(tok, rope, caches, slot, bias[:, :, slot : slot + 1])
                 slot += 1
         return torch.stack(preds, dim=1).view(b, n, h, -1)  # (B, N, H, O)
 
@@ -865,15 +779,14 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         caches: list,
         bias_q: Tensor,
         prefix_tokens: int,
-        hist: _History | None,
     ) -> Tensor:
         """Imagined steps of the ``"step"`` layout on the filled cache, with folded weights.
 
         ``x_t`` ``(B, O)`` current observations, ``last_pos`` ``(B, 1)`` their positions
         (under rotary positions rebased to ``T - 1`` for every history, ``T = prefix + 1``
         steps), ``actions`` ``(B, N, H, A)``, ``bias_q`` the additive mask of each imagined
-        query over the cache, ``(B, H, S)`` (one row for all when it is ``(1, H, S)``), and
-        ``hist`` the shared history (None: the caches hold a copy of it per candidate).
+        query over the cache, ``(B, H, S)``, and ``caches`` every candidate's keys and values
+        ``(M, h, S, hd)``, a copy of its history in the first ``prefix_tokens`` slots.
         Equals the generic decode loop to float rounding.
         """
         b, n, h, _ = actions.shape
@@ -890,8 +803,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             pe = self.wpe(_imagined_positions(last_pos, h))  # (B, H, D)
             tok_u = (tok_u.view(h, b, n, d) + pe.transpose(0, 1)[:, :, None]).view(h, m, d)
         cur = x_t.repeat_interleave(n, dim=0)  # (M, O)
-        first_slot = prefix_tokens if hist is None else 0
-        return self._decode_steps(f, tok_u, cur, caches, bias_q, first_slot, b, hist)
+        return self._decode_steps(f, tok_u, cur, caches, bias_q, prefix_tokens, b)
 
     def _decode_steps(
         self,
@@ -902,32 +814,24 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         bias_q: Tensor,
         first_slot: int,
         b: int,
-        hist: _History | None = None,
     ) -> Tensor:
         """The decode loop of :meth:`_decode_folded`: only tensor ops, no host sync (the
         piece ``torch.compile`` can take whole)."""
         h, m, d = tok_u.shape
         n, nh = m // b, self.config.n_head
-        hist_kv = hist.kv if hist is not None else [None] * len(caches)
         preds = []
         for k in range(h):
             slot = first_slot + k
             x = torch.addmm(tok_u[k], cur, f.embed_obs)  # (M, D)
-            # Mask of the query over the cache: per history, or one row for all (shared).
-            bias_k = bias_q[:, k] if hist is not None else bias_q[:, k].view(b, 1, 1, 1, -1)
-            for layer, (kc, vc), kv in zip(f.layers, caches, hist_kv, strict=True):
+            bias_k = bias_q[:, k].view(b, 1, 1, 1, -1)  # the query's mask, per history
+            for layer, (kc, vc) in zip(f.layers, caches, strict=True):
                 z = F.layer_norm(x, (d,), *layer.ln_1)
                 qkv = torch.baddbmm(layer.qkv_b[k], z.expand(3, m, d), layer.qkv_w[k])  # (3, M, D)
-                if hist is None:  # every candidate's cache holds its history and its steps
-                    kc[:, :, slot] = qkv[1].view(m, nh, -1)
-                    vc[:, :, slot] = qkv[2].view(m, nh, -1)
-                    att = torch.matmul(qkv[0].view(m, nh, 1, -1), kc.transpose(-1, -2))
-                    att = (att.view(b, n, nh, 1, -1) + bias_k).view(m, nh, 1, -1)  # (M, h, 1, S)
-                    y = torch.matmul(torch.softmax(att, dim=-1), vc).view(m, d)  # (M, D)
-                else:  # the env's history once, then each candidate's imagined steps
-                    q, kn, vn = qkv.view(3, b, n, nh, -1).transpose(2, 3).unbind(0)  # (B, h, N, hd)
-                    y = _attend_shared(q, kn, vn, kv, hist.bias, (kc, vc), slot, bias_k)
-                    y = y.transpose(1, 2).reshape(m, d)  # (M, D)
+                kc[:, :, slot] = qkv[1].view(m, nh, -1)
+                vc[:, :, slot] = qkv[2].view(m, nh, -1)
+                att = torch.matmul(qkv[0].view(m, nh, 1, -1), kc.transpose(-1, -2))
+                att = (att.view(b, n, nh, 1, -1) + bias_k).view(m, nh, 1, -1)  # (M, h, 1, S)
+                y = torch.matmul(torch.softmax(att, dim=-1), vc).view(m, d)  # (M, D)
                 x = torch.addmm(x, y, layer.proj_w).add_(layer.proj_b)
                 z = F.layer_norm(x, (d,), *layer.ln_2)
                 hidden = F.gelu(torch.addmm(layer.fc_b, z, layer.fc_w))  # (M, 4D)
@@ -937,18 +841,9 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             preds.append(cur)
         return torch.stack(preds, dim=1).view(b, n, h, -1)  # (B, N, H, O)
 
-    def _decode(
-        self,
-        x: Tensor,
-        rope: Rope,
-        caches: list,
-        slot: int,
-        bias: Tensor,
-        hist: _History | None = None,
-    ) -> Tensor:
-        hist_kv = hist.kv if hist is not None else [None] * len(caches)
-        for block, cache, kv in zip(self.blocks, caches, hist_kv, strict=True):
-            x = block.decode(x, rope, cache, slot, bias, None if kv is None else (*kv, hist.bias))
+    def _decode(self, x: Tensor, rope: Rope, caches: list, slot: int, bias: Tensor) -> Tensor:
+        for block, cache in zip(self.blocks, caches, strict=True):
+            x = block.decode(x, rope, cache, slot, bias)
         return x
 
     # ------------------------------------------------------------------ checkpoints

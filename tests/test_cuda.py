@@ -32,30 +32,8 @@ def test_batched_imagine_on_cuda_equals_cpu():
     torch.testing.assert_close(gpu.cpu(), cpu, atol=1e-4, rtol=1e-4)
 
 
-@pytest.mark.parametrize("layout", ["step", "interleaved"])  # folded and generic decode
-def test_shared_history_on_cuda_equals_per_candidate_and_cpu(layout):
-    # The history's keys and values once per env, attended by its 64 candidates, with one
-    # env's history partly padding; against a copy per candidate and against the CPU.
-    g = torch.Generator().manual_seed(2)
-    obs, act = torch.randn(4, 8, 3, generator=g), torch.randn(4, 7, 1, generator=g)
-    mask = torch.ones(4, 8, dtype=torch.bool)
-    mask[2, :5] = False
-    actions = torch.randn(4, 64, 20, 1, generator=g)
-    inputs = [x.cuda() for x in (obs, act, actions, mask)]
-    gpu = model("cuda", layout)
-    gpu.shared_history = True
-    shared = gpu.imagine(*inputs)
-    gpu.shared_history = False
-    per_candidate = gpu.imagine(*inputs)
-    torch.testing.assert_close(shared, per_candidate, atol=1e-4, rtol=1e-4)
-    cpu = model("cpu", layout).imagine(obs, act, actions, mask)
-    torch.testing.assert_close(shared.cpu(), cpu, atol=1e-4, rtol=1e-4)
-
-
-@pytest.mark.parametrize("shared_history", [True, False])
-def test_decode_loop_has_no_host_sync(shared_history):
+def test_decode_loop_has_no_host_sync():
     m = model("cuda")
-    m.shared_history = shared_history
     obs, act = torch.randn(2, 8, 3, device="cuda"), torch.randn(2, 7, 1, device="cuda")
     actions = torch.randn(2, 32, 20, 1, device="cuda")
     m.imagine(obs, act, actions)  # folds the weights

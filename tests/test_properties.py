@@ -498,19 +498,17 @@ def reencode_any(model, obs, act, actions, mask) -> torch.Tensor:
 
 #: Examples of the default run; ``pytest -m slow`` runs the same property over many more.
 IMAGINE_EXAMPLES = 40
-#: Folded decode, per-block KV decode (each on the shared history and with a copy of the
-#: history in every candidate's cache, the default), and the library's re-encoding.
-PATHS = ("fast", "fast/per-candidate", "generic", "generic/per-candidate", "reference")
+#: Folded decode, per-block KV decode, and the library's re-encoding.
+PATHS = ("fast", "generic", "reference")
 
 
 def imagine_on(model, path: str, *inputs) -> torch.Tensor:
-    before = model.fold_decode, model.shared_history
-    model.fold_decode = path.startswith("fast")  # the folded decode serves "step" only
-    model.shared_history = not path.endswith("/per-candidate")
+    before = model.fold_decode
+    model.fold_decode = path == "fast"  # the folded decode serves "step" only
     try:
         return model.imagine(*inputs, reference=path == "reference")
     finally:
-        model.fold_decode, model.shared_history = before
+        model.fold_decode = before
 
 
 def open_loop_any(model, obs, act, actions, mask) -> torch.Tensor:
@@ -545,10 +543,9 @@ def head_outputs(model, obs, actions, preds) -> list[torch.Tensor]:
 )  # fmt: skip
 def test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims(case):
     """Across layouts x positions x invariant dims x real context x heads x shapes, the
-    folded decode, the generic KV decode (each on the shared real history and on a copy of it
-    per candidate), the library's re-encoding and, where history and rollout fit the window,
-    the differentiable ``open_loop`` all equal the written-out re-encoding;
-    shifting an invariant dim moves only that dim, by the shift."""
+    folded decode, the generic KV decode, the library's re-encoding and, where history and
+    rollout fit the window, the differentiable ``open_loop`` all equal the written-out
+    re-encoding; shifting an invariant dim moves only that dim, by the shift."""
     cfg, invariant, t, h, n, shape, pad, seed = case
     g = torch.Generator().manual_seed(seed)
     model, om, os_, am, as_ = trained_like(cfg, g, invariant)
@@ -568,14 +565,10 @@ def test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims(case):
         truth = reencode_any(model, obs, act, actions, mask)
         assert truth.shape == (*cand_shape, cfg.obs_dim)
         # fold_decode changes nothing in the "interleaved" layout: its "generic" is its "fast".
-        paths = [p for p in PATHS if cfg.layout == "step" or not p.startswith("generic")]
+        paths = [p for p in PATHS if cfg.layout == "step" or p != "generic"]
         for path in paths:
             pred = imagine_on(model, path, obs, act, actions, mask)
             torch.testing.assert_close(pred, truth, atol=1e-5, rtol=1e-5, msg=path)
-            if path.endswith("/per-candidate"):
-                # The cache layout changes only the attention, not how inputs are read: the
-                # invariant-dim check below on the default layout covers both.
-                continue
             moved = imagine_on(model, path, shifted, act, actions, mask)
             torch.testing.assert_close(moved[..., keep], pred[..., keep], atol=1e-5, rtol=1e-5)
             torch.testing.assert_close(

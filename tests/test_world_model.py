@@ -163,48 +163,6 @@ def test_batched_imagine_equals_one_history_at_a_time(layout, pos, t, h):
     assert float((batched[0] - batched[1]).abs().max()) > 1e-3  # histories are not mixed up
 
 
-@pytest.mark.parametrize("layout", ["step", "interleaved"])  # folded and generic decode
-def test_shared_history_is_encoded_once_per_env_and_attended_by_every_candidate(
-    layout, monkeypatch
-):
-    model = trained_like_model(layout, "rope")
-    model.shared_history = True
-    b, n, t, h = 2, 5, 4, 3
-    g = torch.Generator().manual_seed(11)
-    obs, act = torch.randn(b, t, 3, generator=g), torch.randn(b, t - 1, 2, generator=g)
-    mask = torch.ones(b, t, dtype=torch.bool)
-    mask[1, :2] = False
-    actions = torch.randn(b, n, h, 2, generator=g)
-    slow = model.imagine(obs, act, actions, mask, reference=True)
-    shapes = []
-    attend = wm._attend_shared
-
-    def spy(q, k, v, hist, hist_bias, cache, slot, bias):
-        shapes.append((hist[0].shape, cache[0].shape))
-        return attend(q, k, v, hist, hist_bias, cache, slot, bias)
-
-    monkeypatch.setattr(wm, "_attend_shared", spy)
-    shared = model.imagine(obs, act, actions, mask)
-    torch.testing.assert_close(shared, slow, atol=1e-5, rtol=1e-5)
-    tps = model.config.tokens_per_step
-    p, hd = (t - 1) * tps + tps - 1, 32 // model.config.n_head
-    # The history once per env, (B, h, P, hd); each candidate's cache only its imagined slots.
-    assert shapes and set(shapes) == {((b, 4, p, hd), (b, 4, n, h * tps, hd))}
-    shapes.clear()
-    model.shared_history = False  # a copy of the history in every candidate's cache
-    torch.testing.assert_close(model.imagine(obs, act, actions, mask), shared, atol=1e-5, rtol=1e-5)
-    assert not shapes
-    # Mutation check: candidates that do not see their history roll out clearly differently.
-    model.shared_history = True
-    monkeypatch.setattr(
-        wm,
-        "_attend_shared",
-        lambda q, k, v, hist, hb, *rest: attend(q, k, v, hist, hb - 1e9, *rest),
-    )
-    broken = model.imagine(obs, act, actions, mask)
-    assert float((broken - slow).abs().max()) > 1e-2
-
-
 @pytest.mark.parametrize("rows", [4, 3])  # whole histories per pass; slices of candidates
 def test_imagine_in_passes_equals_one_pass(rows, monkeypatch):
     model = trained_like_model("step", "rope")
