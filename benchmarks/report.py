@@ -769,8 +769,9 @@ def render_plan_latency(rs: Mapping[str, Json], page: Page) -> list[str]:
         peak = lay["peak_matmul_gflops"]
         src = "plan_latency.json"
         lines += [
-            "The real history shared by all candidates against a copy per candidate "
-            f"(`model.shared_history`), `imagine` alone, alternating in one run (`{src}`); the "
+            "The real history shared by all candidates against a copy per candidate (the "
+            "shared layout, since removed: it did not pay), `imagine` alone, alternating in one "
+            f"run (`{src}`); the "
             f"fraction is of the same run's 2048² fp32 matmul, {peak:.1f} GFLOP/s:",
             "",
         ]
