@@ -785,6 +785,17 @@ def render_plan_latency(rs: Mapping[str, Json], page: Page) -> list[str]:
                   "per candidate ÷ shared", "peak fraction, shared",
                   "peak fraction, per candidate"]  # fmt: skip
         lines += table(header, rows)
+    imagine = lay.get("imagine")
+    if imagine:
+        lines += [
+            f"`imagine` alone (`plan_latency.json`); the fraction is of the same run's 2048² "
+            f"fp32 matmul, {lay['peak_matmul_gflops']:.1f} GFLOP/s:",
+            "",
+        ]
+        rows = [[name, v["envs"], v["horizon"], v["num_samples"], f1(v["ms"]),
+                 f2(v["peak_fraction"])]
+                for name, per in imagine.items() for v in per.values()]  # fmt: skip
+        lines += table(["model", "envs", "H", "N", "ms", "peak fraction"], rows)
     if main:
         by_h = {name: m["ms_per_env_step_batched_by_horizon"] for name, m in main["models"].items()
                 if m.get("ms_per_env_step_batched_by_horizon")}  # fmt: skip
