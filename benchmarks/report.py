@@ -1046,9 +1046,12 @@ def render_plan_with_value_against_mbpo(rs: Mapping[str, Json], page: Page) -> l
     mbpo_at = {e["steps"]: e for e in mbpo["eval_returns"]} if mbpo and mbpo["env"] == env else {}
     anchors = published_anchors(env)
     seeds = " / ".join(str(r["seed"]) for r in runs)
-    rows = [
-        ["MPPI + value + prior", *(pm(*ci95(v), f1) for v in per["planner"])],
-        [f"  seeds {seeds}", *(" / ".join(f"{x:.0f}" for x in v) for v in per["planner"])],
+    rows = [["MPPI + value + prior", *(pm(*ci95(v), f1) for v in per["planner"])]]
+    if len(runs) > 1:
+        rows.append(
+            [f"  seeds {seeds}", *(" / ".join(f"{x:.0f}" for x in v) for v in per["planner"])]
+        )
+    rows += [
         ["SAC actor alone", *(pm(*ci95(v), f1) for v in per["actor"])],
         [f"MBPO-style SAC (`{mbpo_rel}`)",
          *(pm(mbpo_at[s]["mean"], mbpo_at[s]["ci95"], f1) if s in mbpo_at else "" for s in steps)],
@@ -1058,8 +1061,13 @@ def render_plan_with_value_against_mbpo(rs: Mapping[str, Json], page: Page) -> l
         rows.append([f"{label} (published)", *(g(at[s], 4) if s in at else "" for s in steps)])
     st = runs[0]["planner_settings"]
     lines = [
-        f"Mean return over eval seeds {runs[0]['eval_seeds']} (never used in training), mean ± "
-        f"95 % CI over training seeds {seed_ranges([r['seed'] for r in runs])}, each "
+        f"Mean return over eval seeds {runs[0]['eval_seeds']} (never used in training), "
+        + (
+            f"mean ± 95 % CI over training seeds {seed_ranges([r['seed'] for r in runs])}"
+            if len(runs) > 1
+            else f"training seed {runs[0]['seed']} alone (no interval yet)"
+        )
+        + ", each "
         f"{len(runs[0]['curve'][0]['planner']['returns'])} episodes; the planner: MPPI, "
         f"H={st['horizon']}, N={st['num_samples']}, gamma {st.get('gamma', 1.0)}, "
         f"{st.get('prior_samples', 0)} prior candidates:",
@@ -1078,14 +1086,31 @@ def render_plan_with_value_against_mbpo(rs: Mapping[str, Json], page: Page) -> l
     if last in mbpo_at:
         mean, half = ci95(per["planner"][-1])
         ref = mbpo_at[last]
+        side = "at or above" if mean >= ref["mean"] else "below"
+        against_ = (
+            overlap(mean, half, ref["mean"], ref.get("ci95"))
+            if len(runs) > 1
+            else "; the one seed is "
+            + in_interval(mean, ref["mean"], ref.get("ci95"), "MBPO's", len(ref["per_seed"]))
+            + "."
+        )
         lines.append(
             f"- At {last} real steps: planner {pm(mean, half, f1)}, MBPO-style "
-            f"{pm(ref['mean'], ref['ci95'], f1)}: the planner's mean is "
-            f"{'at or above' if mean >= ref['mean'] else 'below'} MBPO's"
-            + (overlap(mean, half, ref["mean"], ref.get("ci95")))
+            f"{pm(ref['mean'], ref['ci95'], f1)}: the planner's mean is {side} MBPO's" + against_
         )
-    walls = [r["wall_s"] for r in runs]
-    lines += [f"- One training seed's loop took {min(walls):.0f}–{max(walls):.0f} s.", ""]
+    cut = [r.get("cut_branches", 0) for r in runs]
+    lines.append(
+        f"- Branches cut by a non-finite prediction, per seed: {' / '.join(map(str, cut))}."
+    )
+    sizes = [r["checkpoints"][-1] for r in runs if r.get("checkpoints")]
+    if sizes:
+        lines.append(
+            f"- The loop's checkpoint at {sizes[0]['steps']} real steps: "
+            + " / ".join(f"{c['bytes'] / 2**20:.1f} MiB in {c['seconds']:.2f} s" for c in sizes)
+            + " per seed."
+        )
+    walls = " / ".join(f"{r['wall_s']:.0f}" for r in runs)
+    lines += [f"- The loop's own time per seed (every process that ran it): {walls} s.", ""]
     curve = f"{RESULTS}/{Path(next(iter(rs))).parent.parent}/learning_curve.png"
     if (ROOT / curve).exists():
         lines += [page.figure(curve, "planner and actor learning curves", True), ""]
