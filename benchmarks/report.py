@@ -1110,7 +1110,17 @@ def render_plan_with_value_against_mbpo(rs: Mapping[str, Json], page: Page) -> l
             + " per seed."
         )
     walls = " / ".join(f"{r['wall_s']:.0f}" for r in runs)
-    lines += [f"- The loop's own time per seed (every process that ran it): {walls} s.", ""]
+    lines += [f"- The loop's own time per seed (every process that ran it): {walls} s."]
+    folder = f"{RESULTS}/{Path(next(iter(rs))).parent.parent}"
+    saved = [
+        page.figure(f"{folder}/{path}", f"seed {r['seed']} {what.replace('_', ' ')}")
+        for r in runs
+        for what, path in r.get("models", {}).items()
+        if (ROOT / folder / path).exists()
+    ]
+    if saved:
+        lines.append(f"- Saved, to replay the planner: {', '.join(saved)}.")
+    lines.append("")
     curve = f"{RESULTS}/{Path(next(iter(rs))).parent.parent}/learning_curve.png"
     if (ROOT / curve).exists():
         lines += [page.figure(curve, "planner and actor learning curves", True), ""]

@@ -156,9 +156,7 @@ def _export(dest: Path) -> Path:
 
     def ignore(folder: str, names: list[str]) -> set[str]:
         top = Path(folder) == ROOT
-        return {n for n in names if (top and n in _NOT_EXPORTED) or n == "__pycache__"} | {
-            n for n in names if n.endswith(".pt")
-        }
+        return {n for n in names if (top and n in _NOT_EXPORTED) or n == "__pycache__"}
 
     shutil.copytree(ROOT, dest, ignore=ignore)
     return dest
