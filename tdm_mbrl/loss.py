@@ -79,14 +79,12 @@ class WorldModelLoss(LossModule):
     open-loop rollout over the last ``kstep`` steps of each window, fed the true actions. As in
     every TorchRL loss, the training objective is the sum of the ``loss_*`` entries.
 
-    The k-step rollout's cost: on a model with a cached open loop (the transformer's
-    :meth:`~tdm_mbrl.world_model.TransformerWorldModel.open_loop`, used by default,
-    ``kstep_cache=True``) the window's real prefix is encoded once and each further rolled
-    step decodes one token (two, interleaved) on a KV cache with gradients, about one extra
-    forward pass of the window in all. Otherwise (``kstep_cache=False``, or a model without
-    ``open_loop`` such as the MLP baselines) each rolled step re-encodes the growing sequence
-    with ``predict_next``: ``kstep`` more forward passes. Both give the same loss and the same
-    gradients to float rounding (with dropout in training mode, each its own dropout draws).
+    The k-step rollout runs the model's ``open_loop`` (the transformer's
+    :meth:`~tdm_mbrl.world_model.TransformerWorldModel.open_loop`): the window's real prefix is
+    encoded once and each further rolled step decodes one token (two, interleaved) on a KV
+    cache with gradients, about one extra forward pass of the window in all. A model without
+    ``open_loop`` (the MLP baselines) rolls with the re-encoding reference,
+    :meth:`DynamicsModel._imagine <tdm_mbrl.dynamics.DynamicsModel._imagine>`, with gradients.
 
     An ensemble (:class:`~tdm_mbrl.baselines.MLPEnsemble`, whose predictions carry a leading
     member dimension ``(E, B, T, O)``) is scored member by member: ``loss_world_model`` is the
@@ -139,7 +137,6 @@ class WorldModelLoss(LossModule):
         kstep_weight: float = 1.0,
         loss: str = "mse",
         reduction: str = "mean",
-        kstep_cache: bool = True,
     ) -> None:
         super().__init__()
         check_loss(loss)
@@ -160,8 +157,6 @@ class WorldModelLoss(LossModule):
         self.kstep_weight = float(kstep_weight)
         self.loss = loss
         self.reduction = reduction
-        # False: the k-step rollout re-encodes every step, the reference of the cached one.
-        self.kstep_cache = bool(kstep_cache)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass  # no value estimator: the keys are read straight from tensor_keys
@@ -270,11 +265,18 @@ class WorldModelLoss(LossModule):
             raise ValueError(f"kstep={self.kstep} must be shorter than the window ({t} steps)")
         model, norm = self.world_model, self.world_model.normalizer
         start = t - self.kstep
-        open_loop = getattr(model, "open_loop", None) if self.kstep_cache else None
-        if open_loop is not None:  # real history up to x_start, then the true actions from u_start
-            pred = open_loop(obs[:, : start + 1], action[:, :start], action[:, start:], mask)
-        else:
-            pred = self._reencoded_rollout(obs, action, mask, start)  # (B, kstep, O)
+        # Real history up to x_start, then the true actions from u_start.
+        prefix = obs[:, : start + 1], action[:, :start]
+        open_loop = getattr(model, "open_loop", None)
+        if open_loop is not None:
+            pred = open_loop(*prefix, action[:, start:], mask)  # (B, kstep, O)
+        else:  # the re-encoding reference, with gradients
+            b = obs.shape[0]
+            real = obs.new_ones(b, start + 1, dtype=torch.bool) if mask is None else mask
+            rolled = DynamicsModel._imagine(
+                model, *prefix, action[:, None, start:], real[:, : start + 1]
+            )
+            pred = rolled[:, 0]  # (B, 1, kstep, O): one candidate per row
         err = (norm.norm_obs(pred) - norm.norm_obs(nxt[:, start:])) ** 2  # (B, kstep, O)
         total = obs.new_zeros(())
         # A row whose x_start is padding (an episode that begins inside the rolled steps) has
@@ -286,19 +288,3 @@ class WorldModelLoss(LossModule):
             m = None if mask is None else mask[:, i : i + 1] & rolls
             total = total + _reduce(err[:, j : j + 1], m, self.reduction)
         return total / self.kstep
-
-    def _reencoded_rollout(
-        self, obs: Tensor, action: Tensor, mask: Tensor | None, start: int
-    ) -> Tensor:
-        """x_{start+1}..x_T ``(B, kstep, O)`` from the real x_0..x_start and the true actions,
-        the growing sequence re-encoded with ``predict_next`` at every step."""
-        model = self.world_model
-        seq = obs[:, : start + 1]  # real history up to x_start
-        preds = []
-        for j in range(self.kstep):
-            i = start + j
-            m = None if mask is None else mask[:, : i + 1]
-            cur = model.predict_next(seq, action[:, : i + 1], m)[:, -1]  # (B, O) x_{i+1}
-            preds.append(cur)
-            seq = torch.cat([seq, cur[:, None]], dim=1)
-        return torch.stack(preds, dim=1)

@@ -1,13 +1,16 @@
 """The k-step loss on the transformer's differentiable KV cache equals the re-encoding one.
 
-``WorldModelLoss(kstep=k)`` rolls the model open loop over the last k steps of each window.
-The cached rollout (:meth:`TransformerWorldModel.open_loop`, the default) encodes the real
-prefix once and decodes one token (two, interleaved) per rolled step; ``kstep_cache=False``
-re-encodes the growing sequence every step. Their loss values and the gradients of every
-parameter must agree, in float64 to near rounding.
+``WorldModelLoss(kstep=k)`` rolls the model open loop over the last k steps of each window
+with :meth:`TransformerWorldModel.open_loop`, which encodes the real prefix once and decodes
+one token (two, interleaved) per rolled step. The same loss with the rollout re-encoding the
+growing sequence with ``predict_next`` at every step (:func:`reencoded_open_loop`, written out
+here) must agree with it, in value and in the gradients of every parameter, in float64 to near
+rounding.
 """
 
 from __future__ import annotations
+
+import functools
 
 import pytest
 import torch
@@ -61,16 +64,39 @@ def model_like(layout: str, pos: str, dropout: float = 0.0, **cfg) -> Transforme
     return model
 
 
-def loss_and_grads(model, td: TensorDict, **kwargs) -> tuple[torch.Tensor, dict]:
+def reencoded_open_loop(model, obs, action, actions, mask=None) -> torch.Tensor:
+    """``open_loop`` written out: x_T..x_{T+H-1} ``(B, H, O)``, the growing sequence
+    re-encoded with ``predict_next`` at every step, with gradients."""
+    seq, preds = obs, []
+    for k in range(actions.shape[1]):
+        i = obs.shape[1] - 1 + k  # the step whose action is fed
+        act = torch.cat([action, actions[:, : k + 1]], dim=1)  # u_0..u_i
+        m = None if mask is None else mask[:, : i + 1]
+        preds.append(model.predict_next(seq, act, m)[:, -1])  # x_{i+1}
+        seq = torch.cat([seq, preds[-1][:, None]], dim=1)
+    return torch.stack(preds, dim=1)
+
+
+def loss_and_grads(
+    model, td: TensorDict, reencode: bool = False, **kwargs
+) -> tuple[torch.Tensor, dict]:
+    """The k-step loss and its gradients, its rollout the model's ``open_loop`` or, with
+    ``reencode``, :func:`reencoded_open_loop`."""
     model.zero_grad(set_to_none=True)
-    out = WorldModelLoss(model, **kwargs)(td)
+    loss_fn = WorldModelLoss(model, **kwargs)
+    if reencode:
+        model.open_loop = functools.partial(reencoded_open_loop, model)  # shadows the method
+    try:
+        out = loss_fn(td)
+    finally:
+        model.__dict__.pop("open_loop", None)
     out["loss_kstep"].backward()
     return out["loss_kstep"].detach(), {n: p.grad for n, p in model.named_parameters()}
 
 
 def assert_same_loss_and_grads(model, td: TensorDict, **kwargs) -> None:
-    cached, g_cached = loss_and_grads(model, td, kstep_cache=True, **kwargs)
-    reencoded, g_ref = loss_and_grads(model, td, kstep_cache=False, **kwargs)
+    cached, g_cached = loss_and_grads(model, td, **kwargs)
+    reencoded, g_ref = loss_and_grads(model, td, reencode=True, **kwargs)
     torch.testing.assert_close(cached, reencoded, atol=1e-12, rtol=1e-10)
     assert g_cached.keys() == g_ref.keys()
     for name, grad in g_ref.items():
@@ -150,7 +176,7 @@ def test_open_loop_refuses_a_rollout_past_the_context_and_bad_shapes():
         model.open_loop(obs, act[:, :1], torch.zeros(2, 2, ACT, dtype=torch.float64))
 
 
-def test_a_model_without_the_cached_rollout_keeps_the_reencoding_loop():
+def test_a_model_without_open_loop_rolls_with_the_reencoding_reference():
     torch.manual_seed(0)
     model = MLPDynamics(OBS, ACT, hidden=8, layers=1).double()
     assert not hasattr(model, "open_loop")
@@ -165,29 +191,26 @@ def test_a_model_without_the_cached_rollout_keeps_the_reencoding_loop():
         err = ((norm.norm_obs(x) - norm.norm_obs(nxt[:, i])) ** 2).mean(-1)
         total = total + (err * mask[:, i]).sum() / mask[:, i].sum()
     torch.testing.assert_close(loss, (total / 3).detach())
-    same, _ = loss_and_grads(model, td, kstep=3, kstep_cache=False)
-    torch.testing.assert_close(loss, same)
 
 
-@pytest.mark.parametrize("kstep_cache", [True, False])
-def test_a_row_whose_rollout_would_start_in_padding_does_not_count(kstep_cache):
+@pytest.mark.parametrize("reencode", [False, True])
+def test_a_row_whose_rollout_would_start_in_padding_does_not_count(reencode):
     # Row 1's episode begins inside the rolled steps: its x_start is padding, so a rollout
     # from it would chain from garbage. The loss is that of the other rows alone.
     model = model_like("step", "rope")
     td = windows(pad=[0, WINDOW - 2, 1, 0])  # start = WINDOW - 3 for kstep 3
     keep = torch.tensor([0, 2, 3])
-    loss, _ = loss_and_grads(model, td, kstep=3, kstep_cache=kstep_cache)
-    alone, _ = loss_and_grads(model, td[keep], kstep=3, kstep_cache=kstep_cache)
+    loss, _ = loss_and_grads(model, td, reencode, kstep=3)
+    alone, _ = loss_and_grads(model, td[keep], reencode, kstep=3)
     torch.testing.assert_close(loss, alone, atol=1e-12, rtol=1e-10)
     td["next", "observation"][1, -2:] += 100.0  # nor do its real targets
-    moved, _ = loss_and_grads(model, td, kstep=3, kstep_cache=kstep_cache)
+    moved, _ = loss_and_grads(model, td, reencode, kstep=3)
     torch.testing.assert_close(moved, loss, atol=1e-12, rtol=1e-10)
 
 
-@pytest.mark.parametrize("kstep_cache", [True, False])
 @pytest.mark.parametrize("kstep", [WINDOW, WINDOW + 2])
-def test_kstep_as_long_as_the_window_raises_the_same_clear_error(kstep, kstep_cache):
-    loss_fn = WorldModelLoss(model_like("step", "rope"), kstep=kstep, kstep_cache=kstep_cache)
+def test_kstep_as_long_as_the_window_raises_a_clear_error(kstep):
+    loss_fn = WorldModelLoss(model_like("step", "rope"), kstep=kstep)
     msg = rf"kstep={kstep} must be shorter than the window \({WINDOW} steps\)"
     with pytest.raises(ValueError, match=msg):
         loss_fn(windows())
