@@ -13,8 +13,7 @@ Pendulum-v1 closed loop and sets it against the arithmetic the step needs:
 - ``ratio``: ``achieved_flops / matmul_flops``.
 
 It also times the same step on ``--num-envs`` envs at once (``ms_per_env_step_batched``, the
-per-env cost of one batched call), the generic per-block decode that the folded decode
-replaced (``ms_per_step_generic``), and, with ``--compile``, the folded decode under
+per-env cost of one batched call) and, with ``--compile``, the folded decode under
 ``torch.compile`` (with its compile time). Weights are random: the time does not depend on
 them.
 
@@ -183,9 +182,6 @@ def measure(name: str, args: Args, device: torch.device) -> dict[str, Any]:
         "matmul_flops": mm,
         "ratio": gflop / (ms / 1e3) / mm,
     }
-    model.fold_decode = False
-    out["ms_per_step_generic"] = statistics.median(step_times(policy, 1, args.steps, args.seed))
-    model.fold_decode = True
     if args.num_envs > 0:
         steps = max(3, args.steps // 4)
         batched = statistics.median(step_times(policy, args.num_envs, steps, args.seed))

@@ -320,11 +320,6 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
 
     in_keys = ["observation", "action", MASK_KEY]
     out_keys = [("next", "observation")]
-    #: Candidates :meth:`imagine` decodes per pass; None: about 1000 on a CPU, all on a GPU.
-    imagine_rows: int | None = None
-    #: Decode imagined steps of the ``"step"`` layout with folded weights (the fast path);
-    #: False runs the generic per-block decode, which gives the same values more slowly.
-    fold_decode: bool = True
 
     def __init__(self, config: WorldModelConfig, normalizer: Normalizer | None = None) -> None:
         super().__init__()
@@ -573,15 +568,13 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
     def _imagine_chunked(
         self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor
     ) -> Tensor:
-        """:meth:`_imagine_cached` in passes of at most ``imagine_rows`` candidates: whole
-        histories while their candidates fit, else slices of one history's candidates."""
+        """:meth:`_imagine_cached` in passes of at most 1024 candidates on a CPU (all of them
+        on a GPU): whole histories while their candidates fit, else slices of one history's
+        candidates. On a CPU a pass of ~1000 candidates keeps its KV cache (~7 MB per layer for
+        the 2x64 model) in the processor's caches: 20-35 % faster than one huge pass. On a GPU
+        bigger passes are better."""
         b, n = actions.shape[:2]
-        rows = self.imagine_rows
-        if rows is None:
-            # On a CPU a pass of ~1000 candidates keeps its KV cache (~7 MB per layer for the
-            # 2x64 model) in the processor's caches: 20-35 % faster than one huge pass. On a
-            # GPU bigger passes are better.
-            rows = 1024 if obs.device.type == "cpu" else 1 << 30
+        rows = 1024 if obs.device.type == "cpu" else 1 << 30
         if b * n <= rows:
             return self._imagine_cached(obs, action, actions, mask)
         if n <= rows:
@@ -636,7 +629,9 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
             for (kc, vc), (kb, vb) in zip(caches, hist_kv, strict=True):
                 kc.view(b, n, *kc.shape[1:])[:, :, :, :prefix_tokens] = kb[:, None]
                 vc.view(b, n, *vc.shape[1:])[:, :, :, :prefix_tokens] = vb[:, None]
-        if tps == 1 and self.fold_decode and not (self.training and cfg.dropout > 0):
+        # The fast decode: folded weights. The interleaved layout, and dropout in training
+        # mode, decode block by block below.
+        if tps == 1 and not (self.training and cfg.dropout > 0):
             return self._decode_folded(
                 obs[:, -1], last_pos, actions, caches, bias[:, 0, first_slot:], prefix_tokens
             )
@@ -787,7 +782,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         steps), ``actions`` ``(B, N, H, A)``, ``bias_q`` the additive mask of each imagined
         query over the cache, ``(B, H, S)``, and ``caches`` every candidate's keys and values
         ``(M, h, S, hd)``, a copy of its history in the first ``prefix_tokens`` slots.
-        Equals the generic decode loop to float rounding.
+        Equals re-encoding (and the block-by-block decode) to float rounding.
         """
         b, n, h, _ = actions.shape
         m, d = b * n, self.config.n_embd

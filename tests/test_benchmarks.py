@@ -96,7 +96,7 @@ def test_plan_latency_reports_the_flop_ratio(load_script):
     # FLOPs per step: close to 2 * linear params * tokens, plus attention.
     assert 2 * 98304 * 8 * 5 < one["gflop_per_step"] * 1e9 < 2 * 100611 * 8 * 5 * 1.5
     assert one["achieved_flops"] > 0 and 0 < one["ratio"] < 1
-    assert one["ms_per_env_step_batched"] > 0 and one["ms_per_step_generic"] > 0
+    assert one["ms_per_env_step_batched"] > 0
     # The same N at a shorter horizon, and where imagine's time goes at each imagine horizon.
     assert set(one["ms_per_env_step_batched_by_horizon"]) == {2, 5}
     groups = report["profile"]["2x64"]["2x3"]["groups"]

@@ -3,8 +3,10 @@
 1. The normalizer's fit, norm and denorm are consistent for any finite data.
 2. The batched task rewards and terminations equal Gymnasium's on arbitrary states.
 3. The planners only ever return actions within the task's bounds, and are reproducible.
-4. The KV-cached ``imagine`` rollout equals re-encoding the whole sequence at every step, and
-   so does the differentiable KV-cached ``open_loop`` of the k-step loss.
+4. Every path of the world model gives the same predictions: the fast KV decode of
+   ``imagine``, the library's re-encoding reference, the differentiable KV-cached
+   ``open_loop`` of the k-step loss, and re-encoding the window with the model's ``forward``
+   at every step.
 
 Every test runs a fixed, derandomized set of examples with no example database, so a CI run
 sees exactly what a local run sees; the example counts keep the file to a few seconds.
@@ -463,14 +465,16 @@ def trained_like(cfg: WorldModelConfig, g: torch.Generator, invariant: tuple = (
 
 def reencode(model, obs, act, actions, mask) -> torch.Tensor:
     """The model's semantics, written out: predict each step from the last ``context_length``
-    steps of the full sequence, re-encoded from scratch with ``predict_next``."""
+    steps of the full sequence, re-encoded from scratch by the model's ``forward``."""
     n, h, _ = actions.shape
     obs, act, mask = obs.expand(n, -1, -1), act.expand(n, -1, -1), mask.expand(n, -1)
     L = model.context_length
     preds = []
     for k in range(h):
         act = torch.cat([act, actions[:, k : k + 1]], dim=1)  # u_0..u_{t+k}
-        nxt = model.predict_next(obs[:, -L:], act[:, -L:], mask[:, -L:])[:, -1:]
+        window = {"observation": obs[:, -L:], "action": act[:, -L:], MASK_KEY: mask[:, -L:]}
+        td = TensorDict(window, batch_size=mask[:, -L:].shape)
+        nxt = model(td)["next", "observation"][:, -1:]
         preds.append(nxt)
         obs = torch.cat([obs, nxt], dim=1)
         mask = torch.cat([mask, mask.new_ones(n, 1)], dim=1)
@@ -498,17 +502,12 @@ def reencode_any(model, obs, act, actions, mask) -> torch.Tensor:
 
 #: Examples of the default run; ``pytest -m slow`` runs the same property over many more.
 IMAGINE_EXAMPLES = 40
-#: Folded decode, per-block KV decode, and the library's re-encoding.
-PATHS = ("fast", "generic", "reference")
+#: ``imagine``'s fast KV decode and the library's re-encoding reference.
+PATHS = ("fast", "reference")
 
 
 def imagine_on(model, path: str, *inputs) -> torch.Tensor:
-    before = model.fold_decode
-    model.fold_decode = path == "fast"  # the folded decode serves "step" only
-    try:
-        return model.imagine(*inputs, reference=path == "reference")
-    finally:
-        model.fold_decode = before
+    return model.imagine(*inputs, reference=path == "reference")
 
 
 def open_loop_any(model, obs, act, actions, mask) -> torch.Tensor:
@@ -542,10 +541,11 @@ def head_outputs(model, obs, actions, preds) -> list[torch.Tensor]:
      (0,), 3, 4, 5, "shared", [0], 7)
 )  # fmt: skip
 def test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims(case):
-    """Across layouts x positions x invariant dims x real context x heads x shapes, the
-    folded decode, the generic KV decode, the library's re-encoding and, where history and
-    rollout fit the window, the differentiable ``open_loop`` all equal the written-out
-    re-encoding; shifting an invariant dim moves only that dim, by the shift."""
+    """Across layouts x positions x invariant dims x real context (sliding windows included)
+    x heads x widths and head counts x shapes, the fast KV decode, the library's re-encoding
+    and, where history and rollout fit the window, the differentiable ``open_loop`` all equal
+    re-encoding with ``forward``; shifting an invariant dim moves only that dim, by the
+    shift."""
     cfg, invariant, t, h, n, shape, pad, seed = case
     g = torch.Generator().manual_seed(seed)
     model, om, os_, am, as_ = trained_like(cfg, g, invariant)
@@ -564,9 +564,7 @@ def test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims(case):
     with torch.no_grad():
         truth = reencode_any(model, obs, act, actions, mask)
         assert truth.shape == (*cand_shape, cfg.obs_dim)
-        # fold_decode changes nothing in the "interleaved" layout: its "generic" is its "fast".
-        paths = [p for p in PATHS if cfg.layout == "step" or p != "generic"]
-        for path in paths:
+        for path in PATHS:
             pred = imagine_on(model, path, obs, act, actions, mask)
             torch.testing.assert_close(pred, truth, atol=1e-5, rtol=1e-5, msg=path)
             moved = imagine_on(model, path, shifted, act, actions, mask)

@@ -163,15 +163,18 @@ def test_batched_imagine_equals_one_history_at_a_time(layout, pos, t, h):
     assert float((batched[0] - batched[1]).abs().max()) > 1e-3  # histories are not mixed up
 
 
-@pytest.mark.parametrize("rows", [4, 3])  # whole histories per pass; slices of candidates
-def test_imagine_in_passes_equals_one_pass(rows, monkeypatch):
+@pytest.mark.parametrize("b, n", [(3, 500), (1, 1100)])  # whole histories; candidate slices
+def test_imagine_in_passes_equals_one_pass(b, n):
+    # On a CPU imagine decodes at most 1024 candidates per pass.
     model = trained_like_model("step", "rope")
     g = torch.Generator().manual_seed(9)
-    obs, act = torch.randn(3, 4, 3, generator=g), torch.randn(3, 3, 2, generator=g)
-    actions = torch.randn(3, 4, 6, 2, generator=g)
+    obs, act = torch.randn(b, 4, 3, generator=g), torch.randn(b, 3, 2, generator=g)
+    actions = torch.randn(b, n, 3, 2, generator=g)
     whole = model.imagine(obs, act, actions)
-    monkeypatch.setattr(model, "imagine_rows", rows)
-    torch.testing.assert_close(model.imagine(obs, act, actions), whole, atol=1e-6, rtol=1e-6)
+    for i in range(b):
+        for c in range(0, n, 400):  # one pass each
+            part = model.imagine(obs[i : i + 1], act[i : i + 1], actions[i : i + 1, c : c + 400])
+            torch.testing.assert_close(whole[i : i + 1, c : c + 400], part, atol=1e-6, rtol=1e-6)
 
 
 def test_folded_decode_follows_weight_updates_and_inference_mode():
