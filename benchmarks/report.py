@@ -756,7 +756,7 @@ def render_plan_latency(rs: Mapping[str, Json], page: Page) -> list[str]:
         rows = [
             [name, f"{m['params']:,}", f2(m["gflop_per_step"]), f1(m["ms_per_step"]),
              f2(m["ratio"]), f1(m.get("ms_per_env_step_batched")), f2(m.get("ratio_batched")),
-             f1(m["ms_per_step_generic"]), f"{m['matmul_flops']:.0f}"]
+             f1(m.get("ms_per_step_generic")), f"{m['matmul_flops']:.0f}"]
             for name, m in main["models"].items()
         ]  # fmt: skip
         header = ["model", "params", "GFLOP/step", "ms/step, 1 env", "ratio",
