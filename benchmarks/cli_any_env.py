@@ -30,9 +30,9 @@ from pathlib import Path
 import torch
 
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.evaluate import mean_ci95
 from tdm_mbrl.provenance import provenance
 from tdm_mbrl.seeds import parse_seeds
+from tdm_mbrl.stats import mean_ci95
 
 
 @dataclass

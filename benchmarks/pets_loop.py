@@ -44,9 +44,10 @@ from tdm_mbrl.args import check_dims, parse_args
 from tdm_mbrl.controllers import MPPI, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect, get_task
-from tdm_mbrl.evaluate import mean_ci95, paired_difference
+from tdm_mbrl.evaluate import paired_difference
 from tdm_mbrl.provenance import provenance
 from tdm_mbrl.seeds import PLAN_SEED_OFFSET, parse_seeds, refit_round_seeds, train_seed_start
+from tdm_mbrl.stats import mean_ci95
 
 ENV_ID = "Pendulum-v1"
 

@@ -28,6 +28,7 @@ import argparse
 import ast
 import functools
 import hashlib
+import importlib.util
 import json
 import math
 import os
@@ -976,16 +977,20 @@ def render_mbpo(rs: Mapping[str, Json], page: Page) -> list[str]:
     return lines
 
 
+@functools.cache
+def _library_stats() -> Any:
+    """This checkout's ``tdm_mbrl/stats.py`` (math only), loaded by its path: the script runs
+    without the package installed and imports nothing else of it (no torch)."""
+    spec = importlib.util.spec_from_file_location("tdm_mbrl_stats", ROOT / "tdm_mbrl/stats.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def ci95(values: Sequence[float]) -> tuple[float, float | None]:
-    """Mean and 95 % half-width over runs, with the library's Student's t quantiles
-    (``tdm_mbrl.evaluate._T975``, read from its source: this script imports no torch)."""
-    n = len(values)
-    mean = sum(values) / n
-    if n < 2:
-        return mean, None
-    t = source_constants("tdm_mbrl/evaluate.py")["_T975"]
-    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
-    return mean, (t[n - 2] if n - 1 <= len(t) else 1.96) * sd / math.sqrt(n)
+    """Mean and 95 % half-width over runs (None for one run): the library's
+    ``tdm_mbrl.stats.mean_ci95``."""
+    return _library_stats().mean_ci95(values)
 
 
 def render_plan_with_value(rs: Mapping[str, Json], page: Page) -> list[str]:

@@ -31,8 +31,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import closed_loop  # noqa: E402  (the benchmark next to this one)
 
 from tdm_mbrl.args import parse_args  # noqa: E402
-from tdm_mbrl.evaluate import mean_ci95, paired_difference  # noqa: E402
+from tdm_mbrl.evaluate import paired_difference  # noqa: E402
 from tdm_mbrl.provenance import provenance  # noqa: E402
+from tdm_mbrl.stats import mean_ci95  # noqa: E402
 
 
 @dataclass

@@ -57,9 +57,9 @@ from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.controllers.policy import ObjectiveSettings
 from tdm_mbrl.data import json_safe, write_json
 from tdm_mbrl.envs import get_task
-from tdm_mbrl.evaluate import mean_ci95
 from tdm_mbrl.provenance import provenance
 from tdm_mbrl.seeds import TRAIN_SEED_OFFSET, parse_seeds
+from tdm_mbrl.stats import mean_ci95
 
 ACTOR = "actor"  # the reference row: the actor alone, deterministic
 

@@ -590,7 +590,7 @@ def on_file(result: dict[str, Any]) -> dict[str, Any]:
 
 def flat_across_seeds(per_seed: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per model: :func:`~tdm_mbrl.evaluate.across_seeds` flattened into the table's keys:
-    each metric's mean over the seeds that ran it, ``"<metric>_ci95"`` (NaN for one seed),
+    each metric's mean over the seeds that ran it, ``"<metric>_ci95"`` (None for one seed),
     ``"<metric>_per_seed"``, the seed count and the parameter count."""
     stats = across_seeds(per_seed, METRIC_KEYS)
     out: dict[str, dict[str, Any]] = {}

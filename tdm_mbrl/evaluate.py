@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 
 from tdm_mbrl.data import MASK_KEY
 from tdm_mbrl.dynamics import DynamicsModel
+from tdm_mbrl.stats import mean_ci95
 
 #: Scalar metrics reported per model by :func:`evaluate_models`.
 METRIC_KEYS = (
@@ -175,32 +176,6 @@ def paper_protocol(
         "mask": m.cpu().numpy(),
         "step_mse": step_mse.cpu().numpy(),
     }
-
-
-#: Student's t 0.975 quantiles for 1..30 degrees of freedom (the normal's 1.96 beyond).
-_T975 = (
-    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
-    2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
-    2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
-)  # fmt: skip
-
-
-def mean_ci95(values: Sequence[float]) -> tuple[float, float]:
-    """Mean and the half-width of its 95 % confidence interval (Student's t, n - 1 degrees
-    of freedom) over independent runs such as training seeds; the half-width is NaN for n = 1.
-
-    Example:
-        >>> mean, half = mean_ci95([1.0, 2.0, 3.0])  # sd 1, t(0.975, 2) = 4.303
-        >>> mean, round(half, 3)
-        (2.0, 2.484)
-    """
-    x = np.asarray(values, dtype=np.float64)
-    if x.size == 0:
-        raise ValueError("mean_ci95 needs at least one value")
-    if x.size == 1:
-        return float(x[0]), float("nan")
-    t = _T975[x.size - 2] if x.size - 1 <= len(_T975) else 1.96
-    return float(x.mean()), float(t * x.std(ddof=1) / np.sqrt(x.size))
 
 
 def across_seeds(

@@ -324,7 +324,7 @@ def plot_learning_curve(
     """Evaluation return against real env steps, mean with its 95 % CI band per curve.
 
     ``curves`` maps a label to ``{"steps": (P,), "mean": (P,), "ci95": (P,)}`` (half-widths;
-    NaN draws no band) and optionally ``"per_seed": (P, S)``, drawn as thin lines. Each
+    None or NaN draws no band) and optionally ``"per_seed": (P, S)``, drawn as thin lines. Each
     anchor (``{"label", "return", "steps", "env"}``, e.g. from
     :func:`tdm_mbrl.controllers.mbpo.published_anchors`) is a dashed reference line, labelled
     with the steps it took and the env version it was measured on. The axis spans the seeds' returns

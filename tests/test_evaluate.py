@@ -14,7 +14,6 @@ from tdm_mbrl.evaluate import (
     data_obs_var,
     evaluate_models,
     horizon_errors,
-    mean_ci95,
     median_trajectory,
     paper_protocol,
     sample_starts,
@@ -251,13 +250,3 @@ def test_open_loop_benchmark_smoke(tmp_path, capsys, load_script):
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert again["models"]["transformer"]["mse_10"] == report["models"]["transformer"]["mse_10"]
     assert again["models"]["transformer"]["train_seconds"] == 0.0
-
-
-def test_mean_ci95_uses_students_t():
-    mean, half = mean_ci95([1.0, 2.0, 3.0])  # sd 1, n 3: t(0.975, 2) = 4.303
-    assert mean == 2.0 and half == pytest.approx(4.303 / math.sqrt(3))
-    assert mean_ci95([5.0, 5.0])[1] == 0.0 and math.isnan(mean_ci95([5.0])[1])
-    many = np.arange(100.0)  # beyond the table: the normal quantile
-    assert mean_ci95(many)[1] == pytest.approx(1.96 * many.std(ddof=1) / 10)
-    with pytest.raises(ValueError, match="at least one value"):
-        mean_ci95([])
