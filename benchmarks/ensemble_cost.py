@@ -42,8 +42,9 @@ import torch
 import tyro
 
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.data import MASK_KEY, json_safe, write_json
+from tdm_mbrl.data import MASK_KEY
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import json_safe, write_json
 
 KINDS = ("pets", "mlp")
 

@@ -19,8 +19,9 @@ from pathlib import Path
 import torch
 
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.data import EpisodeStore, json_safe, write_json
+from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import json_safe, write_json
 from tdm_mbrl.world_model import TransformerWorldModel
 
 

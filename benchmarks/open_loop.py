@@ -38,10 +38,11 @@ from tdm_mbrl import plots
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.baselines import ConstantModel, MLPDynamics, ZeroDeltaModel
 from tdm_mbrl.cache import train_or_load
-from tdm_mbrl.data import EpisodeStore, json_safe, write_json
+from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import collect, get_task
 from tdm_mbrl.evaluate import METRIC_KEYS, across_seeds, evaluate_models, median_trajectory
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import json_safe, write_json
 from tdm_mbrl.seeds import parse_seeds
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig

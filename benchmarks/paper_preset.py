@@ -37,10 +37,10 @@ from pathlib import Path
 import torch
 
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.data import json_safe, read_result, write_json
 from tdm_mbrl.envs import collect
 from tdm_mbrl.evaluate import METRIC_KEYS, across_seeds, evaluate_models
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import json_safe, read_result, write_json
 from tdm_mbrl.seeds import parse_seeds
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig

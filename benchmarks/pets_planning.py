@@ -48,10 +48,10 @@ from tdm_mbrl.args import parse_args
 from tdm_mbrl.baselines import ProbabilisticEnsemble
 from tdm_mbrl.controllers import MPPI, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
-from tdm_mbrl.data import json_safe, write_json
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
 from tdm_mbrl.evaluate import paired_difference
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import json_safe, write_json
 from tdm_mbrl.seeds import parse_seeds
 from tdm_mbrl.stats import mean_ci95
 

@@ -49,10 +49,11 @@ from tqdm.auto import tqdm
 
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.baselines import ProbabilisticEnsemble
-from tdm_mbrl.data import fit_normalizer, json_safe, read_result, write_json
+from tdm_mbrl.data import fit_normalizer
 from tdm_mbrl.envs import collect
 from tdm_mbrl.evaluate import evaluate_models
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import json_safe, read_result, write_json
 from tdm_mbrl.train import TrainConfig
 
 #: TrainConfig fields that never change a point's result (as the model cache drops them).

@@ -36,9 +36,10 @@ import torch
 import torch.multiprocessing as mp
 
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.data import EpisodeStore, write_json
+from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import collect
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import write_json
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 

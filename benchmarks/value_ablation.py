@@ -55,9 +55,9 @@ from tdm_mbrl.controllers import run_closed_loop
 from tdm_mbrl.controllers.mbpo import SACAgent, SACSettings, agent_env
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.controllers.policy import ObjectiveSettings
-from tdm_mbrl.data import json_safe, write_json
 from tdm_mbrl.envs import get_task
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import json_safe, write_json
 from tdm_mbrl.seeds import TRAIN_SEED_OFFSET, parse_seeds
 from tdm_mbrl.stats import mean_ci95
 

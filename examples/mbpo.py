@@ -58,10 +58,11 @@ from tdm_mbrl.controllers.mbpo import (
     published_anchors,
     transitions,
 )
-from tdm_mbrl.data import EpisodeStore, json_safe, write_json
+from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import get_task
 from tdm_mbrl.plots import plot_learning_curve
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import json_safe, write_json
 from tdm_mbrl.resume import LoopCheckpoint, ResumeError, rng_state, set_rng_state
 from tdm_mbrl.seeds import TRAIN_SEED_OFFSET, TRAIN_SEED_STRIDE, parse_seeds, train_seed_start
 from tdm_mbrl.stats import mean_ci95

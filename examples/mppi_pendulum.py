@@ -32,10 +32,10 @@ from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, colle
 from tdm_mbrl.args import check_dims, parse_args
 from tdm_mbrl.controllers import MPPI, CasadiPendulumMPC, RandomPolicy, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
-from tdm_mbrl.data import write_json
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
 from tdm_mbrl.evaluate import paired_difference
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import write_json
 from tdm_mbrl.seeds import parse_seeds
 
 ENV_ID = "Pendulum-v1"

@@ -62,12 +62,13 @@ from tdm_mbrl.controllers.mbpo import (
 )
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.controllers.policy import ObjectiveSettings
-from tdm_mbrl.data import EpisodeStore, json_safe, write_json
+from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import get_task
 from tdm_mbrl.envs.real import rollout
 from tdm_mbrl.envs.tasks import Task
 from tdm_mbrl.plots import plot_learning_curve
 from tdm_mbrl.provenance import config_tree, measured_files, provenance
+from tdm_mbrl.records import json_safe, write_json
 from tdm_mbrl.resume import LoopCheckpoint, ResumeError
 from tdm_mbrl.seeds import parse_seeds, train_seed_start
 from tdm_mbrl.stats import mean_ci95

@@ -46,14 +46,7 @@ from tdm_mbrl.baselines import ConstantModel, MLPEnsemble, ProbabilisticEnsemble
 from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.controllers import RandomPolicy, make_planner, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
-from tdm_mbrl.data import (
-    EpisodeStore,
-    code_version,
-    fit_normalizer,
-    json_safe,
-    read_result,
-    write_json,
-)
+from tdm_mbrl.data import EpisodeStore, fit_normalizer
 from tdm_mbrl.envs import ModelBasedEnv, collect, get_task
 from tdm_mbrl.evaluate import (
     METRIC_KEYS,
@@ -63,6 +56,7 @@ from tdm_mbrl.evaluate import (
     paired_difference,
 )
 from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import code_version, json_safe, read_result, write_json
 from tdm_mbrl.seeds import parse_seeds, refit_round_seeds
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.transformer_ensemble import TransformerEnsemble

@@ -440,8 +440,8 @@ def _evaluate(args: argparse.Namespace) -> None:
     import torch
 
     from tdm_mbrl.baselines import ConstantModel, ZeroDeltaModel
-    from tdm_mbrl.data import write_json
     from tdm_mbrl.evaluate import evaluate_models, format_legend, format_results, head_errors
+    from tdm_mbrl.records import write_json
     from tdm_mbrl.world_model import TransformerWorldModel
 
     model = TransformerWorldModel.load(args.checkpoint, map_location=args.device).eval()

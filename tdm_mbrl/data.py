@@ -44,7 +44,6 @@ import datetime
 import hashlib
 import importlib.metadata
 import json
-import math
 import os
 import shutil
 import tempfile
@@ -56,14 +55,14 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from tdm_mbrl.records import write_json
+
 __all__ = [
     "MASK_KEY",
     "EpisodeStore",
     "fit_normalizer",
-    "json_safe",
     "load_dataset",
     "split_episodes",
-    "write_json",
 ]
 
 #: TorchRL's mask key: True on real steps of a window or a padded episode.
@@ -95,67 +94,6 @@ def _versions() -> dict[str, str | None]:
         except importlib.metadata.PackageNotFoundError:
             out[dist] = None
     return out
-
-
-def json_safe(x: Any) -> Any:
-    """``x`` with every non-finite float replaced by ``None`` and arrays and tensors as lists,
-    so it is strict JSON."""
-    if isinstance(x, (np.ndarray, np.generic, torch.Tensor)):
-        return json_safe(x.tolist())
-    if isinstance(x, Mapping):
-        return {k: json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [json_safe(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
-def code_version() -> str:
-    """The git commit of the project's source (``-dirty`` with uncommitted changes), or the
-    installed package's version outside a git checkout: recorded with every result."""
-    import subprocess
-
-    root = Path(__file__).resolve().parent.parent
-    try:
-        out = subprocess.run(
-            ["git", "describe", "--always", "--dirty", "--abbrev=12"],
-            cwd=root, capture_output=True, text=True, timeout=10, check=True,
-        )  # fmt: skip
-        return out.stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        from importlib.metadata import PackageNotFoundError, version
-
-        try:
-            return f"tdm-mbrl {version('tdm-mbrl')}"
-        except PackageNotFoundError:
-            return "unknown"
-
-
-def write_json(path: str | Path, obj: Mapping) -> None:
-    """Write ``obj`` as strict JSON (NaN/inf as ``null``) so that readers see either the old
-    or the new file, never a partial one."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(json_safe(obj), f, indent=1, allow_nan=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def read_result(path: str | Path, key: Any) -> dict[str, Any] | None:
-    """The result JSON at ``path`` if it was made with the settings ``key`` (its ``"key"``
-    entry), else None: a missing file, another key or a file that is not JSON (write_json
-    never leaves a partial one, so a hand-edited file) means the run is done again."""
-    path = Path(path)
-    if not path.exists():
-        return None
-    try:
-        done = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return None
-    return done if isinstance(done, dict) and done.get("key") == key else None
 
 
 def _read_json(path: Path) -> dict:

@@ -30,7 +30,7 @@ from typing import Any
 
 import torch
 
-from tdm_mbrl.data import code_version, json_safe
+from tdm_mbrl.records import code_version, json_safe
 
 #: fp32 matmul size of the speed fingerprint: (2048, 2048) @ (2048, 2048) is large enough to run
 #: near the processor's peak (a (200, D) matmul is overhead-bound and varies more).

@@ -9,15 +9,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from tdm_mbrl.data import (
-    MASK_KEY,
-    EpisodeStore,
-    fit_normalizer,
-    json_safe,
-    load_dataset,
-    split_episodes,
-    write_json,
-)
+from tdm_mbrl.data import MASK_KEY, EpisodeStore, fit_normalizer, load_dataset, split_episodes
 from tdm_mbrl.envs import collect
 from tdm_mbrl.normalizer import Normalizer
 
@@ -193,17 +185,6 @@ def test_to_memory_copies_a_view_with_its_tags_and_leaves_the_source_alone():
     copy.extend(steps([7]), tag=1)
     assert copy.num_episodes == 5 and store.num_episodes == 5 and view.num_episodes == 4
     assert copy.meta["identity"] == store.meta["identity"]
-
-
-def test_write_json_is_strict_json_and_replaces_atomically(tmp_path):
-    report = {"a": [1.0, float("nan")], "b": {"c": float("inf")}, "d": (2, "x")}
-    assert json_safe(report) == {"a": [1.0, None], "b": {"c": None}, "d": [2, "x"]}
-    path = tmp_path / "r.json"
-    write_json(path, report)
-    text = path.read_text()
-    assert "NaN" not in text and "Infinity" not in text
-    assert json.loads(text) == json_safe(report)
-    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]  # no temporary file left
 
 
 def test_on_disk_windows_read_with_pread_equal_the_in_memory_ones(tmp_path):

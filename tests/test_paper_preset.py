@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from tdm_mbrl.data import json_safe
+from tdm_mbrl.records import json_safe
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import WorldModelConfig
 

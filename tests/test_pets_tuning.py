@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
-from tdm_mbrl.data import json_safe
+from tdm_mbrl.records import json_safe
 from tdm_mbrl.train import TrainConfig
 
 
