@@ -300,7 +300,7 @@ def _publish(cached: Path, out: Path) -> Path:
     (a copy where the file system has none), replaced atomically."""
     import os
 
-    from tdm_mbrl.data import remove_orphans
+    from tdm_mbrl.records import remove_orphans
 
     target = out / MODEL_FILE
     remove_orphans(out, f".{MODEL_FILE}.")

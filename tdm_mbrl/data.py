@@ -55,7 +55,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from tdm_mbrl.records import write_json
+from tdm_mbrl.records import remove_orphans, write_json
 
 __all__ = [
     "MASK_KEY",
@@ -716,26 +716,6 @@ def _episode_rows(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
         return np.zeros(0, np.int64)
     before = np.cumsum(lengths) - lengths  # where each episode begins in the output
     return np.arange(int(lengths.sum())) + np.repeat(np.asarray(starts) - before, lengths)
-
-
-def remove_orphans(parent: Path, prefix: str) -> None:
-    """Remove the files or folders ``parent/<prefix><pid>...`` whose process ``pid`` is gone:
-    what a job killed mid-write (SIGKILL: no cleanup runs) left next to its target."""
-    for orphan in Path(parent).glob(f"{prefix}*"):
-        pid = orphan.name[len(prefix) :].split(".", 1)[0].split("-", 1)[0]
-        if not pid.isdigit():
-            continue
-        try:
-            os.kill(int(pid), 0)
-            continue  # still running
-        except ProcessLookupError:
-            pass
-        except PermissionError:
-            continue  # alive, another user's
-        if orphan.is_dir():
-            shutil.rmtree(orphan, ignore_errors=True)
-        else:
-            orphan.unlink(missing_ok=True)
 
 
 class _RowFile:

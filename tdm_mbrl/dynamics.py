@@ -8,19 +8,16 @@ constructor (:meth:`DynamicsModel.config_dict`) saves and loads the same way.
 
 from __future__ import annotations
 
-import contextlib
 import importlib
 import inspect
 import json
-import os
-import secrets
 from pathlib import Path
 from typing import Any, Self
 
 import torch
 from torch import Tensor, nn
 
-from tdm_mbrl.data import remove_orphans
+from tdm_mbrl.records import atomic_write
 
 CHECKPOINT_FORMAT = "tdm_mbrl.checkpoint/1"
 _REQUIRED_KEYS = ("kind", "config", "state_dict")
@@ -36,24 +33,10 @@ _CORE_MODULES = (  # the library's own kinds
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
     """``torch.save(obj)`` to ``path`` so that a reader sees the old file or the new one,
-    never a partial one: through a temporary file in the same folder, then a rename."""
+    never a partial one (:func:`~tdm_mbrl.records.atomic_write`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # A unique name next to the target (so the rename stays on one file system), opened
-    # with the umask's permissions, unlike mkstemp's owner-only ones.
-    # A job killed while saving left its temporary file (named by its pid): remove it.
-    remove_orphans(path.parent, f".{path.name}.")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        with open(tmp, "xb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:

@@ -1,5 +1,11 @@
-"""Result records on disk: strict JSON written atomically, read back by its settings, and the
-code version every record carries.
+"""Results and checkpoints on disk: atomic writes, strict JSON read back by its settings, and
+the code version every record carries.
+
+Every file a run leaves for later (a result JSON, a checkpoint, the episode store's
+``progress.json``) is written by :func:`atomic_write`: into a temporary file next to the
+target, named by the writer's pid, synced, then renamed over the target. A reader sees the old
+file or the new one, never a partial one, and the next write removes what a writer killed
+mid-way left (:func:`remove_orphans`).
 
 Example:
     >>> import tempfile
@@ -12,17 +18,68 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
-from collections.abc import Mapping
+import secrets
+import shutil
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import torch
 
-__all__ = ["code_version", "json_safe", "read_result", "write_json"]
+__all__ = [
+    "atomic_write",
+    "code_version",
+    "json_safe",
+    "read_result",
+    "remove_orphans",
+    "write_json",
+]
+
+
+def remove_orphans(parent: Path, prefix: str) -> None:
+    """Remove the files or folders ``parent/<prefix><pid>...`` whose process ``pid`` is gone:
+    what a job killed mid-write (SIGKILL: no cleanup runs) left next to its target."""
+    for orphan in Path(parent).glob(f"{prefix}*"):
+        pid = orphan.name[len(prefix) :].split(".", 1)[0].split("-", 1)[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # still running
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue  # alive, another user's
+        if orphan.is_dir():
+            shutil.rmtree(orphan, ignore_errors=True)
+        else:
+            orphan.unlink(missing_ok=True)
+
+
+def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> None:
+    """Call ``write`` on a new binary file that replaces ``path`` once it is whole and synced,
+    so that a reader sees the old file or the new one, never a partial one."""
+    path = Path(path)
+    # A job killed while writing left its temporary file (named by its pid): remove it.
+    remove_orphans(path.parent, f".{path.name}.")
+    # A unique name next to the target (so the rename stays on one file system), opened
+    # with the umask's permissions, unlike mkstemp's owner-only ones.
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        with open(tmp, "xb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
 
 
 def json_safe(x: Any) -> Any:
@@ -61,15 +118,9 @@ def code_version() -> str:
 
 
 def write_json(path: str | Path, obj: Mapping) -> None:
-    """Write ``obj`` as strict JSON (NaN/inf as ``null``) so that readers see either the old
-    or the new file, never a partial one."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(json_safe(obj), f, indent=1, allow_nan=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """Write ``obj`` as strict JSON (NaN/inf as ``null``) with :func:`atomic_write`."""
+    text = json.dumps(json_safe(obj), indent=1, allow_nan=False)
+    atomic_write(path, lambda f: f.write(text.encode()))
 
 
 def read_result(path: str | Path, key: Any) -> dict[str, Any] | None:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import atexit
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -331,8 +332,9 @@ N_TRAJ, HORIZON, CHUNK = 32, 40, 4
 COLLECT = ["collect", "--env", "Pendulum-v1", "--num-trajectories", N_TRAJ]
 COLLECT += ["--horizon", HORIZON, "--workers", 2, "--chunk-size", CHUNK]
 # What a killed store may hold besides its own files: write_json's temporary copy of
-# progress.json (EpisodeStore.open never reads it; the next commit overwrites it).
-HARMLESS = {"progress.json.tmp"}
+# progress.json, named by the killed pid (EpisodeStore.open never reads it; the next commit
+# removes it).
+HARMLESS = re.compile(r"\.progress\.json\.\d+\.[0-9a-f]+\.tmp")
 
 
 def _kill_collect(
@@ -378,9 +380,10 @@ def _kill_collect(
         else:
             names = set(_store_files(out))
             extra = names - set(_store_files(ref_dir))
-            n["leftover_tmp"] += len(extra & HARMLESS)
-            if extra - HARMLESS:
-                problems.append(f"point {i}: unexpected files {sorted(extra - HARMLESS)}")
+            harmless = {name for name in extra if HARMLESS.fullmatch(name)}
+            n["leftover_tmp"] += len(harmless)
+            if extra - harmless:
+                problems.append(f"point {i}: unexpected files {sorted(extra - harmless)}")
             try:
                 EpisodeStore.open(out)  # opens, and its index agrees with its steps
                 part = _committed(out)  # progress.json is always whole JSON
