@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -176,11 +177,24 @@ def _curve(argv: list[str], out: Path) -> tuple[dict, list]:
     return run, [(p["steps"], p["planner"]["returns"], p["actor"]["returns"]) for p in run["curve"]]
 
 
-def _kill_and_resume(tmp_path: Path, argv: list[str], fractions: list[float]) -> list[int]:
-    ref_out = tmp_path / "ref"
-    ref = _run(argv, ref_out)
-    assert ref["code"] == 0, ref_out.with_suffix(".log").read_text()[-3000:]
-    ref_run, ref_curve = _curve(argv, ref_out)
+def _reference(argv: list[str], out: Path) -> dict:
+    """An uninterrupted run of ``argv`` into ``out``."""
+    ref = _run(argv, out)
+    assert ref["code"] == 0, out.with_suffix(".log").read_text()[-3000:]
+    return ref | {"out": out}
+
+
+@pytest.fixture(scope="module")
+def pwv_reference(tmp_path_factory) -> dict:
+    """One uninterrupted plan_with_value smoke run, shared by the tests of this module."""
+    return _reference(PWV, tmp_path_factory.mktemp("pwv") / "ref")
+
+
+def _kill_and_resume(
+    tmp_path: Path, argv: list[str], fractions: list[float], ref: dict | None = None
+) -> list[int]:
+    ref = ref or _reference(argv, tmp_path / "ref")
+    ref_run, ref_curve = _curve(argv, ref["out"])
     assert ref_run["resumed_at"] == [] and len(ref_curve) >= 2
     killed_at = []
     for i, fraction in enumerate(fractions):
@@ -203,19 +217,22 @@ def _kill_and_resume(tmp_path: Path, argv: list[str], fractions: list[float]) ->
 
 
 @linux_only
-def test_a_killed_plan_with_value_seed_resumes_to_the_same_curve(tmp_path):
+def test_a_killed_plan_with_value_seed_resumes_to_the_same_curve(tmp_path, pwv_reference):
     fraction = float(np.random.default_rng(34).uniform(0.0, 0.6))
-    _kill_and_resume(tmp_path, PWV, [fraction])
+    _kill_and_resume(tmp_path, PWV, [fraction], pwv_reference)
 
 
 @linux_only
 @pytest.mark.slow
-def test_plan_with_value_killed_at_random_points_resumes_to_the_same_curve(tmp_path):
+def test_plan_with_value_killed_at_random_points_resumes_to_the_same_curve(tmp_path, pwv_reference):
     fractions = np.random.default_rng(35).uniform(0.0, 0.8, size=5).tolist()
-    _kill_and_resume(tmp_path, PWV, fractions)
+    _kill_and_resume(tmp_path, PWV, fractions, pwv_reference)
 
 
+# Slow (three processes of a TorchRL collector loop, about 25 s); the default suite kills
+# plan_with_value, and both loops resume through the same LoopCheckpoint.
 @linux_only
+@pytest.mark.slow
 def test_a_killed_mbpo_seed_resumes_to_the_same_curve(tmp_path):
     fraction = float(np.random.default_rng(36).uniform(0.0, 0.6))
     _kill_and_resume(tmp_path, MBPO, [fraction])
@@ -229,10 +246,10 @@ def test_mbpo_killed_at_random_points_resumes_to_the_same_curve(tmp_path):
 
 
 @linux_only
-def test_a_changed_setting_refuses_to_resume_in_one_line(tmp_path):
+def test_a_changed_setting_refuses_to_resume_in_one_line(tmp_path, pwv_reference):
     out = tmp_path / "run"
-    r = _run(PWV, out, kill_after=0.0)
-    assert r["code"] == -signal.SIGKILL
+    shutil.copytree(pwv_reference["out"], out)  # a finished seed and its last checkpoint
+    before = (out / "state" / "seed0" / "loop.pt").read_bytes()
     proc = subprocess.run(
         [sys.executable, *PWV, "--sac.utd", "2", "--out-dir", str(out)],
         cwd=ROOT,
@@ -244,3 +261,4 @@ def test_a_changed_setting_refuses_to_resume_in_one_line(tmp_path):
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("error: cannot resume from") and "sac.utd: 1 -> 2" in last
     assert "Traceback" not in proc.stderr
+    assert (out / "state" / "seed0" / "loop.pt").read_bytes() == before  # nothing touched
