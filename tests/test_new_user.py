@@ -93,7 +93,11 @@ print('{"result": 1}')
 
 @pytest.mark.parametrize(
     "imports",
-    ["import tdm_mbrl", "import torchrl\nimport tdm_mbrl"],
+    [
+        "import tdm_mbrl",
+        # A second interpreter of a few seconds: under -m slow.
+        pytest.param("import torchrl\nimport tdm_mbrl", marks=pytest.mark.slow),
+    ],
     ids=["tdm_mbrl first", "torchrl first"],
 )
 def test_torchrl_logs_go_to_stderr_and_stdout_keeps_the_result(imports):
