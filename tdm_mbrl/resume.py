@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from tdm_mbrl.dynamics import atomic_torch_save
+from tdm_mbrl.provenance import config_tree
 
 __all__ = [
     "LOOP_FORMAT",
@@ -177,8 +178,6 @@ class LoopCheckpoint:
         in ``ignore``, which are set to the values given there before comparing: those that do
         not change the loop's results (threads, out-dir, the checkpoint interval) and the step
         budget, so that a finished seed can be continued to more steps."""
-        from tdm_mbrl.provenance import config_tree  # provenance imports the data layer
-
         kept = config_tree(dataclasses.replace(args, **ignore))
         return cls(Path(out_dir) / "state" / f"seed{seed}", {"seed": seed, "args": kept})
 
