@@ -10,7 +10,10 @@ num_envs=len(eval_seeds))``) for every horizon ``H`` in ``--horizons`` x {with, 
 terminal value x {with, without} the policy prior, and the actor alone as a reference. Every
 other planner setting is the run's (``N``, temperature, noise, ``gamma``, prior candidates,
 the critics' reduction, its seed: the training seed); without the value the imagined rewards
-are still discounted by the run's ``gamma``, so one factor changes at a time.
+are still discounted by the run's ``gamma``, so one factor changes at a time. Every horizon
+sees the same real context (``--real-context``; by default the largest that keeps every ``H``
+on the KV cache, ``context_length - max(H) + 1``), so a longer horizon does not also see less
+history or leave the cache: a set of horizons that cannot all stay on it is refused.
 
 The starts are held out: ``--eval-seeds`` (default 50-59) are never training starts (a
 training seed plays reset seeds 10,000 and up) and are disjoint from the reported run's
@@ -75,8 +78,11 @@ class Args:
     eval_seeds: str = "50-59"
     """reset seeds of the episodes: never training starts (10,000+), and disjoint from the
     reported run's evaluation starts (0-49)"""
-    horizons: str = "1,3,5,10,20"
+    horizons: str = "1,3,5,10"
     """planning horizons H"""
+    real_context: int | None = None
+    """real steps every plan conditions on, the same for every H (default: the largest that
+    keeps every H on the KV cache, context_length - max(H) + 1)"""
     episode_steps: int | None = None
     """steps per episode (default: the run's --episode-steps)"""
     threads: int = 1
@@ -119,6 +125,31 @@ def configs(horizons: list[int]) -> list[tuple[str, dict[str, Any]]]:
                     (config_name(h, value, prior), {"horizon": h, "value": value, "prior": prior})
                 )
     return out
+
+
+def shared_real_context(context_length: int, horizons: list[int], real_context: int | None) -> int:
+    """The one real context every horizon plans from: ``real_context``, or the largest that
+    keeps every horizon on the KV cache (``real_context + H - 1 <= context_length``).
+
+    Example:
+        >>> shared_real_context(16, [1, 3, 5, 10], None)
+        7
+    """
+    longest = max(horizons)
+    fits = context_length - longest + 1
+    if fits < 1:
+        raise ValueError(
+            f"H={longest} cannot stay on the KV cache of a {context_length}-step context: "
+            f"use horizons up to {context_length}"
+        )
+    if real_context is None:
+        return fits
+    if not 1 <= real_context <= fits:
+        raise ValueError(
+            f"--real-context {real_context} with H={longest} leaves the {context_length}-step "
+            f"KV cache: use 1 to {fits}, or shorter horizons"
+        )
+    return real_context
 
 
 def _sha256(path: Path) -> str:
@@ -201,6 +232,10 @@ def main(args: Args) -> dict[str, Any]:
     planner = MPPISettings(**cfg["planner"])
     objective = ObjectiveSettings(**cfg["objective"])
     model = TransformerWorldModel.load(run["paths"]["world_model"]).eval()
+    try:
+        real_context = shared_real_context(model.config.context_length, horizons, args.real_context)
+    except ValueError as e:  # bad input: one line, nothing run
+        raise SystemExit(f"error: {e}") from None
     agent = SACAgent.load(run["paths"]["agent"], task, SACSettings(**cfg["sac"]))
     setup = {
         "run_dir": str(run_dir),
@@ -213,6 +248,7 @@ def main(args: Args) -> dict[str, Any]:
         "planner": dataclasses.asdict(planner),
         "objective": dataclasses.asdict(objective),
         "value_reduce": cfg["value_reduce"],
+        "real_context": real_context,
     }
     stem = f"{task.env_id.split('-')[0].lower()}_seed{args.seed}"
     if args.quick:
@@ -241,7 +277,7 @@ def main(args: Args) -> dict[str, Any]:
         else:
             policy = agent.planner(
                 dataclasses.replace(planner, seed=args.seed, horizon=spec["horizon"]),
-                agent_env(model, task),
+                agent_env(model, task, real_context=real_context),
                 objective,
                 value=cfg["value_reduce"] if spec["value"] else None,
                 prior=spec["prior"],

@@ -109,7 +109,7 @@ def ablated(run_dir, ablation, tmp_path_factory) -> tuple[dict, dict]:
     return first, json.loads(Path(first["results"]).read_text())
 
 
-def test_ablation_writes_every_config(ablated):
+def test_ablation_writes_every_config(run_dir, ablated):
     first, result = ablated
     path = Path(first["results"])
     assert path.name == "pendulum_seed0.json" and Path(first["figure"]).stat().st_size > 0
@@ -117,6 +117,9 @@ def test_ablation_writes_every_config(ablated):
     assert set(first["configs"]) == set(NAMES)
     assert result["setup"]["eval_seeds"] == [50, 51] and result["setup"]["episode_steps"] == 5
     assert result["setup"]["planner"]["num_samples"] == 16  # the run's N
+    # One real context for every horizon: the largest that keeps H=2 on the KV cache.
+    context = TransformerWorldModel.load(run_dir / "models" / "seed0.pt").config.context_length
+    assert result["setup"]["real_context"] == context - 2 + 1
     assert result["provenance"]["config"]["run"]["planner"]["horizon"] == 3
     for name, c in result["configs"].items():
         assert {"horizon", "value", "prior", "mean", "ci95", "returns", "ms_per_call"} <= set(c)
@@ -162,3 +165,12 @@ def test_ablation_refuses_training_starts_and_runs_without_saved_models(
     (old / "results" / "seed0.json").write_text(json.dumps(run))
     with pytest.raises(ValueError, match="records no saved models"):
         _main(ablation, ["--preset", "quick", "--run-dir", str(old)])
+
+
+def test_ablation_refuses_horizons_that_cannot_share_one_real_context(run_dir, ablation):
+    argv = ["--preset", "quick", "--run-dir", str(run_dir)]
+    context = TransformerWorldModel.load(run_dir / "models" / "seed0.pt").config.context_length
+    with pytest.raises(SystemExit, match="cannot stay on the KV cache"):
+        _main(ablation, [*argv, "--horizons", f"1,{context + 1}"])
+    with pytest.raises(SystemExit, match="leaves the"):
+        _main(ablation, [*argv, "--horizons", "1,2", "--real-context", str(context)])
