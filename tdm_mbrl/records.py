@@ -7,6 +7,17 @@ target, named by the writer's pid, synced, then renamed over the target. A reade
 file or the new one, never a partial one, and the next write removes what a writer killed
 mid-way left (:func:`remove_orphans`).
 
+A result is a *record*: its metrics, ``provenance`` (:func:`tdm_mbrl.provenance.provenance`:
+the command, code version, configuration, machine and the files the process imported) and
+``tables``, the blocks it wants shown, each worded by the run from its own data with the rules
+of :mod:`tdm_mbrl.stats`. ``benchmarks/report.py`` renders the blocks as they are, so the page
+knows no result's schema. A block (:func:`block`) holds any of: a ``title``, ``text``
+(paragraphs; ``"- "`` items form a list), a table (``columns`` and ``rows`` of strings),
+``notes`` (the sentences about the table), ``figures`` (:func:`figure`: files the run drew,
+by path relative to the record's folder) and ``topics`` (where the block is shown:
+``"results"`` unless named, e.g. ``"seeds"`` for the page of seeds). A result assembled from
+other records names them in ``parts``, and each keeps its own provenance.
+
 Example:
     >>> import tempfile
     >>> with tempfile.TemporaryDirectory() as tmp:
@@ -24,7 +35,7 @@ import math
 import os
 import secrets
 import shutil
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -33,12 +44,18 @@ import torch
 
 __all__ = [
     "atomic_write",
+    "block",
     "code_version",
+    "figure",
     "json_safe",
     "read_result",
     "remove_orphans",
     "write_json",
+    "write_record",
 ]
+
+#: The keys a block of a record's ``tables`` may hold (see the module's docstring).
+BLOCK_KEYS = ("title", "text", "columns", "rows", "notes", "figures", "label", "topics")
 
 
 def remove_orphans(parent: Path, prefix: str) -> None:
@@ -135,3 +152,61 @@ def read_result(path: str | Path, key: Any) -> dict[str, Any] | None:
     except json.JSONDecodeError:
         return None
     return done if isinstance(done, dict) and done.get("key") == key else None
+
+
+def block(
+    columns: Sequence[str] = (),
+    rows: Sequence[Sequence[Any]] = (),
+    *,
+    title: str | None = None,
+    text: Sequence[str] = (),
+    notes: Sequence[str] = (),
+    figures: Sequence[Mapping[str, Any]] = (),
+    label: str | None = None,
+    topics: Sequence[str] = (),
+) -> dict[str, Any]:
+    """One block of a record's ``tables``: only the parts given are kept, and every cell is
+    written as text, so that the page shows what the run worded (``tdm_mbrl.stats`` formats
+    the numbers) and no reader has to know the result's schema.
+
+    Example:
+        >>> block(["seeds", "used for"], [["0-9", "evaluation"]], topics=["seeds"])
+        {'columns': ['seeds', 'used for'], 'rows': [['0-9', 'evaluation']], 'topics': ['seeds']}
+    """
+    if any(len(r) != len(columns) for r in rows):
+        raise ValueError(f"every row needs {len(columns)} cells: {columns}")
+    out: dict[str, Any] = {
+        "title": title,
+        "text": list(text),
+        "columns": [str(c) for c in columns],
+        "rows": [[str(c) for c in r] for r in rows],
+        "notes": list(notes),
+        "figures": [dict(f) for f in figures],
+        "label": label,
+        "topics": list(topics),
+    }
+    return {k: v for k, v in out.items() if v}
+
+
+def figure(path: str | Path, caption: str, embed: bool = False) -> dict[str, Any]:
+    """A file a run drew or saved, for a block's ``figures``: ``path`` relative to the
+    record's folder (so a result folder can move), shown inline where ``embed``, else linked."""
+    return {"path": Path(path).as_posix(), "caption": caption, "embed": embed}
+
+
+def write_record(
+    path: str | Path,
+    result: Mapping[str, Any],
+    provenance: Mapping[str, Any],
+    tables: Sequence[Mapping[str, Any]] = (),
+    parts: Sequence[str] = (),
+) -> dict[str, Any]:
+    """Write a result record (see the module's docstring): ``result``'s metrics with its
+    ``provenance`` (``tdm_mbrl.provenance.provenance``: command, code version, configuration,
+    machine, measured files), the ``tables`` it wants shown and, for a result assembled from
+    others, their paths relative to this one's folder in ``parts``. Returns the record."""
+    record = {**result, "provenance": dict(provenance), "tables": [dict(b) for b in tables]}
+    if parts:
+        record["parts"] = list(parts)
+    write_json(path, record)
+    return json_safe(record)
