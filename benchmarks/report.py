@@ -164,14 +164,7 @@ SECTIONS: tuple[Section, ...] = (
     Section("results", "Fast decode", ("fast_decode/*.json",)),
     Section("investigations", "Why the transformer trailed the ensembles on Acrobot",
             ("acrobot_investigation/context8_results.json",),
-            "An earlier table put the bootstrap ensemble of MSE-trained MLPs ahead of the "
-            "transformer on Acrobot. The investigation ran on the tuning data, so that nothing "
-            "reported was tuned on. Its context-32 run with the deterministic ensemble and the "
-            "scores of each ensemble member alone were kept as Markdown and text "
-            "(`acrobot_investigation/*.md`, `members.txt`), not as JSON, so their figures are "
-            "not reported. Not measured: the one-hot action input, angle features, the k-step "
-            "loss, a per-dimension loss scale, dropout, and an ensemble of transformers (the "
-            "like-for-like answer)."),
+),
     Section("investigations", "On the planner's states", ("reproduce_paper/results.json",),
             "Each model's error on the planner's own closed-loop episodes against its error on "
             "the random-action test set, both normalized by the variance of the random training "
@@ -224,8 +217,7 @@ def result_files() -> list[str]:
 
 
 def provenance(data: Mapping[str, Any]) -> Mapping[str, Any]:
-    prov = data.get("provenance")
-    return prov if isinstance(prov, Mapping) else {}
+    return data["provenance"] if isinstance(data.get("provenance"), Mapping) else {}
 
 
 def blocks(data: Mapping[str, Any], topic: str) -> list[Mapping[str, Any]]:
@@ -276,13 +268,9 @@ def problems(rel: str) -> list[str]:
 # -- writing ------------------------------------------------------------------------------
 
 
-def cell(x: Any) -> str:
-    return str(x).replace("|", "\\|")
-
-
 def table(columns: Sequence[Any], rows: Sequence[Sequence[Any]]) -> list[str]:
-    lines = ["| " + " | ".join(cell(h) for h in columns) + " |", "|" + "---|" * len(columns)]
-    return [*lines, *("| " + " | ".join(cell(c) for c in r) + " |" for r in rows), ""]
+    line = lambda cells: "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"  # noqa: E731
+    return [line(columns), "|" + "---|" * len(columns), *(line(r) for r in rows), ""]
 
 
 def paragraphs(items: Sequence[str]) -> list[str]:
@@ -433,16 +421,10 @@ def render_pages() -> dict[str, str]:
     invalid = [line for rel in result_files() for line in problems(rel)]
     if invalid:
         texts[DOCS["results"]] += ["## Not rendered", "", *(f"- {x}" for x in invalid), ""]
-    dropped = unreported(linked)
+    dropped = [f"- `{f}`" for f in unreported(linked)]
     if dropped:
-        texts[DOCS["results"]] += [
-            "## Files without a record behind them",
-            "",
-            "Not reported: no result record shows them.",
-            "",
-            *(f"- `{f}`" for f in dropped),
-            "",
-        ]
+        texts[DOCS["results"]] += ["## Files without a record behind them", "",
+                                   "Not reported: no result record shows them.", "", *dropped]  # fmt: skip
     return {doc: "\n".join(lines).rstrip() + "\n" for doc, lines in texts.items()} | out
 
 
@@ -465,14 +447,9 @@ def staleness(data: Mapping[str, Any]) -> tuple[bool | None, str]:
 
 def stale_lines() -> list[str]:
     """``--stale``: every record that the working tree has outdated (or cannot tell)."""
-    lines = []
-    for rel in result_files():
-        try:
-            data = load(rel)
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            lines.append(f"{RESULTS}/{rel}: not valid JSON")
-            continue
-        fresh, why = staleness(data if isinstance(data, Mapping) else {})
+    lines = [f"{RESULTS}/{rel}: not a valid record" for rel in result_files() if problems(rel)]
+    for rel in (r for r in result_files() if not problems(r)):
+        fresh, why = staleness(load(rel))
         if fresh is not True:
             lines.append(f"{RESULTS}/{rel}: {'stale' if fresh is False else 'unknown'}: {why}")
     return lines
@@ -480,11 +457,10 @@ def stale_lines() -> list[str]:
 
 def out_of_date(pages: Mapping[str, str], root: Path = ROOT) -> str | None:
     """The first file under ``root`` whose text differs from ``pages``, or None."""
-    for rel, text in pages.items():
-        path = root / rel
-        if not path.exists() or path.read_text() != text:
-            return rel
-    return None
+    changed = (
+        r for r, t in pages.items() if not (root / r).exists() or (root / r).read_text() != t
+    )
+    return next(changed, None)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -69,7 +69,9 @@ def test_a_record_is_rendered_from_its_blocks_alone(report, tmp_path, monkeypatc
     monkeypatch.setattr(report, "load", lambda r: record)
     lines = report.block_lines(rel, record["tables"][0], "docs/results.md", set())
     assert lines[:2] == ["Worded by the run.", ""]
-    assert "| a | b\\|c |" in lines and "| 1 | 2 |" in lines and lines[-3:] == ["- one", "- two", ""]
+    assert (
+        "| a | b\\|c |" in lines and "| 1 | 2 |" in lines and lines[-3:] == ["- one", "- two", ""]
+    )
     assert [b.get("topics") for b in report.blocks(record, "seeds")] == [["seeds"]]
     assert "recorded command: `python benchmarks/probe.py --x 1`" in report.source_line(rel, record)
     unknown = {"provenance": {"command": None, "code_version": None}}
@@ -135,11 +137,11 @@ def test_stale_lists_the_records_whose_measured_files_changed(tmp_path):
     copy = _export(tmp_path / "export")
     digest = lambda rel: hashlib.sha256((copy / rel).read_bytes()).hexdigest()[:16]  # noqa: E731
     measured = {rel: digest(rel) for rel in ("tdm_mbrl/world_model.py", "tdm_mbrl/train.py")}
-    record = copy / "benchmarks" / "results" / "probe" / "record.json"
-    record.parent.mkdir()
-    record.write_text(json.dumps({"provenance": {"code_version": "abc", "measured": measured}}))
+    record = copy / "benchmarks" / "results" / "fast_decode" / "probe.json"  # a shown folder
+    prov = {"command": None, "code_version": "abc", "measured": measured}
+    record.write_text(json.dumps({"provenance": prov}))
     listed = lambda: [  # noqa: E731
-        x for x in _report(copy, "--stale").stdout.splitlines() if "probe/record.json" in x
+        x for x in _report(copy, "--stale").stdout.splitlines() if "fast_decode/probe.json" in x
     ]
     assert listed() == []  # every file it measured is as it was
     model = copy / "tdm_mbrl" / "world_model.py"

@@ -1,0 +1,64 @@
+"""The records under benchmarks/results regenerate: every recorded command parses against its
+script's own parser, and a writer that words its tables writes the committed ones again."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shlex
+import sys
+from pathlib import Path
+
+import pytest
+
+from tdm_mbrl.args import parse_args
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def _records() -> dict[str, dict]:
+    return {
+        p.relative_to(RESULTS).as_posix(): json.loads(p.read_text())
+        for p in sorted(RESULTS.rglob("*.json"))
+        if "state" not in p.relative_to(RESULTS).parts
+    }
+
+
+def _script(rel: str):
+    name = "recorded_" + rel.replace("/", "_").removesuffix(".py")
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, ROOT / rel)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module  # dataclasses resolve their annotations through it
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+def test_every_recorded_command_parses_against_its_scripts_parser():
+    commands = {rel: r["provenance"]["command"] for rel, r in _records().items()
+                if (r.get("provenance") or {}).get("command")}  # fmt: skip
+    assert commands, "no record has a command"
+    for rel, command in commands.items():
+        argv = shlex.split(command)
+        assert argv[0] == "python" and argv[1].endswith(".py"), f"{rel}: {command}"
+        module = _script(argv[1])
+        try:
+            parse_args(module.Args, argv[2:], presets=getattr(module, "PRESETS", None))
+        except SystemExit as err:
+            pytest.fail(f"{rel}: `{command}` does not parse ({err})")
+
+
+@pytest.mark.parametrize(
+    "rel",
+    [r for r in _records() if r.startswith("plan_with_value_") and r.endswith("summary.json")],
+)
+def test_plan_with_value_writes_the_committed_summary_tables(rel):
+    pwv = _script("examples/plan_with_value.py")
+    summary = _records()[rel]
+    folder = (RESULTS / rel).parent
+    runs = [json.loads((folder / part).read_text()) for part in summary["parts"]]
+    steps = runs[0]["provenance"]["config"]["episode_steps"]
+    anchors = pwv.published_anchors(runs[0]["env"], episode_steps=steps)
+    tables = pwv.summary_tables(runs, pwv.reference_run(folder, runs[0]), anchors, folder)
+    assert tables == summary["tables"]
