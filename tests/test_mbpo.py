@@ -344,6 +344,9 @@ def test_mbpo_example_quick(tmp_path, capsys, load_script, seeds):
     assert len(result["eval_returns"][-1]["per_seed"]) == n
     assert (out / "learning_curve.png").stat().st_size > 0
     assert json.loads((out / "results.json").read_text())["anchors"][0]["env"] == "Pendulum-v1"
+    record = json.loads((out / "results.json").read_text())
+    assert record["tables"][0]["columns"] == ["real env steps", "100", "200", "300"]
+    assert record["tables"][-1]["topics"] == ["seeds"] and record["provenance"]["measured"]
     # The default TorchRL CSV logger: one per training seed, with the agent's losses and
     # returns next to the model fits' losses.
     for seed in (f"seed{k}" for k in range(n)):

@@ -510,3 +510,14 @@ def test_plan_with_value_example_quick(tmp_path, capsys, load_script):
         assert all((out / path).stat().st_size > 0 for path in run["models"].values())
     assert result["runs"][0]["train_reset_seeds"] == "from 10000 on"
     assert (out / "learning_curve.png").stat().st_size > 0
+    # The seeds together: a record with its own table, sentences and figures, assembled again
+    # (not rerun) by the same command.
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["parts"] == ["results/seed0.json", "results/seed1.json"]
+    table = summary["tables"][0]
+    assert table["columns"][1:] == ["20", "60"] and table["rows"][0][0] == "MPPI + value + prior"
+    assert any("above its own actor's" in n for n in table["notes"])
+    assert summary["provenance"]["command"] and summary["provenance"]["measured"]
+    again = example.main(parse_args(example.Args, argv, presets=example.PRESETS))
+    assert json.loads((out / "summary.json").read_text())["tables"] == summary["tables"]
+    assert again["runs"][0]["curve"] == result["runs"][0]["curve"]
