@@ -46,6 +46,7 @@ from tqdm.auto import tqdm
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
 from tdm_mbrl.args import parse_args
+from tdm_mbrl.controllers.agent_tables import mbpo_tables
 from tdm_mbrl.controllers.mbpo import (
     EpisodeAssembler,
     SACAgent,
@@ -62,10 +63,10 @@ from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import get_task
 from tdm_mbrl.plots import plot_learning_curve
 from tdm_mbrl.provenance import measured_files, provenance
-from tdm_mbrl.records import block, figure, json_safe, write_record
+from tdm_mbrl.records import json_safe, write_record
 from tdm_mbrl.resume import LoopCheckpoint, ResumeError, rng_state, set_rng_state
 from tdm_mbrl.seeds import TRAIN_SEED_OFFSET, TRAIN_SEED_STRIDE, parse_seeds, train_seed_start
-from tdm_mbrl.stats import f1, f2, g, in_interval, mean_ci95, pm, seed_ranges
+from tdm_mbrl.stats import mean_ci95
 
 
 @dataclass
@@ -288,64 +289,6 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
     }
 
 
-def result_tables(result: dict, args: Args, learned_reward: bool) -> list[dict]:
-    """The blocks of the record: the return per evaluation point (mean, 95 % CI and each
-    seed's mean over the training seeds), what scores the imagined steps, the published
-    returns against the last point (worded by :func:`tdm_mbrl.stats.in_interval`), what the
-    first point measures, the policy's latency, the learning curve and the reset seeds."""
-    ev, seeds = result["eval_returns"], result["seeds"]
-    over = (f"mean over training seeds {seed_ranges(seeds)}" if len(seeds) > 1
-            else f"training seed {seed_ranges(seeds)}")  # fmt: skip
-    rows = [
-        [f"mean return over eval seeds {result['eval_seeds']}, {over}", *(f1(r["mean"]) for r in ev)],
-        ["95 % CI over the seeds (±)", *(f1(r["ci95"]) for r in ev)],
-        [f"seeds {' / '.join(map(str, seeds))}",
-         *(" / ".join(f"{v:.0f}" for v in r["per_seed"]) for r in ev)],
-    ]  # fmt: skip
-    notes = [
-        "- Imagined steps are scored by the model's learned reward and ended by its learned "
-        "termination."
-        if learned_reward
-        else "- Imagined steps are scored by the task's exact reward (the model learns only the "
-        "dynamics), while model-free agents learn from the reward they observe: a comparison "
-        "with them is not like for like."
-    ]
-    last = ev[-1]
-    if result["anchors"]:
-        notes.append(
-            f"- Published returns (the run's JSON) against the agent's "
-            f"{pm(last['mean'], last['ci95'], f1)} at {last['steps']} real steps:"
-        )
-    for an in result["anchors"]:
-        where = in_interval(an["return"], last["mean"], last["ci95"], "the agent's")
-        notes.append(
-            f"  - {an['label']} ({an['env']}, {an['steps']} steps): {g(an['return'], 4)}, {where}."
-        )
-    first = ev[0]
-    if first["steps"] == args.init_random_steps:
-        utd, frames = args.sac.utd, args.frames_per_batch
-        notes.append(
-            f"- The {first['steps']}-step point is the actor after the {args.init_random_steps} "
-            f"random steps, one model fit ({args.first_fit.steps} steps) and the first "
-            f"{utd * frames} SAC updates ({utd} per real step on the {frames}-step batch that "
-            f"reached {first['steps']})."
-        )
-    notes.append(
-        f"- The learned policy acts in {f2(result['ms_per_action'])} ms per step (median, one "
-        f"observation, {result['threads']} threads); the run took {result['wall_s']:.0f} s."
-    )
-    steps = ["real env steps", *(str(r["steps"]) for r in ev)]
-    curve = figure("learning_curve.png", f"{result['env']} learning curve", embed=True)
-    env = result["env"]
-    seed_rows = [[result["eval_seeds"], f"reported: the {env} agent's evaluations"],
-                 [result["train_reset_seeds"], f"the {env} agent's training resets"]]  # fmt: skip
-    return [
-        block(steps, rows if len(seeds) > 1 else rows[:1], notes=notes),
-        block(figures=[curve]),
-        block(["seeds", "used for"], seed_rows, topics=["seeds"]),
-    ]
-
-
 def main(args: Args) -> dict:
     torch.set_num_threads(args.threads)
     task = get_task(args.env)
@@ -390,7 +333,7 @@ def main(args: Args) -> dict:
         "runs": runs,
     }
     model = agent_model_config(args.model, task)
-    tables = result_tables(result, args, learned_reward=model.reward)
+    tables = mbpo_tables(result, learned_reward=model.reward)
     prov = provenance({"args": args}, quick=args.quick)
     result = write_record(
         out / "results.json", result, prov | {"measured": measured_files()}, tables

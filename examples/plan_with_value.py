@@ -54,6 +54,7 @@ from tqdm.auto import tqdm
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
 from tdm_mbrl.args import parse_args
+from tdm_mbrl.controllers.agent_tables import like_for_like_mbpo, value_planner_tables
 from tdm_mbrl.controllers.mbpo import (
     SACAgent,
     SACSettings,
@@ -72,10 +73,10 @@ from tdm_mbrl.envs.real import rollout
 from tdm_mbrl.envs.tasks import Task
 from tdm_mbrl.plots import plot_learning_curve
 from tdm_mbrl.provenance import config_tree, measured_files, provenance
-from tdm_mbrl.records import block, figure, json_safe, write_record
+from tdm_mbrl.records import json_safe, write_record
 from tdm_mbrl.resume import LoopCheckpoint, ResumeError
 from tdm_mbrl.seeds import parse_seeds, train_seed_start
-from tdm_mbrl.stats import f1, g, in_interval, mean_ci95, overlap, pm, seed_ranges
+from tdm_mbrl.stats import mean_ci95
 
 CURVES = ("planner", "actor")
 
@@ -315,129 +316,6 @@ def save_models(args: Args, model: TransformerWorldModel, agent: SACAgent, seed:
     return paths
 
 
-def reference_run(out_dir: str | Path, run: dict) -> tuple[str, dict] | None:
-    """The MBPO-style record (``examples/mbpo.py``) beside ``out_dir`` (in ``../mbpo/``) made
-    like for like with ``run``, a seed's record: the same env, evaluation seeds, random steps
-    and evaluation interval. Returns its path relative to ``out_dir``'s parent and the record,
-    or None."""
-    folder = Path(out_dir).parent / "mbpo"
-    config = run["provenance"]["config"]
-    for path in sorted(folder.glob("*.json")):
-        other = json.loads(path.read_text())
-        a = other.get("args") or {}
-        same = (other.get("env"), other.get("eval_seeds"), a.get("init_random_steps"),
-                a.get("eval_every")) == (run["env"], run["eval_seeds"],
-                                         config["init_random_steps"], config["eval_every"])  # fmt: skip
-        if same and other.get("eval_returns"):
-            return path.relative_to(folder.parent).as_posix(), other
-    return None
-
-
-def summary_tables(
-    runs: list[dict],
-    reference: tuple[str, dict] | None,
-    anchors: list[dict],
-    folder: str | Path,
-) -> list[dict]:
-    """The blocks of the seeds together (``summary.json``): planner and actor per evaluation
-    point, mean and 95 % CI over the training seeds and each seed's mean, the reference
-    MBPO-style run's and the published returns at the same real steps, the sentences about
-    them (worded by the rules of :mod:`tdm_mbrl.stats`), the learning curve and the saved
-    models (paths relative to ``folder``, the out-dir), and each seed's reset seeds."""
-    runs = sorted(runs, key=lambda r: r["seed"])
-    env, points = runs[0]["env"], min(len(r["curve"]) for r in runs)
-    steps = [runs[0]["curve"][i]["steps"] for i in range(points)]
-    per = {
-        name: [[r["curve"][i][name]["mean"] for r in runs] for i in range(points)]
-        for name in CURVES
-    }
-    rel, ref = reference or ("", {})
-    ref_at = {e["steps"]: e for e in ref.get("eval_returns", [])}
-    seeds = " / ".join(str(r["seed"]) for r in runs)
-    rows = []
-    for name, label in (("planner", "MPPI + value + prior"), ("actor", "SAC actor alone")):
-        rows.append([label, *(pm(*mean_ci95(v), f1) for v in per[name])])
-        if len(runs) > 1:
-            rows.append(
-                [f"  seeds {seeds}", *(" / ".join(f"{x:.0f}" for x in v) for v in per[name])]
-            )
-    if ref_at:
-        rows.append([f"MBPO-style SAC (`{rel}`)", *(pm(ref_at[s]["mean"], ref_at[s]["ci95"], f1)
-                                                    if s in ref_at else "" for s in steps)])  # fmt: skip
-    for label in sorted({a["label"] for a in anchors if a["steps"] in steps}):
-        at = {a["steps"]: a["return"] for a in anchors if a["label"] == label}
-        rows.append([f"{label} (published)", *(g(at[s], 4) if s in at else "" for s in steps)])
-    st = runs[0]["planner_settings"]
-    over = (f"mean ± 95 % CI over training seeds {seed_ranges([r['seed'] for r in runs])}"
-            if len(runs) > 1 else f"training seed {runs[0]['seed']} alone (no interval yet)")  # fmt: skip
-    text = (
-        f"Mean return over eval seeds {runs[0]['eval_seeds']} (never used in training), {over}, "
-        f"each {len(runs[0]['curve'][0]['planner']['returns'])} episodes; the planner: MPPI, "
-        f"H={st['horizon']}, N={st['num_samples']}, gamma {st.get('gamma', 1.0)}, "
-        f"{st.get('prior_samples', 0)} prior candidates:"
-    )
-    ahead = [s for s, p, a in zip(steps, per["planner"], per["actor"], strict=True)
-             if mean_ci95(p)[0] > mean_ci95(a)[0]]  # fmt: skip
-    notes = [
-        f"- The planner's mean is above its own actor's at {len(ahead)} of {len(steps)} points"
-        + (f" ({', '.join(map(str, ahead))})." if ahead else ".")
-    ]
-    if steps[-1] in ref_at:
-        mean, half = mean_ci95(per["planner"][-1])
-        at = ref_at[steps[-1]]
-        side = "at or above" if mean >= at["mean"] else "below"
-        against = (
-            overlap(mean, half, at["mean"], at.get("ci95"))
-            if len(runs) > 1
-            else "; the one seed is "
-            + in_interval(mean, at["mean"], at.get("ci95"), "MBPO's", len(at["per_seed"]))
-            + "."
-        )
-        notes.append(
-            f"- At {steps[-1]} real steps: planner {pm(mean, half, f1)}, MBPO-style "
-            f"{pm(at['mean'], at['ci95'], f1)}: the planner's mean is {side} MBPO's" + against
-        )
-    if all("cut_branches" in r for r in runs):
-        cut = " / ".join(str(r["cut_branches"]) for r in runs)
-        notes.append(f"- Branches cut by a non-finite prediction, per seed: {cut}.")
-    sizes = [r["checkpoints"][-1] for r in runs if r.get("checkpoints")]
-    if sizes:
-        notes.append(
-            f"- The loop's checkpoint at {sizes[0]['steps']} real steps: "
-            + " / ".join(f"{c['bytes'] / 2**20:.1f} MiB in {c['seconds']:.2f} s" for c in sizes)
-            + " per seed."
-        )
-    if all("cost_s" in r for r in runs):
-        walls = " / ".join(f"{r['wall_s']:.0f}" for r in runs)
-        notes.append(f"- The loop's own time per seed (every process that ran it): {walls} s.")
-    else:
-        walls_ = [r["wall_s"] for r in runs]
-        threads = sorted({r["provenance"].get("threads") for r in runs})
-        each = (
-            f" ({threads[0]} thread{'s' if threads[0] != 1 else ''} each)"
-            if len(threads) == 1
-            else ""
-        )
-        notes.append(f"- One training seed took {min(walls_):.0f}–{max(walls_):.0f} s{each}.")
-    folder = Path(folder)
-    saved = [figure(path, f"seed {r['seed']} {what.replace('_', ' ')}")
-             for r in runs for what, path in r.get("models", {}).items()
-             if (folder / path).is_file()]  # fmt: skip
-    out = [block(["real env steps", *(str(x) for x in steps)], rows, text=[text], notes=notes)]
-    if saved:
-        out.append(block(figures=saved, label="Saved, to replay the planner"))
-    if (folder / "learning_curve.png").is_file():
-        curve = figure("learning_curve.png", "planner and actor learning curves", embed=True)
-        out.append(block(figures=[curve]))
-    seed_rows = []
-    for r in runs:
-        seed_rows += [
-            [r["eval_seeds"], f"reported: the {env} value-guided planner's and actor's evaluations"],
-            [r["train_reset_seeds"], f"the {env} value-guided run's training resets (its seed {r['seed']})"],
-        ]  # fmt: skip
-    return [*out, block(["seeds", "used for"], seed_rows, topics=["seeds"])]
-
-
 def main(args: Args) -> dict:
     torch.set_num_threads(args.threads)
     task = get_task(args.env)
@@ -501,7 +379,7 @@ def main(args: Args) -> dict:
         "wall_s": time.perf_counter() - t0,
     }
     # The seeds together, once all are done: the record a rerun of this command reassembles.
-    tables = summary_tables(runs, reference_run(out, runs[0]), anchors, out)
+    tables = value_planner_tables(runs, like_for_like_mbpo(out, runs[0]), anchors, out)
     parts = [f"results/seed{r['seed']}.json" for r in runs]
     write_record(
         out / "summary.json", summary, prov | {"measured": measured_files()}, tables, parts

@@ -12,6 +12,8 @@ from pathlib import Path
 import pytest
 
 from tdm_mbrl.args import parse_args
+from tdm_mbrl.controllers.agent_tables import like_for_like_mbpo, value_planner_tables
+from tdm_mbrl.controllers.mbpo import published_anchors
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -54,11 +56,10 @@ def test_every_recorded_command_parses_against_its_scripts_parser():
     [r for r in _records() if r.startswith("plan_with_value_") and r.endswith("summary.json")],
 )
 def test_plan_with_value_writes_the_committed_summary_tables(rel):
-    pwv = _script("examples/plan_with_value.py")
     summary = _records()[rel]
     folder = (RESULTS / rel).parent
     runs = [json.loads((folder / part).read_text()) for part in summary["parts"]]
     steps = runs[0]["provenance"]["config"]["episode_steps"]
-    anchors = pwv.published_anchors(runs[0]["env"], episode_steps=steps)
-    tables = pwv.summary_tables(runs, pwv.reference_run(folder, runs[0]), anchors, folder)
+    anchors = published_anchors(runs[0]["env"], episode_steps=steps)
+    tables = value_planner_tables(runs, like_for_like_mbpo(folder, runs[0]), anchors, folder)
     assert tables == summary["tables"]

@@ -499,7 +499,9 @@ def test_plan_with_value_example_quick(tmp_path, capsys, load_script):
         assert all(np.isfinite(p["ci95"]) for p in line["eval_returns"][name])
     for seed in (0, 1):
         run = json.loads((out / "results" / f"seed{seed}.json").read_text())
-        assert run["seed"] == seed and run["provenance"]["config"]["objective"]["gamma"] == 0.99
+        config = run["provenance"]["config"]
+        assert run["seed"] == seed and config["objective"]["gamma"] is None  # the agent's
+        assert run["planner_settings"]["gamma"] == config["sac"]["gamma"] == 0.99
         assert run["planner_settings"]["value"] and run["planner_settings"]["prior_samples"] == 2
         assert len(run["curve"][0]["planner"]["returns"]) == 2  # eval seeds 0-1
         # The trained pair, for benchmarks/value_ablation.py (tests/test_value_ablation.py).
