@@ -37,6 +37,7 @@ from pathlib import Path
 import torch
 
 from tdm_mbrl.args import parse_args
+from tdm_mbrl.cache import train_key
 from tdm_mbrl.envs import collect
 from tdm_mbrl.evaluate import METRIC_KEYS, across_seeds, evaluate_models
 from tdm_mbrl.provenance import provenance
@@ -153,13 +154,11 @@ def run_seed(args: Args, names: list[str], train_seed: int, train, val, test) ->
 
 
 def seed_key(args: Args, names: list[str], train_seed: int) -> dict:
-    """What a seed's file must match to be reused: everything but the run's own plumbing.
-    (Each setting's train config keys with every field, as these keys were first written.)"""
+    """What a seed's file must match to be reused: everything but the run's own plumbing."""
     settings = {
-        n: {"model": asdict(getattr(args, n).model),
-            "train": getattr(args, n).train.key_dict(every_field=True)}
+        n: {"model": asdict(getattr(args, n).model), "train": train_key(getattr(args, n).train)}
         for n in names
-    }  # fmt: skip
+    }
     return json_safe(
         {"seed_of_data": args.seed, "train_seed": train_seed, "names": names,
          "num_trajectories": args.num_trajectories, "num_starts": args.num_starts, **settings}

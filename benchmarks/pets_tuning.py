@@ -49,6 +49,7 @@ from tqdm.auto import tqdm
 
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.baselines import ProbabilisticEnsemble
+from tdm_mbrl.cache import train_key
 from tdm_mbrl.data import fit_normalizer
 from tdm_mbrl.envs import collect
 from tdm_mbrl.evaluate import evaluate_models
@@ -56,8 +57,6 @@ from tdm_mbrl.provenance import provenance
 from tdm_mbrl.records import json_safe, read_result, write_json
 from tdm_mbrl.train import TrainConfig
 
-#: TrainConfig fields that never change a point's result (as the model cache drops them).
-_NOT_IN_KEY = ("checkpoint_dir", "log_dir", "progress", "resume", "device")
 #: The metrics each point reports.
 SCORES = ("mse_1", "mse_10", "mse_30", "valid_horizon", "paper_median")
 
@@ -215,8 +214,7 @@ def run_point(
     dims = {"obs_dim": store.obs_dim, "action_dim": store.action_dim}
     torch.manual_seed(args.train_seed)  # the initial weights: part of the key
     model = ProbabilisticEnsemble(**model_kwargs, **dims)
-    train = {k: v for k, v in cfg.key_dict().items() if k not in _NOT_IN_KEY}
-    key = json_safe(data["key"] | {"model": model.config_dict(), "train": train})
+    key = json_safe(data["key"] | {"model": model.config_dict(), "train": train_key(cfg)})
     done = read_result(path, key)
     if done is not None:
         return done | {"reused": True}

@@ -43,7 +43,7 @@ import tyro
 from tdm_mbrl import plots
 from tdm_mbrl.args import check_dims, parse_args
 from tdm_mbrl.baselines import ConstantModel, MLPEnsemble, ProbabilisticEnsemble, ZeroDeltaModel
-from tdm_mbrl.cache import train_or_load
+from tdm_mbrl.cache import train_key, train_or_load
 from tdm_mbrl.controllers import RandomPolicy, make_planner, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
 from tdm_mbrl.data import EpisodeStore, fit_normalizer
@@ -353,7 +353,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         loop_path = runs_dir / f"closed_loop_seed{train_seed}.json"
         loop_key = json_safe(
             dkey | {"runs": {name: b[2] for name, b in built.items()},
-                        "fine": c["fine"].key_dict(), "closed_loop": closed_loop_settings(s),
+                        "fine": train_key(c["fine"]), "closed_loop": closed_loop_settings(s),
                         "num_envs": args.num_envs}
         )  # fmt: skip
         plan_here = args.closed_loop and train_seed in plan_seeds
@@ -538,7 +538,7 @@ def data_key(args: Args, env_id: str) -> dict[str, Any]:
 def run_key(dkey: dict[str, Any], model: Any, train: TrainConfig) -> dict[str, Any]:
     """The key of one (system, model, training seed) result file: the data key, the model's
     config and its training (the training seed included)."""
-    return json_safe(dkey | {"model": model.config_dict(), "train": train.key_dict()})
+    return json_safe(dkey | {"model": model.config_dict(), "train": train_key(train)})
 
 
 def reference_key(args: Args, s: System, dkey: dict[str, Any]) -> dict[str, Any]:

@@ -38,10 +38,9 @@ from typing import Annotated, Any, TypeVar
 import tyro
 from tyro.constructors import ConstructorRegistry, StructConstructorSpec, StructTypeInfo
 
-from tdm_mbrl.seeds import parse_seeds as parse_seeds  # re-exported: its home is tdm_mbrl.seeds
 from tdm_mbrl.world_model import WorldModelConfig
 
-__all__ = ["DATA_FIELDS", "REGISTRY", "check_dims", "parse_args", "parse_seeds"]
+__all__ = ["DATA_FIELDS", "REGISTRY", "check_dims", "parse_args"]
 
 T = TypeVar("T")
 

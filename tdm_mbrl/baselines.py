@@ -278,12 +278,6 @@ class EnsembleLinear(nn.Module):
         return f"members={self.members}, in={self.in_features}, out={self.out_features}"
 
 
-#: ``config_dict()["layout"]`` of a vectorized ensemble. Checkpoints without it hold the
-#: earlier layout, one ``MLPDynamics`` per member (``members.{i}.net.{j}.weight``), and load
-#: by conversion.
-STACKED_LAYOUT = "stacked"
-
-
 class MLPEnsemble(DynamicsModel):
     """A deterministic bootstrap ensemble of :class:`MLPDynamics`: predicts the mean of its
     members. Not PETS's control: see :class:`ProbabilisticEnsemble` for that.
@@ -336,10 +330,6 @@ class MLPEnsemble(DynamicsModel):
         for d_in, d_out in zip(dims[:-1], dims[1:], strict=True):
             mods += [EnsembleLinear(members, d_in, d_out), nn.SiLU()]
         self.net = nn.Sequential(*mods[:-1])
-        # Set by from_config_dict for a checkpoint of the per-member layout (see _legacy_*).
-        self._expect_member_layout = False
-        self._register_state_dict_hook(_MemberLayout.state_dict_hook)
-        self._register_load_state_dict_pre_hook(_MemberLayout.load_pre_hook, with_module=True)
 
     # ------------------------------------------------------------------ forward
     def _outputs_of(
@@ -432,20 +422,7 @@ class MLPEnsemble(DynamicsModel):
             "action_dim": self.action_dim,
             "hidden": self.hidden,
             "layers": self.layers,
-            "layout": STACKED_LAYOUT,
         }
-
-    @classmethod
-    def from_config_dict(cls, config: dict[str, Any]) -> MLPEnsemble:
-        config = dict(config)
-        layout = config.pop("layout", None)
-        if layout not in (None, STACKED_LAYOUT):
-            raise TypeError(f"unknown ensemble layout {layout!r}")
-        model = cls(**config)
-        # A checkpoint written before the ensemble was vectorized: its state_dict holds one
-        # MLPDynamics per member. The model shows that layout until it has loaded it.
-        model._expect_member_layout = layout is None
-        return model
 
     # ------------------------------------------------------------------ training
     def configure_optimizers(
@@ -563,52 +540,6 @@ class _EpisodeWeights:
         if self.table.device != episode.device:
             self.table = self.table.to(episode.device)
         return self.table[episode]  # (B, T, E)
-
-
-class _MemberLayout:
-    """The per-member checkpoint layout of the ensembles before they were vectorized:
-    ``members.{i}.<MLPDynamics key>`` for every member ``i``."""
-
-    PREFIX = "members."
-
-    @staticmethod
-    def state_dict_hook(module: MLPEnsemble, state: dict, prefix: str, local_metadata: Any):
-        """While a model built from an old config waits for its weights, its state_dict shows
-        the old layout, so that ``DynamicsModel.load`` finds the keys it checks for."""
-        if not module._expect_member_layout:
-            return None
-        for key in [k for k in state if k.startswith(prefix)]:
-            del state[key]
-        for i in range(module.num_members):
-            for key, value in module.member(i).state_dict().items():
-                state[f"{prefix}{_MemberLayout.PREFIX}{i}.{key}"] = value
-        return state
-
-    @staticmethod
-    def load_pre_hook(module: MLPEnsemble, state: dict, prefix: str, *args: Any) -> None:
-        """Convert an old-layout state_dict to the stacked one in place, by
-        :func:`_stack_members` (exact: every member predicts what it predicted)."""
-        head = prefix + _MemberLayout.PREFIX
-        old = [k for k in state if k.startswith(head)]
-        if not old:
-            return
-        per_member: dict[int, dict] = {}
-        for key in old:
-            i, rest = key[len(head) :].split(".", 1)
-            per_member.setdefault(int(i), {})[rest] = state.pop(key)
-        if sorted(per_member) != list(range(module.num_members)):
-            raise ValueError(
-                f"an old-layout ensemble checkpoint with members {sorted(per_member)}; the "
-                f"config says {module.num_members}"
-            )
-        members = []
-        for i in range(module.num_members):
-            m = module.member_class(module.obs_dim, module.action_dim, module.hidden, module.layers)
-            m.load_state_dict(per_member[i])
-            members.append(m)
-        for key, value in _stack_members(members).items():
-            state[prefix + key] = value
-        module._expect_member_layout = False
 
 
 def _stack_members(members: Sequence[MLPDynamics]) -> dict[str, Tensor]:
@@ -763,7 +694,6 @@ class ProbabilisticEnsemble(MLPEnsemble):
         return self.propagation == "ts"
 
     def config_dict(self) -> dict[str, Any]:
-        # Checkpoints written before ``particles`` existed load with its default.
         return super().config_dict() | {
             "propagation": self.propagation,
             "particles": self.particles,

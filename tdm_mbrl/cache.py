@@ -1,10 +1,12 @@
 """The one train-or-load cache: a trained model is reused only when everything that made it
 is the same.
 
-The key is a hash of the model's kind and full config, its initial weights (so a different
-seed or initialization is a different model), every :class:`~tdm_mbrl.train.TrainConfig`
-field that changes the result, and the identity of the training and validation data
-(:meth:`~tdm_mbrl.data.EpisodeStore.identity`). Scripts, benchmarks and the CLI all go through
+The key is a hash of the checkpoint format (:data:`~tdm_mbrl.dynamics.CHECKPOINT_FORMAT`),
+the model's kind and full config, its initial weights (so a different seed or initialization
+is a different model), every :class:`~tdm_mbrl.train.TrainConfig` field that changes the result
+(:func:`train_key`), and the identity of the training and validation data
+(:meth:`~tdm_mbrl.data.EpisodeStore.identity`). An entry written under another format is never
+found: the model trains again. Scripts, benchmarks and the CLI all go through
 :func:`train_or_load`, so changing any of these never silently reuses a stale checkpoint.
 """
 
@@ -13,22 +15,35 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 
 from tdm_mbrl.data import EpisodeStore
-from tdm_mbrl.dynamics import DynamicsModel
+from tdm_mbrl.dynamics import CHECKPOINT_FORMAT, DynamicsModel
 from tdm_mbrl.train import TrainConfig, train_world_model
 
 if TYPE_CHECKING:
     from torchrl.record.loggers import Logger
 
-__all__ = ["cache_key", "cached_path", "train_or_load"]
+__all__ = ["cache_key", "cached_path", "train_key", "train_or_load"]
 
 # TrainConfig fields that never change the trained weights.
 _NOT_IN_KEY = ("checkpoint_dir", "log_dir", "progress", "resume", "device")
+
+
+def train_key(cfg: TrainConfig) -> dict[str, Any]:
+    """Every :class:`~tdm_mbrl.train.TrainConfig` field that changes the trained weights, as a
+    dict: all of them but where the run writes, shows and resumes, and its device.
+
+    Example:
+        >>> key = train_key(TrainConfig(patience=3))
+        >>> key["patience"], key["min_lr"], "progress" in key
+        (3, 1e-05, False)
+    """
+    return {k: v for k, v in asdict(cfg).items() if k not in _NOT_IN_KEY}
 
 
 def _weights_digest(model: DynamicsModel) -> str:
@@ -47,7 +62,6 @@ def cache_key(
     **extra: Any,
 ) -> dict:
     """Everything that determines the trained model, as a JSON-able dict (hash it for a name)."""
-    train = {k: v for k, v in cfg.key_dict().items() if k not in _NOT_IN_KEY}
     identity = getattr(data, "identity", None)
     if identity is None:
         raise ValueError(
@@ -57,10 +71,11 @@ def cache_key(
     return json.loads(
         json.dumps(
             {
+                "format": CHECKPOINT_FORMAT,
                 "kind": type(model).__name__,
                 "config": model.config_dict(),
                 "initial_weights": _weights_digest(model),
-                "train": train,
+                "train": train_key(cfg),
                 "data": identity(),
                 "val_data": None if val_data is None else val_data.identity(),
                 "extra": extra,

@@ -19,7 +19,11 @@ from torch import Tensor, nn
 
 from tdm_mbrl.records import atomic_write
 
-CHECKPOINT_FORMAT = "tdm_mbrl.checkpoint/1"
+#: The version of the checkpoint format, in every checkpoint and every cache key
+#: (:mod:`tdm_mbrl.cache`). A file without it or with another version is refused
+#: (:func:`load_checkpoint`) and a cache entry of another version is never found: the model
+#: is trained again. Change it whenever what a checkpoint or a key holds changes.
+CHECKPOINT_FORMAT = "tdm_mbrl.checkpoint/2"
 _REQUIRED_KEYS = ("kind", "config", "state_dict")
 # Every DynamicsModel subclass by class name, filled by __init_subclass__, so that
 # DynamicsModel.load can rebuild any kind of model from its checkpoint.
@@ -67,10 +71,7 @@ def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:
             f"{path} is not a readable checkpoint (truncated, corrupt or not a torch file): "
             f"{_torch_reason(err)}"
         ) from None
-    found = ckpt.get("format") if isinstance(ckpt, dict) else None
-    if found != CHECKPOINT_FORMAT:
-        detail = f"its format is {found!r}" if found is not None else "it has no 'format' entry"
-        raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint: {detail}")
+    _check_format(path, ckpt)
     missing = [k for k in _REQUIRED_KEYS if k not in ckpt]
     if missing:
         raise ValueError(f"{path} is an incomplete {CHECKPOINT_FORMAT} checkpoint: no {missing}")
@@ -87,6 +88,27 @@ def load_checkpoint(path: str | Path, map_location: Any = None) -> dict:
                 f"{type(ckpt[key]).__name__}, expected a {kinds.__name__}"
             )
     return ckpt
+
+
+def _check_format(path: Path, ckpt: Any) -> None:
+    """Refuse, in one line that names the fix, a file that is not of :data:`CHECKPOINT_FORMAT`:
+    a checkpoint of another version or of none (written by older code), or a foreign file."""
+    found = ckpt.get("format") if isinstance(ckpt, dict) else None
+    if found == CHECKPOINT_FORMAT:
+        return
+    family = CHECKPOINT_FORMAT.rsplit("/", 1)[0]
+    if isinstance(found, str) and found.startswith(family + "/"):
+        raise ValueError(
+            f"{path} is a checkpoint of format {found!r}, and this code reads "
+            f"{CHECKPOINT_FORMAT!r} only: retrain the model to write it anew"
+        )
+    if found is None and isinstance(ckpt, dict) and {"kind", "state_dict"} <= ckpt.keys():
+        raise ValueError(
+            f"{path} is a checkpoint without a format version (this code reads "
+            f"{CHECKPOINT_FORMAT!r}): retrain the model to write it anew"
+        )
+    detail = f"its format is {found!r}" if found is not None else "it has no 'format' entry"
+    raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint: {detail}")
 
 
 def _what_file(head: bytes) -> str:
@@ -116,11 +138,8 @@ def _torch_reason(err: Exception) -> str:
 
 def _state_dict_mismatch(model: nn.Module, state: dict) -> str:
     """What keeps ``state`` from loading into ``model``, in one line ("" if nothing)."""
-    from tdm_mbrl.normalizer import Normalizer
-
     expected = model.state_dict()
-    defaulted = Normalizer.DEFAULTED_BUFFERS  # filled in by the normalizer when absent
-    missing = [k for k in expected if k not in state and k.rsplit(".", 1)[-1] not in defaulted]
+    missing = [k for k in expected if k not in state]
     unexpected = [k for k in state if k not in expected]
     shapes = [
         f"{k} {tuple(getattr(state[k], 'shape', ()))} vs {tuple(v.shape)}"

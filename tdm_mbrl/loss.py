@@ -90,7 +90,8 @@ class WorldModelLoss(LossModule):
     member dimension ``(E, B, T, O)``) is scored member by member: ``loss_world_model`` is the
     sum over members of each member's mean loss, so each member gets the gradient of its own
     loss. The optional entry ``member_weight`` ``[B, T, E]`` weighs each step in each member's
-    mean (a bootstrap resample's episode counts; see ``MLPEnsemble.fit``).
+    mean (a bootstrap resample's episode counts; see ``MLPEnsemble.fit``); a single model is
+    one member, weighed by ``[B, T, 1]`` (a member of ``TransformerEnsemble.fit``).
 
     A model with learned heads (``WorldModelConfig(reward=True, termination=True)``, see
     :mod:`tdm_mbrl.heads`) also gets ``loss_reward``, the MSE of the standardized reward
@@ -124,7 +125,7 @@ class WorldModelLoss(LossModule):
         reward: NestedKey = ("next", "reward")
         terminated: NestedKey = ("next", "terminated")
         mask: NestedKey = MASK_KEY
-        member_weight: NestedKey = "member_weight"  # [B, T, E], an ensemble's only
+        member_weight: NestedKey = "member_weight"  # [B, T, E]; [B, T, 1] for a single model
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -212,9 +213,15 @@ class WorldModelLoss(LossModule):
         def reduce(err: Tensor) -> Tensor:
             if err.dim() == target.dim() + 1:  # an ensemble's (E, B, T, O)
                 return _reduce_members(err, mask, self.reduction, weight)
-            if weight is not None:
-                raise ValueError(f"{keys.member_weight!r} weighs an ensemble's members only")
-            return _reduce(err, mask, self.reduction)
+            if weight is None:
+                return _reduce(err, mask, self.reduction)
+            if weight.shape[-1] != 1:
+                raise ValueError(
+                    f"{keys.member_weight!r} of {weight.shape[-1]} members for a single model; "
+                    "it takes [B, T, 1]"
+                )
+            per_step = _reduce_members(err[None], mask, self.reduction, weight)  # one member
+            return per_step[0] if self.reduction == "none" else per_step
 
         if self.loss == "gaussian_nll":
             mean, logvar = model.predict_delta_dist(obs, action, mask)  # (B, T, O) each

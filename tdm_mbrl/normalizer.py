@@ -41,9 +41,6 @@ class Normalizer(nn.Module):
         torch.Size([4, 10, 3])
     """
 
-    #: Buffers newer than the checkpoint format: a checkpoint without one loads its default.
-    DEFAULTED_BUFFERS = ("obs_keep",)
-
     def __init__(self, obs_dim: int, action_dim: int, invariant_obs: tuple[int, ...] = ()) -> None:
         super().__init__()
         for name, dim in (("obs", obs_dim), ("act", action_dim), ("delta", obs_dim)):
@@ -51,7 +48,6 @@ class Normalizer(nn.Module):
             self.register_buffer(f"{name}_std", torch.ones(dim))
         self.register_buffer("obs_keep", torch.ones(obs_dim))  # 0: a dim models never see
         self.set_invariant(invariant_obs)
-        self._register_load_state_dict_pre_hook(self._default_buffers)
 
     def set_invariant(self, invariant_obs: tuple[int, ...] | list[int]) -> None:
         """Hide the absolute value of these observation dimensions from the model's input."""
@@ -67,13 +63,6 @@ class Normalizer(nn.Module):
     @property
     def invariant_obs(self) -> tuple[int, ...]:
         return tuple(int(i) for i in (self.obs_keep == 0).nonzero().flatten())
-
-    def _default_buffers(self, state_dict, prefix, *args) -> None:
-        for name in self.DEFAULTED_BUFFERS:
-            state_dict.setdefault(
-                prefix + name,
-                getattr(self, name).new_ones(()).expand_as(getattr(self, name)).clone(),
-            )
 
     @classmethod
     def fit(

@@ -83,26 +83,6 @@ class TrainConfig:
         """
         return self.lr if self.min_lr is None else self.min_lr
 
-    def key_dict(self, every_field: bool = False) -> dict[str, Any]:
-        """The fields as a dict for cache and result keys: :func:`dataclasses.asdict`
-        without the fields that were added after keys were first written while they change
-        nothing (:data:`KEYED_ONLY_WHEN_USED`), so that a config that does not use them keys
-        exactly as it did before they existed. ``every_field`` keeps them (for keys that were
-        first written with every field). A constant lr (``min_lr=None``) keys as
-        ``min_lr == lr``, as it was written before ``None`` meant it.
-
-        Example:
-            >>> "patience" in TrainConfig().key_dict(), TrainConfig(patience=3).key_dict()["patience"]
-            (False, 3)
-            >>> TrainConfig(lr=3e-4, min_lr=None).key_dict(every_field=True)["min_lr"]
-            0.0003
-        """
-        out = asdict(self) | {"min_lr": self.floor_lr}
-        for name, unused in KEYED_ONLY_WHEN_USED.items():
-            if unused(self) and not every_field:
-                del out[name]
-        return out
-
     @staticmethod
     def schedule(steps: int) -> dict[str, int]:
         """``steps`` optimizer steps with warm-up (a tenth, at most 100 steps) and validation
@@ -190,14 +170,6 @@ MBRL_LIB_PETS: dict[str, dict[str, float]] = {
     "cartpole": {"lr": 7.5e-4, "weight_decay": 3e-5, "batch_size": 256},
     "halfcheetah": {"lr": 2.8e-4, "weight_decay": 1e-4, "batch_size": 32},
     "mppi_halfcheetah": {"lr": 2e-4, "weight_decay": 3e-5, "batch_size": 32},
-}
-
-#: TrainConfig fields added after cache and result keys were first written, each with the
-#: test of a config that does not use it: :meth:`TrainConfig.key_dict` leaves such a field out,
-#: so the keys of every run that does not use it are those it had before the field existed.
-KEYED_ONLY_WHEN_USED: dict[str, Callable[[TrainConfig], bool]] = {
-    "patience": lambda cfg: cfg.patience is None,
-    "min_improvement": lambda cfg: cfg.patience is None,  # only read by early stopping
 }
 
 
@@ -441,7 +413,7 @@ _RESUME_FREE = ("steps", "resume", "progress", "checkpoint_dir", "log_dir", "dev
 
 
 def _run_identity(cfg: TrainConfig, data: Any) -> dict:
-    config = {k: v for k, v in cfg.key_dict().items() if k not in _RESUME_FREE}
+    config = {k: v for k, v in asdict(cfg).items() if k not in _RESUME_FREE}
     return {"config": config, "data": data.identity() if isinstance(data, EpisodeStore) else None}
 
 
@@ -518,10 +490,11 @@ def train_world_model(
             the scalars ``train_loss`` (every step) and ``val_loss`` (every ``val_every``) at
             the optimizer step. Default: a ``CSVLogger`` in ``cfg.log_dir`` when one is set,
             else no logging.
-        window_weights: for an ensemble, the per-step weights ``[B, T, E]`` of its members
-            for a training batch (which then also carries ``"episode"``), set as the loss's
-            ``member_weight`` entry; validation batches are never weighted. ``MLPEnsemble.fit``
-            passes its members' bootstrap counts this way.
+        window_weights: the per-step weights ``[B, T, E]`` of an ensemble's members (``[B,
+            T, 1]`` for a single model) for a training batch (which then also carries
+            ``"episode"``), set as the loss's ``member_weight`` entry; validation batches are
+            never weighted. ``MLPEnsemble.fit`` and ``TransformerEnsemble.fit`` pass their
+            members' bootstrap counts this way.
 
     The model's normalizer is fitted on the training data (``cfg.fit_normalizer``, the
     default): on a store, on all of its (training) steps; on a replay buffer, on

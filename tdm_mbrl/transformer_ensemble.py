@@ -281,17 +281,11 @@ class TransformerEnsemble(DynamicsModel):
                 checkpoint_dir=_member_dir(cfg.checkpoint_dir, i),
                 log_dir=_member_dir(cfg.log_dir, i),
             )
-            if counts is None:
-                history = train_world_model(member, data, member_cfg, val_data, logger)
-            else:
-                history = train_world_model(
-                    _WeightedMember(member),
-                    data,
-                    member_cfg,
-                    val_data,
-                    logger,
-                    window_weights=_EpisodeWeights(data, counts[i : i + 1]),  # (B, T, 1)
-                )
+            # The loss weighs the member's steps by its resample's counts, (B, T, 1).
+            weights = None if counts is None else _EpisodeWeights(data, counts[i : i + 1])
+            history = train_world_model(
+                member, data, member_cfg, val_data, logger, window_weights=weights
+            )
             histories.append(history)
         return {
             "members": histories,
@@ -316,48 +310,3 @@ def _mean_curve(curves: list[list[tuple[int, float]]]) -> list[tuple[int, float]
         for step, value in curve:
             by_step.setdefault(int(step), []).append(float(value))
     return [(s, sum(v) / len(v)) for s, v in sorted(by_step.items()) if len(v) == len(curves)]
-
-
-class _WeightedMember(nn.Module):
-    """One member as a one-member ensemble for ``train_world_model``: its ``predict_delta``
-    gains a leading member dimension ``(1, B, T, O)``, so that ``WorldModelLoss`` weighs its
-    steps by the ``member_weight`` ``(B, T, 1)`` of its bootstrap resample (the loss takes
-    weights for a member dimension only). Everything else is the member's own: parameters,
-    optimizer, ``state_dict`` and checkpoints (``best.pt``/``last.pt`` are member
-    checkpoints, and a run resumes from them)."""
-
-    def __init__(self, member: TransformerWorldModel) -> None:
-        super().__init__()
-        self.member = member
-        self.obs_dim, self.action_dim = member.obs_dim, member.action_dim
-        self.context_length = member.context_length
-
-    @property
-    def normalizer(self) -> Normalizer:
-        return self.member.normalizer
-
-    @property
-    def heads(self) -> Any:
-        return self.member.heads
-
-    @property
-    def device(self) -> torch.device:
-        return self.member.device
-
-    def predict_delta(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
-        return self.member.predict_delta(obs, action, mask)[None]  # (1, B, T, O)
-
-    def predict_next(self, obs: Tensor, action: Tensor, mask: Tensor | None = None) -> Tensor:
-        return self.member.predict_next(obs, action, mask)
-
-    def configure_optimizers(self, *args: Any, **kwargs: Any) -> torch.optim.Optimizer:
-        return self.member.configure_optimizers(*args, **kwargs)
-
-    def state_dict(self, *args: Any, **kwargs: Any) -> dict[str, Any]:
-        return self.member.state_dict(*args, **kwargs)
-
-    def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False) -> Any:
-        return self.member.load_state_dict(state_dict, strict=strict, assign=assign)
-
-    def save(self, path: str | Path, train_state: dict | None = None, **extra: Any) -> None:
-        self.member.save(path, train_state=train_state, **extra)

@@ -26,9 +26,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 
 from tdm_mbrl.data import MASK_KEY
-from tdm_mbrl.dynamics import CHECKPOINT_FORMAT as CHECKPOINT_FORMAT  # re-exported
 from tdm_mbrl.dynamics import DynamicsModel
-from tdm_mbrl.dynamics import load_checkpoint as load_checkpoint  # re-exported
 from tdm_mbrl.heads import TransitionHeads
 from tdm_mbrl.normalizer import Normalizer
 
@@ -844,13 +842,7 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
     # ------------------------------------------------------------------ checkpoints
     # save / load are DynamicsModel's; the config is the WorldModelConfig.
     def config_dict(self) -> dict:
-        config = asdict(self.config)
-        # Without heads the config (and so every cache key and checkpoint) is what it was
-        # before heads existed.
-        for name in ("reward", "termination"):
-            if not config[name]:
-                del config[name]
-        return config
+        return asdict(self.config)
 
     @classmethod
     def from_config_dict(cls, config: dict) -> TransformerWorldModel:
