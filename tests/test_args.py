@@ -125,11 +125,11 @@ def test_planner_signatures_list_every_setting_with_its_dataclass_default(planne
 
 
 def test_seed_helpers_live_in_one_module_and_keep_their_old_names():
-    from tdm_mbrl import args, seeds
+    from tdm_mbrl import seeds
     from tdm_mbrl.controllers.closed_loop import seed_list as closed_loop_seed_list
     from tdm_mbrl.envs import real
 
-    assert args.parse_seeds is seeds.parse_seeds and real.seed_list is seeds.seed_list
+    assert real.seed_list is seeds.seed_list
     assert closed_loop_seed_list is seeds.seed_list
     assert real.data_reset_seed is seeds.data_reset_seed
     assert (real.DATA_SEED_BASE, real.DATA_SEED_STRIDE) == (10**9, 10**6)

@@ -14,7 +14,7 @@ from tdm_mbrl.baselines import (
     ZeroDeltaModel,
 )
 from tdm_mbrl.data import EpisodeStore
-from tdm_mbrl.dynamics import DynamicsModel, load_checkpoint
+from tdm_mbrl.dynamics import CHECKPOINT_FORMAT, DynamicsModel, load_checkpoint
 from tdm_mbrl.loss import WorldModelLoss
 from tdm_mbrl.normalizer import Normalizer
 from tdm_mbrl.train import TrainConfig, train_world_model
@@ -123,8 +123,8 @@ def test_mlp_save_load_roundtrip(tmp_path):
     )
     assert loaded.checkpoint_extra == {"step": 3}
     assert load_checkpoint(tmp_path / "mlp.pt")["config"] == model.config_dict()
-    torch.save({"kind": "MLPDynamics"}, tmp_path / "bad.pt")  # the old layout: no format
-    with pytest.raises(ValueError, match="is not a tdm_mbrl.checkpoint/1 checkpoint"):
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "bad.pt")  # a foreign torch file
+    with pytest.raises(ValueError, match=f"is not a {CHECKPOINT_FORMAT} checkpoint"):
         MLPDynamics.load(tmp_path / "bad.pt")
     ckpt = load_checkpoint(tmp_path / "mlp.pt")
     ckpt["config"]["width"] = 3
@@ -184,7 +184,6 @@ def test_ensemble_save_load_roundtrip_and_wrong_kind(tmp_path):
         "action_dim": 1,
         "hidden": 16,
         "layers": 1,
-        "layout": "stacked",
     }
     # The members' shared normalizer travels with the ensemble.
     torch.testing.assert_close(ens.normalizer.delta_std, back.normalizer.delta_std)
@@ -466,17 +465,13 @@ def test_planner_scores_a_candidate_by_the_mean_return_of_its_particles():
     torch.testing.assert_close(score, returns.mean(dim=1))
 
 
-def test_pets_checkpoint_keeps_particles_and_an_old_one_loads_with_the_default(tmp_path):
+def test_pets_checkpoint_keeps_propagation_and_particles(tmp_path):
     ens = ProbabilisticEnsemble(members=2, obs_dim=2, action_dim=1, hidden=8, layers=1,
                                 propagation="ts", particles=7)  # fmt: skip
     assert ens.config_dict()["particles"] == 7
     ens.save(tmp_path / "pets.pt")
-    assert DynamicsModel.load(tmp_path / "pets.pt").particles == 7
-    ckpt = load_checkpoint(tmp_path / "pets.pt")
-    del ckpt["config"]["particles"]  # a checkpoint written before particles existed
-    torch.save(ckpt, tmp_path / "old.pt")
-    old = DynamicsModel.load(tmp_path / "old.pt")
-    assert old.particles == 20 and old.propagation == "ts"
+    back = DynamicsModel.load(tmp_path / "pets.pt")
+    assert (back.particles, back.propagation) == (7, "ts")
     with pytest.raises(ValueError, match="particles"):
         ProbabilisticEnsemble(members=2, obs_dim=2, action_dim=1, particles=0)
 

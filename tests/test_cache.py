@@ -6,7 +6,10 @@ import dataclasses
 
 import torch
 
-from tdm_mbrl.cache import train_or_load
+import tdm_mbrl.cache
+import tdm_mbrl.dynamics
+from tdm_mbrl.cache import cache_key, train_or_load
+from tdm_mbrl.dynamics import CHECKPOINT_FORMAT
 from tdm_mbrl.envs import collect
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
@@ -43,6 +46,55 @@ def test_checkpoint_is_reused_only_when_everything_matches(tmp_path):
     assert train_or_load(model(), train, dataclasses.replace(cfg, progress=True), tmp_path, val)[1][
         "reused"
     ]
+
+
+#: A value other than the default for every TrainConfig field that changes the weights.
+CHANGED = {
+    "steps": 4, "batch_size": 8, "window": 4, "lr": 2e-3, "min_lr": None, "warmup_steps": 5,
+    "weight_decay": 0.0, "betas": (0.9, 0.99), "grad_clip": 0.5, "kstep": 2, "kstep_weight": 0.5,
+    "loss": "smooth_l1", "val_fraction": 0.1, "val_every": 7, "val_windows": 64, "seed": 1,
+    "bf16": True, "fit_normalizer": False, "keep": "best", "tag_weights": {0: 2.0},
+    "patience": 3, "min_improvement": 0.1,
+}  # fmt: skip
+#: ... and for those that only say where and how a run writes, shows and resumes.
+PLUMBING = {
+    "checkpoint_dir": "c",
+    "resume": True,
+    "device": "cpu",
+    "log_dir": "l",
+    "progress": False,
+}
+
+
+def test_the_key_holds_the_format_and_the_whole_config():
+    assert set(CHANGED) | set(PLUMBING) == {f.name for f in dataclasses.fields(TrainConfig)}
+    store = collect("Pendulum-v1", 2, horizon=5, num_workers=1, progress=False)
+    base = TrainConfig()
+    key = cache_key(model(), store, base)
+    assert key["format"] == CHECKPOINT_FORMAT
+    assert key["config"] == dataclasses.asdict(model().config)  # every field, heads' too
+    for name, value in CHANGED.items():
+        assert cache_key(model(), store, dataclasses.replace(base, **{name: value})) != key, name
+    for name, value in PLUMBING.items():
+        assert cache_key(model(), store, dataclasses.replace(base, **{name: value})) == key, name
+    # A constant lr is its own setting, not the cosine that decays to the lr.
+    held = cache_key(model(), store, dataclasses.replace(base, min_lr=None))
+    assert held != cache_key(model(), store, dataclasses.replace(base, min_lr=base.lr))
+    assert cache_key(model(termination=True), store, base) != key
+
+
+def test_an_entry_of_another_format_version_is_not_found_and_the_model_retrains(
+    tmp_path, monkeypatch
+):
+    store = collect("Pendulum-v1", 4, horizon=10, num_workers=1, progress=False)
+    cfg = TrainConfig(steps=1, batch_size=2, val_every=1, progress=False)
+    _, info = train_or_load(model(), store, cfg, tmp_path)
+    assert not info["reused"] and info["key"]["format"] == CHECKPOINT_FORMAT
+    for module in (tdm_mbrl.cache, tdm_mbrl.dynamics):  # code of the next format version
+        monkeypatch.setattr(module, "CHECKPOINT_FORMAT", "tdm_mbrl.checkpoint/99")
+    _, again = train_or_load(model(), store, cfg, tmp_path)
+    assert not again["reused"] and again["path"] != info["path"]
+    assert train_or_load(model(), store, cfg, tmp_path)[1]["reused"]
 
 
 def test_a_torchrl_users_loop_collector_replay_buffer_loss_and_planning():

@@ -1,6 +1,6 @@
 """The vectorized ensembles: one batched forward equals a loop of standalone members, one
-backward gives each member the gradient of its own bootstrap-weighted loss, and checkpoints of
-the per-member layout load by conversion."""
+backward gives each member the gradient of its own bootstrap-weighted loss, and a checkpoint
+of the per-member layout is refused."""
 
 from __future__ import annotations
 
@@ -244,43 +244,18 @@ def old_layout(cls, members: list) -> dict:
 
 
 @pytest.mark.parametrize("cls", ENSEMBLES)
-def test_a_checkpoint_of_the_per_member_layout_loads_by_conversion(cls, tmp_path):
-    torch.manual_seed(0)
-    kw = {"propagation": "ts", "particles": 4} if cls is ProbabilisticEnsemble else {}
+def test_a_checkpoint_of_the_per_member_layout_is_refused(cls, tmp_path):
     members = [cls.member_class(OBS, ACT, hidden=8, layers=2) for _ in range(3)]
-    for i, m in enumerate(members):  # fitted on different resamples: different statistics
-        randomize(m.normalizer, 10 + i)
-    ens = cls(members=3, obs_dim=OBS, action_dim=ACT, hidden=8, layers=2, **kw)
+    ens = cls(members=3, obs_dim=OBS, action_dim=ACT, hidden=8, layers=2)
     ens.save(tmp_path / "new.pt")
     ckpt = load_checkpoint(tmp_path / "new.pt")
-    del ckpt["config"]["layout"]  # as written before the layout existed
     ckpt["state_dict"] = old_layout(cls, members)
-    del ckpt["state_dict"]["members.1.normalizer.obs_keep"]  # older still: no invariant dims
-    torch.save(ckpt, tmp_path / "old.pt")
-    back = DynamicsModel.load(tmp_path / "old.pt")
-    assert type(back) is cls and back.num_members == 3
-    obs, act = torch.randn(2, 4, OBS), torch.randn(2, 4, ACT)
-    with torch.no_grad():
-        # Every member predicts what it predicted alone, with its own statistics.
-        want = torch.stack([m.predict_next(obs, act) for m in members])
-        torch.testing.assert_close(back.predict_next(obs, act), want.mean(0))
-        for i, m in enumerate(members):
-            torch.testing.assert_close(back.member(i).predict_next(obs, act), want[i])
-            if cls is ProbabilisticEnsemble:  # the same variance in the data's units
-                var = lambda model: (  # noqa: E731
-                    model.predict_delta_dist(obs, act)[1].exp() * model.normalizer.delta_std**2
-                )
-                torch.testing.assert_close(var(back.member(i)), var(m))
-    # Saved again, it is a checkpoint of the stacked layout; load_state_dict converts too.
-    back.save(tmp_path / "again.pt")
-    assert load_checkpoint(tmp_path / "again.pt")["config"]["layout"] == "stacked"
-    direct = cls(members=3, obs_dim=OBS, action_dim=ACT, hidden=8, layers=2, **kw)
-    direct.load_state_dict(old_layout(cls, members))
-    torch.testing.assert_close(direct.predict_next(obs, act), back.predict_next(obs, act))
-    with pytest.raises(ValueError, match="members"):
-        cls(members=2, obs_dim=OBS, action_dim=ACT, hidden=8, layers=2).load_state_dict(
-            old_layout(cls, members)
-        )
+    torch.save(ckpt | {"format": "tdm_mbrl.checkpoint/1"}, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="format 'tdm_mbrl.checkpoint/1'.*retrain the model"):
+        DynamicsModel.load(tmp_path / "old.pt")
+    torch.save(ckpt, tmp_path / "relabelled.pt")  # the current version on the old layout
+    with pytest.raises(ValueError, match=r"does not match its config: \d+ tensors missing"):
+        DynamicsModel.load(tmp_path / "relabelled.pt")
 
 
 @pytest.mark.parametrize("cls", ENSEMBLES)

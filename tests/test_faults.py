@@ -774,7 +774,17 @@ BAD_CHECKPOINTS: dict[str, tuple[Callable[[Path, Path], None], str]] = {
         "not a readable checkpoint",
     ),
     "a bare tensor": (lambda good, p: torch.save(torch.zeros(3), p), "no 'format' entry"),
-    "another format": (_ckpt_edit(format="tdm_mbrl.checkpoint/0"), "its format is"),
+    "another format": (_ckpt_edit(format="tdm_mbrl.TransformerWorldModel/1"), "its format is"),
+    "an older version": (
+        _ckpt_edit(format="tdm_mbrl.checkpoint/1"),
+        "of format 'tdm_mbrl.checkpoint/1', and this code reads .*: retrain the model",
+    ),
+    "no format version": (
+        lambda good, p: torch.save(
+            {k: v for k, v in torch.load(good, weights_only=True).items() if k != "format"}, p
+        ),
+        "without a format version .*: retrain the model",
+    ),
     "no state_dict": (
         lambda good, p: torch.save(
             {k: v for k, v in torch.load(good, weights_only=True).items() if k != "state_dict"}, p

@@ -86,8 +86,8 @@ def test_loss_keys_and_missing_targets():
     assert WorldModelLoss(small_model()).out_keys == ["loss_world_model"]
 
 
-def test_checkpoint_round_trip_and_unchanged_config_without_heads(tmp_path):
-    assert "reward" not in small_model().config_dict()  # old cache keys stay valid
+def test_checkpoint_round_trip_and_heads_in_the_config(tmp_path):
+    assert small_model().config_dict()["reward"] is False
     model = small_model(reward=True)
     model.heads.reward_mean.fill_(-3.0)
     model.save(tmp_path / "m.pt")

@@ -297,6 +297,10 @@ def test_sac_agent_load_refuses_other_envs_settings_and_files(tmp_path):
     torch.save({"format": "something else"}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a SACAgent file"):
         SACAgent.load(tmp_path / "other.pt")
+    old = torch.load(path, weights_only=True) | {"format": "tdm_mbrl.sac_agent/0"}
+    torch.save(old, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="format 'tdm_mbrl.sac_agent/0'.*train the agent again"):
+        SACAgent.load(tmp_path / "old.pt")
 
 
 def test_sac_agent_planner_switches_the_value_and_the_prior():

@@ -43,14 +43,15 @@ def test_other_tasks_keep_every_input():
     assert "invariant_obs" not in store.meta["identity"]
 
 
-def test_a_checkpoint_from_before_invariant_dims_loads_with_all_inputs(tmp_path):
-    model = MLPDynamics(3, 1, hidden=8, layers=1)
+def test_invariant_dims_travel_in_the_checkpoint_and_a_file_without_them_is_refused(tmp_path):
+    model = MLPDynamics(3, 1, hidden=8, layers=1, normalizer=Normalizer(3, 1, invariant_obs=(0,)))
     model.save(tmp_path / "m.pt")
+    assert DynamicsModel.load(tmp_path / "m.pt").normalizer.invariant_obs == (0,)
     ckpt = torch.load(tmp_path / "m.pt", weights_only=True)
-    del ckpt["state_dict"]["normalizer.obs_keep"]  # as saved before the buffer existed
-    torch.save(ckpt, tmp_path / "old.pt")
-    back = DynamicsModel.load(tmp_path / "old.pt")
-    assert back.normalizer.invariant_obs == ()
+    del ckpt["state_dict"]["normalizer.obs_keep"]
+    torch.save(ckpt, tmp_path / "short.pt")
+    with pytest.raises(ValueError, match="1 tensors missing: normalizer.obs_keep"):
+        DynamicsModel.load(tmp_path / "short.pt")
 
 
 def test_invariant_dims_out_of_range_are_an_error():

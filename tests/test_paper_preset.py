@@ -56,11 +56,12 @@ def test_unknown_setting_is_named(tmp_path, load_script):
         bench.main(dataclasses.replace(_tiny(bench, tmp_path), settings="ours,mine"))
 
 
-def test_a_seed_key_is_the_form_its_files_were_first_written_in(load_script):
-    # Every field of each train config, and a constant lr (TrainConfig.paper: min_lr=None)
-    # as min_lr == lr: the key of the seed files written before min_lr=None meant it.
+def test_a_seed_key_holds_every_setting_of_each_train_config(load_script):
     bench = load_script("benchmarks", "paper_preset")
-    key = bench.seed_key(bench.Args(), ["paper", "ours"], 0)
-    assert key["paper"]["train"]["min_lr"] == key["paper"]["train"]["lr"] == 0.1
-    assert key["ours"]["train"]["min_lr"] == 1e-5
+    args = bench.Args()
+    key = bench.seed_key(args, ["paper", "ours"], 0)
+    assert key["paper"]["train"]["min_lr"] is None and key["ours"]["train"]["min_lr"] == 1e-5
     assert {"patience", "min_improvement"} <= set(key["paper"]["train"])
+    # A changed setting of one train config is another key.
+    paper = dataclasses.replace(args.paper, train=dataclasses.replace(args.paper.train, lr=0.05))
+    assert bench.seed_key(dataclasses.replace(args, paper=paper), ["paper", "ours"], 0) != key

@@ -13,6 +13,7 @@ import pytest
 
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
+from tdm_mbrl.records import json_safe
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import WorldModelConfig
 
@@ -357,30 +358,22 @@ def test_a_transformer_ensemble_with_a_kstep_loss_is_refused_before_training(tmp
     assert not any(tmp_path.iterdir())  # nothing collected, nothing trained
 
 
-COMMITTED = ROOT / "benchmarks" / "results" / "reproduce_paper" / "runs"
-
-
 @pytest.mark.parametrize("env_id", list(rp.ENV_IDS))
-def test_the_committed_result_files_resume_under_the_default_settings(env_id):
-    # A default run reads each committed (model, training seed) file and the references back
-    # instead of training again: their keys are what this code computes.
+def test_a_result_key_is_the_data_the_full_model_config_and_its_training(env_id):
     import torch
+
+    from tdm_mbrl.cache import train_key
 
     args, task = rp.Args(), rp.get_task(env_id)
     s, dkey = args.system(env_id), rp.data_key(args, env_id)
     dims = {"obs_dim": task.obs_dim, "action_dim": task.action_dim}
-    files = sorted((COMMITTED / env_id).glob("*.json"))
-    if not files:
-        pytest.skip(f"no committed result files for {env_id}")
-    for path in files:
-        on_file = json.loads(path.read_text())["key"]
-        if path.stem == "closed_loop_reference":
-            assert rp.reference_key(args, s, dkey) == on_file
-            continue
-        name, _, seed = path.stem.rpartition("_seed")
-        if name == "closed_loop":  # keyed by every model of its seed: see the resume test
-            continue
-        c = rp.configs(args, env_id, int(seed))
-        torch.manual_seed(int(seed))
-        model, _ = rp.build_model(name, s, c, s.model, dims, int(seed))
-        assert rp.run_key(dkey, model, c[rp.RUN_CONFIG[name]]) == on_file, path.name
+    c = rp.configs(args, env_id, 0)
+    torch.manual_seed(0)
+    model, _ = rp.build_model("transformer", s, c, s.model, dims, 0)
+    train = c[rp.RUN_CONFIG["transformer"]]
+    key = rp.run_key(dkey, model, train)
+    assert key["model"] == dataclasses.asdict(model.config)
+    assert key["train"] == json_safe(train_key(train))
+    assert rp.run_key(dkey, model, dataclasses.replace(train, patience=3)) != key
+    other = type(model)(dataclasses.replace(model.config, termination=True))
+    assert rp.run_key(dkey, other, train) != key

@@ -262,13 +262,9 @@ def test_schedule_and_paper_preset():
     # A floor above the peak would turn the cosine decay into a climb.
     with pytest.raises(ValueError, match="min_lr=0.01 is above lr=0.001"):
         TrainConfig(lr=1e-3, min_lr=1e-2)
-    # min_lr=None holds the lr after the warm-up at whatever lr is set, and keys as the
-    # min_lr == lr it was written as before (cached runs resume).
+    # min_lr=None holds the lr after the warm-up at whatever lr is set.
     held = TrainConfig(lr=3e-4, min_lr=None, warmup_steps=0, steps=100)
     assert lr_at(0, held) == lr_at(99, held) == 3e-4 and held.floor_lr == 3e-4
-    assert (
-        held.key_dict() == TrainConfig(lr=3e-4, min_lr=3e-4, warmup_steps=0, steps=100).key_dict()
-    )
     assert paper.min_lr is None and TrainConfig.paper(lr=0.01).floor_lr == 0.01
 
 
@@ -370,13 +366,6 @@ def test_training_logs_to_the_users_torchrl_logger(tmp_path):
 
 # --- early stopping ------------------------------------------------------------------------
 
-#: TrainConfig's fields before early stopping: every key of a run that does not use it.
-FIELDS_BEFORE_EARLY_STOPPING = (
-    "steps", "batch_size", "window", "lr", "min_lr", "warmup_steps", "weight_decay", "betas",
-    "grad_clip", "kstep", "kstep_weight", "loss", "val_fraction", "val_every", "val_windows",
-    "checkpoint_dir", "resume", "seed", "device", "bf16", "fit_normalizer", "keep",
-    "tag_weights", "log_dir", "progress",
-)  # fmt: skip
 STOP = dict(steps=60, batch_size=16, warmup_steps=2, val_every=5, val_windows=32, progress=False)
 
 
@@ -440,19 +429,8 @@ def test_a_validation_improves_when_any_member_beats_its_own_reference():
     assert _no_member_improved(h, [0.8, 0.95], cfg)  # two validations in a row without
 
 
-def test_early_stopping_off_by_default_changes_no_key_and_no_run():
-    from dataclasses import asdict
-
-    from tdm_mbrl.train import _run_identity
-
-    default = TrainConfig()
-    assert default.patience is None
-    assert tuple(default.key_dict()) == FIELDS_BEFORE_EARLY_STOPPING
-    assert default.key_dict() == {k: v for k, v in asdict(default).items()
-                                  if k in FIELDS_BEFORE_EARLY_STOPPING}  # fmt: skip
-    assert "patience" not in _run_identity(default, None)["config"]  # old last.pt resume
-    used = TrainConfig(patience=3).key_dict()
-    assert used["patience"] == 3 and used["min_improvement"] == 0.01
+def test_early_stopping_off_by_default_changes_no_run():
+    assert TrainConfig().patience is None
     # Off, and on but never triggered: the same steps and weights.
     data = as_store(linear_system(24, 16, seed=7))
     off, never = _mlp(), _mlp()
@@ -462,11 +440,3 @@ def test_early_stopping_off_by_default_changes_no_key_and_no_run():
     assert "member_val_loss" not in h_off and h_off["train_loss"] == h_on["train_loss"]
     assert all(torch.equal(a, b) for a, b in zip(off.parameters(), never.parameters(), strict=True))
     assert [v for _, v in h_off["val_loss"]] == pytest.approx([v for _, v in h_on["val_loss"]])
-
-
-def test_a_cache_key_without_early_stopping_is_the_one_before_it():
-    from tdm_mbrl.cache import _NOT_IN_KEY, cache_key
-
-    data = as_store(linear_system(4, 8, seed=7))
-    key = cache_key(_mlp(), data, TrainConfig())
-    assert set(key["train"]) == set(FIELDS_BEFORE_EARLY_STOPPING) - set(_NOT_IN_KEY)

@@ -17,7 +17,7 @@ from tdm_mbrl.evaluate import horizon_errors, paper_protocol
 from tdm_mbrl.loss import WorldModelLoss
 from tdm_mbrl.seeds import MEMBER_SEED_OFFSET, member_seed
 from tdm_mbrl.train import TrainConfig
-from tdm_mbrl.transformer_ensemble import TransformerEnsemble, _WeightedMember
+from tdm_mbrl.transformer_ensemble import TransformerEnsemble
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 OBS, ACT = 3, 1
@@ -111,7 +111,7 @@ def test_each_member_trains_on_its_own_bootstrap_resample_with_its_own_seed(monk
     ids = train._steps(train.starts, ("episode",)).get("episode").reshape(-1).long()
     position = {int(k): j for j, k in enumerate(ids)}
     for i, (model, *_, weights) in enumerate(runs):
-        assert isinstance(model, _WeightedMember) and model.member is ens.member(i)
+        assert model is ens.member(i)  # the member itself, its steps weighed by the loss
         col = torch.tensor([position[int(k)] for k in windows["episode"].reshape(-1)])
         want = counts[i][col].view(6, 4, 1)
         torch.testing.assert_close(weights(windows), want)
@@ -137,7 +137,7 @@ def test_the_weighted_loss_is_the_members_resample_mean():
     )
     w = torch.tensor([0.0, 2.0, 1.0, 3.0])[:, None, None].expand(4, 5, 1)  # per window
     batch["member_weight"] = w
-    loss = WorldModelLoss(_WeightedMember(member))(batch)["loss_world_model"]
+    loss = WorldModelLoss(member)(batch)["loss_world_model"]
     n = member.normalizer
     target = n.norm_delta(batch["next", "observation"] - batch["observation"])
     per_step = ((member.predict_delta(batch["observation"], batch["action"]) - target) ** 2).mean(
@@ -148,12 +148,19 @@ def test_the_weighted_loss_is_the_members_resample_mean():
     # A window of an episode the resample left out (weight 0) teaches the member nothing.
     batch["member_weight"] = torch.zeros(4, 5, 1)
     batch["member_weight"][1:] = 1.0
-    WorldModelLoss(_WeightedMember(member))(batch)["loss_world_model"].backward()
+    WorldModelLoss(member)(batch)["loss_world_model"].backward()
     grads = {k: p.grad.clone() for k, p in member.named_parameters()}
     member.zero_grad()
-    WorldModelLoss(_WeightedMember(member))(batch[1:])["loss_world_model"].backward()
+    WorldModelLoss(member)(batch[1:])["loss_world_model"].backward()
     for k, p in member.named_parameters():
         torch.testing.assert_close(grads[k], p.grad)
+    # Per-step losses keep the single model's shape; weights of more members are refused.
+    batch["member_weight"] = w
+    per = WorldModelLoss(member, reduction="none")(batch)["loss_world_model"]
+    torch.testing.assert_close(per, per_step * w[..., 0])
+    batch["member_weight"] = w.expand(4, 5, 2)
+    with pytest.raises(ValueError, match="of 2 members for a single model"):
+        WorldModelLoss(member)(batch)
 
 
 def test_predictions_and_member_rollouts_are_the_members():

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -251,7 +252,8 @@ def test_save_load_round_trip(tmp_path):
     for name, buf in model.normalizer.state_dict().items():
         torch.testing.assert_close(loaded.normalizer.state_dict()[name], buf)
     ckpt = load_checkpoint(path)
-    assert ckpt["format"] == CHECKPOINT_FORMAT == wm.CHECKPOINT_FORMAT
+    assert ckpt["format"] == CHECKPOINT_FORMAT
+    assert ckpt["config"] == dataclasses.asdict(model.config)  # every field, heads' too
     assert ckpt["kind"] == "TransformerWorldModel" and "train_state" not in ckpt
 
 
@@ -278,7 +280,7 @@ def test_corrupt_and_mismatched_checkpoints_raise_clearly(tmp_path):
         TransformerWorldModel.load(truncated)
     foreign = tmp_path / "foreign.pt"
     torch.save({"weights": torch.zeros(3)}, foreign)
-    with pytest.raises(ValueError, match="is not a tdm_mbrl.checkpoint/1 checkpoint"):
+    with pytest.raises(ValueError, match=f"is not a {CHECKPOINT_FORMAT} checkpoint"):
         TransformerWorldModel.load(foreign)
     old = tmp_path / "old.pt"
     torch.save({"format": "tdm_mbrl.TransformerWorldModel/1", "config": {}}, old)
