@@ -286,13 +286,12 @@ class SACAgent:
         """
         blob = torch.load(path, map_location="cpu", weights_only=True)
         found = blob.get("format") if isinstance(blob, dict) else None
-        if isinstance(found, str) and found.startswith(AGENT_FORMAT.rsplit("/", 1)[0] + "/"):
-            if found != AGENT_FORMAT:
+        if found != AGENT_FORMAT:
+            if isinstance(found, str) and found.startswith(AGENT_FORMAT.rsplit("/", 1)[0] + "/"):
                 raise ValueError(
                     f"{path} is a SACAgent file of format {found!r}, and this code reads "
                     f"{AGENT_FORMAT!r} only: train the agent again to write it anew"
                 )
-        else:
             raise ValueError(f"{path} is not a SACAgent file ({AGENT_FORMAT})")
         task = blob["env_id"] if task is None else task
         task = get_task(task) if isinstance(task, str) else task
