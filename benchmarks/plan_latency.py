@@ -53,7 +53,7 @@ from typing import Any
 
 import torch
 
-from tdm_mbrl import TransformerWorldModel, WorldModelConfig, plots
+from tdm_mbrl import TransformerWorldModel, WorldModelConfig, decode, plots
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers import MPPI, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
@@ -206,17 +206,17 @@ def measure(name: str, args: Args, device: torch.device) -> dict[str, Any]:
         }
     if args.compile:
         torch._dynamo.reset()  # a fresh cache: each model gets its own compiled variants
-        eager = model._decode_steps
+        eager = decode.decode_steps
         # One variant per cache size: the first real_context steps of an episode have
         # shorter histories, so compile_s counts several compilations.
-        model._decode_steps = torch.compile(eager, dynamic=False)
+        decode.decode_steps = torch.compile(eager, dynamic=False)
         t0 = time.perf_counter()
         step_times(policy, 1, args.real_context, args.seed)  # compiles every variant
         out["compile_s"] = time.perf_counter() - t0
         out["ms_per_step_compiled"] = statistics.median(
             step_times(policy, 1, args.steps, args.seed)
         )
-        model._decode_steps = eager
+        decode.decode_steps = eager
     return out
 
 

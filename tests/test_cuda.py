@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from tdm_mbrl import TransformerWorldModel, WorldModelConfig
+from tdm_mbrl import TransformerWorldModel, WorldModelConfig, decode
 from tdm_mbrl.controllers import MPPI, run_closed_loop
 from tdm_mbrl.envs import ModelBasedEnv
 
@@ -32,12 +32,13 @@ def test_batched_imagine_on_cuda_equals_cpu():
     torch.testing.assert_close(gpu.cpu(), cpu, atol=1e-4, rtol=1e-4)
 
 
-def test_decode_loop_has_no_host_sync():
-    m = model("cuda")
+@pytest.mark.parametrize("layout", ["step", "interleaved"])
+def test_decode_loop_has_no_host_sync(layout, monkeypatch):
+    m = model("cuda", layout)
     obs, act = torch.randn(2, 8, 3, device="cuda"), torch.randn(2, 7, 1, device="cuda")
     actions = torch.randn(2, 32, 20, 1, device="cuda")
     m.imagine(obs, act, actions)  # folds the weights
-    steps = m._decode_steps
+    steps = decode.decode_steps
     seen = []
 
     def strict(*args, **kwargs):
@@ -48,7 +49,7 @@ def test_decode_loop_has_no_host_sync():
             torch.cuda.set_sync_debug_mode("default")
         return seen[-1]
 
-    m._decode_steps = strict
+    monkeypatch.setattr(decode, "decode_steps", strict)
     out = m.imagine(obs, act, actions)
     assert seen and out.shape == (2, 32, 20, 3)
 

@@ -4,9 +4,10 @@
 2. The batched task rewards and terminations equal Gymnasium's on arbitrary states.
 3. The planners only ever return actions within the task's bounds, and are reproducible.
 4. Every path of the world model gives the same predictions: the fast KV decode of
-   ``imagine``, the library's re-encoding reference, the differentiable KV-cached
-   ``open_loop`` of the k-step loss, and re-encoding the window with the model's ``forward``
-   at every step.
+   ``imagine`` (:mod:`tdm_mbrl.decode`, both layouts, sliding windows), the library's
+   re-encoding reference, the differentiable KV-cached ``open_loop`` of the k-step loss, and
+   re-encoding the window with the model's ``forward`` (encode) at every step. Besides the
+   drawn cases, :data:`COVERED` pins one case per layout x position scheme x real context.
 
 Every test runs a fixed, derandomized set of examples with no example database, so a CI run
 sees exactly what a local run sees; the example counts keep the file to a few seconds.
@@ -15,6 +16,7 @@ sees exactly what a local run sees; the example counts keep the file to a few se
 from __future__ import annotations
 
 import functools
+import itertools
 
 import numpy as np
 import pytest
@@ -534,6 +536,36 @@ def head_outputs(model, obs, actions, preds) -> list[torch.Tensor]:
     return [y for y in heads(x, actions, preds, model.normalizer) if y is not None]
 
 
+#: One case (config, invariant, t, h, n, shape, pad, seed) per layout x position scheme x
+#: real context: "short" (history and rollout fit the window: every path, open_loop
+#: included), "full" (the history fills the window) and "sliding" (the rollout slides it).
+COVERED = [
+    (
+        WorldModelConfig(
+            obs_dim=3, action_dim=2, context_length=4, n_layer=2, n_head=2, n_embd=16,
+            layout=layout, pos=pos,
+        ),
+        (1,) if pos == "rope" else (),
+        *{
+            "short": (2, 3, 3, "shared", [0]),
+            "full": (5, 2, 2, "per_candidate", [0, 3]),
+            "sliding": (3, 5, 3, "batched", [0, 2]),
+        }[context],
+        11,
+    )
+    for layout, pos, context in itertools.product(
+        ("step", "interleaved"), ("rope", "learned"), CONTEXTS
+    )
+]  # fmt: skip
+
+
+def _covered(test):
+    for case in COVERED:
+        test = example(case)(test)
+    return test
+
+
+@_covered
 @given(imagine_cases())
 @settings(max_examples=IMAGINE_EXAMPLES, **COMMON)
 @example(  # HalfCheetah's case: x (dim 0) invariant, the folded rotary decode, one history
@@ -545,7 +577,8 @@ def test_every_imagine_path_equals_reencoding_and_ignores_invariant_dims(case):
     x heads x widths and head counts x shapes, the fast KV decode, the library's re-encoding
     and, where history and rollout fit the window, the differentiable ``open_loop`` all equal
     re-encoding with ``forward``; shifting an invariant dim moves only that dim, by the
-    shift."""
+    shift. The drawn cases run besides :data:`COVERED`'s, which pin every layout x position
+    scheme x real context."""
     cfg, invariant, t, h, n, shape, pad, seed = case
     g = torch.Generator().manual_seed(seed)
     model, om, os_, am, as_ = trained_like(cfg, g, invariant)

@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import tdm_mbrl.world_model as wm
+import tdm_mbrl.decode as decode
 from tdm_mbrl.baselines import MLPDynamics
 from tdm_mbrl.dynamics import CHECKPOINT_FORMAT, DynamicsModel, load_checkpoint
 from tdm_mbrl.normalizer import Normalizer
@@ -135,8 +135,8 @@ def test_kv_cache_equality_check_catches_shifted_positions(layout, pos, monkeypa
     obs, act, actions, mask = history(3, 5, seed=7)  # fits the window: all steps cached
     slow = model.imagine(obs, act, actions, mask, reference=True)
     torch.testing.assert_close(model.imagine(obs, act, actions, mask), slow, atol=1e-5, rtol=1e-5)
-    correct = wm._imagined_positions
-    monkeypatch.setattr(wm, "_imagined_positions", lambda last, h: correct(last, h) + 1)
+    correct = decode._imagined_positions
+    monkeypatch.setattr(decode, "_imagined_positions", lambda last, h: correct(last, h) + 1)
     broken = model.imagine(obs, act, actions, mask)
     assert float((broken - slow).abs().max()) > 1e-2  # a thousand times the tolerance
 
@@ -192,6 +192,19 @@ def test_folded_decode_follows_weight_updates_and_inference_mode():
         fresh = TransformerWorldModel(model.config)
         fresh.load_state_dict(model.state_dict())
         torch.testing.assert_close(fresh.imagine(obs, act, actions, mask), after)
+
+
+def test_imagine_in_training_mode_with_dropout_is_the_reference():
+    # The fast decode has no dropout: in training mode imagine re-encodes, drawing the same
+    # dropout as the reference rollout.
+    model = small_model("interleaved", "learned", dropout=0.2).train()
+    obs, act, actions, mask = history(4, 3, seed=4)
+    torch.manual_seed(1)
+    got = model.imagine(obs, act, actions, mask)
+    torch.manual_seed(1)
+    torch.testing.assert_close(got, model.imagine(obs, act, actions, mask, reference=True))
+    torch.manual_seed(2)
+    assert float((model.imagine(obs, act, actions, mask) - got).abs().max()) > 1e-4  # dropout
 
 
 def test_batched_imagine_refuses_a_history_count_that_does_not_match():
@@ -251,7 +264,7 @@ def test_save_load_round_trip(tmp_path):
     for name, buf in model.normalizer.state_dict().items():
         torch.testing.assert_close(loaded.normalizer.state_dict()[name], buf)
     ckpt = load_checkpoint(path)
-    assert ckpt["format"] == CHECKPOINT_FORMAT == wm.CHECKPOINT_FORMAT
+    assert ckpt["format"] == CHECKPOINT_FORMAT
     assert ckpt["kind"] == "TransformerWorldModel" and "train_state" not in ckpt
 
 
