@@ -1737,7 +1737,12 @@ def render_generic(rs: Mapping[str, Json], page: Page) -> list[str]:
 
 # -- the sections of each page ------------------------------------------------------------
 
-MODEL = ("tdm_mbrl/world_model.py", "tdm_mbrl/train.py")
+MODEL = (
+    "tdm_mbrl/world_model.py",
+    "tdm_mbrl/decode.py",
+    "tdm_mbrl/attention.py",
+    "tdm_mbrl/train.py",
+)
 PLANNING = ("envs/", "controllers/")
 
 SECTIONS: tuple[Section, ...] = (
@@ -1794,7 +1799,8 @@ SECTIONS: tuple[Section, ...] = (
     Section(
         "results", "Planning speed",
         ("plan_latency.json", "plan_latency_sweep.json", "plan_latency_compile_*.json"),
-        ("benchmarks/plan_latency.py", "tdm_mbrl/world_model.py", "controllers/mppi.py",
+        ("benchmarks/plan_latency.py", "tdm_mbrl/world_model.py", "tdm_mbrl/decode.py",
+         "tdm_mbrl/attention.py", "controllers/mppi.py",
          "controllers/optim.py", "envs/model_based.py"),
         render_plan_latency,
         ("python benchmarks/plan_latency.py --steps 10 --profile 2x64,3x128",
@@ -1929,7 +1935,8 @@ SECTIONS: tuple[Section, ...] = (
     Section(
         "results", "Speed", ("train.json", "imagine.json", "imagine_k512.json", "collect.json"),
         ("benchmarks/train.py", "benchmarks/imagine.py", "benchmarks/collect.py",
-         "tdm_mbrl/world_model.py", "tdm_mbrl/loss.py", "envs/real.py"),
+         "tdm_mbrl/world_model.py", "tdm_mbrl/decode.py", "tdm_mbrl/attention.py",
+         "tdm_mbrl/loss.py", "envs/real.py"),
         render_speed,
         ("python benchmarks/train.py --train.bf16", "python benchmarks/imagine.py",
          "python benchmarks/imagine.py --num-samples 512", "python benchmarks/collect.py"),

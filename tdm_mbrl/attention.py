@@ -59,16 +59,32 @@ def causal_bias(tok_mask: Tensor, dtype: torch.dtype) -> Tensor:
     return zeros.masked_fill(~visible, float("-inf"))
 
 
-def attention(q: Tensor, k: Tensor, v: Tensor, bias: Tensor, dropout_p: float = 0.0) -> Tensor:
-    """``softmax(q k^T + bias) v``, the attention of every path of the world model.
+def attention(
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    bias: Tensor,
+    dropout_p: float = 0.0,
+    scale: float | None = None,
+    fused: bool = True,
+) -> Tensor:
+    """``softmax(scale * q k^T + bias) v``, the attention of every path of the world model.
 
-    ``q`` ``(..., T, hd)`` comes scaled by ``hd ** -0.5`` (the fast decode folds the scale into
-    its weights); ``k``, ``v`` ``(..., S, hd)``; ``bias`` is additive (0 or -inf), broadcast
-    to ``(..., T, S)``. Written out rather than fused: on a CPU the decode's one-query
-    attention over a fixed-size cache is several times faster as two contiguous matmuls than
-    in ``scaled_dot_product_attention``, and one formula keeps every path's rounding alike.
+    ``q`` ``(..., T, hd)``, ``k``, ``v`` ``(..., S, hd)``; ``bias`` is additive (0 or -inf),
+    broadcast to ``(..., T, S)``; ``scale`` defaults to ``hd ** -0.5`` (the fast decode passes
+    1.0: it folds the scale into its q weights). ``fused`` (encode and ``open_loop``, with
+    their backward and dropout) runs torch's ``scaled_dot_product_attention``; otherwise
+    (the fast decode: one query per row over a fixed-size cache) the same maths is written
+    out as two contiguous matmuls, several times faster than the fused kernel on a CPU.
     """
-    att = torch.softmax(q @ k.transpose(-1, -2) + bias, dim=-1)  # (..., T, S)
+    if fused:
+        return F.scaled_dot_product_attention(
+            q, k, v, attn_mask=bias, dropout_p=dropout_p, scale=scale
+        )
+    att = q @ k.transpose(-1, -2)  # (..., T, S)
+    if scale != 1.0:
+        att = att * (q.shape[-1] ** -0.5 if scale is None else scale)
+    att = torch.softmax(att + bias, dim=-1)
     if dropout_p > 0.0:
         att = F.dropout(att, dropout_p)
     return att @ v  # (..., T, hd)

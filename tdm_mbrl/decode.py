@@ -190,7 +190,8 @@ def encode_history(
             x_t = x_t + model.wpe(last_pos)
         x = torch.cat([x, x_t], dim=1)
         tok_pos = torch.cat([tok_pos, 2 * last_pos], dim=1)
-    _, kv = model._attend(x, model._rope(tok_pos), causal_bias(hist_mask, obs.dtype))
+    bias = causal_bias(hist_mask, obs.dtype)  # (B, 1, P, P)
+    _, kv = model._attend(x, model._rope(tok_pos), bias, fused=False)
     return kv
 
 
@@ -383,7 +384,8 @@ def _decode_token(
             break
         # Each candidate's query (B, N, h, 1, hd) over its own cache (B, N, h, S, hd), under
         # its history's mask: the whole fixed-size cache, so every matmul is contiguous.
-        y = attention(grouped(qkv[0].view(m, nh, 1, -1)), grouped(kc), grouped(vc), bias)
+        q = grouped(qkv[0].view(m, nh, 1, -1))
+        y = attention(q, grouped(kc), grouped(vc), bias, scale=1.0, fused=False)
         x = torch.addmm(x, y.view(m, d), layer.proj_w).add_(layer.proj_b)
         z = F.layer_norm(x, (d,), *layer.ln_2)
         hidden = F.gelu(torch.addmm(layer.fc_b, z, layer.fc_w))  # (M, 4D)

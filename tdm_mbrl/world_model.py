@@ -123,24 +123,25 @@ class CausalSelfAttention(nn.Module):
         self.resid_dropout = nn.Dropout(config.dropout)
 
     def forward(
-        self, x: Tensor, rope: Rope, bias: Tensor, past: KV | None = None
+        self, x: Tensor, rope: Rope, bias: Tensor, past: KV | None = None, fused: bool = True
     ) -> tuple[Tensor, KV]:
         """Attention of new tokens ``x`` ``(B, T, D)`` over the ``P`` tokens before them
         (``past``, their keys and values ``(B, h, P, hd)``) and themselves, under the additive
         ``bias`` ``(B, 1, T, P + T)``; also the keys and values of all ``P + T`` tokens.
-        The cache grows by concatenation, not by an in-place write, so autograd follows it."""
+        The cache grows by concatenation, not by an in-place write, so autograd follows it.
+        ``fused=False`` attends with the fast decode's kernel (:func:`attention`), as the
+        decode's encoding of a history does, so that its keys round as the decode's own."""
         b, t, d = x.shape
         qkv = self.c_attn(x).view(b, t, 3, self.n_head, self.head_dim)
         if rope is not None:  # q and k rotated in one go
             q, k = apply_rotary(qkv[:, :, :2], rope).unbind(2)  # (B, T, h, hd) each
         else:
             q, k = qkv[:, :, 0], qkv[:, :, 1]
-        q = q.transpose(1, 2) * self.head_dim**-0.5  # (B, h, T, hd)
-        k, v = k.transpose(1, 2), qkv[:, :, 2].transpose(1, 2)
+        q, k, v = (z.transpose(1, 2) for z in (q, k, qkv[:, :, 2]))  # (B, h, T, hd)
         if past is not None:
             k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)  # (B, h, P+T, hd)
-        y = attention(q, k, v, bias, self.dropout if self.training else 0.0)  # (B, h, T, hd)
-        y = y.transpose(1, 2).reshape(b, t, d)  # (B, T, D)
+        p = self.dropout if self.training else 0.0
+        y = attention(q, k, v, bias, p, fused=fused).transpose(1, 2).reshape(b, t, d)  # (B, T, D)
         return self.resid_dropout(self.c_proj(y)), (k, v)
 
 
@@ -165,10 +166,10 @@ class Block(nn.Module):
         self.mlp = MLP(config)
 
     def forward(
-        self, x: Tensor, rope: Rope, bias: Tensor, past: KV | None = None
+        self, x: Tensor, rope: Rope, bias: Tensor, past: KV | None = None, fused: bool = True
     ) -> tuple[Tensor, KV]:
         """The block on new tokens after ``past`` ones (see :meth:`CausalSelfAttention.forward`)."""
-        y, kv = self.attn(self.ln_1(x), rope, bias, past)
+        y, kv = self.attn(self.ln_1(x), rope, bias, past, fused)
         x = x + y
         return x + self.mlp(self.ln_2(x)), kv
 
@@ -390,13 +391,18 @@ class TransformerWorldModel(DynamicsModel, TensorDictModuleBase):
         return torch.stack(preds, dim=1)  # (B, H, O)
 
     def _attend(
-        self, x: Tensor, rope: Rope, bias: Tensor, past: list[KV] | None = None
+        self,
+        x: Tensor,
+        rope: Rope,
+        bias: Tensor,
+        past: list[KV] | None = None,
+        fused: bool = True,
     ) -> tuple[Tensor, list[KV]]:
         """Every block on new tokens ``x`` ``(B, T, D)`` after the tokens whose keys and values
         are ``past`` (one pair per layer): the outputs and every layer's grown keys and values."""
         kv = []
         for i, block in enumerate(self.blocks):
-            x, layer_kv = block(x, rope, bias, None if past is None else past[i])
+            x, layer_kv = block(x, rope, bias, None if past is None else past[i], fused)
             kv.append(layer_kv)
         return x, kv
 
