@@ -4,7 +4,8 @@ Each command prints its result as one line of JSON on stdout, for scripts, and w
 reads (sizes, the checkpoint to use, the table of metrics) on stderr. Every user error (an
 unknown env id, a missing or corrupt dataset, a bad checkpoint) ends the command with one
 line on stderr and exit code 2, never a traceback. Ctrl-C in ``train`` ends it with one line
-saying where it stopped and the command that continues it (``--resume``), and exit code 130.
+saying where it stopped and the command that continues it (``--train.resume``), and exit
+code 130.
 """
 
 from __future__ import annotations
@@ -13,27 +14,227 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import shlex
+import shutil
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Annotated, Any, Literal, get_args
 
-if TYPE_CHECKING:
-    from tdm_mbrl.train import TrainConfig
-    from tdm_mbrl.world_model import WorldModelConfig
+import torch
+import tyro
+
+from tdm_mbrl import cache, distributed
+from tdm_mbrl.args import DATA_FIELDS, registry
+from tdm_mbrl.baselines import ConstantModel, ZeroDeltaModel
+from tdm_mbrl.data import EpisodeStore, load_dataset
+from tdm_mbrl.dynamics import load_checkpoint
+from tdm_mbrl.envs.real import DATA_SEED_STRIDE, collect
+from tdm_mbrl.envs.tasks import KNOWN_ENV_IDS, get_task
+from tdm_mbrl.evaluate import evaluate_models, format_legend, format_results, head_errors
+from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import remove_orphans, write_json
+from tdm_mbrl.train import TrainConfig, TrainingInterrupted
+from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+
+PROG = "python -m tdm_mbrl"
+
+#: The trained model ``train`` leaves in ``--out``: the file to use.
+MODEL_FILE = "model.pt"
+
+Preset = Literal["default", "paper"]
+#: ``train --preset``'s choices: ``default`` is the dataclasses' defaults, every other name
+#: the classmethods of that name of ``WorldModelConfig`` and ``TrainConfig``.
+PRESETS: tuple[str, ...] = get_args(Preset)
 
 
-def _read_store(path: Path) -> Any:
+@dataclass(kw_only=True)
+class _Command:
+    threads: int | None = None
+    """torch threads of this process (None: torch's own, one per core); give 1 to each process when several share the machine"""
+
+
+@dataclass(kw_only=True)
+class Collect(_Command):
+    """Collect trajectories from a Gymnasium env into an episode store.
+
+    Re-running with the same arguments resumes an interrupted collection; with a larger
+    number of trajectories (the rest the same) it extends the store, trajectory i keeping its
+    reset seed. With the env's own horizon the default is large: 400k steps (~24 MB) on
+    Pendulum-v1, 2M steps (~102 MB) on MountainCarContinuous-v0; collect says the size before
+    it starts. For a first try: --num-trajectories 200.
+    """
+
+    out: Path
+    """dataset folder (resumable, extendable)"""
+    env: str = "Pendulum-v1"
+    """any Gymnasium id with a Box action space (built-in tasks: Pendulum-v1, Acrobot-v1, HalfCheetah-v5; others get learned reward and termination)"""
+    env_kwargs: str | None = None
+    """gym.make keyword arguments as JSON, e.g. '{"g": 9.81}'"""
+    num_trajectories: int = 2000
+    """trajectories in the store; more than it holds extends it"""
+    horizon: int | None = None
+    """steps per trajectory at most (None: the env's time limit, e.g. 200 for Pendulum-v1, 999 for MountainCarContinuous-v0, 1000 for HalfCheetah-v5)"""
+    policy: str = "random"
+    """random (uniform) or ou (correlated noise)"""
+    seed: int = 0
+    """data seed: trajectory i resets with seed 10^9 + 10^6 seed + i"""
+    workers: int = 2
+    """processes, this one included"""
+    chunk_size: int = 1000
+    """trajectories per commit to disk: an interruption loses at most this many"""
+
+
+@dataclass(kw_only=True)
+class Train(_Command):
+    """Train a TransformerWorldModel on the training split of a collected store.
+
+    The preset is the base and the flags given override it; the model's dimensions are the
+    store's, and an env without a known reward learns reward and termination heads. The
+    default run is large: a 3-layer, 128-wide model with a context of 48 steps for 3000 steps
+    of 64 windows (~11 min on a 2-core CPU); for a first try: --train.steps 300 (and, for a
+    smaller model, --model.n-layer 1 --model.n-embd 64 --model.context-length 16). With a
+    store (and a preset) given, --help shows the defaults for that store.
+    """
+
+    data: Path
+    """dataset folder from `collect`"""
+    out: Path
+    """checkpoint folder. model.pt is the trained model to use (evaluate --checkpoint OUT/model.pt, TransformerWorldModel.load); TransformerWorldModel-<hash>.pt is the same model's train-or-load cache entry (a rerun of the same settings loads it); last.pt and best.pt are training checkpoints, for --train.resume"""
+    preset: Preset = "default"
+    """the settings the flags change. default: the library's defaults; paper: TransDynaMo's model (interleaved tokens, env-timestep embedding, whole trajectories) and training (AdamW lr 0.1 under a linear warmup, 600 steps of 64)"""
+    split_seed: int = 0
+    """seed of the train/val/test split"""
+    model: WorldModelConfig = field(default_factory=lambda: WorldModelConfig(1, 1))
+    """the transformer world model (its dimensions: the store's)"""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """its training (checkpoints and logs go to --out)"""
+
+
+@dataclass(kw_only=True)
+class Evaluate(_Command):
+    """Open-loop metrics of a checkpoint and the controls on the test split of a store.
+
+    The split is the one its training used; the controls are a constant and a zero-change
+    model. A table on stderr, the JSON on stdout and in --out.
+    """
+
+    checkpoint: Path
+    """the OUT/model.pt of `train`"""
+    data: Path
+    """dataset folder from `collect`"""
+    split_seed: int = 0
+    """used if the checkpoint has none"""
+    device: str = "cpu"
+    """torch device"""
+    out: Path | None = None
+    """also write the JSON to this file"""
+
+
+@dataclass(frozen=True)
+class StoreFacts:
+    """What ``train``'s defaults take from its store: the dimensions, the longest episode (the
+    paper preset's context) and whether the env's reward is known (else the heads are on).
+    The defaults stand in where no store is given (``train --help``)."""
+
+    obs_dim: int = 1
+    action_dim: int = 1
+    episode_steps: int = 200
+    known_reward: bool = True
+
+
+def train_defaults(preset: str, store: StoreFacts) -> Train:
+    """``train``'s settings before its flags: the library's ``preset`` for ``store``, with the
+    reward and termination heads on where its env has no known reward.
+
+    Example:
+        >>> args = train_defaults("paper", StoreFacts(3, 1, episode_steps=200, known_reward=False))
+        >>> args.model.context_length, args.model.reward, args.train.lr
+        (200, True, 0.1)
+    """
+    dims = {"obs_dim": store.obs_dim, "action_dim": store.action_dim}
+    heads = {} if store.known_reward else {"reward": True, "termination": True}
+    if preset == "paper":
+        model = WorldModelConfig.paper(**dims, episode_steps=store.episode_steps, **heads)
+        train = TrainConfig.paper()
+    else:
+        model, train = WorldModelConfig(**dims, **heads), TrainConfig()
+    return Train(data=tyro.MISSING, out=tyro.MISSING, preset=preset, model=model, train=train)
+
+
+class _BadFlag(Exception):
+    """A library config refused the flags given: :func:`main` prints it as one line, exit 2
+    (not a ValueError, which tyro would show as a parse error of its own)."""
+
+
+def _checked(
+    cls: type, group: str, at_least: dict[str, int], positive: tuple[str, ...] = ()
+) -> Callable[..., Any]:
+    """``cls(**fields)`` from the parsed flags ``--group.*``: each field of ``at_least`` at
+    least its value and each of ``positive`` a positive number, or a :class:`_BadFlag` naming
+    the flag, as is a refusal of ``cls`` itself."""
+
+    def build(**fields: Any) -> Any:
+        for name, value in fields.items():
+            flag = f"--{group}.{name.replace('_', '-')}"
+            if name in at_least and value is not None and value < at_least[name]:
+                raise _BadFlag(f"{flag} must be >= {at_least[name]}, got {value}")
+            if name in positive and not (math.isfinite(value) and value > 0):
+                raise _BadFlag(f"{flag} must be a positive number, got {value}")
+        try:
+            return cls(**fields)
+        except ValueError as err:
+            raise _BadFlag(str(err)) from None
+
+    return build
+
+
+#: The CLI's tyro rules: the data's dimensions and ``--out``'s folders are no flags, and the
+#: library configs refuse bad flags in one line.
+_RULES = registry(
+    DATA_FIELDS | {TrainConfig: ("checkpoint_dir", "log_dir")},
+    build={
+        WorldModelConfig: _checked(
+            WorldModelConfig, "model", dict(context_length=1, n_layer=1, n_head=1, n_embd=1)
+        ),
+        TrainConfig: _checked(
+            TrainConfig, "train", dict(steps=1, batch_size=1, val_every=1, kstep=0), ("lr",)
+        ),
+    },
+)
+
+
+def parse(argv: Sequence[str], store: StoreFacts | None = None) -> Collect | Train | Evaluate:
+    """The command ``argv`` asks for. ``train``'s defaults are :func:`train_defaults` of its
+    ``--preset`` and ``store`` (default: the facts of the store at ``--data``)."""
+    argv = list(argv)
+    preset = "default"
+    if argv[:1] == ["train"]:
+        pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+        pre.add_argument("--data", type=Path)
+        pre.add_argument("--preset")
+        known, _ = pre.parse_known_args(argv[1:])
+        preset = known.preset if known.preset in PRESETS else preset  # tyro names a bad one
+        store = _store_facts(known.data) if store is None else store
+    default = train_defaults(preset, store or StoreFacts())
+    commands = (
+        Annotated[Collect, tyro.conf.subcommand("collect")]
+        | Annotated[Train, tyro.conf.subcommand("train", default=default)]
+        | Annotated[Evaluate, tyro.conf.subcommand("evaluate")]
+    )
+    return tyro.cli(commands, args=argv, prog=PROG, description=__doc__, registry=_RULES)
+
+
+def _read_store(path: Path) -> EpisodeStore:
     """The episode store at ``path``; a damaged one is a one-line ValueError.
 
     ``EpisodeStore.open`` names the damage it checks for itself; a KeyError, TypeError or
     AttributeError from a kind of damage it does not check for is still reported as the
     damaged store it is, not as a traceback.
     """
-    from tdm_mbrl.data import load_dataset
-
     try:
         return load_dataset(path)
     except (KeyError, TypeError, AttributeError) as err:
@@ -42,17 +243,18 @@ def _read_store(path: Path) -> Any:
         ) from None
 
 
-def _env_kwargs(text: str | None) -> dict:
-    """``--env-kwargs`` as a dict: a JSON object, or a one-line ValueError."""
-    if text is None:
-        return {}
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise ValueError(f"--env-kwargs is not JSON ({err}): {text!r}") from None
-    if not isinstance(value, dict):
-        raise ValueError(f"--env-kwargs must be a JSON object, got {text!r}")
-    return value
+def _store_facts(path: Path | None) -> StoreFacts | None:
+    """The facts of the store at ``path``; None without a folder there (``train`` says so)."""
+    if path is None or not path.is_dir():
+        return None
+    store = _read_store(path)
+    identity = store.meta["identity"]
+    env_id = identity.get("env_id")
+    # An env without a built-in task (an id registered in another process included) or whose
+    # kwargs change a built-in task's observation has no known reward.
+    known = env_id in KNOWN_ENV_IDS and get_task(env_id, identity.get("env_kwargs")).known_reward
+    steps = int(store.lengths.max())
+    return StoreFacts(store.obs_dim, store.action_dim, steps, known)
 
 
 def _say(*lines: str) -> None:
@@ -75,15 +277,26 @@ def _size(steps: int, obs_dim: int, action_dim: int) -> str:
     return f"{count} steps, ~{size}"
 
 
-def _grow_store(args: argparse.Namespace, task: Any, horizon: int) -> int | None:
+def _env_kwargs(text: str | None) -> dict:
+    """``--env-kwargs`` as a dict: a JSON object, or a one-line ValueError."""
+    if text is None:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"--env-kwargs is not JSON ({err}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"--env-kwargs must be a JSON object, got {text!r}")
+    return value
+
+
+def _grow_store(args: Collect, task: Any, horizon: int) -> int | None:
     """Let ``collect`` extend the store at ``--out`` when it was collected with the same
     arguments but fewer trajectories: raise its target count first (the new trajectories
     continue the reset-seed sequence; a kill after this resumes with the new count). Returns
     the episodes already stored (0 for a new or empty folder), or None where ``collect`` will
     refuse the folder (not a store, or one of another env, horizon, policy or seed), which it
     does naming why. A damaged store is named here, before anything is written."""
-    from tdm_mbrl.data import EpisodeStore
-
     out = args.out
     if not out.exists() or (out.is_dir() and not any(out.iterdir())):
         return 0
@@ -106,8 +319,6 @@ def _grow_store(args: argparse.Namespace, task: Any, horizon: int) -> int | None
             f"{args.out} already holds a collection of {have} trajectories: collect can only "
             f"grow it (--num-trajectories >= {have}); use another --out for a smaller dataset"
         )
-    from tdm_mbrl.envs.real import DATA_SEED_STRIDE
-
     # Only a request collect() will take grows the store: it refuses the rest unchanged.
     if have < args.num_trajectories <= DATA_SEED_STRIDE and min(args.workers, args.chunk_size) >= 1:
         EpisodeStore.open(args.out, writable=True).grow_collection(args.num_trajectories)
@@ -115,10 +326,7 @@ def _grow_store(args: argparse.Namespace, task: Any, horizon: int) -> int | None
     return store.num_episodes
 
 
-def _collect(args: argparse.Namespace) -> None:
-    from tdm_mbrl.envs.real import collect
-    from tdm_mbrl.envs.tasks import get_task
-
+def _collect(args: Collect) -> None:
     task = get_task(args.env, _env_kwargs(args.env_kwargs))
     horizon = task.horizon if args.horizon is None else args.horizon
     before = _grow_store(args, task, horizon)
@@ -150,52 +358,30 @@ def _collect(args: argparse.Namespace) -> None:
         chunk_size=args.chunk_size,
     )
     added = store.num_episodes - (before or 0)
-    print(
-        json.dumps(
-            {
-                "path": str(args.out),
-                "episodes": store.num_episodes,
-                "steps": store.num_steps,
-                "added": added,
-            }
-        ),
-        flush=True,
-    )
+    result = {"path": str(args.out), "episodes": store.num_episodes, "steps": store.num_steps}
+    print(json.dumps(result | {"added": added}), flush=True)
     _say(f"{store}: {added} trajectories added")
 
 
-def _at_least(args: argparse.Namespace, low: int, *names: str) -> None:
-    """Raise a one-line ValueError naming the flag when an integer option is below ``low``."""
-    for name in names:
-        value = getattr(args, name)
-        if value is not None and value < low:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {value}")
-
-
-def _check_device(device: str | None) -> None:
+def _check_device(device: str | None, flag: str) -> None:
     if device is None:
         return
-    import torch
-
     try:
         dev = torch.device(device)
     except (RuntimeError, ValueError):
-        raise ValueError(f"--device {device!r} is not a torch device (e.g. cpu, cuda:0)") from None
+        raise ValueError(f"{flag} {device!r} is not a torch device (e.g. cpu, cuda:0)") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {device}: CUDA is not available on this machine")
+        raise ValueError(f"{flag} {device}: CUDA is not available on this machine")
 
 
 def _check_store_folder(path: Path) -> None:
-    # Before the slow imports, so that a mistyped path fails at once.
     if not path.is_dir():
         raise ValueError(f"no episode store at {path}: the folder does not exist")
 
 
-def _check_resumable(last: Path, model: Any) -> None:
+def _check_resumable(last: Path, model: TransformerWorldModel) -> None:
     """Refuse to resume from a ``last.pt`` of another model (a traceback deep in training
     otherwise), before anything is trained or written."""
-    from tdm_mbrl.dynamics import load_checkpoint
-
     ckpt = load_checkpoint(last)
     kind, config = type(model).__name__, model.config_dict()
     if ckpt["kind"] != kind or ckpt["config"] != config:
@@ -207,101 +393,54 @@ def _check_resumable(last: Path, model: Any) -> None:
         ]
         detail = f"kind {ckpt['kind']!r}" if ckpt["kind"] != kind else "; ".join(diffs)
         raise ValueError(
-            f"cannot --resume from {last}: it was written by another model ({detail}); "
-            "use another --out or drop --resume"
+            f"cannot resume from {last} (--train.resume): it was written by another model "
+            f"({detail}); use another --out or drop --train.resume"
         )
     if "train_state" not in ckpt:
-        raise ValueError(f"cannot --resume from {last}: it holds no training state")
-
-
-def _train(args: argparse.Namespace) -> None:
-    _at_least(args, 1, "steps", "batch_size", "val_every", "context_length")
-    _at_least(args, 1, "n_layer", "n_head", "n_embd")
-    _at_least(args, 0, "kstep")
-    if args.lr is not None and not (math.isfinite(args.lr) and args.lr > 0):
-        raise ValueError(f"--lr must be a positive number, got {args.lr}")
-    _check_store_folder(args.data)
-    _check_device(args.device)
-
-    from tdm_mbrl import distributed
-
-    # Before any work, so that under torchrun every rank has joined the group (a no-op for one
-    # process); only the argument checks come first, and they fail alike on every rank.
-    distributed.init_from_env()
-    try:
-        try:
-            result = _train_model(args)
-        except KeyboardInterrupt as err:
-            raise _Interrupted(_interrupted(args, err) if distributed.is_main() else "") from None
-        if distributed.is_main():  # one line of JSON, not one per rank
-            print(json.dumps(result), flush=True)
-            _say(
-                f"model: {result['checkpoint']}  (the one to use: evaluate --checkpoint "
-                f"{result['checkpoint']}, or TransformerWorldModel.load)",
-                f"  {Path(result['cache']).name} is the same model, the train-or-load cache "
-                "entry; last.pt and best.pt are training checkpoints (--resume)",
-            )
-    finally:
-        distributed.cleanup()
-
-
-class _Interrupted(Exception):
-    """Ctrl-C in a command: :func:`main` prints the message (where to continue) and exits 130,
-    the shell's code for an interrupt, with no traceback."""
-
-
-def _again(args: argparse.Namespace) -> str:
-    """The command that was run, with ``--resume``: the one that continues it."""
-    argv = list(args.argv)
-    if "--resume" not in argv:
-        argv.append("--resume")
-    return shlex.join(["python", "-m", "tdm_mbrl", *argv])
-
-
-def _interrupted(args: argparse.Namespace, err: KeyboardInterrupt) -> str:
-    """The one line ``train`` ends with on Ctrl-C: where it stopped, and how to continue."""
-    from tdm_mbrl.train import TrainingInterrupted
-
-    last = Path(args.out) / "last.pt"
-    if not isinstance(err, TrainingInterrupted):  # before the first step, or after the last
-        return f"training interrupted; to continue: {_again(args)}"
-    if err.checkpoint_step is None:
-        return (
-            f"training interrupted at step {err.step} of {err.steps}, before its first "
-            f"checkpoint (--val-every); to start it again: {_again(args)}"
-        )
-    return (
-        f"training interrupted at step {err.step} of {err.steps}; to continue from step "
-        f"{err.checkpoint_step} ({last}): {_again(args)}"
-    )
+        raise ValueError(f"cannot resume from {last} (--train.resume): it holds no training state")
 
 
 def _refuse_restart(last: Path) -> None:
     """Refuse to train from step 0 into an ``--out`` whose ``last.pt`` holds a run: that would
     write over its checkpoints."""
-    from tdm_mbrl.dynamics import load_checkpoint
-
     try:
         step = load_checkpoint(last).get("train_state", {}).get("step")
     except ValueError:
         step = None
     held = f"a training run at step {step}" if isinstance(step, int) else "a training checkpoint"
     raise ValueError(
-        f"{last} holds {held}: pass --resume to continue it, or another --out to start over"
+        f"{last} holds {held}: pass --train.resume to continue it, or another --out to start over"
     )
 
 
-#: The trained model ``train`` leaves in ``--out``: the file to use.
-MODEL_FILE = "model.pt"
+class _Interrupted(Exception):
+    """Ctrl-C in ``train``: :func:`main` prints where to continue (on the main rank, whose
+    KeyboardInterrupt this holds; None on the others) and exits 130, the shell's code for an
+    interrupt, with no traceback."""
+
+
+def _interrupted(args: Train, argv: list[str], err: KeyboardInterrupt) -> str:
+    """The one line ``train`` ends with on Ctrl-C: where it stopped, and the command that was
+    run, with ``--train.resume``: the one that continues it."""
+    resume = [] if "--train.resume" in argv else ["--train.resume"]
+    again = shlex.join(["python", "-m", "tdm_mbrl", *argv, *resume])
+    last = args.out / "last.pt"
+    if not isinstance(err, TrainingInterrupted):  # before the first step, or after the last
+        return f"training interrupted; to continue: {again}"
+    if err.checkpoint_step is None:
+        return (
+            f"training interrupted at step {err.step} of {err.steps}, before its first "
+            f"checkpoint (--train.val-every); to start it again: {again}"
+        )
+    return (
+        f"training interrupted at step {err.step} of {err.steps}; to continue from step "
+        f"{err.checkpoint_step} ({last}): {again}"
+    )
 
 
 def _publish(cached: Path, out: Path) -> Path:
     """``out/model.pt``: the model ``train`` ended with, as a hard link to its cache entry
     (a copy where the file system has none), replaced atomically."""
-    import os
-
-    from tdm_mbrl.records import remove_orphans
-
     target = out / MODEL_FILE
     remove_orphans(out, f".{MODEL_FILE}.")
     tmp = out / f".{MODEL_FILE}.{os.getpid()}.tmp"
@@ -309,116 +448,57 @@ def _publish(cached: Path, out: Path) -> Path:
     try:
         os.link(cached, tmp)
     except OSError:
-        import shutil
-
         shutil.copyfile(cached, tmp)
     os.replace(tmp, target)
     return target
 
 
-PRESETS = ("default", "paper")
-"""``train --preset``'s choices; :func:`_preset` builds each from the library's classmethods."""
+def _train(args: Train) -> None:
+    _check_store_folder(args.data)
+    _check_device(args.train.device, "--train.device")
+    # Before any work, so that under torchrun every rank has joined the group (a no-op for one
+    # process); only the argument checks come first, and they fail alike on every rank.
+    distributed.init_from_env()
+    try:
+        try:
+            result = _train_model(args)
+        except KeyboardInterrupt as err:
+            raise _Interrupted(err if distributed.is_main() else None) from None
+        if distributed.is_main():  # one line of JSON, not one per rank
+            print(json.dumps(result), flush=True)
+            _say(
+                f"model: {result['checkpoint']}  (the one to use: evaluate --checkpoint "
+                f"{result['checkpoint']}, or TransformerWorldModel.load)",
+                f"  {Path(result['cache']).name} is the same model, the train-or-load cache "
+                "entry; last.pt and best.pt are training checkpoints (--train.resume)",
+            )
+    finally:
+        distributed.cleanup()
 
 
-def _preset(
-    name: str, obs_dim: int, action_dim: int, episode_steps: int
-) -> tuple[WorldModelConfig, TrainConfig]:
-    """The library's ``(WorldModelConfig, TrainConfig)`` of the preset ``name``."""
-    from tdm_mbrl.train import TrainConfig
-    from tdm_mbrl.world_model import WorldModelConfig
-
-    if name == "default":
-        return WorldModelConfig(obs_dim, action_dim), TrainConfig()
-    if name == "paper":
-        model = WorldModelConfig.paper(obs_dim, action_dim, episode_steps=episode_steps)
-        return model, TrainConfig.paper()
-    raise ValueError(f"unknown preset {name!r}: one of {', '.join(PRESETS)}")
-
-
-def _known_reward(identity: dict) -> bool:
-    """Whether the store's env has a known reward and termination. An env without a built-in
-    task (an id registered in another process included) or whose kwargs change a built-in
-    task's observation has neither."""
-    from tdm_mbrl.envs.tasks import KNOWN_ENV_IDS, get_task
-
-    env_id = identity.get("env_id")
-    return env_id in KNOWN_ENV_IDS and get_task(env_id, identity.get("env_kwargs")).known_reward
-
-
-def train_configs(
-    args: argparse.Namespace,
-    *,
-    obs_dim: int,
-    action_dim: int,
-    episode_steps: int,
-    known_reward: bool,
-) -> tuple[WorldModelConfig, TrainConfig]:
-    """The ``(WorldModelConfig, TrainConfig)`` that ``train`` builds from its parsed ``args``
-    and the facts of the data.
-
-    The preset (``--preset``, ``default`` when not given) is the base. An env without a known
-    reward turns the reward and termination heads on over it. Then every flag the user gave
-    (a parsed value that is not ``None``: the parser's defaults are all ``None``) wins.
-
-    Example:
-        >>> args = build_parser().parse_args(["train", "--data", "d", "--out", "o",
-        ...                                   "--preset", "paper", "--n-layer", "2"])
-        >>> model, train = train_configs(args, obs_dim=3, action_dim=1, episode_steps=200,
-        ...                              known_reward=True)
-        >>> model.layout, model.pos, model.context_length, model.n_layer, train.lr
-        ('interleaved', 'learned', 200, 2, 0.1)
-    """
-    model, train = _preset(args.preset or "default", obs_dim, action_dim, episode_steps)
-
-    def given(config: Any) -> dict:
-        return {
-            f.name: getattr(args, f.name)
-            for f in dataclasses.fields(config)
-            if getattr(args, f.name, None) is not None
-        }
-
-    heads = {} if known_reward else {"reward": True, "termination": True}
-    model = dataclasses.replace(model, **(heads | given(model)))
-    out = {"checkpoint_dir": str(args.out), "log_dir": str(args.out)}
-    train = dataclasses.replace(train, **(given(train) | out))
-    return model, train
-
-
-def _train_model(args: argparse.Namespace) -> dict:
-    import torch
-
-    from tdm_mbrl import distributed
-    from tdm_mbrl.cache import cached_path, train_or_load
-    from tdm_mbrl.world_model import TransformerWorldModel
-
+def _train_model(args: Train) -> dict:
     store = _read_store(args.data)
-    train, val, _ = store.split(seed=args.split_seed)
-    identity = store.meta["identity"]
-    model_cfg, cfg = train_configs(
-        args,
-        obs_dim=store.obs_dim,
-        action_dim=store.action_dim,
-        episode_steps=int(store.lengths.max()),
-        known_reward=_known_reward(identity),
-    )
+    split, val, _ = store.split(seed=args.split_seed)
+    cfg = dataclasses.replace(args.train, checkpoint_dir=str(args.out), log_dir=str(args.out))
     torch.manual_seed(cfg.seed)
-    model = TransformerWorldModel(model_cfg)
-    last = Path(args.out) / "last.pt"
+    model = TransformerWorldModel(args.model)
+    last = args.out / "last.pt"
     if cfg.resume and last.exists():
         _check_resumable(last, model)
-    entry = {"val_data": val, "split_seed": args.split_seed, "env_id": identity.get("env_id")}
+    env_id = store.meta["identity"].get("env_id")
+    entry = {"val_data": val, "split_seed": args.split_seed, "env_id": env_id}
     # Only a run that trains (not one the cache holds) writes last.pt: over a run it would
-    # restart from step 0 without --resume, and with --resume it may have nothing to resume.
-    if cached_path(model, train, cfg, args.out, **entry) is None:
+    # restart from step 0 without --train.resume, and with it may have nothing to resume.
+    if cache.cached_path(model, split, cfg, args.out, **entry) is None:
         if last.exists() and not cfg.resume:
             _refuse_restart(last)
         if cfg.resume and not last.exists() and distributed.is_main():
             _say(f"no checkpoint at {last}: starting from step 0")
-    model, info = train_or_load(model, train, cfg, args.out, **entry)
+    model, info = cache.train_or_load(model, split, cfg, args.out, **entry)
     history = info["history"] or {}
     checkpoint = info["path"]
     if distributed.is_main():
-        checkpoint = str(_publish(Path(info["path"]), Path(args.out)))
+        checkpoint = str(_publish(Path(info["path"]), args.out))
     return {
         "checkpoint": checkpoint,
         "cache": info["path"],
@@ -428,22 +508,13 @@ def _train_model(args: argparse.Namespace) -> dict:
     }
 
 
-def _evaluate(args: argparse.Namespace) -> None:
-    # Before the slow imports, so that a mistyped path fails at once.
+def _evaluate(args: Evaluate) -> None:
     if not args.checkpoint.exists():
         raise FileNotFoundError(f"no checkpoint at {args.checkpoint}")
     _check_store_folder(args.data)
-    _check_device(args.device)
+    _check_device(args.device, "--device")
     if args.out is not None and args.out.is_dir():
         raise ValueError(f"--out {args.out} is a folder; give the JSON file to write")
-
-    import torch
-
-    from tdm_mbrl.baselines import ConstantModel, ZeroDeltaModel
-    from tdm_mbrl.evaluate import evaluate_models, format_legend, format_results, head_errors
-    from tdm_mbrl.records import write_json
-    from tdm_mbrl.world_model import TransformerWorldModel
-
     model = TransformerWorldModel.load(args.checkpoint, map_location=args.device).eval()
     key = model.checkpoint_extra.get("cache_key", {})
     split_seed = key.get("extra", {}).get("split_seed", args.split_seed)
@@ -474,10 +545,8 @@ def _evaluate(args: argparse.Namespace) -> None:
             out["heads"] = head_errors(model, test.steps.to(args.device))
     print(json.dumps(out), flush=True)
     if args.out is not None:
-        from tdm_mbrl.provenance import provenance
-
         # A result file carries what produced it (a quick machine fingerprint: ~1 s, not 15).
-        config = {"evaluate": {k: str(v) for k, v in vars(args).items() if k not in _NOT_CONFIG}}
+        config = {"evaluate": {k: str(v) for k, v in dataclasses.asdict(args).items()}}
         config["model"] = model.config_dict()
         out["provenance"] = provenance(config, device=args.device, quick=True)
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -492,253 +561,31 @@ def _evaluate(args: argparse.Namespace) -> None:
     )
 
 
-#: Parsed attributes that are the parser's plumbing, not settings.
-_NOT_CONFIG = ("func", "subparser", "argv")
-
-
-class _Defaults(argparse.HelpFormatter):
-    """Every option's help ends with its default (a flag without one says so itself)."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
-        if (
-            "default" in text
-            or not action.option_strings
-            or action.required
-            or action.default in (None, argparse.SUPPRESS)
-            or isinstance(action, argparse._HelpAction)
-        ):
-            return text
-        default = action.default
-        if isinstance(default, bool):
-            default = "on" if default else "off"
-        return f"{text} (default: {default})".lstrip()
-
-
-class _PresetDefaults(_Defaults):
-    """``train --help``: a flag that sets a field of ``WorldModelConfig`` or ``TrainConfig``
-    shows that field's default, read from the dataclass (the one place it is written) only when
-    the help is printed, so parsing stays free of the slow imports; the other flags show their
-    own."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        from tdm_mbrl.train import TrainConfig
-        from tdm_mbrl.world_model import WorldModelConfig
-
-        text = action.help or ""
-        for cls in (WorldModelConfig, TrainConfig):
-            field = {f.name: f for f in dataclasses.fields(cls)}.get(action.dest)
-            if field is None:
-                continue
-            default = field.default
-            if default is dataclasses.MISSING or default is None:
-                return text
-            if isinstance(default, bool):
-                default = "on" if default else "off"
-            return f"{text} (default: {default}, or the preset's)".lstrip()
-        return super()._get_help_string(action)
-
-
-_SIZES = (
-    "With the env's own horizon the default is large: 400k steps (~24 MB) on Pendulum-v1, "
-    "2M steps (~102 MB) on MountainCarContinuous-v0; collect says the size before it starts. "
-    "For a first try: --num-trajectories 200."
-)
-
-
-def _add_threads(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--threads",
-        type=int,
-        default=None,
-        help="torch threads of this process (default: torch's own, one per core); give 1 "
-        "to each process when several share the machine",
-    )
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m tdm_mbrl", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    p = sub.add_parser(
-        "collect",
-        help="collect trajectories from a Gymnasium env to a folder",
-        description="Collect trajectories into an episode store. Re-running with the same "
-        "arguments resumes an interrupted collection; with more --num-trajectories (the rest "
-        "the same) it extends the store, trajectory i keeping its reset seed. " + _SIZES,
-        formatter_class=_Defaults,
-    )
-    p.add_argument(
-        "--env",
-        default="Pendulum-v1",
-        help="any Gymnasium id with a Box action space (built-in tasks: Pendulum-v1, "
-        "Acrobot-v1, HalfCheetah-v5; others get learned reward and termination)",
-    )
-    p.add_argument(
-        "--env-kwargs",
-        default=None,
-        help="gym.make keyword arguments as JSON, e.g. '{\"g\": 9.81}' (default: none)",
-    )
-    p.add_argument(
-        "--num-trajectories",
-        type=int,
-        default=2000,
-        help="trajectories in the store; more than it holds extends it",
-    )
-    p.add_argument(
-        "--horizon",
-        type=int,
-        default=None,
-        help="steps per trajectory at most (default: the env's time limit, e.g. 200 for "
-        "Pendulum-v1, 999 for MountainCarContinuous-v0, 1000 for HalfCheetah-v5)",
-    )
-    p.add_argument("--policy", default="random", help="random (uniform) or ou (correlated noise)")
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=0,
-        help="data seed: trajectory i resets with seed 10^9 + 10^6 seed + i",
-    )
-    p.add_argument("--workers", type=int, default=2, help="processes, this one included")
-    p.add_argument("--out", type=Path, required=True, help="dataset folder (resumable, extendable)")
-    p.add_argument(
-        "--chunk-size",
-        type=int,
-        default=1000,
-        help="trajectories per commit to disk: an interruption loses at most this many",
-    )
-    _add_threads(p)
-    p.set_defaults(func=_collect, subparser=p)
-
-    p = sub.add_parser(
-        "train",
-        help="train a TransformerWorldModel on a collected dataset",
-        description="Train a TransformerWorldModel on the training split of a store. The "
-        "preset is the base; only the flags given override it. The default run is large: a "
-        "3-layer, 128-wide model with a context of 48 steps for 3000 steps of 64 windows "
-        "(~11 min on a 2-core CPU); for a first try: --steps 300 --n-layer 1 --n-embd 64 "
-        "--context-length 16.",
-        formatter_class=_PresetDefaults,
-    )
-    p.add_argument("--data", type=Path, required=True, help="dataset folder from `collect`")
-    p.add_argument(
-        "--out",
-        type=Path,
-        required=True,
-        help=f"checkpoint folder. {MODEL_FILE} is the trained model to use (evaluate "
-        f"--checkpoint OUT/{MODEL_FILE}, TransformerWorldModel.load); "
-        "TransformerWorldModel-<hash>.pt is the same model's train-or-load cache entry (a "
-        "rerun of the same settings loads it); last.pt and best.pt are training checkpoints, "
-        "for --resume",
-    )
-    p.add_argument(
-        "--preset",
-        choices=PRESETS,
-        default=None,
-        help="the model and training settings the flags below change (default: default, the "
-        "library's defaults); paper: TransDynaMo's model (interleaved tokens, env-timestep "
-        "embedding, whole trajectories) and training (AdamW lr 0.1 under a linear warmup, "
-        "600 steps of 64)",
-    )
-    # Every default is None ("not given"): the preset's value stands unless a flag is typed.
-    # The help shows the library's default, read from the dataclasses when it is printed.
-    p.add_argument("--steps", type=int, default=None, help="optimizer steps")
-    p.add_argument("--batch-size", type=int, default=None, help="windows per step")
-    p.add_argument("--lr", type=float, default=None, help="peak learning rate")
-    p.add_argument(
-        "--kstep", type=int, default=None, help="k-step open-loop loss length, 0 for none"
-    )
-    p.add_argument(
-        "--val-every", type=int, default=None, help="validate and write last.pt every N steps"
-    )
-    p.add_argument(
-        "--context-length", type=int, default=None, help="steps of history a prediction sees"
-    )
-    p.add_argument("--n-layer", type=int, default=None, help="transformer blocks")
-    p.add_argument("--n-head", type=int, default=None, help="attention heads")
-    p.add_argument("--n-embd", type=int, default=None, help="embedding width")
-    p.add_argument(
-        "--layout",
-        choices=["step", "interleaved"],
-        default=None,
-        help="step: one token per (x_t, u_t); interleaved: x_t and u_t tokens",
-    )
-    p.add_argument(
-        "--pos",
-        choices=["rope", "learned"],
-        default=None,
-        help="rope: rotary (relative); learned: learned position in the window",
-    )
-    p.add_argument(
-        "--reward",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="learn the reward too; on, with --termination, for an env without a known reward",
-    )
-    p.add_argument(
-        "--termination",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="learn the termination too",
-    )
-    p.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test split")
-    p.add_argument("--seed", type=int, default=None, help="seed of the weights and sampling")
-    p.add_argument("--device", default=None, help="torch device (default: the model's)")
-    p.add_argument("--bf16", action="store_true", default=None, help="bfloat16 autocast")
-    p.add_argument(
-        "--resume", action="store_true", default=None, help="continue from --out/last.pt"
-    )
-    _add_threads(p)
-    p.set_defaults(func=_train, subparser=p)
-
-    p = sub.add_parser(
-        "evaluate",
-        help="open-loop metrics of a checkpoint and the controls",
-        description="Open-loop metrics of a checkpoint on the test split of a store (the "
-        "split its training used), next to a constant and a zero-change model: a table on "
-        "stderr, the JSON on stdout and in --out.",
-        formatter_class=_Defaults,
-    )
-    p.add_argument(
-        "--checkpoint", type=Path, required=True, help=f"the OUT/{MODEL_FILE} of `train`"
-    )
-    p.add_argument("--data", type=Path, required=True, help="dataset folder from `collect`")
-    p.add_argument("--split-seed", type=int, default=0, help="used if the checkpoint has none")
-    p.add_argument("--device", default="cpu", help="torch device")
-    p.add_argument(
-        "--out", type=Path, default=None, help="also write the JSON to this file (default: none)"
-    )
-    _add_threads(p)
-    p.set_defaults(func=_evaluate, subparser=p)
-    return parser
-
-
 def _show_warning(message: Warning | str, *args: Any, **kwargs: Any) -> None:
     text = " ".join(str(message).split())
     print(f"warning: {text.removeprefix('train_world_model: ')}", file=sys.stderr)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args, unknown = build_parser().parse_known_args(argv)
-    if unknown:  # with the usage of the command they were given to, not the top level's
-        args.subparser.error(f"unrecognized arguments: {' '.join(unknown)}")
-    args.argv = list(sys.argv[1:] if argv is None else argv)  # to say how to continue a run
+    """Run the command ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        _at_least(args, 1, "threads")
+        args = parse(argv)
         if args.threads is not None:
-            import torch
-
+            if args.threads < 1:
+                raise ValueError(f"--threads must be >= 1, got {args.threads}")
             torch.set_num_threads(args.threads)
+        run = {Collect: _collect, Train: _train, Evaluate: _evaluate}[type(args)]
         with warnings.catch_warnings():
             # The library's warnings (a clipped window, an unfitted normalizer) as one line
             # each, like the errors, without the source line Python adds.
             warnings.showwarning = _show_warning
-            args.func(args)
-    except _Interrupted as err:
-        if str(err):
-            print(str(err), file=sys.stderr)
+            run(args)
+    except _Interrupted as stop:
+        if stop.args[0] is not None:
+            print(_interrupted(args, argv, stop.args[0]), file=sys.stderr)
         return 130
-    except (ValueError, OSError, FloatingPointError) as err:
+    except (ValueError, OSError, FloatingPointError, _BadFlag) as err:
         # User errors (bad values, missing or corrupt files, unwritable paths, a diverged
         # run): one line, no traceback. Some messages quote a library's multi-line text.
         message = " ".join(line.strip() for line in str(err).splitlines() if line.strip())

@@ -41,7 +41,7 @@ from tyro.constructors import ConstructorRegistry, StructConstructorSpec, Struct
 from tdm_mbrl.seeds import parse_seeds as parse_seeds  # re-exported: its home is tdm_mbrl.seeds
 from tdm_mbrl.world_model import WorldModelConfig
 
-__all__ = ["DATA_FIELDS", "REGISTRY", "check_dims", "parse_args", "parse_seeds"]
+__all__ = ["DATA_FIELDS", "REGISTRY", "check_dims", "parse_args", "parse_seeds", "registry"]
 
 T = TypeVar("T")
 
@@ -49,10 +49,7 @@ T = TypeVar("T")
 #: command-line flags, and keep the value of the script's default instance.
 DATA_FIELDS: dict[type, tuple[str, ...]] = {WorldModelConfig: ("obs_dim", "action_dim")}
 
-#: The project's tyro rules (:data:`DATA_FIELDS`, and a constant lr that follows ``--*.lr``);
-#: :func:`parse_args` applies them.
-REGISTRY = ConstructorRegistry()
-_in_rule: list[bool] = []  # set while the rule asks tyro's own rules for the plain spec
+_in_rule: list[bool] = []  # set while a rule asks tyro's own rules for the plain spec
 
 
 def _plain_spec(info: StructTypeInfo) -> Any:
@@ -64,21 +61,49 @@ def _plain_spec(info: StructTypeInfo) -> Any:
         _in_rule.pop()
 
 
-@REGISTRY.struct_rule
-def _data_fields_are_not_flags(info: StructTypeInfo) -> StructConstructorSpec | None:
-    hidden = DATA_FIELDS.get(info.type) if isinstance(info.type, type) else None
-    if hidden is None or _in_rule:
-        return None
-    spec = _plain_spec(info)
-    if not isinstance(spec, StructConstructorSpec):
-        return spec
-    fields = tuple(
-        dataclasses.replace(f, type=Annotated[f.type, tyro.conf.Suppress])
-        if f.name in hidden
-        else f
-        for f in spec.fields
-    )
-    return StructConstructorSpec(instantiate=spec.instantiate, fields=fields)
+def registry(
+    hidden: Mapping[type, tuple[str, ...]],
+    build: Mapping[type, Callable[..., Any]] | None = None,
+) -> ConstructorRegistry:
+    """tyro rules for dataclasses: the fields ``hidden[cls]`` of ``cls`` are no flags (they
+    keep the default instance's values), and ``build[cls]``, where given, makes the instance
+    from the parsed fields (as keyword arguments) in place of ``cls`` itself.
+
+    Example:
+        >>> from dataclasses import dataclass
+        >>> @dataclass
+        ... class Args:
+        ...     model: WorldModelConfig
+        >>> rules = registry(DATA_FIELDS, build={WorldModelConfig: lambda **kw: kw["n_layer"]})
+        >>> default = Args(WorldModelConfig(3, 1))
+        >>> tyro.cli(Args, args=["--model.n-layer", "2"], default=default, registry=rules).model
+        2
+    """
+    rules = ConstructorRegistry()
+    build = dict(build or {})
+
+    @rules.struct_rule
+    def _rule(info: StructTypeInfo) -> StructConstructorSpec | None:
+        cls = info.type if isinstance(info.type, type) else None
+        if cls is None or (cls not in hidden and cls not in build) or _in_rule:
+            return None
+        spec = _plain_spec(info)
+        if not isinstance(spec, StructConstructorSpec):
+            return spec
+        fields = tuple(
+            dataclasses.replace(f, type=Annotated[f.type, tyro.conf.Suppress])
+            if f.name in hidden.get(cls, ())
+            else f
+            for f in spec.fields
+        )
+        return StructConstructorSpec(instantiate=build.get(cls, spec.instantiate), fields=fields)
+
+    return rules
+
+
+#: The project's tyro rules for the scripts (:data:`DATA_FIELDS`); :func:`parse_args` applies
+#: them.
+REGISTRY = registry(DATA_FIELDS)
 
 
 def parse_args(

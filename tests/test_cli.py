@@ -3,7 +3,6 @@ with no traceback, no JSON result and no file written or changed."""
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import re
@@ -16,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tdm_mbrl.__main__ import PRESETS, build_parser, train_configs
+from tdm_mbrl.__main__ import PRESETS, Collect, Evaluate, StoreFacts, Train, parse
 from tdm_mbrl.__main__ import main as cli
 from tdm_mbrl.baselines import MLPDynamics
 from tdm_mbrl.data import EpisodeStore
@@ -67,7 +66,8 @@ def files(tmp_path_factory) -> dict[str, Path]:
     return {p.stem: p for p in root.iterdir()} | {"root": root}
 
 
-TINY = ["--steps", "1", "--n-layer", "1", "--n-embd", "16", "--context-length", "8"]
+TINY = ["--train.steps", "1", "--model.n-layer", "1", "--model.n-embd", "16"]
+TINY += ["--model.context-length", "8"]
 COLLECT = ["collect", "--num-trajectories", "3", "--horizon", "5", "--workers", "1"]
 
 # (argv with {name} for a path of the fixture, {new} for a path that must stay absent,
@@ -144,47 +144,55 @@ CASES = {
         "incomplete: 12 of 20 trajectories",
     ),
     "train zero steps": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--steps", "0"],
-        "--steps must be >= 1, got 0",
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.steps", "0"],
+        "--train.steps must be >= 1, got 0",
     ),
     "train zero batch": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--batch-size", "0"],
-        "--batch-size must be >= 1",
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.batch-size", "0"],
+        "--train.batch-size must be >= 1",
     ),
     "train zero val-every": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--val-every", "0"],
-        "--val-every must be >= 1",
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.val-every", "0"],
+        "--train.val-every must be >= 1",
     ),
     "train zero context": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--context-length", "0"],
-        "--context-length must be >= 1",
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--model.context-length", "0"],
+        "--model.context-length must be >= 1",
+    ),
+    "train zero heads": (
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--model.n-head", "0"],
+        "--model.n-head must be >= 1, got 0",
     ),
     "train negative kstep": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--kstep", "-2"],
-        "--kstep must be >= 0",
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.kstep", "-2"],
+        "--train.kstep must be >= 0",
     ),
     "train negative lr": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--lr", "-0.1"],
-        "--lr must be a positive number",
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.lr", "-0.1"],
+        "--train.lr must be a positive number",
     ),
     "train nan lr": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--lr", "nan"],
-        "--lr must be a positive number",
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.lr", "nan"],
+        "--train.lr must be a positive number",
+    ),
+    "train floor above the lr": (
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.lr", "1e-6"],
+        "min_lr=1e-05 is above lr=1e-06",
     ),
     "train heads do not divide": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--n-head", "3"],
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--model.n-head", "3"],
         "n_embd=16 is not divisible by n_head=3",
     ),
     "train unknown device": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--device", "gpu0"],
-        "--device 'gpu0' is not a torch device",
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.device", "gpu0"],
+        "--train.device 'gpu0' is not a torch device",
     ),
     "train resumes another model": (
-        ["train", "--data", "{store}", "--out", "{stale}", *TINY, "--resume"],
-        "cannot --resume from .*another model \\(n_embd 32 there, 16 now\\)",
+        ["train", "--data", "{store}", "--out", "{stale}", *TINY, "--train.resume"],
+        "cannot resume from .*another model \\(n_embd 32 there, 16 now\\)",
     ),
     "train resumes a broken last.pt": (
-        ["train", "--data", "{store}", "--out", "{broken}", *TINY, "--resume"],
+        ["train", "--data", "{store}", "--out", "{broken}", *TINY, "--train.resume"],
         "last.pt is not a readable checkpoint",
     ),
     "train zero threads": (
@@ -242,8 +250,8 @@ CASES = {
 }
 if not torch.cuda.is_available():
     CASES["train on absent CUDA"] = (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--device", "cuda"],
-        "--device cuda: CUDA is not available",
+        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.device", "cuda"],
+        "--train.device cuda: CUDA is not available",
     )
 
 
@@ -272,25 +280,35 @@ def test_user_error_is_one_line_and_exit_2(case, files, tmp_path, capsys):
     assert _snapshot(files["root"]) == before  # nor anything changed
 
 
+def _text(out: str) -> str:
+    """tyro's help or error text as one line: its boxes' borders dropped, whitespace joined."""
+    return " ".join(out.translate({ord(c): " " for c in "│╭╮╰╯─"}).split())
+
+
 @pytest.mark.parametrize(
-    "argv",
+    "argv, message",
     [
-        ["collect", "--num-trajectories", "many", "--out", "x"],
-        ["train", "--data", "d", "--out", "o", "--preset", "fast"],
-        ["evaluate", "--data", "d"],  # --checkpoint is required
-        ["fly"],
+        (["collect", "--num-trajectories", "many", "--out", "x"], "--num-trajectories"),
+        (
+            ["train", "--data", "d", "--out", "o", "--preset", "fast"],
+            "'fast' for argument '--preset'",
+        ),
+        (["train", "--data", "d", "--out", "o", "--n-layer", "2"], "--model.n-layer"),  # nested
+        (["evaluate", "--data", "d"], "--checkpoint PATH"),  # --checkpoint is required
+        (["fly"], "Available subcommands: collect, train, evaluate"),
     ],
+    ids=["not a number", "unknown preset", "flat flag", "missing flag", "unknown command"],
 )
-def test_usage_errors_exit_2_from_argparse(argv, capsys):
+def test_usage_errors_exit_2_from_the_parser(argv, message, capsys):
     with pytest.raises(SystemExit) as exit_info:
         cli(argv)
     assert exit_info.value.code == 2
-    assert "usage:" in capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert message in _text(captured.err) and captured.out == ""
 
 
 def test_user_error_from_the_real_command_line(tmp_path):
-    """``python -m tdm_mbrl``, as a user runs it: one line, exit 2, and fast (the paths are
-    checked before torch is imported)."""
+    """``python -m tdm_mbrl``, as a user runs it: one line, exit 2, nothing written."""
     proc = subprocess.run(
         [sys.executable, "-m", "tdm_mbrl", "train", "--data", str(tmp_path / "nowhere")]
         + ["--out", str(tmp_path / "out")],
@@ -309,7 +327,7 @@ def test_user_error_from_the_real_command_line(tmp_path):
 # --- train --preset: the preset is the base, and only the flags given override it -------------
 
 # Each preset the CLI offers, as the library writes it (the classmethods), for (obs_dim,
-# action_dim, episode_steps). The CLI's own table is not used: these are what it must equal.
+# action_dim, episode_steps): what the command's defaults must equal.
 LIBRARY_PRESETS = {
     "default": lambda o, a, steps: (WorldModelConfig(o, a), TrainConfig()),
     "paper": lambda o, a, steps: (
@@ -323,32 +341,49 @@ HEADS = {"reward": True, "termination": True}  # an env without a known reward l
 FLAGS = {
     "no flags": ([], {}, {}),
     "model and training flags": (
-        ["--layout", "step", "--pos", "rope", "--context-length", "7", "--n-embd", "32"]
-        + ["--reward", "--lr", "0.01", "--steps", "5", "--kstep", "2", "--seed", "3"],
+        ["--model.layout", "step", "--model.pos", "rope", "--model.context-length", "7"]
+        + ["--model.n-embd", "32", "--model.reward", "--train.lr", "0.01", "--train.steps", "5"]
+        + ["--train.kstep", "2", "--train.seed", "3"],
         {"layout": "step", "pos": "rope", "context_length": 7, "n_embd": 32, "reward": True},
         {"lr": 0.01, "steps": 5, "kstep": 2, "seed": 3},
     ),
     "heads off": (
-        ["--no-reward", "--no-termination", "--bf16"],
+        ["--model.no-reward", "--model.no-termination", "--train.bf16"],
         {"reward": False, "termination": False},
         {"bf16": True},
     ),
 }
 
 
-def _train_args(*argv: str):
-    return build_parser().parse_args(["train", "--data", "d", "--out", "o", *argv])
+def _train_args(*argv: str, store: StoreFacts | None = None) -> Train:
+    store = store or StoreFacts(3, 1, episode_steps=30)
+    args = parse(["train", "--data", "d", "--out", "o", *argv], store=store)
+    assert isinstance(args, Train)
+    return args
 
 
-def test_the_tests_cover_every_preset_the_cli_offers(capsys):
+def test_the_tests_cover_every_preset_the_cli_offers(files, capsys):
     with pytest.raises(SystemExit):
         cli(["train", "--help"])
-    text = capsys.readouterr().out
+    text = _text(capsys.readouterr().out)
     offered = re.search(r"--preset \{([^}]*)\}", text).group(1).split(",")
     assert offered == list(PRESETS) and set(LIBRARY_PRESETS) == set(PRESETS)
-    # --help shows the library's defaults, and that a preset may change them
-    assert "(default: 48, or the preset's)" in " ".join(text.split())
-    assert "(default: 3000, or the preset's)" in " ".join(text.split())
+
+    def default(flag: str, text: str) -> str:
+        return re.search(rf"{re.escape(flag)} INT .*?\(default: ([^)]*)\)", text).group(1)
+
+    # --help shows the library's defaults, and the preset's for a store given
+    assert (default("--model.context-length", text), default("--train.steps", text)) == (
+        "48",
+        "3000",
+    )
+    with pytest.raises(SystemExit):
+        cli(["train", "--data", str(files["store"]), "--preset", "paper", "--help"])
+    text = _text(capsys.readouterr().out)
+    assert (default("--model.context-length", text), default("--train.steps", text)) == (
+        "30",  # the store's episodes: the paper's model sees whole trajectories
+        "600",
+    )
 
 
 @pytest.mark.parametrize("known_reward", [True, False], ids=["known reward", "learned reward"])
@@ -356,43 +391,43 @@ def test_the_tests_cover_every_preset_the_cli_offers(capsys):
 @pytest.mark.parametrize("preset", [None, *PRESETS], ids=lambda p: f"preset {p}")
 def test_train_configs_are_the_preset_plus_the_given_flags(preset, flags, known_reward):
     argv, model_flags, train_flags = FLAGS[flags]
-    args = _train_args(*(["--preset", preset] if preset else []), *argv)
-    model, train = train_configs(
-        args, obs_dim=3, action_dim=1, episode_steps=30, known_reward=known_reward
-    )
+    store = StoreFacts(3, 1, episode_steps=30, known_reward=known_reward)
+    args = _train_args(*(["--preset", preset] if preset else []), *argv, store=store)
     lib_model, lib_train = LIBRARY_PRESETS[preset or "default"](3, 1, 30)
     heads = {} if known_reward else HEADS
-    assert model == dataclasses.replace(lib_model, **(heads | model_flags))
-    out = {"checkpoint_dir": "o", "log_dir": "o"}
-    # A preset that holds its lr (paper: min_lr=None) holds the given --lr.
-    assert train == dataclasses.replace(lib_train, **train_flags, **out)
+    assert args.model == dataclasses.replace(lib_model, **(heads | model_flags))
+    # A preset that holds its lr (paper: min_lr=None) holds the given --train.lr.
+    assert args.train == dataclasses.replace(lib_train, **train_flags)
     if "lr" in train_flags:
-        assert train.lr == train_flags["lr"] and train.floor_lr <= train.lr
+        assert args.train.lr == train_flags["lr"] and args.train.floor_lr <= args.train.lr
 
 
 def test_paper_preset_is_the_papers_model_and_training():
-    model, train = train_configs(
-        _train_args("--preset", "paper"),
-        obs_dim=3,
-        action_dim=1,
-        episode_steps=200,
-        known_reward=True,
-    )
+    args = _train_args("--preset", "paper", store=StoreFacts(3, 1, episode_steps=200))
+    model, train = args.model, args.train
     assert (model.layout, model.pos, model.context_length) == ("interleaved", "learned", 200)
     assert (model.n_layer, model.n_head, model.n_embd, model.dropout) == (3, 4, 128, 0.1)
     assert (model.reward, model.termination) == (False, False)
     assert (train.steps, train.batch_size, train.lr, train.warmup_steps) == (600, 64, 0.1, 10_000)
 
 
+def test_the_datas_facts_and_the_outs_folders_are_no_flags(capsys):
+    for flag in ("--model.obs-dim", "--train.checkpoint-dir", "--train.log-dir"):
+        with pytest.raises(SystemExit):
+            _train_args(flag, "4")
+        assert "Unrecognized options" in _text(capsys.readouterr().err)
+
+
 @pytest.mark.parametrize("preset", [None, *PRESETS], ids=lambda p: f"preset {p}")
 def test_heads_stay_on_for_an_env_without_a_known_reward(preset):
-    args = _train_args(*(["--preset", preset] if preset else []))
-    model, _ = train_configs(args, obs_dim=4, action_dim=1, episode_steps=5, known_reward=False)
-    assert (model.reward, model.termination) == (True, True)
+    store = StoreFacts(4, 1, episode_steps=5, known_reward=False)
+    args = _train_args(*(["--preset", preset] if preset else []), store=store)
+    assert (args.model.reward, args.model.termination) == (True, True)
     # only a flag typed turns one off
-    args = _train_args(*(["--preset", preset] if preset else []), "--no-termination")
-    model, _ = train_configs(args, obs_dim=4, action_dim=1, episode_steps=5, known_reward=False)
-    assert (model.reward, model.termination) == (True, False)
+    args = _train_args(
+        *(["--preset", preset] if preset else []), "--model.no-termination", store=store
+    )
+    assert (args.model.reward, args.model.termination) == (True, False)
 
 
 @pytest.fixture(scope="module")
@@ -436,7 +471,7 @@ def built(monkeypatch) -> list:
         ),
         (
             "Pendulum-v1",
-            ["--preset", "paper", "--context-length", "8", "--reward"],
+            ["--preset", "paper", "--model.context-length", "8", "--model.reward"],
             dict(
                 layout="interleaved",
                 pos="learned",
@@ -462,18 +497,21 @@ def built(monkeypatch) -> list:
 )
 def test_train_command_builds_the_preset(env, argv, expected, files, pendulum_v5, built, tmp_path):
     data = files["store"] if env == "Pendulum-v1" else pendulum_v5
-    code = cli(["train", "--data", str(data), "--out", str(tmp_path / "out"), *argv])
+    out = tmp_path / "out"
+    code = cli(["train", "--data", str(data), "--out", str(out), *argv])
     assert code == 0
     ((model, train),) = built
     assert {k: getattr(model, k) for k in expected} == expected
+    assert (model.obs_dim, model.action_dim) == (3 if env == "Pendulum-v1" else 4, 1)
     assert train.steps == (600 if "paper" in argv else TrainConfig().steps)
+    assert train.checkpoint_dir == train.log_dir == str(out)
 
 
 def test_train_paper_preset_end_to_end(files, tmp_path, capsys):
     """One real (tiny) run: the checkpoint holds the paper's model."""
     out = tmp_path / "out"
-    argv = ["--preset", "paper", "--steps", "1", "--batch-size", "4", "--n-layer", "1"]
-    argv += ["--n-embd", "16"]
+    argv = ["--preset", "paper", "--train.steps", "1", "--train.batch-size", "4"]
+    argv += ["--model.n-layer", "1", "--model.n-embd", "16"]
     assert cli(["train", "--data", str(files["store"]), "--out", str(out), *argv]) == 0
     result = json.loads(capsys.readouterr().out)
     cfg = TransformerWorldModel.load(result["checkpoint"]).config
@@ -486,20 +524,28 @@ def test_train_paper_preset_end_to_end(files, tmp_path, capsys):
 
 
 # --- what a new user met -----------------------------------------------------------------------
-def _subcommands() -> dict[str, argparse.ArgumentParser]:
-    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    return dict(sub.choices)
+COMMANDS = {"collect": Collect, "train": Train, "evaluate": Evaluate}
 
 
-@pytest.mark.parametrize("command", ["collect", "train", "evaluate"])
-def test_help_shows_every_default(command):
-    parser = _subcommands()[command]
-    formatter = parser._get_formatter()
-    for action in parser._actions:
-        if action.required or isinstance(action, argparse._HelpAction):
-            continue
-        text = formatter._get_help_string(action)
-        assert "default" in text, f"{command} {action.option_strings[0]}: {text!r}"
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_help_shows_every_default(command, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli([command, "--help"])
+    assert exit_info.value.code == 0
+    # Each option's entry: its first line starts with the flag, its help follows; a rule or a
+    # group's title ends it.
+    entries: list[str] = []
+    for line in map(_text, capsys.readouterr().out.splitlines()):
+        if not line.strip("- ") or line.endswith("options"):
+            entries.append("")
+        elif line.startswith("-"):
+            entries.append(line)
+        elif entries:
+            entries[-1] += " " + line
+    entries = [e for e in entries if e.startswith("--")]
+    assert len(entries) >= len(dataclasses.fields(COMMANDS[command]))
+    for entry in entries:
+        assert "(default: " in entry or "(required)" in entry, f"{command}: {entry!r}"
 
 
 def test_help_says_what_the_large_defaults_cost(capsys):
@@ -514,24 +560,33 @@ def test_help_says_what_the_large_defaults_cost(capsys):
     ):
         with pytest.raises(SystemExit):
             cli([command, "--help"])
-        text = " ".join(capsys.readouterr().out.split())
+        text = _text(capsys.readouterr().out)
         assert cost in text, text
         if command == "train":
             assert "model.pt is the trained model to use" in text
 
 
-def test_a_mistyped_flag_gets_the_commands_own_usage(capsys):
+def test_a_mistyped_flag_gets_the_commands_own_flags(capsys):
     with pytest.raises(SystemExit) as exit_info:
         cli(["collect", "--nmu-trajectories", "5", "--out", "x"])
-    err = capsys.readouterr().err
+    err = _text(capsys.readouterr().err)
     assert exit_info.value.code == 2
-    assert err.startswith("usage: python -m tdm_mbrl collect ")
-    assert "error: unrecognized arguments: --nmu-trajectories 5" in err
+    assert "Unrecognized options: --nmu-trajectories" in err
+    assert "Perhaps you meant: --num-trajectories INT" in err
 
 
 def test_train_leaves_one_model_to_use_and_says_which(files, tmp_path, capsys):
     out = tmp_path / "out"
-    argv = ["train", "--data", str(files["store"]), "--out", str(out), *TINY, "--batch-size", "4"]
+    argv = [
+        "train",
+        "--data",
+        str(files["store"]),
+        "--out",
+        str(out),
+        *TINY,
+        "--train.batch-size",
+        "4",
+    ]
     assert cli(argv) == 0
     captured = capsys.readouterr()
     result = json.loads(captured.out.splitlines()[-1])
@@ -621,26 +676,35 @@ def _stderr_lines(err: str) -> list[str]:
 
 
 def test_train_refuses_to_restart_over_a_run_without_resume(files, tmp_path, capsys):
-    """The same --out again without --resume restarted from step 0 over last.pt, silently."""
+    """The same --out again without --train.resume restarted from step 0 over last.pt, silently."""
     out, last = tmp_path / "out", tmp_path / "out" / "last.pt"
-    argv = ["train", "--data", str(files["store"]), "--out", str(out), *TINY, "--batch-size", "4"]
-    assert cli([*argv, "--steps", "2"]) == 0
+    argv = [
+        "train",
+        "--data",
+        str(files["store"]),
+        "--out",
+        str(out),
+        *TINY,
+        "--train.batch-size",
+        "4",
+    ]
+    assert cli([*argv, "--train.steps", "2"]) == 0
     before = last.read_bytes()
     capsys.readouterr()
-    assert cli([*argv, "--steps", "4"]) == 2  # a run the cache does not hold: it would train
+    assert cli([*argv, "--train.steps", "4"]) == 2  # a run the cache does not hold: it would train
     assert _stderr_lines(capsys.readouterr().err) == [
-        f"error: {last} holds a training run at step 2: pass --resume to continue it, "
+        f"error: {last} holds a training run at step 2: pass --train.resume to continue it, "
         "or another --out to start over"
     ]
     assert last.read_bytes() == before
-    assert cli([*argv, "--steps", "4", "--resume"]) == 0
+    assert cli([*argv, "--train.steps", "4", "--train.resume"]) == 0
     assert TransformerWorldModel.load(last).checkpoint_extra["step"] == 4
 
 
 def test_resume_without_a_checkpoint_says_it_starts_from_step_0(files, tmp_path, capsys):
     out = tmp_path / "out"
-    argv = ["train", "--data", str(files["store"]), "--out", str(out), *TINY, "--resume"]
-    assert cli([*argv, "--batch-size", "4"]) == 0
+    argv = ["train", "--data", str(files["store"]), "--out", str(out), *TINY, "--train.resume"]
+    assert cli([*argv, "--train.batch-size", "4"]) == 0
     assert f"no checkpoint at {out / 'last.pt'}: starting from step 0" in _stderr_lines(
         capsys.readouterr().err
     )
@@ -650,12 +714,12 @@ def test_ctrl_c_in_train_ends_with_one_line_and_the_command_that_continues(
     files, tmp_path, monkeypatch, capsys
 ):
     """Ctrl-C printed a 26-line traceback; now one line that says where training stopped and
-    the command that continues it, and exit code 130. Rerunning without --resume refuses."""
+    the command that continues it, and exit code 130. Rerunning without --train.resume refuses."""
     import tdm_mbrl.train
 
     out, last = tmp_path / "out", tmp_path / "out" / "last.pt"
     argv = ["train", "--data", str(files["store"]), "--out", str(out), *TINY]
-    argv += ["--steps", "5", "--val-every", "2", "--batch-size", "4"]
+    argv += ["--train.steps", "5", "--train.val-every", "2", "--train.batch-size", "4"]
     lr_at = tdm_mbrl.train.lr_at
 
     def ctrl_c_at_step_3(step, cfg):
@@ -667,18 +731,18 @@ def test_ctrl_c_in_train_ends_with_one_line_and_the_command_that_continues(
     capsys.readouterr()
     assert cli(argv) == 130
     printed, err = capsys.readouterr()
-    again = shlex.join(["python", "-m", "tdm_mbrl", *argv, "--resume"])
+    again = shlex.join(["python", "-m", "tdm_mbrl", *argv, "--train.resume"])
     assert _stderr_lines(err)[-1] == (
         f"training interrupted at step 3 of 5; to continue from step 2 ({last}): {again}"
     )
     assert "Traceback" not in err and printed == ""
     monkeypatch.setattr(tdm_mbrl.train, "lr_at", lr_at)
 
-    # The same command again, without --resume, would restart from step 0 over last.pt.
+    # The same command again, without --train.resume, would restart from step 0 over last.pt.
     before = last.read_bytes()
     assert cli(argv) == 2
     assert _stderr_lines(capsys.readouterr().err) == [
-        f"error: {last} holds a training run at step 2: pass --resume to continue it, "
+        f"error: {last} holds a training run at step 2: pass --train.resume to continue it, "
         "or another --out to start over"
     ]
     assert last.read_bytes() == before
@@ -699,8 +763,8 @@ def test_ctrl_c_before_the_first_checkpoint_says_so(files, tmp_path, monkeypatch
     argv = ["train", "--data", str(files["store"]), "--out", str(tmp_path / "out"), *TINY]
     assert cli(argv) == 130
     assert _stderr_lines(capsys.readouterr().err)[-1] == (
-        "training interrupted at step 0 of 1, before its first checkpoint (--val-every); to "
-        f"start it again: {shlex.join(['python', '-m', 'tdm_mbrl', *argv, '--resume'])}"
+        "training interrupted at step 0 of 1, before its first checkpoint (--train.val-every); to "
+        f"start it again: {shlex.join(['python', '-m', 'tdm_mbrl', *argv, '--train.resume'])}"
     )
 
 
