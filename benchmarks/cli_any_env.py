@@ -9,8 +9,9 @@ over the training seeds.
     python benchmarks/cli_any_env.py                        # Hopper-v5, 3 training seeds
     python benchmarks/cli_any_env.py --env Swimmer-v5 --seeds 0
 
-The model's and the training's settings are the CLI's own flags: ``--train-flags='...'`` passes
-them to ``python -m tdm_mbrl train`` as written (``--seed`` is added for each training seed).
+The model's and the training's settings are the CLI's flags (``--model.*``, ``--train.*``):
+``--train-flags='...'`` passes them to ``python -m tdm_mbrl train`` as written
+(``--train.seed`` is added for each training seed).
 
 Last stdout line: JSON ``{"env", "seeds", "models": {name: {"mse_1": {"mean", "ci95"},
 ...}}, "heads": {...}, "runs": [...], "wall_s"}``.
@@ -47,8 +48,10 @@ class Args:
     """steps per trajectory at most (episodes that terminate are shorter)"""
     seeds: str = "0-2"
     """training seeds (model init and windows; the data split is fixed)"""
-    train_flags: str = "--steps 1500 --context-length 16 --n-layer 2 --n-embd 64"
-    """flags of `python -m tdm_mbrl train` for every training seed (its --help lists them); pass them with '=': --train-flags='--steps 100 --n-layer 1'"""
+    train_flags: str = (
+        "--train.steps 1500 --model.context-length 16 --model.n-layer 2 --model.n-embd 64"
+    )
+    """flags of `python -m tdm_mbrl train` for every training seed (its --help lists them); pass them with '=': --train-flags='--train.steps 100 --model.n-layer 1'"""
     threads: int = 2
     """torch threads of each command (OMP_NUM_THREADS)"""
     quick: bool = False
@@ -85,7 +88,7 @@ def main(args: Args) -> dict:
     runs = []
     for seed in parse_seeds(args.seeds):
         trained = cli("train", "--data", str(data), "--out", str(out / f"model_s{seed}"),
-                      *shlex.split(args.train_flags), "--seed", str(seed),
+                      *shlex.split(args.train_flags), "--train.seed", str(seed),
                       threads=args.threads)  # fmt: skip
         report = cli("evaluate", "--data", str(data), "--checkpoint", trained["checkpoint"],
                      threads=args.threads)  # fmt: skip

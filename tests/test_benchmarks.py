@@ -4,6 +4,7 @@ script's command line."""
 from __future__ import annotations
 
 import dataclasses
+import shlex
 import sys
 from pathlib import Path
 
@@ -162,3 +163,13 @@ def test_cli_any_env_averages_only_the_seeds_that_have_a_figure(load_script, mon
     assert bench._mean_ci([None, None]) == {"mean": None, "ci95": None, "seeds": 0}
     both = bench._mean_ci([1.0, None, 3.0])
     assert both["mean"] == 2.0 and both["seeds"] == 2
+
+
+def test_cli_any_env_passes_flags_the_train_command_takes(load_script, monkeypatch):
+    from tdm_mbrl.__main__ import StoreFacts, parse
+
+    monkeypatch.delitem(sys.modules, "cli_any_env", raising=False)
+    bench = load_script("benchmarks", "cli_any_env")
+    flags = shlex.split(bench.Args().train_flags) + ["--train.seed", "1"]
+    args = parse(["train", "--data", "d", "--out", "o", *flags], store=StoreFacts(11, 3))
+    assert (args.train.steps, args.model.n_layer, args.train.seed) == (1500, 2, 1)

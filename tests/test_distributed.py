@@ -164,8 +164,8 @@ def test_torchrun_cli_trains_with_two_ranks(store_path, tmp_path):
     cmd = [
         sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
         "--master-port", str(_free_port()), "-m", "tdm_mbrl", "train", "--data", str(store_path),
-        "--out", str(out), "--steps", "4", "--batch-size", "8", "--n-layer", "1", "--n-embd",
-        "16", "--n-head", "2", "--context-length", "8",
+        "--out", str(out), "--train.steps", "4", "--train.batch-size", "8", "--model.n-layer",
+        "1", "--model.n-embd", "16", "--model.n-head", "2", "--model.context-length", "8",
     ]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)

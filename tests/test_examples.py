@@ -86,8 +86,8 @@ def test_cli_collect_train_evaluate(tmp_path, capsys):
     data, ckpt = tmp_path / "data", tmp_path / "ckpt"
     assert cli(["collect", "--num-trajectories", "20", "--horizon", "40", "--out", str(data)]) == 0
     assert json.loads(capsys.readouterr().out.splitlines()[-1])["episodes"] == 20
-    train = ["train", "--data", str(data), "--out", str(ckpt), "--steps", "5"]
-    train += ["--context-length", "8", "--n-layer", "1", "--n-embd", "32"]
+    train = ["train", "--data", str(data), "--out", str(ckpt), "--train.steps", "5"]
+    train += ["--model.context-length", "8", "--model.n-layer", "1", "--model.n-embd", "32"]
     assert cli(train) == 0
     result = json.loads(capsys.readouterr().out.splitlines()[-1])
     assert not result["reused"] and (ckpt / "last.pt").exists()

@@ -119,7 +119,7 @@ class _Run:
                 os.dup2(os.open(os.devnull, os.O_RDONLY), 0)
                 sys.argv = ["python -m tdm_mbrl", *argv]
                 code = cli_main(argv)
-            except SystemExit as err:  # argparse
+            except SystemExit as err:  # the parser (a usage error)
                 code = err.code if isinstance(err.code, int) else 1
             except BaseException:
                 traceback.print_exc()
@@ -486,7 +486,8 @@ def pendulum_store(tmp_path_factory) -> Path:
 
 
 VAL_EVERY = 2
-TINY = ["--n-layer", 1, "--n-embd", 16, "--n-head", 2, "--context-length", 8, "--batch-size", 4]
+TINY = ["--model.n-layer", 1, "--model.n-embd", 16, "--model.n-head", 2]
+TINY += ["--model.context-length", 8, "--train.batch-size", 4]
 
 
 def _final_model(out: Path) -> tuple[Path, dict]:
@@ -501,8 +502,9 @@ def _kill_train(
     driver: Driver, tmp_path: Path, data: Path, fractions: list[float], steps: int
 ) -> dict:
     """SIGKILL ``train`` once its first last.pt exists and then ``fraction`` of an
-    uninterrupted run's time later; resume it with --resume and compare the final weights."""
-    argv = ["train", "--data", data, "--steps", steps, "--val-every", VAL_EVERY, *TINY]
+    uninterrupted run's time later; resume it with --train.resume and compare the final
+    weights."""
+    argv = ["train", "--data", data, "--train.steps", steps, "--train.val-every", VAL_EVERY, *TINY]
     ref_out = tmp_path / "ref"
     r = driver.run([*argv, "--out", ref_out], tmp_path / "ref.log")
     assert r["code"] == 0, (tmp_path / "ref.log").read_text()[-3000:]
@@ -524,7 +526,7 @@ def _kill_train(
         ckpt["train_state"]["history"]["resumed_from"] = step
         torch.save(ckpt, out / "last.tmp")
         os.replace(out / "last.tmp", out / "last.pt")
-        r = driver.run([*argv, "--out", out, "--resume"], log)
+        r = driver.run([*argv, "--out", out, "--train.resume"], log)
         assert r["code"] == 0, log.read_text()[-3000:]
         printed = [x for x in log.read_text().splitlines() if x.startswith("{")]
         assert json.loads(printed[-1])["reused"] is False
@@ -648,7 +650,7 @@ def test_damaged_store_gives_a_clear_error_and_loses_nothing(tmp_path, pendulum_
     """Every damage is named by open(), load_dataset(), a resumed collect and train; the
     files are byte-identical afterwards (a failed open or resume never repairs or rewrites)."""
     resume = ["collect", "--num-trajectories", 12, "--horizon", 30, "--workers", 1]
-    train = ["train", "--out", tmp_path / "o", "--steps", 1]  # 1 step: should it ever start
+    train = ["train", "--out", tmp_path / "o", "--train.steps", 1]  # 1 step: should it start
     problems, clear = [], 0
     for name, (damage, pattern) in BAD_STORES.items():
         path = tmp_path / name.replace(" ", "_")
@@ -735,7 +737,7 @@ def test_cli_reports_the_store_damage_open_does_not_name(tmp_path, pendulum_stor
     before = _store_files(path)
     resume = ["collect", "--num-trajectories", 12, "--horizon", 30, "--workers", 1, "--out", path]
     assert _expect_cli_error(capsys, resume, "progress.json is corrupt: not a JSON object") is None
-    train = ["train", "--data", path, "--out", tmp_path / "o", "--steps", 1]
+    train = ["train", "--data", path, "--out", tmp_path / "o", "--train.steps", 1]
     assert _expect_cli_error(capsys, train, "progress.json is corrupt: not a JSON object") is None
     assert _store_files(path) == before
 

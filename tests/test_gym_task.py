@@ -93,8 +93,9 @@ def test_cli_end_to_end_on_an_env_without_a_task(tmp_path, capsys):
     assert cli(["collect", "--env", "InvertedPendulum-v5", "--num-trajectories", "80",
                 "--horizon", "60", "--out", str(data)]) == 0  # fmt: skip
     assert EpisodeStore.open(data).meta["identity"]["env_id"] == "InvertedPendulum-v5"
-    assert cli(["train", "--data", str(data), "--out", str(out), "--steps", "150",
-                "--context-length", "8", "--n-layer", "1", "--n-embd", "32"]) == 0  # fmt: skip
+    assert cli(["train", "--data", str(data), "--out", str(out), "--train.steps", "150",
+                "--model.context-length", "8", "--model.n-layer", "1",
+                "--model.n-embd", "32"]) == 0  # fmt: skip
     checkpoint = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["checkpoint"]
     assert cli(["evaluate", "--data", str(data), "--checkpoint", checkpoint]) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
