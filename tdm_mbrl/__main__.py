@@ -46,8 +46,8 @@ PROG = "python -m tdm_mbrl"
 MODEL_FILE = "model.pt"
 
 Preset = Literal["default", "paper"]
-#: ``train --preset``'s choices: ``default`` is the dataclasses' defaults, every other name
-#: the classmethods of that name of ``WorldModelConfig`` and ``TrainConfig``.
+#: ``train --preset``'s choices (:func:`train_defaults`): ``default`` is the dataclasses'
+#: defaults, ``paper`` their classmethods ``WorldModelConfig.paper`` and ``TrainConfig.paper``.
 PRESETS: tuple[str, ...] = get_args(Preset)
 
 

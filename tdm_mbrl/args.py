@@ -74,10 +74,11 @@ def registry(
         >>> @dataclass
         ... class Args:
         ...     model: WorldModelConfig
-        >>> rules = registry(DATA_FIELDS, build={WorldModelConfig: lambda **kw: kw["n_layer"]})
+        >>> rules = registry(DATA_FIELDS, build={WorldModelConfig: lambda **fields: fields})
         >>> default = Args(WorldModelConfig(3, 1))
-        >>> tyro.cli(Args, args=["--model.n-layer", "2"], default=default, registry=rules).model
-        2
+        >>> fields = tyro.cli(Args, args=["--model.n-layer", "2"], default=default, registry=rules)
+        >>> fields.model["obs_dim"], fields.model["n_layer"]  # the default's, the flag's
+        (3, 2)
     """
     rules = ConstructorRegistry()
     build = dict(build or {})

@@ -21,7 +21,7 @@ def library_modules() -> list[str]:
         names.add(package.__name__)
         for info in pkgutil.walk_packages(package.__path__, prefix=package.__name__ + "."):
             names.add(info.name)
-    return sorted(names - {"tdm_mbrl.__main__"})
+    return sorted(names)
 
 
 @pytest.mark.parametrize("name", library_modules())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import re
+import shlex
 from pathlib import Path
 
 import torch
@@ -51,3 +52,17 @@ def test_quick_start_runs_and_reruns_from_the_cache(tmp_path, monkeypatch):
 def test_api_block_imports():
     blocks = python_blocks(README.split("## The API in a page", 1)[1].split("\n## ", 1)[0])
     exec(compile(blocks[0], "README.md", "exec"), {})
+
+
+def test_command_line_block_parses():
+    """Every ``python -m tdm_mbrl`` command the README shows is one the CLI takes as written."""
+    from tdm_mbrl.__main__ import parse
+
+    section = README.split("## Command line", 1)[1].split("\n## ", 1)[0]
+    (block,) = re.findall(r"```bash\n(.*?)```", section, flags=re.S)
+    commands = [shlex.split(line.split("#")[0]) for line in block.splitlines()]
+    commands = [c[3:] for c in commands if c[:3] == ["python", "-m", "tdm_mbrl"]]
+    assert [c[0] for c in commands if "--help" not in c] == ["collect", "train", "evaluate"]
+    for argv in commands:
+        if "--help" not in argv:
+            assert type(parse(argv)).__name__.lower() == argv[0]
