@@ -20,12 +20,13 @@ import dataclasses
 import json
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
+import tyro
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
@@ -42,6 +43,7 @@ from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.dynamics import atomic_torch_save
 from tdm_mbrl.envs.model_based import ModelBasedEnv
 from tdm_mbrl.envs.tasks import Task, get_task
+from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import WorldModelConfig
 
 if TYPE_CHECKING:
@@ -52,6 +54,7 @@ __all__ = [
     "ANCHORS_FILE",
     "Branches",
     "TRANSITION_KEYS",
+    "AgentLoopSettings",
     "EpisodeAssembler",
     "SACAgent",
     "SACSettings",
@@ -180,6 +183,58 @@ class SACSettings:
             raise ValueError(f"real_ratio must be in [0, 1], got {self.real_ratio}")
         if self.utd < 0 or self.batch_size < 1:
             raise ValueError(f"utd must be >= 0 and batch_size >= 1, got {self}")
+
+
+@dataclass
+class AgentLoopSettings:
+    """What every agent loop of the project is set by (``examples/mbpo.py`` and
+    ``examples/plan_with_value.py`` extend it with their own schedule, budgets and agent):
+    the env, the seeds, the buffers, the world model and its fits. Fields are flags
+    (``--model.n-layer``, ``--first-fit.steps``) of the scripts that extend it.
+
+    Example:
+        >>> AgentLoopSettings(env="HalfCheetah-v4").first_fit.fit_normalizer
+        True
+    """
+
+    env: str = "Pendulum-v1"
+    """a Gymnasium id with Box action and observation spaces (a SAC agent needs them)"""
+    seeds: str = "0-2"
+    """training seeds (tune on >= 1000)"""
+    init_random_steps: int = 400
+    """random-action steps before the agent or its planner acts"""
+    checkpoint_every: int = 0
+    """real steps between checkpoints of the whole loop (<out-dir>/state/seed<k>/loop.pt),
+    besides the one after every evaluation; 0: after evaluations only. A checkpoint waits
+    for the end of the episode under way"""
+    rollout_horizon: int = 5
+    """steps per imagined rollout"""
+    model_buffer: int = 100_000
+    """imagined transitions kept"""
+    real_buffer: int = 100_000
+    """real transitions kept (a seed can be continued to this many real steps and keep all)"""
+    threads: int = 2
+    """torch.set_num_threads"""
+    quick: tyro.conf.Suppress[bool] = False
+    """a smoke run (set by --preset quick)"""
+    model: WorldModelConfig = field(
+        # Dimensions from --env (no flags); reward=True learns the reward even where the task
+        # knows it, and a task without a known reward always gets both heads.
+        default_factory=lambda: WorldModelConfig(
+            obs_dim=3, action_dim=1, context_length=16, n_layer=2, n_embd=64
+        )
+    )
+    """the transformer world model (its dimensions come from --env)"""
+    first_fit: TrainConfig = field(
+        default_factory=lambda: TrainConfig(**TrainConfig.schedule(1000), progress=False)
+    )
+    """the world model's first fit (seed: the training seed)"""
+    refit: TrainConfig = field(
+        default_factory=lambda: TrainConfig(
+            **TrainConfig.schedule(200), progress=False, fit_normalizer=False
+        )
+    )
+    """each later refit, which keeps the normalizer (seed: the training seed)"""
 
 
 class SACAgent:

@@ -36,7 +36,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import tyro
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
@@ -44,10 +43,11 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
-from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
+from tdm_mbrl import TrainConfig, TransformerWorldModel, train_world_model
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers.agent_tables import mbpo_tables
 from tdm_mbrl.controllers.mbpo import (
+    AgentLoopSettings,
     EpisodeAssembler,
     SACAgent,
     SACSettings,
@@ -70,64 +70,26 @@ from tdm_mbrl.stats import mean_ci95
 
 
 @dataclass
-class Args:
+class Args(AgentLoopSettings):
     """A TorchRL SAC agent that learns inside a transformer world model (MBPO-style)."""
 
-    env: str = "Pendulum-v1"
-    """any Gymnasium id with Box action and observation spaces"""
     out_dir: str = "outputs/mbpo"
     """where results.json and learning_curve.png go"""
-    seeds: str = "0-2"
-    """training seeds (tune on >= 1000)"""
     eval_seeds: str = "0-49"
     """reset seeds of the evaluation episodes (never used in training)"""
     real_steps: int = 5000
     """real env steps per seed, random ones included"""
-    init_random_steps: int = 400
-    """random-action steps before the agent acts"""
     frames_per_batch: int = 50
     """real steps per collector batch (an update round)"""
     eval_every: int = 1000
     """real steps between evaluations"""
     refit_every: int = 250
     """real steps between refits"""
-    checkpoint_every: int = 0
-    """real steps between checkpoints of the whole loop (<out-dir>/state/seed<k>/loop.pt),
-    besides the one after every evaluation; 0: after evaluations only. A checkpoint waits
-    for the end of the episode under way"""
     branches: int = 1000
     """imagined rollouts per collector batch"""
-    rollout_horizon: int = 5
-    """steps per imagined rollout"""
-    model_buffer: int = 100_000
-    """imagined transitions kept"""
-    real_buffer: int = 100_000
-    """real transitions kept (a seed can be continued to this many real steps and keep all)"""
-    threads: int = 2
-    """torch.set_num_threads"""
     logger: str = "csv"
     """a TorchRL logger per training seed under <out-dir>/logs: csv, tensorboard, wandb,
     mlflow or '' for none; it gets the model fits' losses, the SAC losses and the returns"""
-    quick: tyro.conf.Suppress[bool] = False
-    """a smoke run (set by --preset quick)"""
-    model: WorldModelConfig = field(
-        # Dimensions from --env (no flags); reward=True learns the reward even where the task
-        # knows it, and a task without a known reward always gets both heads.
-        default_factory=lambda: WorldModelConfig(
-            obs_dim=3, action_dim=1, context_length=16, n_layer=2, n_embd=64
-        )
-    )
-    """the transformer world model"""
-    first_fit: TrainConfig = field(
-        default_factory=lambda: TrainConfig(**TrainConfig.schedule(1000), progress=False)
-    )
-    """the world model's first fit (seed: the training seed)"""
-    refit: TrainConfig = field(
-        default_factory=lambda: TrainConfig(
-            **TrainConfig.schedule(200), progress=False, fit_normalizer=False
-        )
-    )
-    """each later refit, which keeps the normalizer (seed: the training seed)"""
     sac: SACSettings = field(default_factory=SACSettings)
     """the agent"""
 

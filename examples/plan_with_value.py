@@ -48,14 +48,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import tyro
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from tqdm.auto import tqdm
 
-from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
+from tdm_mbrl import TrainConfig, TransformerWorldModel, train_world_model
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers.agent_tables import like_for_like_mbpo, value_planner_tables
 from tdm_mbrl.controllers.mbpo import (
+    AgentLoopSettings,
     SACAgent,
     SACSettings,
     agent_env,
@@ -82,66 +82,31 @@ CURVES = ("planner", "actor")
 
 
 @dataclass
-class Args:
+class Args(AgentLoopSettings):
     """MPPI with a learned terminal value and a policy prior, and the SAC agent they come from."""
 
-    env: str = "Pendulum-v1"
-    """a Gymnasium id with Box action and observation spaces (a SAC agent needs them)"""
     out_dir: str = "outputs/plan_with_value"
     """where results/ and learning_curve.png go"""
-    seeds: str = "0-2"
-    """training seeds (tune on >= 1000)"""
     eval_seeds: str = "0-9"
     """reset seeds of the evaluation episodes (never used in training)"""
     real_steps: int = 2000
     """real env steps per seed, random ones included"""
-    init_random_steps: int = 400
-    """random-action steps before the planner acts"""
     episode_steps: int = 200
     """steps per real episode, training and evaluation (at most the env's time limit)"""
     eval_every: int = 400
     """real steps between evaluations"""
-    checkpoint_every: int = 0
-    """real steps between checkpoints of the whole loop (<out-dir>/state/seed<k>/loop.pt),
-    besides the one after every evaluation; 0: after evaluations only"""
     refit_every: int = 400
     """real steps between refits"""
     branches: int = 400
     """imagined rollouts after each real episode"""
-    rollout_horizon: int = 5
-    """steps per imagined rollout"""
-    model_buffer: int = 100_000
-    """imagined transitions kept"""
-    real_buffer: int = 100_000
-    """real transitions kept (a seed can be continued to this many real steps and keep all)"""
     value_reduce: str = "min"
     """the critics' reduction in the value: min or mean"""
-    threads: int = 2
-    """torch.set_num_threads"""
-    quick: tyro.conf.Suppress[bool] = False
-    """a smoke run (set by --preset quick)"""
     planner: MPPISettings = field(
         default_factory=lambda: MPPISettings(horizon=5, num_samples=128, temperature=1.0)
     )
     """the planner (its seed: the training seed)"""
     objective: ObjectiveSettings = field(default_factory=lambda: ObjectiveSettings(prior_samples=8))
     """the planner's discount (default: the agent's) and policy-prior candidates"""
-    model: WorldModelConfig = field(
-        default_factory=lambda: WorldModelConfig(
-            obs_dim=3, action_dim=1, context_length=16, n_layer=2, n_embd=64
-        )
-    )
-    """the transformer world model (its dimensions come from --env)"""
-    first_fit: TrainConfig = field(
-        default_factory=lambda: TrainConfig(**TrainConfig.schedule(1000), progress=False)
-    )
-    """the world model's first fit (seed: the training seed)"""
-    refit: TrainConfig = field(
-        default_factory=lambda: TrainConfig(
-            **TrainConfig.schedule(200), progress=False, fit_normalizer=False
-        )
-    )
-    """each later refit, which keeps the normalizer (seed: the training seed)"""
     sac: SACSettings = field(default_factory=lambda: SACSettings(utd=2))
     """the agent"""
 
