@@ -17,16 +17,19 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers import run_closed_loop
 from tdm_mbrl.controllers.casadi_mpc import CasadiPendulumMPC
-from tdm_mbrl.provenance import provenance
+from tdm_mbrl.harness import run_benchmark
+from tdm_mbrl.records import block
+from tdm_mbrl.seeds import parse_seeds
+from tdm_mbrl.stats import f1, f2, seed_ranges
 
 # Name -> constructor overrides on top of the defaults below.
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -120,13 +123,21 @@ class Recorder:
         return action
 
 
+def reset_seeds(args: Args | Mapping[str, Any]) -> list[int]:
+    """The episodes' reset seeds: ``seed_list``, else ``seeds`` from ``seed_start`` (of the
+    arguments or of their record)."""
+    a = dataclasses.asdict(args) if isinstance(args, Args) else args
+    if a["seed_list"]:
+        return parse_seeds(a["seed_list"])
+    return list(range(a["seed_start"], a["seed_start"] + a["seeds"]))
+
+
 def run_variant(name: str, args: Args) -> dict[str, Any]:
     overrides = parse_overrides(args.custom) if name == "custom" else VARIANTS[name]
     kwargs = {"horizon": args.horizon, **overrides}
     rec = Recorder(CasadiPendulumMPC(**kwargs))
-    seeds = args.seed_list or list(range(args.seed_start, args.seed_start + args.seeds))
     res = run_closed_loop(
-        "Pendulum-v1", rec, seeds, max_steps=args.max_steps, progress=args.progress
+        "Pendulum-v1", rec, reset_seeds(args), max_steps=args.max_steps, progress=args.progress
     )
     # The state Gymnasium reached after each step, from the observation [cos, sin, thdot].
     nxt = res.episodes["next", "observation"].double().numpy()
@@ -157,23 +168,52 @@ def run_variant(name: str, args: Args) -> dict[str, Any]:
     return out
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    args = parse_args(Args, sys.argv[1:] if argv is None else argv, __doc__.splitlines()[0])
-    torch.set_num_threads(args.threads)
+def variant_names(args: Args) -> list[str]:
+    """The variants to run: ``--variants`` and ``custom`` where ``--custom`` is given."""
     names = [n for n in args.variants.split(",") if n]
     if args.custom:
         names.append("custom")
     unknown = [n for n in names if n not in VARIANTS and n != "custom"]
     if unknown:
         raise ValueError(f"unknown variants {unknown}; known: {sorted(VARIANTS)}")
+    return names
+
+
+def measure(args: Args) -> dict[str, Any]:
     result = {"args": {**dataclasses.asdict(args), "threads": torch.get_num_threads()}}
     result["variants"] = {}
-    for name in names:
+    for name in variant_names(args):
         result["variants"][name] = run_variant(name, args)
         print(name, json.dumps(result["variants"][name]), file=sys.stderr)
-    result["provenance"] = provenance({"args": args}, quick=args.quick)
-    print(json.dumps(result))
     return result
+
+
+def tables(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The variants' returns, failures and solve times, and the seeds' use: reported (0-99)
+    or tuning (from 1000)."""
+    seeds = reset_seeds(result["args"])
+    tuning = min(seeds) >= 1000
+    rows = [
+        [name, json.dumps(v["kwargs"]), f1(v["mean_return"]), f1(v["median_return"]),
+         f1(v["min_return"]), v["episodes_below_-500"], v["failures"], f2(v["median_solve_ms"])]
+        for name, v in result["variants"].items()
+    ]  # fmt: skip
+    columns = ["variant", "kwargs", "mean", "median", "worst", "episodes below -500",
+               "solver failures", "median solve ms"]  # fmt: skip
+    text = [f"CasADi variants on seeds {seed_ranges(seeds)}:"] if tuning else []
+    used = "CasADi tuning" if tuning else "reported: CasADi NMPC"
+    return [
+        block(columns, rows, text=text),
+        block(["seeds", "used for"], [[seed_ranges(seeds), used]], topics=["seeds"]),
+    ]
+
+
+def main(argv: Sequence[str] | Args | None = None) -> dict[str, Any]:
+    """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
+    return run_benchmark(
+        measure, Args, argv, description=__doc__.splitlines()[0], check=variant_names,
+        tables=tables,
+    )  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -34,8 +34,8 @@ gives, per planner, the mean paired return difference with a 95 % bootstrap inte
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,13 +44,12 @@ import numpy as np
 import torch
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig
-from tdm_mbrl.args import parse_args
 from tdm_mbrl.cache import train_or_load
 from tdm_mbrl.controllers import RandomPolicy, make_planner, run_closed_loop
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect, get_task
 from tdm_mbrl.evaluate import paired_difference
-from tdm_mbrl.provenance import provenance
+from tdm_mbrl.harness import run_benchmark
 from tdm_mbrl.seeds import parse_seeds
 
 CONTROLLERS = ("mppi_exact", "mppi_learned", "cem_exact", "cem_learned", "random")
@@ -142,12 +141,18 @@ def make_controller(name: str, args: Args, learned: TransformerWorldModel | None
     return make_planner(args.mppi if planner == "mppi" else args.cem, env)
 
 
-def main(args: Args) -> dict[str, Any]:
-    torch.set_num_threads(args.threads)
+def controller_names(args: Args) -> list[str]:
+    """The controllers of ``--controllers``, checked against :data:`CONTROLLERS`."""
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
     unknown = sorted(set(names) - set(CONTROLLERS))
     if unknown:
         raise ValueError(f"unknown controllers {unknown}; known: {', '.join(CONTROLLERS)}")
+    return names
+
+
+def measure(args: Args) -> dict[str, Any]:
+    """Every controller's closed loop on the seeds (the record's metrics, without provenance)."""
+    names = controller_names(args)
     seeds = parse_seeds(args.seeds)
     result: dict[str, Any] = {"env": args.env, "seeds": seeds, "threads": args.threads}
     learned = None
@@ -176,7 +181,6 @@ def main(args: Args) -> dict[str, Any]:
         for p in ("mppi", "cem")
         if f"{p}_learned" in ctl and f"{p}_exact" in ctl and len(seeds) > 1
     }
-    result["provenance"] = provenance({"args": args}, args.device, quick=args.quick)
     return result
 
 
@@ -212,5 +216,10 @@ def run_controller(
     return out
 
 
+def main(argv: Sequence[str] | Args | None = None) -> dict[str, Any]:
+    """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
+    return run_benchmark(measure, Args, argv, check=controller_names)
+
+
 if __name__ == "__main__":
-    print(json.dumps(main(parse_args(Args))))
+    main()

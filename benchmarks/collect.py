@@ -17,18 +17,15 @@ The last stdout line is one JSON object:
 from __future__ import annotations
 
 import functools
-import json
 import statistics
-import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
-from tdm_mbrl.args import parse_args
 from tdm_mbrl.envs import collect, get_task
-from tdm_mbrl.provenance import provenance
+from tdm_mbrl.harness import run_benchmark
 
 
 @dataclass
@@ -75,15 +72,18 @@ def rate(fn, num_trajectories: int) -> float:
     return num_trajectories / (time.perf_counter() - start)
 
 
-def main(argv: list[str]) -> dict:
-    args = parse_args(Args, argv, __doc__.splitlines()[0])
-    torch.set_num_threads(args.threads)
+def env_counts(args: Args) -> list[tuple[str, int]]:
+    """The (env id, trajectories) pairs of ``--envs`` and ``--num-trajectories``."""
     envs = args.envs.split(",")
     counts = [int(n) for n in args.num_trajectories.split(",")]
     if len(counts) != len(envs):
         raise ValueError(f"give one trajectory count per env: {envs} vs {counts}")
+    return list(zip(envs, counts, strict=True))
+
+
+def measure(args: Args) -> dict:
     result: dict = {}
-    for env_id, n in zip(envs, counts, strict=True):
+    for env_id, n in env_counts(args):
         collect(env_id, 2, horizon=5, num_workers=args.num_workers, progress=False)  # warm-up
         plain, fast = [], []
         for rep in range(args.repeats):
@@ -104,9 +104,13 @@ def main(argv: list[str]) -> dict:
             "ratio": round(collect_rate / plain_rate, 3),
         }
     result["threads"] = args.threads
-    result["provenance"] = provenance({"args": args}, quick=args.quick)
     return result
 
 
+def main(argv: Sequence[str] | Args | None = None) -> dict:
+    """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
+    return run_benchmark(measure, Args, argv, description=__doc__.splitlines()[0], check=env_counts)
+
+
 if __name__ == "__main__":
-    print(json.dumps(main(sys.argv[1:])))
+    main()

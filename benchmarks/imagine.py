@@ -14,15 +14,14 @@ slides.
 
 from __future__ import annotations
 
-import json
 import statistics
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
 import torch
 
-from tdm_mbrl.args import parse_args
-from tdm_mbrl.provenance import provenance
+from tdm_mbrl.harness import run_benchmark
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 
@@ -67,18 +66,19 @@ def timed(fn, repeats: int, device: torch.device) -> float:
     return statistics.median(times)
 
 
-def main(args: Args) -> dict:
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    device = torch.device(args.device)
-    # The window holds the history and every imagined step, so the cache never has to slide.
+def check(args: Args) -> None:
+    """The window holds the history and every imagined step, so the cache never has to slide."""
     cfg, need = args.model, args.history + args.horizon - 1
     if cfg.context_length < need:
         raise ValueError(
             f"model.context_length={cfg.context_length} cannot hold history {args.history} + "
             f"horizon {args.horizon} - 1 = {need} steps: pass --model.context-length {need}"
         )
-    model = TransformerWorldModel(cfg).to(device).eval()
+
+
+def measure(args: Args) -> dict:
+    device = torch.device(args.device)
+    model = TransformerWorldModel(args.model).to(device).eval()
     obs = torch.randn(1, args.history, 3, device=device)
     act = torch.randn(1, args.history - 1, 1, device=device)
     actions = torch.randn(args.num_samples, args.horizon, 1, device=device)
@@ -101,10 +101,14 @@ def main(args: Args) -> dict:
         "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
         "params": model.num_params(),
         "args": asdict(args),
-        "provenance": provenance({"args": args}, device, quick=args.quick),
     }
     return result
 
 
+def main(argv: Sequence[str] | Args | None = None) -> dict:
+    """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
+    return run_benchmark(measure, Args, argv, check=check)
+
+
 if __name__ == "__main__":
-    print(json.dumps(main(parse_args(Args))))
+    main()

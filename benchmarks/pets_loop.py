@@ -32,20 +32,20 @@ Returns are negative, so ``exact_over_learned >= 0.98`` means learned within 2 %
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig, train_world_model
-from tdm_mbrl.args import check_dims, parse_args
+from tdm_mbrl.args import check_dims
 from tdm_mbrl.controllers import MPPI, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect, get_task
 from tdm_mbrl.evaluate import paired_difference
-from tdm_mbrl.provenance import provenance
+from tdm_mbrl.harness import run_benchmark
 from tdm_mbrl.seeds import PLAN_SEED_OFFSET, parse_seeds, refit_round_seeds, train_seed_start
 from tdm_mbrl.stats import mean_ci95
 
@@ -99,18 +99,23 @@ class Args:
     """MPPI through the model and through the exact dynamics (seed: the training seed; 0 for the exact planner)"""
 
 
-def main(args: Args) -> dict:
-    torch.set_num_threads(args.threads)
-    t0 = time.perf_counter()
-    eval_seeds = parse_seeds(args.eval_seeds)
-    settings = dataclasses.asdict(args.planner)
+def episode_steps(args: Args) -> int:
+    """Steps per real episode, once the plan's real steps are checked against ``--budget``."""
     horizon = args.max_steps or get_task(ENV_ID).max_episode_steps
     real_steps = args.random_episodes * horizon + args.rounds * args.round_envs * horizon
     if real_steps > args.budget:
-        raise SystemExit(
-            f"error: {real_steps} real steps (random {args.random_episodes} + {args.rounds} "
+        raise ValueError(
+            f"{real_steps} real steps (random {args.random_episodes} + {args.rounds} "
             f"rounds x {args.round_envs} episodes of {horizon}) exceed --budget {args.budget}"
         )
+    return horizon
+
+
+def measure(args: Args) -> dict:
+    t0 = time.perf_counter()
+    eval_seeds = parse_seeds(args.eval_seeds)
+    settings = dataclasses.asdict(args.planner)
+    horizon = episode_steps(args)
     exact_env = ModelBasedEnv(PendulumDynamics(), ENV_ID)
     exact = run_closed_loop(
         ENV_ID, MPPI(exact_env, **{**settings, "seed": 0}), eval_seeds, args.max_steps,
@@ -173,11 +178,14 @@ def main(args: Args) -> dict:
         "settings": dataclasses.asdict(args),
         "runs": runs,
         "wall_s": time.perf_counter() - t0,
-        "provenance": provenance({"args": args}, quick=args.quick),
     }
-    print(json.dumps(result))
     return result
 
 
+def main(argv: Sequence[str] | Args | None = None) -> dict:
+    """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
+    return run_benchmark(measure, Args, argv, description=__doc__, check=episode_steps)
+
+
 if __name__ == "__main__":
-    main(parse_args(Args, description=__doc__))
+    main()

@@ -48,17 +48,18 @@ import dataclasses
 import json
 import statistics
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import torch
 
 from tdm_mbrl import TransformerWorldModel, WorldModelConfig, decode, plots
-from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers import MPPI, run_closed_loop
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv
-from tdm_mbrl.provenance import MATMUL_SIZE, machine_speed, provenance
+from tdm_mbrl.harness import run_benchmark
+from tdm_mbrl.provenance import MATMUL_SIZE, machine_speed
 
 ENV_ID = "Pendulum-v1"
 MODELS = {
@@ -165,7 +166,7 @@ def step_times(policy: MPPI, num_envs: int, steps: int, seed: int) -> list[float
     return [float(ms) for ms in res.latencies_ms[0][5:]]  # one call acts for every env
 
 
-def measure(name: str, args: Args, device: torch.device) -> dict[str, Any]:
+def measure_model(name: str, args: Args, device: torch.device) -> dict[str, Any]:
     cfg, n, h = MODELS[name], args.planner.num_samples, args.planner.horizon
     torch.manual_seed(args.seed)
     model = TransformerWorldModel(cfg).to(device).eval()
@@ -328,14 +329,19 @@ def profile_imagine(
     return out
 
 
-def main(args: Args) -> dict[str, Any]:
-    torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+def model_names(args: Args) -> tuple[list[str], list[str]]:
+    """The models timed (``--models``) and profiled (``--profile``), checked against MODELS."""
     names = [n.strip() for n in args.models.split(",") if n.strip()]
     profiled = [n.strip() for n in args.profile.split(",") if n.strip()]
     unknown = sorted((set(names) | set(profiled)) - set(MODELS))
     if unknown:
         raise ValueError(f"unknown models {unknown}; known: {', '.join(MODELS)}")
+    return names, profiled
+
+
+def measure(args: Args) -> dict[str, Any]:
+    device = torch.device(args.device)
+    names, profiled = model_names(args)
     result: dict[str, Any] = {
         "threads": torch.get_num_threads(),
         "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
@@ -343,7 +349,7 @@ def main(args: Args) -> dict[str, Any]:
         "models": {},
     }
     for name in names:
-        result["models"][name] = measure(name, args, device)
+        result["models"][name] = measure_model(name, args, device)
         print(name, json.dumps(result["models"][name]), flush=True)
     if args.imagine_envs and args.imagine_horizons:
         peak = peak_matmul_gflops(device, args.quick)
@@ -358,7 +364,6 @@ def main(args: Args) -> dict[str, Any]:
         for name in profiled:
             result["profile"][name] = profile_imagine(name, args, device, peak)
             print(name, "profile", json.dumps(result["profile"][name]), flush=True)
-    result["provenance"] = provenance({"args": args}, device, quick=args.quick)
     if args.sweep and args.figure:
         models = result["models"]
         plots.plot_plan_cost(
@@ -369,5 +374,10 @@ def main(args: Args) -> dict[str, Any]:
     return result
 
 
+def main(argv: Sequence[str] | Args | None = None) -> dict[str, Any]:
+    """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
+    return run_benchmark(measure, Args, argv, check=model_names)
+
+
 if __name__ == "__main__":
-    print(json.dumps(main(parse_args(Args))))
+    main()

@@ -16,17 +16,16 @@ Settings are the library's, nested: ``--model.*`` (WorldModelConfig) and ``--tra
 
 from __future__ import annotations
 
-import json
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
 import torch
 from tensordict import TensorDict
 
-from tdm_mbrl.args import parse_args
 from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.harness import run_benchmark
 from tdm_mbrl.loss import WorldModelLoss
-from tdm_mbrl.provenance import provenance
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -109,9 +108,7 @@ def matmul_flops(
     return 2.0 * m * k * n * repeats / (time.perf_counter() - t0)
 
 
-def main(args: Args) -> dict:
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
+def measure(args: Args) -> dict:
     device = torch.device(args.device)
     cfg = args.model
     model = TransformerWorldModel(cfg).to(device).train()
@@ -153,9 +150,13 @@ def main(args: Args) -> dict:
             "ratio": achieved / peak,
         }
     result.update(result["fp32"])
-    result["provenance"] = provenance({"args": args}, args.device, quick=args.quick)
     return result
 
 
+def main(argv: Sequence[str] | Args | None = None) -> dict:
+    """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
+    return run_benchmark(measure, Args, argv)
+
+
 if __name__ == "__main__":
-    print(json.dumps(main(parse_args(Args))))
+    main()

@@ -18,21 +18,19 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import closed_loop  # noqa: E402  (the benchmark next to this one)
 
-from tdm_mbrl.args import parse_args  # noqa: E402
 from tdm_mbrl.evaluate import paired_difference  # noqa: E402
-from tdm_mbrl.provenance import provenance  # noqa: E402
+from tdm_mbrl.harness import run_benchmark  # noqa: E402
 from tdm_mbrl.stats import mean_ci95  # noqa: E402
 
 
@@ -78,15 +76,13 @@ def run(args: Args, planner: str, **settings: float) -> dict[str, Any]:
     )  # fmt: skip
     changes = {k.removeprefix(f"{planner}_"): v for k, v in settings.items()}
     nested = {planner: dataclasses.replace(getattr(base, planner), **changes)}
-    result = closed_loop.main(dataclasses.replace(base, **nested))
+    result = closed_loop.measure(dataclasses.replace(base, **nested))
     returns = result["controllers"][f"{planner}_exact"]["returns"]
     mean, half = mean_ci95(returns)
     return settings | {"mean_return": mean, "ci95": half, "returns": returns}
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    args = parse_args(Args, sys.argv[1:] if argv is None else argv, __doc__.splitlines()[0])
-    torch.set_num_threads(args.threads)
+def measure(args: Args) -> dict[str, Any]:
     grid = itertools.product(floats(args.temperatures), floats(args.noise_sigmas))
     mppi = [run(args, "mppi", temperature=t, noise_sigma=s) for t, s in grid]
     cem = [run(args, "cem", cem_noise_sigma=s) for s in floats(args.cem_noise_sigmas)]
@@ -100,7 +96,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         },
         "mppi": rank(mppi),
         "cem": rank(cem),
-        "provenance": provenance({"args": args}, quick=args.quick),
     }
     for name in ("mppi", "cem"):
         best = report[name][0]
@@ -112,8 +107,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             f" of {len(report[name])}",
             file=sys.stderr,
         )
-    print(json.dumps(report, default=lambda x: float(x) if isinstance(x, np.floating) else x))
     return report
+
+
+def main(argv: Sequence[str] | Args | None = None) -> dict[str, Any]:
+    """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
+    return run_benchmark(measure, Args, argv, description=__doc__.splitlines()[0])
 
 
 if __name__ == "__main__":

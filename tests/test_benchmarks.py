@@ -114,8 +114,8 @@ def test_imagine_and_train_benchmarks_run_at_tiny_sizes(load_script):
     assert report["max_abs_diff"] < 1e-3 and report["args"]["model"]["context_length"] == 6
     # A smoke run records the quick fingerprint of the machine, marked as such.
     assert report["provenance"]["machine"]["matmul_size"] == 512
-    with pytest.raises(ValueError, match="pass --model.context-length 69"):
-        imagine.main(parse_args(imagine.Args, ["--history", "40"]))  # 40 + 30 - 1 > 61
+    with pytest.raises(SystemExit, match="^error: .*pass --model.context-length 69"):
+        imagine.main(["--history", "40"])  # 40 + 30 - 1 > 61: one error line, nothing run
     train = load_script("benchmarks", "train")
     argv = ["--train.batch-size", "4", "--model.context-length", "8", "--model.n-layer", "1",
             "--model.n-embd", "16", "--train.steps", "2", "--threads", "1", "--quick"]  # fmt: skip

@@ -63,3 +63,8 @@ def test_plan_with_value_writes_the_committed_summary_tables(rel):
     anchors = published_anchors(runs[0]["env"], episode_steps=steps)
     tables = value_planner_tables(runs, like_for_like_mbpo(folder, runs[0]), anchors, folder)
     assert tables == summary["tables"]
+
+
+def test_casadi_mpc_writes_the_committed_tables():
+    record = _records()["casadi.json"]
+    assert _script("benchmarks/casadi_mpc.py").tables(record) == record["tables"]
