@@ -25,13 +25,11 @@ import shlex
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
-from tdm_mbrl.args import parse_args
-from tdm_mbrl.provenance import provenance
+from tdm_mbrl.harness import run_benchmark
 from tdm_mbrl.seeds import parse_seeds
 from tdm_mbrl.stats import mean_ci95
 
@@ -78,8 +76,8 @@ def _mean_ci(values: list[float | None]) -> dict[str, float | int | None]:
     return {"mean": mean, "ci95": half, "seeds": len(known)}
 
 
-def main(args: Args) -> dict:
-    torch.set_num_threads(args.threads)  # the machine's fingerprint at the commands' threads
+def measure(args: Args) -> dict:
+    # The harness sets torch's threads to the commands' (the machine's fingerprint at them).
     t0 = time.perf_counter()
     out = Path(args.out_dir)
     data = out / f"{args.env}_n{args.num_trajectories}_h{args.horizon}"
@@ -110,11 +108,14 @@ def main(args: Args) -> dict:
         "threads": args.threads,
         "runs": runs,
         "wall_s": time.perf_counter() - t0,
-        "provenance": provenance({"args": args}, quick=args.quick),
     }
-    print(json.dumps(result))
     return result
 
 
+def main(argv: Sequence[str] | Args | None = None) -> dict:
+    """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
+    return run_benchmark(measure, Args, argv, description=__doc__)
+
+
 if __name__ == "__main__":
-    main(parse_args(Args, description=__doc__))
+    main()

@@ -34,6 +34,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,10 +42,8 @@ from typing import Any
 import torch
 import tyro
 
-from tdm_mbrl.args import parse_args
 from tdm_mbrl.data import MASK_KEY
-from tdm_mbrl.provenance import provenance
-from tdm_mbrl.records import json_safe, write_json
+from tdm_mbrl.harness import run_benchmark
 
 KINDS = ("pets", "mlp")
 
@@ -112,7 +111,7 @@ def _batch(obs_dim: int, action_dim: int, args: Args, episodes: int = 64):
     )
 
 
-def measure(spec: dict[str, Any]) -> dict[str, Any]:
+def measure_model(spec: dict[str, Any]) -> dict[str, Any]:
     """Seconds per training step and peak memory of one model (run in its own process)."""
     from tdm_mbrl.baselines import (
         GaussianMLPDynamics,
@@ -196,10 +195,22 @@ def _in_subprocess(args: Args, what: str) -> dict[str, Any]:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def main(args: Args) -> dict[str, Any]:
+def check(args: Args) -> None:
+    """``--kind`` is one of :data:`KINDS`."""
     if args.kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {args.kind!r}")
-    torch.set_num_threads(args.threads)
+
+
+def results_path(args: Args) -> Path:
+    """Where the record goes: ``--results``, ``<out-dir>/quick.json`` for a smoke run, else
+    ``benchmarks/results/ensemble_cost/<env>.json``."""
+    if args.quick:
+        return Path(args.out_dir) / "quick.json"
+    default = f"benchmarks/results/ensemble_cost/{args.env.split('-')[0].lower()}.json"
+    return Path(args.results or default)
+
+
+def measure(args: Args) -> dict[str, Any]:
     t_start = time.perf_counter()
     e = args.members
     names = {"member": "member", "ensemble_1": "ensemble_1", "ensemble": f"ensemble_{e}",
@@ -218,20 +229,19 @@ def main(args: Args) -> dict[str, Any]:
         "over the peak before the model was built",
         "wall_s": time.perf_counter() - t_start,
     }
-    report["provenance"] = provenance({"args": args}, quick=args.quick)
-    if args.quick:
-        results = Path(args.out_dir) / "quick.json"
-    else:
-        default = f"benchmarks/results/ensemble_cost/{args.env.split('-')[0].lower()}.json"
-        results = Path(args.results or default)
-    results.parent.mkdir(parents=True, exist_ok=True)
-    write_json(results, report)
-    print(json.dumps(json_safe(report)))
     return report
+
+
+def main(argv: Sequence[str] | Args | None = None) -> dict[str, Any]:
+    """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
+    return run_benchmark(
+        measure, Args, argv, description=__doc__, presets=PRESETS, check=check,
+        results=results_path,
+    )  # fmt: skip
 
 
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--measure":
-        print(json.dumps(measure(json.loads(sys.argv[2]))))
+        print(json.dumps(measure_model(json.loads(sys.argv[2]))))
     else:
-        main(parse_args(Args, description=__doc__, presets=PRESETS))
+        main()

@@ -11,17 +11,14 @@ A shift of an invariant dim must change neither path's prediction of the other d
 
 from __future__ import annotations
 
-import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 
-from tdm_mbrl.args import parse_args
 from tdm_mbrl.data import EpisodeStore
-from tdm_mbrl.provenance import provenance
-from tdm_mbrl.records import json_safe, write_json
+from tdm_mbrl.harness import run_benchmark
 from tdm_mbrl.world_model import TransformerWorldModel
 
 
@@ -47,8 +44,7 @@ class Args:
     """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
 
 
-def main(args: Args) -> dict:
-    torch.set_num_threads(args.threads)
+def measure(args: Args) -> dict:
     model = TransformerWorldModel.load(args.checkpoint).eval()
     inv = list(model.normalizer.invariant_obs)
     store = EpisodeStore.open(args.data)
@@ -85,15 +81,18 @@ def main(args: Args) -> dict:
         "horizon": h,
         "shifts": rows,
         "threads": torch.get_num_threads(),
-        "provenance": provenance({"args": args}, quick=args.quick),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        write_json(args.out, json_safe(result))
-    print(json.dumps(json_safe(result)))
     return result
 
 
+def main(argv: Sequence[str] | Args | None = None) -> dict:
+    """Run the check on ``argv`` (default: the command line) or an ``Args``; the record goes
+    to ``--out`` (none for '')."""
+    return run_benchmark(
+        measure, Args, argv, description=__doc__.splitlines()[0], results=lambda a: a.out
+    )
+
+
 if __name__ == "__main__":
-    main(parse_args(Args, description=__doc__.splitlines()[0]))
+    main()

@@ -29,16 +29,16 @@ import os
 import resource
 import socket
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 import torch.multiprocessing as mp
 
-from tdm_mbrl.args import parse_args
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import collect
-from tdm_mbrl.provenance import provenance
+from tdm_mbrl.harness import run_benchmark
 from tdm_mbrl.records import write_json
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
@@ -131,7 +131,7 @@ def train_child(args: Args, path: str, out: str) -> None:
     )
 
 
-def measure(args: Args, path: Path) -> dict:
+def measure_training(args: Args, path: Path) -> dict:
     """:func:`train_child` in a fresh process (spawned: nothing of this one's memory)."""
     out = Path(args.out_dir) / f"child_{path.name}.json"
     child = mp.get_context("spawn").Process(target=train_child, args=(args, str(path), str(out)))
@@ -171,8 +171,7 @@ def ddp_tokens_per_s(args: Args, path: Path, world: int) -> float:
     return json.loads(out.read_text())["tokens_per_s"]
 
 
-def main(args: Args) -> dict:
-    torch.set_num_threads(args.threads)
+def measure(args: Args) -> dict:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {}
@@ -187,7 +186,8 @@ def main(args: Args) -> dict:
         )  # fmt: skip
         collect_s[name] = time.perf_counter() - t0
         collected[name] = n - had
-    large, small = measure(args, paths["large"]), measure(args, paths["small"])
+    large = measure_training(args, paths["large"])
+    small = measure_training(args, paths["small"])
     ddp = {str(w): ddp_tokens_per_s(args, paths["small"], w) for w in (1, 2)}
     bytes_on_disk = sum(f.stat().st_size for f in paths["large"].rglob("*.npy"))
     return {
@@ -211,9 +211,13 @@ def main(args: Args) -> dict:
         "ddp_compares": f"2 gloo ranks x {max(1, args.threads // 2)} thread against "
         f"1 process x {args.threads} threads, global batch {args.ddp.batch_size}",
         "args": asdict(args),
-        "provenance": provenance({"args": args}, quick=args.quick),
     }
 
 
+def main(argv: Sequence[str] | Args | None = None) -> dict:
+    """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
+    return run_benchmark(measure, Args, argv, description=__doc__.splitlines()[0])
+
+
 if __name__ == "__main__":
-    print(json.dumps(main(parse_args(Args, description=__doc__.splitlines()[0]))))
+    main()

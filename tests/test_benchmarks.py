@@ -4,6 +4,7 @@ script's command line."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import shlex
 import sys
 from pathlib import Path
@@ -173,3 +174,31 @@ def test_cli_any_env_passes_flags_the_train_command_takes(load_script, monkeypat
     flags = shlex.split(bench.Args().train_flags) + ["--train.seed", "1"]
     args = parse(["train", "--data", "d", "--out", "o", *flags], store=StoreFacts(11, 3))
     assert (args.train.steps, args.model.n_layer, args.train.seed) == (1500, 2, 1)
+
+
+def test_fast_decode_check_writes_its_record(tmp_path, load_script):
+    from tdm_mbrl.envs import collect
+    from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+
+    bench = load_script("benchmarks", "fast_decode_check")
+    store = collect("Pendulum-v1", 2, horizon=12, path=tmp_path / "data", progress=False)
+    model = TransformerWorldModel(WorldModelConfig(3, 1, context_length=12, n_layer=1, n_embd=16))
+    model.save(tmp_path / "model.pt")
+    out = tmp_path / "check.json"
+    report = bench.main(["--checkpoint", str(tmp_path / "model.pt"), "--data", str(store.path),
+                         "--episodes", "2", "--context", "4", "--horizon", "3", "--shifts",
+                         "0,1", "--out", str(out), "--quick"])  # fmt: skip
+    assert set(report["shifts"]) == {"0.0", "1.0"} and report["histories"] == 2
+    assert all(v["fast_vs_reference_max_abs"] < 1e-4 for v in report["shifts"].values())
+    assert json.loads(out.read_text()) == report
+    assert report["provenance"]["config"]["args"]["out"] == str(out)
+
+
+@pytest.mark.slow  # four processes, each importing torch
+def test_ensemble_cost_quick_preset_writes_to_its_out_dir(tmp_path, load_script):
+    bench = load_script("benchmarks", "ensemble_cost")
+    report = bench.main(["--preset", "quick", "--out-dir", str(tmp_path), "--threads", "1"])
+    assert json.loads((tmp_path / "quick.json").read_text()) == report
+    assert set(report["models"]) == {"member", "ensemble_1", "ensemble_3", "sequential_3"}
+    with pytest.raises(SystemExit, match="^error: kind must be one of"):
+        bench.main(["--kind", "gp"])
