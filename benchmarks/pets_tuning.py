@@ -50,9 +50,9 @@ from tqdm.auto import tqdm
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.baselines import ProbabilisticEnsemble
 from tdm_mbrl.cache import train_key
-from tdm_mbrl.data import fit_normalizer
 from tdm_mbrl.envs import collect
 from tdm_mbrl.evaluate import evaluate_models
+from tdm_mbrl.normalizer import fit_normalizer
 from tdm_mbrl.provenance import provenance
 from tdm_mbrl.records import json_safe, read_result, write_json
 from tdm_mbrl.train import TrainConfig

@@ -34,9 +34,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
+from tdm_mbrl.controllers import make_planner
 from tdm_mbrl.controllers.closed_loop import run_closed_loop, seed_list
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
-from tdm_mbrl.controllers.policy import ObjectiveSettings, make_planner
+from tdm_mbrl.controllers.policy import ObjectiveSettings
 from tdm_mbrl.controllers.value import REDUCTIONS, ActorPrior, SACValue
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.dynamics import atomic_torch_save

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -20,18 +20,9 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
-from tdm_mbrl.controllers.optim import (
-    CEMOptimizer,
-    CEMSettings,
-    MPPIOptimizer,
-    MPPISettings,
-    SamplingSettings,
-)
-
-if TYPE_CHECKING:
-    from tdm_mbrl.envs.model_based import ModelBasedEnv
-    from tdm_mbrl.envs.tasks import Task
-
+from tdm_mbrl.controllers.optim import CEMOptimizer, MPPIOptimizer, SamplingSettings
+from tdm_mbrl.envs.model_based import STATE_KEYS, ModelBasedEnv
+from tdm_mbrl.envs.tasks import Task, get_task
 
 #: A value function on observations, ``V((..., O)) -> (...)`` (e.g.
 #: :class:`~tdm_mbrl.controllers.value.SACValue`).
@@ -449,8 +440,6 @@ class PlanningPolicy(_ActionPolicy):
         replaced by the fresh-plan action."""
         if self.prior is None or self.prior_samples == 0:
             raise ValueError("this planner has no prior (give prior= and prior_samples >= 1)")
-        from tdm_mbrl.envs.model_based import STATE_KEYS
-
         td = state if state.batch_dims else state.unsqueeze(0)
         k, m, h, a = td.batch_size[0], self.prior_samples, self.horizon, self.action_dim
         if len(self._prior_generators) != k:  # planned without act(): the policy's seed
@@ -533,8 +522,6 @@ class RandomPolicy(_ActionPolicy):
     def __init__(
         self, task: Task | str, seed: int = 0, device: torch.device | str | None = None
     ) -> None:
-        from tdm_mbrl.envs.tasks import get_task
-
         task = get_task(task) if isinstance(task, str) else task
         device = torch.device(device) if device is not None else torch.device("cpu")
         super().__init__(task.obs_dim, task.action_dim, device)
@@ -591,40 +578,8 @@ def settings_kwargs(cls: type[SamplingSettings], values: Mapping[str, Any]) -> d
     settings, with the dataclass's defaults, so an IDE shows them.
 
     Example:
+        >>> from tdm_mbrl.controllers.optim import MPPISettings
         >>> settings_kwargs(MPPISettings, {"env": None, **vars(MPPISettings(horizon=5))})
         {'horizon': 5, 'num_samples': 200, 'noise_sigma': None, 'iterations': 1, 'momentum': 0.0, 'seed': 0, 'temperature': 0.2}
     """
     return {f.name: values[f.name] for f in dataclasses.fields(cls)}
-
-
-def make_planner(
-    kind: str | MPPISettings | CEMSettings, env: ModelBasedEnv, **settings: Any
-) -> PlanningPolicy:
-    """The planning policy ``kind`` on ``env``: ``"mppi"`` or ``"cem"``, or the planner a
-    settings instance configures (``MPPISettings`` -> MPPI, ``CEMSettings`` -> CEM) with its
-    values.
-
-    ``settings`` are the planner's keyword arguments (see :class:`~tdm_mbrl.controllers.MPPI`
-    and :class:`~tdm_mbrl.controllers.CEM`); with a settings instance they override its values.
-    For scripts that pick a planner by name or nest its settings in their arguments.
-
-    Example:
-        >>> from tdm_mbrl.envs.model_based import ModelBasedEnv
-        >>> from tdm_mbrl.envs.pendulum import PendulumDynamics
-        >>> env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1")
-        >>> type(make_planner("cem", env, horizon=10, num_samples=32, num_elites=4)).__name__
-        'CEM'
-        >>> make_planner(MPPISettings(horizon=10), env, num_samples=32).settings()["horizon"]
-        10
-    """
-    # Imported here: the planner modules import this one.
-    from tdm_mbrl.controllers.cem import CEM
-    from tdm_mbrl.controllers.mppi import MPPI
-
-    if isinstance(kind, MPPISettings | CEMSettings):
-        settings = dataclasses.asdict(kind) | settings
-        kind = "mppi" if isinstance(kind, MPPISettings) else "cem"
-    planners: dict[str, type[PlanningPolicy]] = {"mppi": MPPI, "cem": CEM}
-    if kind not in planners:
-        raise ValueError(f"unknown planner {kind!r}; use one of {sorted(planners)}")
-    return planners[kind](env, **settings)

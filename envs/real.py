@@ -36,12 +36,14 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from tdm_mbrl.data import EpisodeStore
@@ -218,8 +220,6 @@ def _policy_act(policy: Any, task: Task) -> Act:
     ``"observation"``, write ``"action"``) and plain callables on numpy ``(K, O)`` batches
     control all envs at once.
     """
-    from tensordict.nn import TensorDictModuleBase
-
     low, high = _bounds(task)
     dim = task.action_dim
     if hasattr(policy, "act") and _batched(policy):
@@ -684,8 +684,6 @@ def collect(
 def _open_or_create(path, task: Task, identity: dict, capacity: int, episodes: int) -> EpisodeStore:
     if path is None:
         return EpisodeStore.in_memory(task.obs_dim, task.action_dim, identity, capacity)
-    from pathlib import Path
-
     path = Path(path)
     if not path.exists() or (path.is_dir() and not any(path.iterdir())):
         return EpisodeStore.create(

@@ -46,7 +46,7 @@ from tdm_mbrl.baselines import ConstantModel, MLPEnsemble, ProbabilisticEnsemble
 from tdm_mbrl.cache import train_key, train_or_load
 from tdm_mbrl.controllers import RandomPolicy, make_planner, plan_collect_refit, run_closed_loop
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
-from tdm_mbrl.data import EpisodeStore, fit_normalizer
+from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import ModelBasedEnv, collect, get_task
 from tdm_mbrl.evaluate import (
     METRIC_KEYS,
@@ -55,6 +55,7 @@ from tdm_mbrl.evaluate import (
     median_trajectory,
     paired_difference,
 )
+from tdm_mbrl.normalizer import fit_normalizer
 from tdm_mbrl.provenance import provenance
 from tdm_mbrl.records import code_version, json_safe, read_result, write_json
 from tdm_mbrl.seeds import parse_seeds, refit_round_seeds

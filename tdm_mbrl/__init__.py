@@ -35,11 +35,12 @@ _torchrl_logs_to_stderr()
 
 if TYPE_CHECKING:  # so IDEs and type checkers see the lazy exports
     from tdm_mbrl.cache import train_or_load
-    from tdm_mbrl.data import EpisodeStore, fit_normalizer, load_dataset
+    from tdm_mbrl.data import EpisodeStore, load_dataset
     from tdm_mbrl.dynamics import DynamicsModel
     from tdm_mbrl.envs.real import collect
     from tdm_mbrl.evaluate import evaluate_models
     from tdm_mbrl.loss import WorldModelLoss
+    from tdm_mbrl.normalizer import fit_normalizer
     from tdm_mbrl.train import TrainConfig, train_world_model
     from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -54,7 +55,7 @@ _EXPORTS = {
     "WorldModelLoss": "tdm_mbrl.loss",
     "collect": "tdm_mbrl.envs.real",
     "evaluate_models": "tdm_mbrl.evaluate",
-    "fit_normalizer": "tdm_mbrl.data",
+    "fit_normalizer": "tdm_mbrl.normalizer",
     "load_dataset": "tdm_mbrl.data",
     "train_or_load": "tdm_mbrl.cache",
     "train_world_model": "tdm_mbrl.train",

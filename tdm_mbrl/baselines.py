@@ -22,6 +22,7 @@ from torch import Tensor, nn
 from tdm_mbrl.data import MASK_KEY, EpisodeStore
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.normalizer import Normalizer
+from tdm_mbrl.train import train_world_model, validation_split
 
 
 def _real_steps(td: TensorDictBase | EpisodeStore, key: Any = "observation") -> Tensor:
@@ -501,8 +502,6 @@ class MLPEnsemble(DynamicsModel):
         the held-out windows, unweighted) decides ``cfg.keep="best"`` for the ensemble as a
         whole.
         """
-        from tdm_mbrl.train import train_world_model, validation_split
-
         cfg = self._member_config(cfg)
         if getattr(cfg, "kstep", 0):
             raise ValueError("an ensemble trains on one-step losses; set kstep=0")

@@ -54,13 +54,14 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torchrl.data import ReplayBuffer, TensorStorage
+from torchrl.data.replay_buffers import SliceSampler
 
 from tdm_mbrl.records import remove_orphans, write_json
 
 __all__ = [
     "MASK_KEY",
     "EpisodeStore",
-    "fit_normalizer",
     "load_dataset",
     "split_episodes",
 ]
@@ -563,9 +564,6 @@ class EpisodeStore:
         """A TorchRL ``ReplayBuffer`` over the stored steps, sampling with
         ``SliceSampler(slice_len=..., traj_key="episode")``: flat ``[batch_size]`` samples of
         ``batch_size // slice_len`` windows, each inside one episode."""
-        from torchrl.data import ReplayBuffer, TensorStorage
-        from torchrl.data.replay_buffers import SliceSampler
-
         sampler = SliceSampler(slice_len=slice_len, traj_key="episode", **sampler_kwargs)
         return ReplayBuffer(
             storage=TensorStorage(self.steps), sampler=sampler, batch_size=batch_size
@@ -847,41 +845,3 @@ def split_episodes(
     perm = np.random.default_rng(seed).permutation(n)
     bounds = np.cumsum([0, *counts])
     return tuple(np.sort(perm[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True))
-
-
-def fit_normalizer(store: EpisodeStore, episodes: np.ndarray | None = None, eps: float = 1e-6):
-    """A :class:`~tdm_mbrl.normalizer.Normalizer` fitted on ``episodes`` of ``store`` (default:
-    all; pass the training split only). Reads the steps in blocks, so memory stays bounded.
-    The store's ``invariant_obs`` (its task's, recorded by ``collect``) are hidden from the
-    model's input."""
-    from tdm_mbrl.normalizer import Normalizer
-
-    ids = np.arange(store.num_episodes) if episodes is None else np.asarray(episodes)
-    if isinstance(store, TensorDictBase):
-        raise ValueError(
-            "fit_normalizer takes an EpisodeStore; use Normalizer.fit for a TensorDict"
-        )
-    if ids.size == 0:
-        raise ValueError("cannot fit a Normalizer on an empty dataset")
-    # Dimensions the dynamics do not depend on, as the task that collected the data says.
-    norm = Normalizer(
-        store.obs_dim, store.action_dim, store.meta["identity"].get("invariant_obs", ())
-    )
-    sums: dict[str, list] = {}
-    block = 1 << 18
-    for rows in store.subset(ids)._row_blocks(block):
-        td = store._steps(rows, ("observation", "action", ("next", "observation")))
-        obs, nxt = td.get("observation").double(), td.get(("next", "observation")).double()
-        for name, x in (("obs", obs), ("act", td.get("action").double()), ("delta", nxt - obs)):
-            if not bool(torch.isfinite(x).all()):
-                raise ValueError(f"cannot fit a Normalizer: {name} data contains NaN or inf")
-            acc = sums.setdefault(name, [0, 0.0, 0.0])
-            acc[0] += x.shape[0]
-            acc[1] = acc[1] + x.sum(0)
-            acc[2] = acc[2] + (x * x).sum(0)
-    for name, (count, s1, s2) in sums.items():
-        mean = s1 / count
-        std = (s2 / count - mean * mean).clamp_min(0.0).sqrt().clamp_min(eps)
-        getattr(norm, f"{name}_mean").copy_(mean.float())
-        getattr(norm, f"{name}_std").copy_(std.float())
-    return norm

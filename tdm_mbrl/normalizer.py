@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 
-from tdm_mbrl.data import MASK_KEY
+from tdm_mbrl.data import MASK_KEY, EpisodeStore
 
 
 def _masked_stats(x: Tensor, mask: Tensor | None, eps: float) -> tuple[Tensor, Tensor]:
@@ -95,3 +96,41 @@ class Normalizer(nn.Module):
 
     def denorm_delta(self, d: Tensor) -> Tensor:
         return d * self.delta_std + self.delta_mean
+
+
+def fit_normalizer(
+    store: EpisodeStore, episodes: np.ndarray | None = None, eps: float = 1e-6
+) -> Normalizer:
+    """A :class:`Normalizer` fitted on ``episodes`` of ``store`` (default:
+    all; pass the training split only). Reads the steps in blocks, so memory stays bounded.
+    The store's ``invariant_obs`` (its task's, recorded by ``collect``) are hidden from the
+    model's input."""
+    ids = np.arange(store.num_episodes) if episodes is None else np.asarray(episodes)
+    if isinstance(store, TensorDictBase):
+        raise ValueError(
+            "fit_normalizer takes an EpisodeStore; use Normalizer.fit for a TensorDict"
+        )
+    if ids.size == 0:
+        raise ValueError("cannot fit a Normalizer on an empty dataset")
+    # Dimensions the dynamics do not depend on, as the task that collected the data says.
+    norm = Normalizer(
+        store.obs_dim, store.action_dim, store.meta["identity"].get("invariant_obs", ())
+    )
+    sums: dict[str, list] = {}
+    block = 1 << 18
+    for rows in store.subset(ids)._row_blocks(block):
+        td = store._steps(rows, ("observation", "action", ("next", "observation")))
+        obs, nxt = td.get("observation").double(), td.get(("next", "observation")).double()
+        for name, x in (("obs", obs), ("act", td.get("action").double()), ("delta", nxt - obs)):
+            if not bool(torch.isfinite(x).all()):
+                raise ValueError(f"cannot fit a Normalizer: {name} data contains NaN or inf")
+            acc = sums.setdefault(name, [0, 0.0, 0.0])
+            acc[0] += x.shape[0]
+            acc[1] = acc[1] + x.sum(0)
+            acc[2] = acc[2] + (x * x).sum(0)
+    for name, (count, s1, s2) in sums.items():
+        mean = s1 / count
+        std = (s2 / count - mean * mean).clamp_min(0.0).sqrt().clamp_min(eps)
+        getattr(norm, f"{name}_mean").copy_(mean.float())
+        getattr(norm, f"{name}_std").copy_(std.float())
+    return norm

@@ -35,7 +35,9 @@ import math
 import os
 import secrets
 import shutil
+import subprocess
 from collections.abc import Callable, Mapping, Sequence
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -116,8 +118,6 @@ def json_safe(x: Any) -> Any:
 def code_version() -> str:
     """The git commit of the project's source (``-dirty`` with uncommitted changes), or the
     installed package's version outside a git checkout: recorded with every result."""
-    import subprocess
-
     root = Path(__file__).resolve().parent.parent
     try:
         out = subprocess.run(
@@ -126,8 +126,6 @@ def code_version() -> str:
         )  # fmt: skip
         return out.stdout.strip()
     except (OSError, subprocess.SubprocessError):
-        from importlib.metadata import PackageNotFoundError, version
-
         try:
             return f"tdm-mbrl {version('tdm-mbrl')}"
         except PackageNotFoundError:

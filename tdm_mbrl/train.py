@@ -15,20 +15,20 @@ import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
+from torch.nn.parallel import DistributedDataParallel
+from torchrl.record.loggers import CSVLogger, Logger
 from tqdm.auto import tqdm
 
 from tdm_mbrl import distributed
-from tdm_mbrl.data import MASK_KEY, EpisodeStore, fit_normalizer
+from tdm_mbrl.data import MASK_KEY, EpisodeStore
 from tdm_mbrl.dynamics import DynamicsModel, load_checkpoint
 from tdm_mbrl.heads import REWARD_KEY, TERMINATED_KEY
 from tdm_mbrl.loss import WorldModelLoss, check_loss
-
-if TYPE_CHECKING:
-    from torchrl.record.loggers import Logger
+from tdm_mbrl.normalizer import Normalizer, fit_normalizer
 
 
 @dataclass
@@ -385,8 +385,6 @@ def _fit_on_buffer(model: DynamicsModel, windows: _Windows, seed: int) -> None:
     :data:`NORMALIZER_FIT_STEPS` steps drawn from a replay buffer through its sampler and
     transforms, with a generator of their own (seeded from ``seed``), so that the training
     generator's draws stay those of a run given a fitted model."""
-    from tdm_mbrl.normalizer import Normalizer
-
     count = max(1, NORMALIZER_FIT_STEPS // windows.length)
     sample = windows.sample(count, torch.Generator().manual_seed(seed + 2))
     for key in ("observation", "action", ("next", "observation")):
@@ -660,8 +658,6 @@ def train_world_model(
         history = train_state["history"]
     step_loss = loss_fn
     if world > 1:
-        from torch.nn.parallel import DistributedDataParallel
-
         # DDP wraps the loss module (its forward runs the model), so gradients are averaged
         # over ranks during backward; it also starts every rank from rank 0's weights.
         ids = None  # CPU: gloo, no device ids
@@ -671,8 +667,6 @@ def train_world_model(
     if not main:
         logger = None  # rank 0 alone logs
     elif logger is None and cfg.log_dir:
-        from torchrl.record.loggers import CSVLogger
-
         logger = CSVLogger(exp_name="train", log_dir=cfg.log_dir)
     if logger is not None:
         logger.log_hparams({k: str(v) for k, v in asdict(cfg).items()})

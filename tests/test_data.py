@@ -9,9 +9,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from tdm_mbrl.data import MASK_KEY, EpisodeStore, fit_normalizer, load_dataset, split_episodes
+from tdm_mbrl.data import MASK_KEY, EpisodeStore, load_dataset, split_episodes
 from tdm_mbrl.envs import collect
-from tdm_mbrl.normalizer import Normalizer
+from tdm_mbrl.normalizer import Normalizer, fit_normalizer
 
 
 def steps(lengths, obs_dim=2, action_dim=1, offset=0.0):

@@ -16,8 +16,9 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from tdm_mbrl.data import EpisodeStore, fit_normalizer
+from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import collect
+from tdm_mbrl.normalizer import fit_normalizer
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -179,7 +180,8 @@ def test_torchrun_cli_trains_with_two_ranks(store_path, tmp_path):
 LIBRARY_SCRIPT = """
 import sys, torch
 from tdm_mbrl import distributed
-from tdm_mbrl.data import EpisodeStore, fit_normalizer
+from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.normalizer import fit_normalizer
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 

@@ -13,6 +13,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from tdm_mbrl.args import parse_args
+from tdm_mbrl.controllers import make_planner
 from tdm_mbrl.controllers.mbpo import (
     AGENT_FORMAT,
     TRANSITION_KEYS,
@@ -25,7 +26,7 @@ from tdm_mbrl.controllers.mbpo import (
     make_sac,
 )
 from tdm_mbrl.controllers.optim import MPPISettings
-from tdm_mbrl.controllers.policy import ObjectiveSettings, make_planner
+from tdm_mbrl.controllers.policy import ObjectiveSettings
 from tdm_mbrl.controllers.value import SACValue
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import ModelBasedEnv, get_task

@@ -6,10 +6,9 @@ import pytest
 import torch
 
 from tdm_mbrl.baselines import MLPDynamics, ProbabilisticEnsemble
-from tdm_mbrl.data import fit_normalizer
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.envs import collect, get_task
-from tdm_mbrl.normalizer import Normalizer
+from tdm_mbrl.normalizer import Normalizer, fit_normalizer
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 

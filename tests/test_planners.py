@@ -8,11 +8,11 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
+from tdm_mbrl.controllers import make_planner
 from tdm_mbrl.controllers.cem import CEM
 from tdm_mbrl.controllers.closed_loop import run_closed_loop
 from tdm_mbrl.controllers.mppi import MPPI
 from tdm_mbrl.controllers.optim import CEMOptimizer, CEMSettings, MPPIOptimizer, MPPISettings
-from tdm_mbrl.controllers.policy import make_planner
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
 

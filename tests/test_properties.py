@@ -26,8 +26,8 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from tensordict import TensorDict
 
+from tdm_mbrl.controllers import make_planner
 from tdm_mbrl.controllers.optim import CEMOptimizer, MPPIOptimizer
-from tdm_mbrl.controllers.policy import make_planner
 from tdm_mbrl.data import MASK_KEY
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, get_task
 from tdm_mbrl.normalizer import Normalizer

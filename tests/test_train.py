@@ -322,7 +322,7 @@ def _buffer(store: EpisodeStore, slice_len: int = 8) -> ReplayBuffer:
 
 
 def test_training_on_a_replay_buffer_fits_the_normalizer():
-    from tdm_mbrl.data import fit_normalizer
+    from tdm_mbrl.normalizer import fit_normalizer
 
     store = as_store(linear_system(12, 30, seed=12))
     model = _small()

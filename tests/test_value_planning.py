@@ -16,10 +16,11 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
+from tdm_mbrl.controllers import make_planner
 from tdm_mbrl.controllers.cem import CEM
 from tdm_mbrl.controllers.mppi import MPPI
 from tdm_mbrl.controllers.optim import CEMOptimizer, MPPIOptimizer
-from tdm_mbrl.controllers.policy import ObjectiveSettings, make_planner
+from tdm_mbrl.controllers.policy import ObjectiveSettings
 from tdm_mbrl.controllers.value import ActorPrior, SACValue
 from tdm_mbrl.dynamics import DynamicsModel
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
