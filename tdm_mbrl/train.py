@@ -216,7 +216,7 @@ def _warn_if_few_terminals(data: EpisodeStore) -> None:
         f"{data.num_steps} training steps (fewer than {MIN_TERMINAL_STEPS}), too few to learn "
         "when an episode ends; collect more trajectories, or use another collection policy "
         "that reaches the terminal states more often",
-        stacklevel=3,
+        stacklevel=4,
     )
 
 
@@ -363,7 +363,7 @@ def _fit_window_to_episodes(length: int, data: Any, val_data: Any, cfg: TrainCon
         f"{longest} steps); training on windows of {longest} instead, the same steps without "
         f"the padding, {length / longest:.1f}x less compute. The model never sees more than "
         f"{longest} steps of history in training: context_length={longest} would say so",
-        stacklevel=3,
+        stacklevel=4,
     )
     return longest
 
@@ -555,6 +555,56 @@ def train_world_model(
     weights.
     """
     cfg = cfg or TrainConfig()
+    data, val_data = _check_data(model, data, cfg, val_data)
+    distributed.init_from_env()  # under torchrun: join its process group (else a no-op)
+    rank, world = distributed.rank(), distributed.world_size()
+    if world > 1 and cfg.batch_size % world:
+        raise ValueError(f"batch_size {cfg.batch_size} must be a multiple of the {world} ranks")
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    if cfg.device is not None:
+        model.to(torch.device(cfg.device))
+    ckpt_dir = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
+    resuming = bool(cfg.resume and ckpt_dir is not None and (ckpt_dir / "last.pt").exists())
+    length = _window_length(model, data, val_data, cfg)
+    weighted = ("episode",) if window_weights is not None else ()  # what the weights read
+    train_windows = _Windows(data, length, cfg, _train_keys(model) + weighted)
+    if not resuming:  # a resumed run's statistics come back with its weights
+        _fit_statistics(model, data, train_windows, cfg)
+    losses = _losses(model, val_data, length, cfg)
+    optimizer = model.configure_optimizers(cfg.weight_decay, cfg.lr, cfg.betas, model.device.type)
+    run = _Run(
+        model=model,
+        cfg=cfg,
+        identity=_run_identity(cfg, data),
+        optimizer=optimizer,
+        gen=gen,
+        history=_new_history(cfg),
+        rank=rank,
+        world=world,
+        device=model.device,
+    )
+    if resuming:
+        _resume(run, ckpt_dir)
+    step_loss = _data_parallel(losses.train, run.device, world)
+    logger = _rank0_logger(logger, cfg, run.main)
+    if ckpt_dir and run.main:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    _train_loop(run, train_windows, step_loss, window_weights, losses, logger, ckpt_dir)
+    return _finish(run, t0)
+
+
+def _check_data(
+    model: DynamicsModel, data: Any, cfg: TrainConfig, val_data: Any
+) -> tuple[Any, Any]:
+    """The training and validation data, after refusing settings and data the run cannot use.
+
+    Checked before anything is built, so that a wrong call fails at once and leaves the model
+    as it was. A store without ``val_data`` gives up ``val_fraction`` of its episodes to
+    validation (:func:`validation_split`); a replay buffer without it validates on itself, as
+    it holds no episodes to set aside.
+    """
     check_loss(cfg.loss)
     if cfg.keep not in ("last", "best"):
         raise ValueError(f"keep must be 'last' or 'best', got {cfg.keep!r}")
@@ -572,60 +622,89 @@ def train_world_model(
             data, val_data = validation_split(data, cfg)
     elif val_data is None:
         val_data = data
+    return data, val_data
 
-    distributed.init_from_env()  # under torchrun: join its process group (else a no-op)
-    rank, world = distributed.rank(), distributed.world_size()
-    main = rank == 0
-    if world > 1 and cfg.batch_size % world:
-        raise ValueError(f"batch_size {cfg.batch_size} must be a multiple of the {world} ranks")
-    shard = (rank, world) if world > 1 else None
-    torch.manual_seed(cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    if cfg.device is not None:
-        model.to(torch.device(cfg.device))
-    device = model.device
-    ckpt_dir = Path(cfg.checkpoint_dir) if cfg.checkpoint_dir else None
-    last_path = ckpt_dir / "last.pt" if ckpt_dir else None
-    resuming = bool(cfg.resume and last_path is not None and last_path.exists())
+
+def _window_length(model: DynamicsModel, data: Any, val_data: Any, cfg: TrainConfig) -> int:
+    """Steps per training window: ``cfg.window`` or the model's context, so that training and
+    evaluation see the same context, clipped to the longest episode where every one is shorter
+    (:func:`_fit_window_to_episodes`). Only a Markov model (``context_length == 1``) may train
+    on windows longer than its context: it predicts each step on its own."""
     length = cfg.window or model.context_length
     if length > model.context_length and model.context_length != 1:
         raise ValueError(
             f"window={length} is longer than the model's context_length={model.context_length}"
         )
-    length = _fit_window_to_episodes(length, data, val_data, cfg)
-    weighted = ("episode",) if window_weights is not None else ()  # what the weights read
-    train_windows = _Windows(data, length, cfg, _train_keys(model) + weighted)
-    if cfg.fit_normalizer and not resuming:
+    return _fit_window_to_episodes(length, data, val_data, cfg)
+
+
+def _fit_statistics(model: DynamicsModel, data: Any, windows: _Windows, cfg: TrainConfig) -> None:
+    """Fit the model's normalizer and reward statistics on the training split of a new run.
+
+    Only the training split: statistics of held-out episodes would leak them into training. A
+    store is read whole; a replay buffer is sampled through its own sampler and transforms
+    (:func:`_fit_on_buffer`). With ``fit_normalizer=False`` the normalizer is the caller's, and
+    an identity one is warned about (the model would learn raw deltas), as is a termination
+    head with too few terminal steps to learn from.
+    """
+    if cfg.fit_normalizer:
         if isinstance(data, EpisodeStore):
             model.normalizer.load_state_dict(fit_normalizer(data).state_dict())
             if model.heads is not None:
                 model.heads.fit_reward(data)
         else:
-            _fit_on_buffer(model, train_windows, cfg.seed)
-    elif not resuming and _unfitted(model):
+            _fit_on_buffer(model, windows, cfg.seed)
+    elif _unfitted(model):
         warnings.warn(
             "train_world_model: the model's normalizer was never fitted (identity statistics) "
             "and fit_normalizer=False, so the model learns raw, unscaled deltas; fit it first "
             "(model.normalizer.load_state_dict(Normalizer.fit(steps).state_dict())) or leave "
             "fit_normalizer=True",
-            stacklevel=2,
+            stacklevel=3,
         )
     termination = model.heads is not None and model.heads.has_termination
-    if termination and not resuming and isinstance(data, EpisodeStore):
+    if termination and isinstance(data, EpisodeStore):
         _warn_if_few_terminals(data)
+
+
+@dataclass
+class _Losses:
+    """The losses of a run and the fixed windows that its validations score.
+
+    The validation windows are drawn once, from a generator of their own (seeded ``cfg.seed +
+    1``), so that every validation of a run, a resumed one too, scores the same windows and
+    the training draws do not depend on them. They are scored with the MSE whatever the
+    training loss, so that runs with different losses compare; with early stopping, member by
+    member too.
+    """
+
+    train: WorldModelLoss  # cfg.loss, with the k-step term
+    val_windows: list[TensorDictBase]  # on the model's device
+    val: WorldModelLoss  # always MSE
+    members: WorldModelLoss | None  # per-step losses for early stopping; None without it
+
+
+def _losses(model: DynamicsModel, val_data: Any, length: int, cfg: TrainConfig) -> _Losses:
+    """The run's losses and its ``cfg.val_windows`` validation windows, in batches of at most
+    256 (see :class:`_Losses`)."""
     val_gen = torch.Generator().manual_seed(cfg.seed + 1)
     val_windows = _Windows(val_data, length, cfg, _train_keys(model))
-    val_batch = [
-        val_windows.sample(min(256, cfg.val_windows), val_gen).to(device)
+    batches = [
+        val_windows.sample(min(256, cfg.val_windows), val_gen).to(model.device)
         for _ in range(max(1, cfg.val_windows // 256))
     ]
-    loss_fn = WorldModelLoss(model, kstep=cfg.kstep, kstep_weight=cfg.kstep_weight, loss=cfg.loss)
-    val_fn = WorldModelLoss(model)  # always MSE, so runs with different losses compare
+    train = WorldModelLoss(model, kstep=cfg.kstep, kstep_weight=cfg.kstep_weight, loss=cfg.loss)
+    val = WorldModelLoss(model)
     stopping = cfg.patience is not None
     if stopping and cfg.patience < 1:
         raise ValueError(f"patience must be None or >= 1, got {cfg.patience}")
-    member_fn = WorldModelLoss(model, reduction="none") if stopping else None
-    optimizer = model.configure_optimizers(cfg.weight_decay, cfg.lr, cfg.betas, device.type)
+    members = WorldModelLoss(model, reduction="none") if stopping else None
+    return _Losses(train, batches, val, members)
+
+
+def _new_history(cfg: TrainConfig) -> dict:
+    """The loss history of a new run. It is checkpointed whole, so the early-stopping state
+    lives in it too and a resumed run stops where the uninterrupted one would."""
     history: dict = {
         "train_loss": [],
         "val_loss": [],
@@ -633,156 +712,242 @@ def train_world_model(
         "best_step": -1,
         "stopped_at": None,
     }
-    if stopping:  # the early-stopping state, checkpointed with the history
+    if cfg.patience is not None:
         history |= {"member_val_loss": [], "member_reference": None, "since_improved": 0}
-    step = 0
-    saved_step = None  # the step last.pt holds, once this run has written or resumed from one
-    run = _run_identity(cfg, data)
-    if resuming:
-        state = load_checkpoint(last_path, map_location=device)
-        train_state = state["train_state"]
-        saved = train_state.get("run")
-        if saved is not None and saved != run:
-            differ = sorted(
-                k for k in set(saved["config"]) | set(run["config"])
-                if saved["config"].get(k) != run["config"].get(k)
-            ) + (["data"] if saved["data"] != run["data"] else [])  # fmt: skip
-            raise ValueError(
-                f"cannot resume from {last_path}: it is another run (differs in "
-                f"{', '.join(differ)}); use a new checkpoint_dir or resume=False"
-            )
-        model.load_state_dict(state["state_dict"])
-        optimizer.load_state_dict(train_state["optimizer"])
-        gen.set_state(train_state["generator"])
-        step = saved_step = int(train_state["step"])
-        history = train_state["history"]
-    step_loss = loss_fn
-    if world > 1:
-        # DDP wraps the loss module (its forward runs the model), so gradients are averaged
-        # over ranks during backward; it also starts every rank from rank 0's weights.
-        ids = None  # CPU: gloo, no device ids
-        if device.type == "cuda":
-            ids = [device.index if device.index is not None else torch.cuda.current_device()]
-        step_loss = DistributedDataParallel(loss_fn, device_ids=ids)
+    return history
+
+
+@dataclass
+class _Run:
+    """One training run's progress and the parts that make it.
+
+    The optimizer, the generator, the step and the history are what ``last.pt`` saves, so a
+    run resumed from it draws the same batches and takes the same steps as one that was never
+    interrupted.
+    """
+
+    model: DynamicsModel
+    cfg: TrainConfig
+    identity: dict  # :func:`_run_identity`: what a run that resumes from last.pt must match
+    optimizer: torch.optim.Optimizer
+    gen: torch.Generator  # the training draws, seeded with cfg.seed
+    history: dict
+    rank: int
+    world: int
+    device: torch.device
+    step: int = 0
+    saved_step: int | None = None  # the step last.pt holds, once this run wrote or resumed one
+    best_state: dict | None = None  # the weights of the best validation, with keep="best"
+    tokens: int = 0  # training tokens over all ranks
+
+    @property
+    def main(self) -> bool:
+        """Rank 0, the one that shows progress, logs and writes checkpoints."""
+        return self.rank == 0
+
+    @property
+    def shard(self) -> tuple[int, int] | None:
+        """This rank's share of every global batch, ``(rank, world)``; None in one process."""
+        return (self.rank, self.world) if self.world > 1 else None
+
+    def autocast(self) -> torch.autocast:
+        """The forward passes' autocast: bfloat16 with ``cfg.bf16``, else off."""
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16)
+
+
+def _resume(run: _Run, ckpt_dir: Path) -> None:
+    """Continue the run that wrote ``ckpt_dir/last.pt``: its weights, optimizer, generator, step
+    and history, and with ``keep="best"`` the best weights so far (a resumed run that finds no
+    better ones gives those back, not its last). A checkpoint of other settings or other data
+    is refused, naming what differs: continuing it would be neither run."""
+    last_path = ckpt_dir / "last.pt"
+    state = load_checkpoint(last_path, map_location=run.device)
+    train_state = state["train_state"]
+    saved = train_state.get("run")
+    if saved is not None and saved != run.identity:
+        differ = sorted(
+            k for k in set(saved["config"]) | set(run.identity["config"])
+            if saved["config"].get(k) != run.identity["config"].get(k)
+        ) + (["data"] if saved["data"] != run.identity["data"] else [])  # fmt: skip
+        raise ValueError(
+            f"cannot resume from {last_path}: it is another run (differs in "
+            f"{', '.join(differ)}); use a new checkpoint_dir or resume=False"
+        )
+    run.model.load_state_dict(state["state_dict"])
+    run.optimizer.load_state_dict(train_state["optimizer"])
+    run.gen.set_state(train_state["generator"])
+    run.step = run.saved_step = int(train_state["step"])
+    run.history = train_state["history"]
+    best_path = ckpt_dir / "best.pt"
+    if run.cfg.keep == "best" and best_path.exists():
+        run.best_state = load_checkpoint(best_path, map_location=run.device)["state_dict"]
+
+
+def _data_parallel(loss: WorldModelLoss, device: torch.device, world: int) -> torch.nn.Module:
+    """The module a training step calls: the loss itself in one process; under ``torchrun``
+    the loss wrapped in ``DistributedDataParallel`` (its forward runs the model), so that
+    backward averages the gradients over the ranks, and every rank starts from rank 0's
+    weights."""
+    if world <= 1:
+        return loss
+    ids = None  # CPU: gloo, no device ids
+    if device.type == "cuda":
+        ids = [device.index if device.index is not None else torch.cuda.current_device()]
+    return DistributedDataParallel(loss, device_ids=ids)
+
+
+def _rank0_logger(logger: Logger | None, cfg: TrainConfig, main: bool) -> Logger | None:
+    """The run's logger, given the config as hyperparameters: the caller's, or a ``CSVLogger``
+    in ``cfg.log_dir``. None on every rank but rank 0, so a data-parallel run logs once."""
     if not main:
-        logger = None  # rank 0 alone logs
-    elif logger is None and cfg.log_dir:
+        return None
+    if logger is None and cfg.log_dir:
         logger = CSVLogger(exp_name="train", log_dir=cfg.log_dir)
     if logger is not None:
         logger.log_hparams({k: str(v) for k, v in asdict(cfg).items()})
-    if ckpt_dir and main:
-        ckpt_dir.mkdir(parents=True, exist_ok=True)
+    return logger
 
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
-    best_state = None
-    best_path = ckpt_dir / "best.pt" if ckpt_dir else None
-    if resuming and cfg.keep == "best" and best_path.exists():
-        # The best weights so far, so that a resumed run (one that had stopped early, too)
-        # that finds no better one gives them back rather than its last.
-        best_state = load_checkpoint(best_path, map_location=device)["state_dict"]
 
-    def evaluate() -> float:
-        model.eval()
-        with torch.no_grad(), autocast:
-            losses = [val_fn(w)["loss_world_model"].item() for w in val_batch]
-        model.train()
-        return float(sum(losses) / len(losses))
-
-    def evaluate_members() -> tuple[float, list[float]]:
-        """The validation loss and each member's share of it (a sum over members)."""
-        model.eval()
-        with torch.no_grad(), autocast:
-            per = torch.stack(
-                [_member_means(member_fn(w)["loss_world_model"], w) for w in val_batch]
-            ).mean(0)
-        model.train()
-        members = per.double().tolist()
-        return float(sum(members)), members
-
-    t0 = time.perf_counter()
-    tokens = 0
-    model.train()
+def _train_loop(
+    run: _Run,
+    windows: _Windows,
+    step_loss: torch.nn.Module,
+    window_weights: Callable[[TensorDictBase], torch.Tensor] | None,
+    losses: _Losses,
+    logger: Logger | None,
+    ckpt_dir: Path | None,
+) -> None:
+    """Optimizer steps up to ``cfg.steps`` (or an early stop), validating and checkpointing every
+    ``val_every`` steps and at the last. A Ctrl-C becomes :class:`TrainingInterrupted`, which
+    says which step ``last.pt`` holds, the one a resumed run continues from."""
+    cfg = run.cfg
+    run.model.train()
     bar = tqdm(
         total=cfg.steps,
-        initial=step,
-        disable=not (cfg.progress and main),
+        initial=run.step,
+        disable=not (cfg.progress and run.main),
         desc="train",
         dynamic_ncols=True,
     )
     try:
-        while step < cfg.steps and history.get("stopped_at") is None:
-            for group in optimizer.param_groups:
-                group["lr"] = lr_at(step, cfg)
-            batch = train_windows.sample(cfg.batch_size, gen, shard).to(device)
+        while run.step < cfg.steps and run.history.get("stopped_at") is None:
+            batch = windows.sample(cfg.batch_size, run.gen, run.shard).to(run.device)
             if window_weights is not None:
-                batch.set(loss_fn.tensor_keys.member_weight, window_weights(batch))
-            with autocast:
-                losses = step_loss(batch)
-                loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                clip = getattr(model, "clip_grad_norm_", None)  # an ensemble clips each member
-                if clip is not None:
-                    clip(cfg.grad_clip)
-                else:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            optimizer.step()
-            step += 1
-            tokens += batch.numel() * world
-            loss_value = _global_mean(loss.detach(), world)
-            if not math.isfinite(loss_value):
-                raise FloatingPointError(
-                    f"training loss became {loss_value} at step {step}; lower lr"
-                )
-            history["train_loss"].append((step, loss_value))
+                batch.set(losses.train.tensor_keys.member_weight, window_weights(batch))
+            loss_value = _optimizer_step(run, step_loss, batch)
+            run.history["train_loss"].append((run.step, loss_value))
             if logger is not None:
-                logger.log_scalar("train_loss", loss_value, step)
+                logger.log_scalar("train_loss", loss_value, run.step)
             bar.update(1)
-            if step % cfg.val_every == 0 or step == cfg.steps:
-                if stopping:
-                    val, members = evaluate_members()
-                    if _no_member_improved(history, members, cfg) and step < cfg.steps:
-                        history["stopped_at"] = step
-                else:
-                    val = evaluate()
-                history["val_loss"].append((step, val))
-                if logger is not None:
-                    logger.log_scalar("val_loss", val, step)
+            if run.step % cfg.val_every == 0 or run.step == cfg.steps:
+                val = _validate(run, losses, logger)
                 bar.set_postfix(loss=f"{loss_value:.2e}", val=f"{val:.2e}")
-                if val < history["best_val"]:
-                    history["best_val"], history["best_step"] = val, step
-                    if cfg.keep == "best":
-                        best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-                    if ckpt_dir and main:
-                        model.save(best_path, step=step, val_loss=val)
-                if ckpt_dir and main:
-                    train_state = {
-                        "optimizer": optimizer.state_dict(),
-                        "generator": gen.get_state(),
-                        "step": step,
-                        "history": history,
-                        "run": run,
-                    }
-                    model.save(last_path, train_state=train_state, step=step)
-                distributed.barrier()  # no rank runs ahead of a checkpoint it could resume from
-                if ckpt_dir:
-                    saved_step = step  # what last.pt holds now, on every rank
+                _checkpoint(run, val, ckpt_dir)
     except KeyboardInterrupt:
         # Ctrl-C: say where the run stopped and where a resumed run continues from.
         bar.close()
-        raise TrainingInterrupted(step, cfg.steps, saved_step) from None
+        raise TrainingInterrupted(run.step, cfg.steps, run.saved_step) from None
     bar.close()
-    if main and history.get("stopped_at") is not None and cfg.progress:
+
+
+def _optimizer_step(run: _Run, step_loss: torch.nn.Module, batch: TensorDictBase) -> float:
+    """One optimizer step on ``batch`` at the scheduled lr (:func:`lr_at`), with gradient
+    clipping; returns the loss averaged over the ranks. A non-finite loss stops the run at
+    once: every step after it would train on NaN."""
+    cfg, model, optimizer = run.cfg, run.model, run.optimizer
+    for group in optimizer.param_groups:
+        group["lr"] = lr_at(run.step, cfg)
+    with run.autocast():
+        losses = step_loss(batch)
+        loss = sum(v for k, v in losses.items() if k.startswith("loss_"))
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg.grad_clip > 0:
+        clip = getattr(model, "clip_grad_norm_", None)  # an ensemble clips each member
+        if clip is not None:
+            clip(cfg.grad_clip)
+        else:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    optimizer.step()
+    run.step += 1
+    run.tokens += batch.numel() * run.world
+    loss_value = _global_mean(loss.detach(), run.world)
+    if not math.isfinite(loss_value):
+        raise FloatingPointError(f"training loss became {loss_value} at step {run.step}; lower lr")
+    return loss_value
+
+
+def _validate(run: _Run, losses: _Losses, logger: Logger | None) -> float:
+    """The validation loss at this step, recorded and logged. With early stopping each member is
+    scored too, and ``history["stopped_at"]`` is set where no member has improved in
+    ``cfg.patience`` validations (:func:`_no_member_improved`), which ends the loop."""
+    cfg, model, history = run.cfg, run.model, run.history
+    model.eval()
+    with torch.no_grad(), run.autocast():
+        if losses.members is not None:
+            per = torch.stack(
+                [
+                    _member_means(losses.members(w)["loss_world_model"], w)
+                    for w in losses.val_windows
+                ]
+            ).mean(0)
+        else:
+            values = [losses.val(w)["loss_world_model"].item() for w in losses.val_windows]
+    model.train()
+    if losses.members is not None:
+        members = per.double().tolist()
+        val = float(sum(members))  # the sum over members: the whole ensemble at this step
+        if _no_member_improved(history, members, cfg) and run.step < cfg.steps:
+            history["stopped_at"] = run.step
+    else:
+        val = float(sum(values) / len(values))
+    history["val_loss"].append((run.step, val))
+    if logger is not None:
+        logger.log_scalar("val_loss", val, run.step)
+    return val
+
+
+def _checkpoint(run: _Run, val: float, ckpt_dir: Path | None) -> None:
+    """Keep the best weights (in memory with ``keep="best"``, and as ``best.pt``) and write
+    ``last.pt``, everything a resumed run needs. Rank 0 writes; every rank then waits for it,
+    so that no rank runs ahead of a checkpoint it could resume from."""
+    history, step = run.history, run.step
+    writes = ckpt_dir is not None and run.main
+    if val < history["best_val"]:
+        history["best_val"], history["best_step"] = val, step
+        if run.cfg.keep == "best":
+            run.best_state = {k: v.detach().clone() for k, v in run.model.state_dict().items()}
+        if writes:
+            run.model.save(ckpt_dir / "best.pt", step=step, val_loss=val)
+    if writes:
+        train_state = {
+            "optimizer": run.optimizer.state_dict(),
+            "generator": run.gen.get_state(),
+            "step": step,
+            "history": history,
+            "run": run.identity,
+        }
+        run.model.save(ckpt_dir / "last.pt", train_state=train_state, step=step)
+    distributed.barrier()
+    if ckpt_dir:
+        run.saved_step = step  # what last.pt holds now, on every rank
+
+
+def _finish(run: _Run, t0: float) -> dict:
+    """The history, with the steps taken, the time and the throughput, after giving the model
+    the weights it keeps (the best validation's with ``keep="best"``) and saying where an early
+    stop came."""
+    cfg, history = run.cfg, run.history
+    if run.main and history.get("stopped_at") is not None and cfg.progress:
         print(
             f"train: stopped early at step {history['stopped_at']} of {cfg.steps} (no "
             f"member improved by {cfg.min_improvement:.0%} in {cfg.patience} validations)",
             flush=True,
         )
-    if best_state is not None:
-        model.load_state_dict(best_state)
+    if run.best_state is not None:
+        run.model.load_state_dict(run.best_state)
     seconds = time.perf_counter() - t0
     history.update(
-        steps=step, seconds=seconds, tokens_per_s=tokens / max(seconds, 1e-9), kept=cfg.keep
+        steps=run.step, seconds=seconds, tokens_per_s=run.tokens / max(seconds, 1e-9), kept=cfg.keep
     )
     return history
