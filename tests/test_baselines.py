@@ -314,7 +314,7 @@ def test_pets_ensemble_fits_on_the_likelihood_and_round_trips(tmp_path):
 
 
 def test_ensembles_of_two_training_seeds_share_no_member_seed(monkeypatch):
-    import tdm_mbrl.train
+    import tdm_mbrl.baselines
 
     runs = []
 
@@ -322,7 +322,7 @@ def test_ensembles_of_two_training_seeds_share_no_member_seed(monkeypatch):
         runs.append((data, window_weights))
         return {}
 
-    monkeypatch.setattr(tdm_mbrl.train, "train_world_model", record)
+    monkeypatch.setattr(tdm_mbrl.baselines, "train_world_model", record)
     store = as_store(linear_system(n=12))
     for seed in (0, 1):
         ens = MLPEnsemble(members=3, obs_dim=2, action_dim=1, hidden=8, layers=1)
