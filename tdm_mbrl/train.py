@@ -600,8 +600,8 @@ def _check_data(
 ) -> tuple[Any, Any]:
     """The training and validation data, after refusing settings and data the run cannot use.
 
-    Checked before anything is built, so that a wrong call fails at once and leaves the model
-    as it was. A store without ``val_data`` gives up ``val_fraction`` of its episodes to
+    These checks need nothing but the arguments, so they come first: such a wrong call fails at
+    once and leaves the model as it was. A store without ``val_data`` gives up ``val_fraction`` of its episodes to
     validation (:func:`validation_split`); a replay buffer without it validates on itself, as
     it holds no episodes to set aside.
     """
