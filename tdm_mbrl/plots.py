@@ -326,8 +326,9 @@ def plot_learning_curve(
     ``curves`` maps a label to ``{"steps": (P,), "mean": (P,), "ci95": (P,)}`` (half-widths;
     None or NaN draws no band) and optionally ``"per_seed": (P, S)``, drawn as thin lines. Each
     anchor (``{"label", "return", "steps", "env"}``, e.g. from
-    :func:`tdm_mbrl.controllers.mbpo.published_anchors`) is a dashed reference line, labelled
-    with the steps it took and the env version it was measured on. The axis spans the seeds' returns
+    :func:`tdm_mbrl.controllers.mbpo.published_anchors`) is a reference line labelled with the
+    steps it took and the env version it was measured on: dashed, with a star at its step,
+    where the curves reach those steps, and faint and dotted where it lies beyond them. The axis spans the seeds' returns
     and the anchors, so a wide interval over few seeds does not flatten the curves.
     """
     fig, ax = plt.subplots(figsize=(7, 4.2))
@@ -345,9 +346,17 @@ def plot_learning_curve(
             per_seed = _np(c["per_seed"]).astype(float)  # (P, S)
             ax.plot(steps, per_seed, "-", lw=0.8, alpha=0.5, color=color)
             shown += list(per_seed.ravel())
+    last = max((float(_np(c["steps"]).max()) for c in curves.values()), default=0.0)
     for i, a in enumerate(anchors):
-        ax.axhline(a["return"], ls="--", lw=1, color=f"C{(i + 3) % 10}",
-                   label=f"{a['label']}: {a['return']:g} at {a['steps'] / 1000:g}k steps ({a['env']})")  # fmt: skip
+        # An anchor reached within this run's steps is a star at its step; one reached only
+        # later is a faint dotted line, so it is not read as a return at these steps.
+        color, within = f"C{(i + 3) % 10}", a["steps"] <= last
+        label = f"{a['label']}: {a['return']:g} at {a['steps'] / 1000:g}k steps ({a['env']})"
+        if within:
+            ax.plot([a["steps"]], [a["return"]], "*", ms=10, color=color, label=label)
+            ax.axhline(a["return"], ls="--", lw=1, color=color)
+        else:
+            ax.axhline(a["return"], ls=":", lw=1, alpha=0.6, color=color, label=label)
         shown.append(float(a["return"]))
     if shown:
         lo, hi = min(shown), max(shown)
