@@ -12,8 +12,10 @@ from pathlib import Path
 import pytest
 
 from tdm_mbrl.args import parse_args
+from tdm_mbrl.cache import train_key
 from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
 from tdm_mbrl.records import json_safe
+from tdm_mbrl.runs import loops_across_seeds
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import WorldModelConfig
 
@@ -334,8 +336,7 @@ def test_closed_loop_summary_pairs_every_seed_with_exact():
         for k, r in ((0, [-130.0, -120.0, -150.0]), (1, [-140.0, -126.0, -154.0]))
     ]  # fmt: skip
     exact = {"mean": -135.0, "returns": [-131.0, -124.0, -150.0]}
-    out = rp.summarize_loops(rp.tiny().pendulum, rp.get_task("Pendulum-v1"), loops,
-                             {"exact": exact, "random": {"returns": []}})  # fmt: skip
+    out = loops_across_seeds(loops, {"exact": exact, "random": {"returns": []}})
     paired = out["paired_learned_minus_exact"]
     assert paired["per_seed"]["0"]["mean"] == pytest.approx(5 / 3)  # (1 + 4 + 0) / 3
     assert paired["per_seed"]["1"]["mean"] == pytest.approx(-5.0)  # (-9 - 2 - 4) / 3
@@ -345,8 +346,7 @@ def test_closed_loop_summary_pairs_every_seed_with_exact():
     assert mean["values"] == [loops[0]["learned"]["mean"], loops[1]["learned"]["mean"]]
     assert mean["ci95"] > 0 and out["train_seeds"] == [0, 1]
     # Without exact dynamics (Acrobot) there is nothing to pair with.
-    no_exact = rp.summarize_loops(rp.tiny().acrobot, rp.get_task("Acrobot-v1"), loops,
-                                  {"exact": None, "random": {"returns": []}})  # fmt: skip
+    no_exact = loops_across_seeds(loops, {"exact": None, "random": {"returns": []}})
     assert "paired_learned_minus_exact" not in no_exact and no_exact["exact"] is None
 
 
@@ -360,18 +360,11 @@ def test_a_transformer_ensemble_with_a_kstep_loss_is_refused_before_training(tmp
 
 @pytest.mark.parametrize("env_id", list(rp.ENV_IDS))
 def test_a_result_key_is_the_data_the_full_model_config_and_its_training(env_id):
-    import torch
-
-    from tdm_mbrl.cache import train_key
-
-    args, task = rp.Args(), rp.get_task(env_id)
-    s, dkey = args.system(env_id), rp.data_key(args, env_id)
-    dims = {"obs_dim": task.obs_dim, "action_dim": task.action_dim}
-    c = rp.configs(args, env_id, 0)
-    torch.manual_seed(0)
-    model, _ = rp.build_model("transformer", s, c, s.model, dims, 0)
-    train = c[rp.RUN_CONFIG["transformer"]]
-    key = rp.run_key(dkey, model, train)
+    args = rp.Args()
+    run = rp.build_runs(args, env_id, 0, 0, Path("runs"))[0]
+    model, train, key, dkey = run.model, run.train, run.key, rp.system_key(args, env_id)
+    assert run.name == "transformer" and train == rp.configs(args, env_id, 0)["train"]
+    assert key == rp.run_key(dkey, model, train)
     assert key["model"] == dataclasses.asdict(model.config)
     assert key["train"] == json_safe(train_key(train))
     assert rp.run_key(dkey, model, dataclasses.replace(train, patience=3)) != key

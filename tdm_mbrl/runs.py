@@ -1,0 +1,399 @@
+"""Per-run result files of a multi-seed experiment: their keys, reuse-or-run, and the
+assembling of the runs across training seeds.
+
+An experiment that trains several models on one dataset over several training seeds (such as
+``examples/reproduce_paper.py``) writes each (system, model, training seed) result to a file
+of its own as soon as it is scored, keyed by everything that made it: the data, its split and
+the evaluation (:func:`data_key`), the model's full config and its training
+(:func:`run_key`). A rerun with the same settings reads the file back (:func:`reuse_or_run`)
+instead of training and scoring again; a changed setting runs again. The per-seed results are
+then assembled: each model's metrics across the seeds that ran it (:func:`models_across_seeds`)
+and each planning seed's closed loop next to its references (:func:`loops_across_seeds`).
+
+Example:
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as tmp:
+    ...     path, key = Path(tmp) / "run.json", {"seed": 0}
+    ...     first = reuse_or_run(path, key, lambda: {"mse_1": 0.5}, "run", quick=True)
+    ...     again = reuse_or_run(path, key, lambda: {"mse_1": 9.0}, "run", quick=True)
+    run: from ...run.json
+    >>> first == again == {"mse_1": 0.5}
+    True
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+
+from tdm_mbrl.cache import train_key, train_or_load
+from tdm_mbrl.data import EpisodeStore
+from tdm_mbrl.evaluate import METRIC_KEYS, across_seeds, evaluate_models, paired_difference
+from tdm_mbrl.provenance import provenance
+from tdm_mbrl.records import json_safe, read_result, write_json
+from tdm_mbrl.train import TrainConfig
+
+__all__ = [
+    "ModelRun",
+    "closed_loop_key",
+    "data_key",
+    "keep_closed_loop",
+    "loops_across_seeds",
+    "models_across_seeds",
+    "reuse_or_run",
+    "run_key",
+    "save_run",
+    "scores_on_file",
+    "tables",
+    "train_and_score",
+]
+
+
+def data_key(
+    env_id: str,
+    data_seed: int,
+    num_trajectories: int,
+    episode_steps: int,
+    split: Sequence[float],
+    evaluation: Mapping[str, Any],
+) -> dict[str, Any]:
+    """What every result of one system shares in its key: the data, its split and the
+    open-loop evaluation's settings.
+
+    Example:
+        >>> data_key("Pendulum-v1", 0, 2000, 200, [0.9, 0.05, 0.05], {"num_starts": 512})["env"]
+        'Pendulum-v1'
+    """
+    return {
+        "env": env_id, "data_seed": data_seed, "num_trajectories": num_trajectories,
+        "episode_steps": episode_steps, "split": list(split), "evaluation": dict(evaluation),
+    }  # fmt: skip
+
+
+def run_key(dkey: Mapping[str, Any], model: Any, train: TrainConfig) -> dict[str, Any]:
+    """The key of one (system, model, training seed) result file: the data key, the model's
+    config (``model.config_dict()``) and its training (:func:`~tdm_mbrl.cache.train_key`,
+    the training seed included)."""
+    return json_safe(dict(dkey) | {"model": model.config_dict(), "train": train_key(train)})
+
+
+def closed_loop_key(
+    dkey: Mapping[str, Any],
+    closed_loop: Mapping[str, Any],
+    num_envs: int,
+    runs: Sequence[ModelRun] | None = None,
+    fine: TrainConfig | None = None,
+) -> dict[str, Any]:
+    """The key of a closed loop's file: the data key, the loop's settings and its envs per
+    pass; for a loop through one training seed's models also their result keys (``runs``)
+    and the refit rounds' training ``fine`` (without them: the references' file)."""
+    models = (
+        {} if runs is None else {"runs": {r.name: r.key for r in runs}, "fine": train_key(fine)}
+    )
+    return json_safe(dict(dkey) | models | {"closed_loop": dict(closed_loop), "num_envs": num_envs})
+
+
+def save_run(
+    path: str | Path,
+    key: Any,
+    result: Mapping[str, Any],
+    device: str = "cpu",
+    quick: bool = False,
+    **extra: Any,
+) -> None:
+    """Write one run's file: its ``key``, its ``result``, any ``extra`` entries (a
+    checkpoint's path, the training time) and its provenance."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    prov = provenance({"key": key}, device=device, quick=quick)
+    write_json(path, {"key": key, "result": result, **extra, "provenance": prov})
+
+
+def reuse_or_run(
+    path: str | Path,
+    key: Any,
+    run: Callable[[], dict[str, Any]],
+    label: str,
+    device: str = "cpu",
+    quick: bool = False,
+) -> dict[str, Any]:
+    """The result at ``path`` if it was made with the settings ``key`` (saying so under
+    ``label``), else ``run()``'s, written there with :func:`save_run`."""
+    done = read_result(path, key)
+    if done is not None:
+        print(f"{label}: from {path}", flush=True)
+        return done["result"]
+    result = run()
+    save_run(path, key, result, device=device, quick=quick)
+    return result
+
+
+@dataclass
+class ModelRun:
+    """One (system, model, training seed) run: its untrained model, its training and its
+    result file.
+
+    Example:
+        >>> from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+        >>> model, train = TransformerWorldModel(WorldModelConfig(3, 1)), TrainConfig(seed=0)
+        >>> key = run_key({"env": "Pendulum-v1"}, model, train)
+        >>> run = ModelRun("transformer", model, train, key, Path("runs/transformer_seed0.json"))
+        >>> run.key["train"]["seed"], run.fit
+        (0, {})
+    """
+
+    name: str
+    model: Any
+    """the untrained model (a DynamicsModel), its initial weights part of its checkpoint's key"""
+    train: TrainConfig
+    key: dict[str, Any]
+    """the result file's key (:func:`run_key`)"""
+    path: Path
+    """the result file"""
+    fit: dict[str, Any] = field(default_factory=dict)
+    """more arguments of :func:`~tdm_mbrl.cache.train_or_load` (an ensemble's ``fit``)"""
+    rng: torch.Tensor | None = None
+    """the torch RNG state the run trains from (None: as it is)"""
+
+
+def train_and_score(
+    runs: Sequence[ModelRun],
+    train_data: EpisodeStore,
+    val_data: EpisodeStore,
+    test_td: TensorDictBase,
+    eval_kw: Mapping[str, Any],
+    model_dir: str | Path,
+    train_seed: int,
+    need_models: bool = True,
+    seconds: dict[str, float] | None = None,
+    device: str = "cpu",
+    quick: bool = False,
+    controls: Mapping[str, Any] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """One training seed's runs, each trained or reused from ``model_dir``
+    (:func:`~tdm_mbrl.cache.train_or_load`), then scored open loop on ``test_td``
+    (:func:`~tdm_mbrl.evaluate.evaluate_models` with ``eval_kw``) and written to its result
+    file (:func:`save_run`) as soon as it is scored, so a run cut short resumes from the files.
+    A run whose result is on file is read back, and its model loaded only where
+    ``need_models``. ``seconds`` gets each run's training and scoring time. The ``controls``
+    (fitted models such as the constant predictor) are cheap to score: they are scored again
+    every time, beside the runs.
+
+    Returns ``models`` and ``histories`` (of the loaded models), ``checkpoints`` and
+    ``results`` (of every run), each by run name."""
+    seconds = {} if seconds is None else seconds
+    out: dict[str, dict[str, Any]] = {"models": {}, "histories": {}, "checkpoints": {},
+                                      "results": {}}  # fmt: skip
+    for run in runs:
+        label = f"{run.name} (training seed {train_seed})"
+        if run.rng is not None:
+            torch.set_rng_state(run.rng)
+        done = read_result(run.path, run.key)
+        if done is not None and not need_models:
+            print(f"{label}: from {run.path}", flush=True)
+            out["results"][run.name], out["checkpoints"][run.name] = (
+                done["result"], done["checkpoint"],
+            )  # fmt: skip
+            seconds[f"train_{run.name}_s{train_seed}"] = done["train_seconds"]
+            continue
+        t0 = time.perf_counter()
+        model, info = train_or_load(run.model.to(device), train_data, run.train, model_dir,
+                                    val_data=val_data, **run.fit)  # fmt: skip
+        train_s = 0.0 if info["reused"] else time.perf_counter() - t0
+        seconds[f"train_{run.name}_s{train_seed}"] = train_s
+        print(f"{label}: {'reused' if info['reused'] else 'trained'} {info['path']}", flush=True)
+        out["models"][run.name], history = model.eval(), info["history"]
+        checkpoint = {"path": info["path"], "reused": info["reused"]}
+        out["checkpoints"][run.name] = checkpoint
+        # A vectorized ensemble trains as one model with one history (an ensemble cached
+        # before that kept one per member: the first member's stands for it). The
+        # transformer ensemble's history holds its members' mean curves.
+        out["histories"][run.name] = (
+            history[0] if isinstance(history, list) and history else history
+        )
+        if done is not None:
+            out["results"][run.name] = done["result"]
+            continue
+        t0 = time.perf_counter()
+        result = evaluate_models({run.name: model}, test_td, **eval_kw)[run.name]
+        out["results"][run.name] = result | {"params": model.num_params()}
+        seconds[f"evaluate_{run.name}_s{train_seed}"] = time.perf_counter() - t0
+        save_run(run.path, run.key, scores_on_file(out["results"][run.name]), device=device,
+                 quick=quick, checkpoint=checkpoint, train_seconds=train_s)  # fmt: skip
+    controls = dict(controls or {})
+    for name, r in evaluate_models(controls, test_td, **eval_kw).items() if controls else ():
+        out["results"][name] = r | {"params": controls[name].num_params()}
+    out["models"] |= controls
+    return out
+
+
+def scores_on_file(result: Mapping[str, Any]) -> dict[str, Any]:
+    """A model's scores (:func:`~tdm_mbrl.evaluate.evaluate_models`'s, with ``details``) as
+    its result file keeps them: everything tables and figures read, without the rollouts
+    themselves (``paper``'s ``pred``, ``true`` and ``mask``: megabytes per model, which the
+    figures redraw from the models)."""
+    paper = {k: v for k, v in result["paper"].items() if k not in ("pred", "true", "mask")}
+    return dict(result) | {"paper": paper}
+
+
+def models_across_seeds(per_seed: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per model: :func:`~tdm_mbrl.evaluate.across_seeds` flattened into a table's keys: each
+    metric's mean over the seeds that ran it, ``"<metric>_ci95"`` (None for one seed),
+    ``"<metric>_per_seed"``, the seed count and the parameter count.
+
+    Example:
+        >>> runs = [{"models": {"m": {"mse_1": v, "params": 10}}} for v in (1.0, 3.0)]
+        >>> m = models_across_seeds(runs)["m"]
+        >>> m["seeds"], m["params"], m["mse_1"], m["mse_1_per_seed"]
+        (2, 10, 2.0, [1.0, 3.0])
+    """
+    stats = across_seeds(per_seed, METRIC_KEYS)
+    out: dict[str, dict[str, Any]] = {}
+    for name, metrics in stats.items():
+        ran = [r["models"][name] for r in per_seed if name in r["models"]]
+        out[name] = {"seeds": len(ran), "params": ran[0]["params"]}
+        for key, st in metrics.items():
+            out[name] |= {
+                key: st["mean"],
+                f"{key}_ci95": st["ci95"],
+                f"{key}_per_seed": st["values"],
+            }
+    return out
+
+
+def loops_across_seeds(
+    loops: Sequence[Mapping[str, Any]], reference: Mapping[str, Any]
+) -> dict[str, Any]:
+    """Each planning seed's closed loop next to the references on the same reset seeds (``exact``
+    dynamics, or None, and ``random``): the loops and references without their progress traces
+    (the loop files keep them), the mean return and success rate over the planning seeds with
+    their 95 % CI, and learned − exact return paired by reset seed, per planning seed and for
+    the mean over planning seeds. Each loop holds its ``train_seed`` and its ``learned``
+    summary (:meth:`~tdm_mbrl.controllers.closed_loop.ClosedLoopResult.summary`)."""
+    bare = lambda r: r and {k: v for k, v in r.items() if k != "progress"}  # noqa: E731
+    out: dict[str, Any] = {
+        "train_seeds": [r["train_seed"] for r in loops],
+        "per_seed": [dict(r) | {"learned": bare(r["learned"])} for r in loops],
+        **{name: bare(r) for name, r in reference.items()},
+    }
+    if not loops:
+        return out
+    keys = ("mean", "success_rate", "ms_per_env_step")
+    rows = [{"models": {"learned": {k: r["learned"][k] for k in keys}}} for r in loops]
+    out["across_seeds"] = across_seeds(rows)["learned"]
+    exact = reference.get("exact")
+    if exact is not None and len(exact["returns"]) > 1:
+        # Returns are negative on Pendulum: exact / learned >= 0.98 is "within 2 % of exact".
+        seed_mean = np.mean([r["learned"]["returns"] for r in loops], axis=0)
+        out["paired_learned_minus_exact"] = {
+            "per_seed": {
+                str(r["train_seed"]): paired_difference(r["learned"]["returns"], exact["returns"])
+                for r in loops
+            },
+            "seed_mean": paired_difference(seed_mean, exact["returns"]),
+            "exact_over_learned": exact["mean"] / float(seed_mean.mean()),
+        }
+    return out
+
+
+def keep_closed_loop(
+    system: dict[str, Any], before: Mapping[str, Any], version: str | None = None
+) -> dict[str, Any]:
+    """``system`` (a report's entry for one system, rerun for its open loop alone) with the
+    closed loop of its earlier entry ``before`` where that had one, named as carried over
+    from the code version that ran it (``version`` where the entry names none), and that
+    loop's figures.
+
+    Example:
+        >>> before = {"closed_loop": {"mean": -1.0}, "figures": ["f/closed_loop_returns.png"],
+        ...           "provenance": {"code_version": "abc"}}
+        >>> kept = keep_closed_loop({"figures": []}, before)
+        >>> kept["closed_loop"], kept["figures"]
+        ({'mean': -1.0, 'carried_over_from': 'abc'}, ['f/closed_loop_returns.png'])
+    """
+    if not before.get("closed_loop"):
+        return system
+    version = (before.get("provenance") or {}).get("code_version") or before.get(
+        "code_version", version
+    )
+    loop = before["closed_loop"]
+    loop_figures = ("closed_loop_", "refit_rounds")
+    figures = [f for f in before.get("figures", []) if Path(f).name.startswith(loop_figures)]
+    return system | {
+        "closed_loop": loop | {"carried_over_from": loop.get("carried_over_from", version)},
+        "figures": system["figures"] + figures,
+    }
+
+
+def _fmt(x: Any) -> str:
+    return "–" if x is None else str(x) if isinstance(x, int) else f"{x:.3g}"
+
+
+def _row(*cells: Any) -> str:
+    return "| " + " | ".join(map(str, cells)) + " |"
+
+
+def tables(report: Mapping[str, Any]) -> str:
+    """The open-loop, closed-loop and on-policy tables of a report of systems (``{"systems":
+    {env_id: system}}``, each system with :func:`models_across_seeds`' ``models``, its
+    ``paper_reported_median`` and, where it ran one, :func:`loops_across_seeds`'
+    ``closed_loop``) in Markdown: open-loop cells are the mean over training seeds ± the
+    95 % CI half-width."""
+
+    def cell(m: Mapping[str, Any], key: str) -> str:
+        half = m.get(f"{key}_ci95")
+        return _fmt(m[key]) + (
+            "" if half is None or not m.get("seeds", 1) > 1 else f" ± {half:.2g}"
+        )
+
+    head = ("system", "model", "seeds", "paper median (reported)", "paper median", "MSE@1",
+            "MSE@10", "MSE@30", "valid horizon")  # fmt: skip
+    lines = [_row(*head), _row(*["---"] * 9)]
+    for env_id, r in report["systems"].items():
+        for name, m in r["models"].items():
+            reported = _fmt(r["paper_reported_median"]) if name == "transformer" else ""
+            keys = ("paper_median", "mse_1", "mse_10", "mse_30", "valid_horizon")
+            lines.append(
+                _row(env_id, name, m.get("seeds", 1), reported, *[cell(m, k) for k in keys])
+            )
+    if not any("closed_loop" in r for r in report["systems"].values()):
+        return "\n".join(lines)
+    head = ("system", "controller", "mean return", "success rate", "ms/step", "episodes")
+    lines += ["", _row(*head), _row(*["---"] * 6)]
+    rate = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
+    paired_lines = []
+    for env_id, r in report["systems"].items():
+        cl = r.get("closed_loop") or {}
+        controllers = [(f"learned (training seed {p['train_seed']})", p["learned"])
+                       for p in cl.get("per_seed", [])]  # fmt: skip
+        if "per_seed" not in cl and cl.get("learned"):  # one seed's loop, before per-seed loops
+            controllers.append(("learned", cl["learned"]))
+        controllers += [(name, cl[name]) for name in ("exact", "random") if cl.get(name)]
+        for name, c in controllers:
+            cells = f"{c['mean']:.1f}", rate(c["success_rate"]), _fmt(c["ms_per_step"])
+            lines.append(_row(env_id, name, *cells, len(c["returns"])))
+        for seed, p in (cl.get("paired_learned_minus_exact") or {}).get("per_seed", {}).items():
+            paired_lines.append(f"{env_id}: learned (training seed {seed}) - exact, paired by "
+                                f"reset seed: {p['mean']:+.1f} (95 % CI {p['low']:+.1f} to "
+                                f"{p['high']:+.1f})")  # fmt: skip
+    lines += ["", *paired_lines] if paired_lines else []
+    # On-policy: the same metric on the planner's closed-loop episodes, then on random data
+    # (the first planning seed's).
+    head = ("system", "model", "MSE@1 planner / random", "MSE@10 planner / random",
+            "MSE@30 planner / random", "valid horizon planner / random")  # fmt: skip
+    lines += ["", _row(*head), _row(*["---"] * 6)]
+    for env_id, r in report["systems"].items():
+        loops = (r.get("closed_loop") or {}).get("per_seed") or [{}]
+        scores = loops[0].get("on_policy")
+        for name in scores["planner_episodes"] if scores else ():
+            on, off = scores["planner_episodes"][name], scores["random_test"][name]
+            keys = ("mse_1", "mse_10", "mse_30", "valid_horizon")
+            lines.append(_row(env_id, name, *[f"{_fmt(on[k])} / {_fmt(off[k])}" for k in keys]))
+    return "\n".join(lines)
