@@ -4,8 +4,11 @@ through the learned transformer against references on the same reset seeds.
 
 A :class:`System` is settings only; :meth:`System.configs` gives every configuration one
 training seed trains and plans with, :func:`build_model` each run's untrained model,
-:func:`plan_and_score` one training seed's closed loop and :func:`reference_loops` the
-references (exact dynamics where the task has them, random actions).
+:func:`plan_and_score` one training seed's closed loop, :func:`reference_loops` the
+references (exact dynamics where the task has them, random actions), and
+:func:`open_loop_figures` and :func:`closed_loop_figures` the paper's figures and the loops'.
+The result files these runs are kept in, their keys and the assembling across training seeds
+are :mod:`tdm_mbrl.runs`'.
 """
 
 from __future__ import annotations
