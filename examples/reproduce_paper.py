@@ -256,7 +256,7 @@ def load_data(args: Args, env_id: str, out: Path, seconds: dict[str, float]) -> 
 def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
     """One system's entry of results.json: its data, each training seed's models (from their
     result files where they are on file) and closed loop, the figures and the references."""
-    s, seconds, fig_dir = args.system(env_id), {}, out / env_id / "figures"
+    s, task, seconds, fig_dir = args.system(env_id), get_task(env_id), {}, out / env_id / "figures"
     data = load_data(args, env_id, out, seconds)
     train_seeds, ensemble_seeds, te_seeds = seed_sets(args)
     plan_seeds = (
@@ -282,7 +282,8 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         }
         seed = train_and_score(
             runs, data["train"], data["val"], data["test_td"], data["eval_kw"], data["model_dir"],
-            train_seed, need_models, seconds, args.device, args.quick, controls,
+            train_seed, need_models=need_models, seconds=seconds, device=args.device,
+            quick=args.quick, controls=controls,
         )  # fmt: skip
         if plan_here:
             t0 = time.perf_counter()
@@ -316,15 +317,13 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
             "transformer_ensemble": s.transformer_ensemble, "num_starts": args.num_starts,
         },
     }  # fmt: skip
-    figures = (
-        open_loop_figures(get_task(env_id), first, data["test_td"], fig_dir) if args.plots else []
-    )
+    figures = open_loop_figures(task, first, data["test_td"], fig_dir) if args.plots else []
     if args.closed_loop:
         t0 = time.perf_counter()
         reference = reuse_or_run(
             data["runs_dir"] / "closed_loop_reference.json",
             closed_loop_key(system_key(args, env_id), s.closed_loop_settings(), args.num_envs),
-            lambda: reference_loops(s, get_task(env_id), seed=args.seed, device=args.device,
+            lambda: reference_loops(s, task, seed=args.seed, device=args.device,
                                     num_envs=args.num_envs, progress=args.progress),
             "closed loop references", device=args.device, quick=args.quick,
         )  # fmt: skip
@@ -332,10 +331,10 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
         settings = s.closed_loop_settings() | {
             "refit": dataclasses.asdict(s.refit) | {"seed": "the training seed + 1"}
         }
-        report["closed_loop"] = {"settings": settings, "success": get_task(env_id).success_rule,
+        report["closed_loop"] = {"settings": settings, "success": task.success_rule,
                                  **loops_across_seeds(loops, reference)}  # fmt: skip
         if args.plots:
-            figures += closed_loop_figures(get_task(env_id), loops, reference, fig_dir)
+            figures += closed_loop_figures(task, loops, reference, fig_dir)
     report["seconds"] = seconds
     report["figures"] = [str(p) for p in figures]
     report["provenance"] = provenance(
