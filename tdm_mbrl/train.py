@@ -40,9 +40,9 @@ class TrainConfig:
     # Floor of the cosine decay; None: no decay, the lr holds at lr after the warm-up (the
     # paper's and mbrl-lib's presets), whatever lr is set to.
     min_lr: float | None = 1e-5
-    warmup_steps: int = 100
-    weight_decay: float = 1e-4
-    betas: tuple[float, float] = (0.9, 0.95)
+    warmup_steps: int = 100  # linear warm-up from 0 to lr
+    weight_decay: float = 1e-4  # AdamW's, on the weight matrices
+    betas: tuple[float, float] = (0.9, 0.95)  # AdamW's
     grad_clip: float = 1.0  # max gradient norm; 0 disables clipping
     kstep: int = 0  # extra k-step open-loop loss over the end of each window; 0 disables
     kstep_weight: float = 1.0
