@@ -138,6 +138,7 @@ TINY_PENDULUM = ["--preset", "tiny", "--envs", "Pendulum-v1", "--no-progress",
     "--pendulum.model.n-head", "2", "--pendulum.model.n-embd", "32"]  # fmt: skip
 
 
+@pytest.mark.slow  # the default suite's budget; tests/test_runs.py tests the reuse by key
 def test_each_result_is_a_file_and_a_rerun_resumes_from_them(tmp_path, capsys):
     # Each (system, model, seed) result is its own file; a rerun reads them back instead of
     # training and scoring again, and its tables are the same.

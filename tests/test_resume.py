@@ -246,6 +246,7 @@ def test_mbpo_killed_at_random_points_resumes_to_the_same_curve(tmp_path):
 
 
 @linux_only
+@pytest.mark.slow  # the default suite's budget; the kill test above stays in it
 def test_a_changed_setting_refuses_to_resume_in_one_line(tmp_path, pwv_reference):
     out = tmp_path / "run"
     shutil.copytree(pwv_reference["out"], out)  # a finished seed and its last checkpoint
