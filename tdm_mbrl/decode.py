@@ -90,28 +90,31 @@ def _imagine_chunked(
     GPU): whole histories while their candidates fit, else slices of one history's
     candidates. On a CPU a pass of ~1000 candidates keeps its KV cache (~7 MB per layer for
     the 2x64 model) in the processor's caches: 20-35 % faster than one huge pass. On a GPU
-    bigger passes are better."""
+    bigger passes are better. Every pass decodes into the same cache buffers: fresh ones per
+    pass cost page faults that made the decode up to ~15 % slower."""
     b, n = actions.shape[:2]
     rows = 1024 if obs.device.type == "cpu" else 1 << 30
     if b * n <= rows:
-        return _imagine_cached(model, obs, action, actions, mask)
-    if n <= rows:
+        parts = [(slice(0, b), slice(0, n))]
+    elif n <= rows:
         per = rows // n
-        parts = [slice(g, g + per) for g in range(0, b, per)]
-        return torch.cat(
-            [_imagine_cached(model, obs[g], action[g], actions[g], mask[g]) for g in parts]
-        )
-    rollouts = []  # one history at a time, its candidates in slices
-    for g in range(b):
-        one = slice(g, g + 1)
-        slices = [actions[one, c : c + rows] for c in range(0, n, rows)]
-        rollouts.append(
-            torch.cat(
-                [_imagine_cached(model, obs[one], action[one], u, mask[one]) for u in slices],
-                dim=1,
-            )
-        )
-    return torch.cat(rollouts)
+        parts = [(slice(g, g + per), slice(0, n)) for g in range(0, b, per)]
+    else:  # one history at a time, its candidates in slices
+        parts = [(slice(g, g + 1), slice(c, c + rows)) for g in range(b) for c in range(0, n, rows)]
+    cfg, t, h = model.config, obs.shape[1], actions.shape[2]
+    slots = (t + h - 1) * cfg.tokens_per_step  # P + J, as in _imagine_cached
+    most = max(len(range(b)[g]) * len(range(n)[c]) for g, c in parts)
+    shape = (most, cfg.n_head, slots, cfg.n_embd // cfg.n_head)  # (M, h, S, hd)
+    store = [(obs.new_empty(shape), obs.new_empty(shape)) for _ in range(cfg.n_layer)]
+    preds = [
+        _imagine_cached(model, obs[g], action[g], actions[g, c], mask[g], store) for g, c in parts
+    ]  # (B_g, N_c, H, O) each: histories in order, and a history's candidate slices in order
+    if n <= rows:
+        return torch.cat(preds)
+    per_history = -(-n // rows)
+    return torch.cat(
+        [torch.cat(preds[g : g + per_history], dim=1) for g in range(0, len(preds), per_history)]
+    )
 
 
 def _imagined_positions(last_pos: Tensor, h: int) -> Tensor:
@@ -120,7 +123,12 @@ def _imagined_positions(last_pos: Tensor, h: int) -> Tensor:
 
 
 def _imagine_cached(
-    model: TransformerWorldModel, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor
+    model: TransformerWorldModel,
+    obs: Tensor,
+    action: Tensor,
+    actions: Tensor,
+    mask: Tensor,
+    store: list[KV],
 ) -> Tensor:
     """The cached decode of ``H`` imagined steps that fit in the window: ``(B, N, H, O)``.
 
@@ -128,6 +136,8 @@ def _imagine_cached(
     current step and, interleaved, the current x_t token), then the ``J`` imagined tokens:
     ``u_t, u_{t+1}, ...`` (``"step"``, J = H) or ``u_t, x_{t+1}, u_{t+1}, ..., u_{t+H-1}``
     (interleaved, J = 2H - 1). Under rotary positions slot s is also the token's position.
+    ``store`` holds every layer's cache buffers ``(>= M, h, P + J, hd)``, with whatever a
+    previous pass left in them.
     """
     b, t, _ = obs.shape
     _, n, h, _ = actions.shape
@@ -145,13 +155,17 @@ def _imagine_cached(
         [mask[:, :-1].repeat_interleave(tps, dim=1), mask[:, -1:].expand(b, tps - 1)], dim=1
     )  # (B, P)
     # Every candidate's cache holds its own copy of its history, then its imagined slots.
-    shape = (m, cfg.n_head, prefix + tokens, cfg.n_embd // cfg.n_head)  # (M, h, S, hd)
-    caches = [(obs.new_zeros(shape), obs.new_zeros(shape)) for _ in range(cfg.n_layer)]
+    caches = [(kc[:m], vc[:m]) for kc, vc in store]  # (M, h, S, hd) each
     if prefix > 0:  # copy each history into its N caches
         hist_kv = encode_history(model, obs, action, step_pos, hist_mask)
         for (kc, vc), (kb, vb) in zip(caches, hist_kv, strict=True):
             kc.view(b, n, *kc.shape[1:])[:, :, :, :prefix] = kb[:, None]
             vc.view(b, n, *vc.shape[1:])[:, :, :, :prefix] = vb[:, None]
+    # The imagined slots start at zero: a slot is read (masked) before it is written, and a
+    # stale NaN there would still reach the query (0 * NaN is NaN).
+    for kc, vc in caches:
+        kc[:, :, prefix:].zero_()
+        vc[:, :, prefix:].zero_()
     # bias_q[:, j] is the additive mask of imagined token j (slot P + j) over the cache: it
     # sees the real history and the imagined slots <= its own. Per history, shared by its N
     # candidates.

@@ -178,6 +178,19 @@ def test_imagine_in_passes_equals_one_pass(b, n):
             torch.testing.assert_close(whole[i : i + 1, c : c + 400], part, atol=1e-6, rtol=1e-6)
 
 
+def test_a_diverging_candidate_leaves_the_other_passes_alone():
+    # Every pass decodes into the same cache buffers: a NaN that one pass wrote must not be
+    # read (masked, but 0 * NaN is NaN) by the candidates of the next.
+    model = trained_like_model("step", "rope")
+    g = torch.Generator().manual_seed(9)
+    obs, act = torch.randn(1, 4, 3, generator=g), torch.randn(1, 3, 2, generator=g)
+    actions = torch.randn(1, 1100, 3, 2, generator=g)
+    actions[0, 0] = float("nan")  # the first candidate of the first pass diverges
+    whole = model.imagine(obs, act, actions)
+    assert whole[0, 0].isnan().all() and whole[0, 1:].isfinite().all()
+    torch.testing.assert_close(whole[:, 1024:], model.imagine(obs, act, actions[:, 1024:]))
+
+
 def test_folded_decode_follows_weight_updates_and_inference_mode():
     # The folded weights are cached; an optimizer step (in place) must refresh them.
     model = trained_like_model("step", "rope")
