@@ -60,9 +60,9 @@ from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.controllers.policy import ObjectiveSettings
 from tdm_mbrl.envs import get_task
 from tdm_mbrl.provenance import provenance
-from tdm_mbrl.records import json_safe, write_json
+from tdm_mbrl.records import block, figure, json_safe, write_json, write_record
 from tdm_mbrl.seeds import TRAIN_SEED_OFFSET, parse_seeds
-from tdm_mbrl.stats import mean_ci95
+from tdm_mbrl.stats import f1, mean_ci95, pm, seed_ranges
 
 ACTOR = "actor"  # the reference row: the actor alone, deterministic
 
@@ -215,6 +215,46 @@ def plot_value_ablation(result: dict[str, Any], path: Path) -> Path:
     return path
 
 
+def tables(
+    result: dict[str, Any], run_config: dict[str, Any], figure_path: Path
+) -> list[dict[str, Any]]:
+    """The record's page: return per planner (rows) and horizon (columns), the actor alone,
+    the figure and the starts."""
+    setup, done = result["setup"], result["configs"]
+    horizons = sorted({c["horizon"] for c in done.values() if c["horizon"] is not None})
+    seeds = setup["eval_seeds"]
+    gamma = setup["objective"]["gamma"] or run_config["sac"]["gamma"]  # None: the agent's
+    rows = []
+    for value, prior in ((True, True), (True, False), (False, True), (False, False)):
+        label = f"{'value' if value else 'no value'}, {'prior' if prior else 'no prior'}"
+        cells = [done.get(config_name(h, value, prior)) for h in horizons]
+        rows.append([label, *(pm(c["mean"], c["ci95"], f1) if c else "" for c in cells)])
+    actor = done.get(ACTOR)
+    notes = [f"- The actor alone: {pm(actor['mean'], actor['ci95'], f1)}."] if actor else []
+    text = (
+        f"{result['env']}, the world model and agent of training seed {result['seed']}, "
+        f"{len(seeds)} held-out starts (reset seeds {seed_ranges(seeds)}, "
+        f"{setup['episode_steps']} steps), real context {setup['real_context']} at every H; "
+        f"MPPI with N={setup['planner']['num_samples']}, gamma {gamma} with or without the "
+        f"value, {setup['objective']['prior_samples']} prior candidates when on; mean ± 95 % "
+        "CI over the starts:"
+    )
+    return [
+        block(["planner", *(f"H={h}" for h in horizons)], rows, text=[text], notes=notes),
+        block(figures=[figure(figure_path.name, "return against the planning horizon", True)]),
+        block(
+            ["seeds", "used for"],
+            [
+                [
+                    seed_ranges(seeds),
+                    "the value ablation's starts: disjoint from the run's reported ones",
+                ]
+            ],
+            topics=["seeds"],
+        ),
+    ]
+
+
 def main(args: Args) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
@@ -301,14 +341,15 @@ def main(args: Args) -> dict[str, Any]:
         write_json(results, result)  # each configuration as it finishes: a cut-off run resumes
         print(name, json.dumps(json_safe({"mean": mean, "ci95": half})), flush=True)
     bar.close()
-    write_json(results, result)
-    figure = plot_value_ablation(result, results.with_suffix(".png"))
+    drawn = plot_value_ablation(result, results.with_suffix(".png"))
+    provenance_ = result.pop("provenance")
+    write_record(results, result, provenance_, tables(result, provenance_["config"]["run"], drawn))
     keep = ("horizon", "value", "prior", "mean", "ci95")
     return {
         "env": task.env_id,
         "seed": args.seed,
         "results": str(results),
-        "figure": str(figure),
+        "figure": str(drawn),
         "configs": {n: {k: c[k] for k in keep} for n, c in result["configs"].items()},
         "reused": reused,
         "wall_s": time.perf_counter() - t0,
