@@ -55,7 +55,7 @@ from tqdm.auto import tqdm
 from tdm_mbrl import TransformerWorldModel
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers import run_closed_loop
-from tdm_mbrl.controllers.mbpo import SACAgent, SACSettings, agent_env
+from tdm_mbrl.controllers.mbpo import SACAgent, SACSettings, agent_env, load_seed_run
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.controllers.policy import ObjectiveSettings
 from tdm_mbrl.envs import get_task
@@ -156,26 +156,6 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def load_run(run_dir: Path, seed: int) -> dict[str, Any]:
-    """The seed's JSON of examples/plan_with_value.py, with the paths of its saved models
-    resolved against ``run_dir``."""
-    path = run_dir / "results" / f"seed{seed}.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"no {path}: run examples/plan_with_value.py --out-dir {run_dir}")
-    run = json.loads(path.read_text())
-    models = run.get("models")
-    if not models:
-        raise ValueError(
-            f"{path} records no saved models (a run from before plan_with_value saved them): "
-            "run that seed again"
-        )
-    run["paths"] = {k: run_dir / v for k, v in models.items()}
-    for p in run["paths"].values():
-        if not p.is_file():
-            raise FileNotFoundError(f"{path} names {p}, which is missing")
-    return run
-
-
 def plot_value_ablation(result: dict[str, Any], path: Path) -> Path:
     """Return against the planning horizon: one line per value x prior combination with its
     95 % CI as error bars, and the actor alone as a horizontal line with its CI band."""
@@ -259,7 +239,7 @@ def main(args: Args) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     run_dir = Path(args.run_dir)
-    run = load_run(run_dir, args.seed)
+    run = load_seed_run(run_dir, args.seed)
     cfg = run["provenance"]["config"]  # plan_with_value's Args, as a tree
     task = get_task(run["env"])
     eval_seeds = parse_seeds(args.eval_seeds)

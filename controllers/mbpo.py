@@ -63,6 +63,7 @@ __all__ = [
     "agent_model_config",
     "branch_rollouts",
     "evaluate_returns",
+    "load_seed_run",
     "make_sac",
     "published_anchors",
 ]
@@ -599,3 +600,23 @@ def action_timer(actor: Any, task: Task, calls: int = 200) -> float:
             actor(TensorDict({"observation": obs}, [1]))
             times.append((time.perf_counter() - t0) * 1e3)
     return float(np.median(times))
+
+
+def load_seed_run(run_dir: str | Path, seed: int) -> dict[str, Any]:
+    """The record ``<run_dir>/results/seed<k>.json`` of one seed of an agent loop
+    (``examples/plan_with_value.py``), with ``"paths"``: its saved ``world_model`` and
+    ``agent`` resolved against ``run_dir``. A record without saved models, or one whose files
+    are missing, is refused with a message that names the fix."""
+    run_dir = Path(run_dir)
+    path = run_dir / "results" / f"seed{seed}.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no {path}: run examples/plan_with_value.py --out-dir {run_dir}")
+    run = json.loads(path.read_text())
+    models = run.get("models")
+    if not models:
+        raise ValueError(f"{path} records no saved models: run that seed again")
+    run["paths"] = {k: run_dir / v for k, v in models.items()}
+    for p in run["paths"].values():
+        if not p.is_file():
+            raise FileNotFoundError(f"{path} names {p}, which is missing")
+    return run

@@ -28,7 +28,7 @@ import torch
 import tyro
 
 from tdm_mbrl import cache, distributed
-from tdm_mbrl.args import DATA_FIELDS, registry
+from tdm_mbrl.args import DATA_FIELDS, cli, registry
 from tdm_mbrl.baselines import ConstantModel, ZeroDeltaModel
 from tdm_mbrl.data import EpisodeStore, load_dataset
 from tdm_mbrl.dynamics import load_checkpoint
@@ -225,7 +225,7 @@ def parse(argv: Sequence[str], store: StoreFacts | None = None) -> Collect | Tra
         | Annotated[Train, tyro.conf.subcommand("train", default=default)]
         | Annotated[Evaluate, tyro.conf.subcommand("evaluate")]
     )
-    return tyro.cli(commands, args=argv, prog=PROG, description=__doc__, registry=_RULES)
+    return cli(commands, args=argv, prog=PROG, description=__doc__, registry=_RULES)
 
 
 def _read_store(path: Path) -> EpisodeStore:

@@ -29,8 +29,11 @@ Example:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import inspect
+import io
+import re
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from typing import Annotated, Any, TypeVar
@@ -40,7 +43,7 @@ from tyro.constructors import ConstructorRegistry, StructConstructorSpec, Struct
 
 from tdm_mbrl.world_model import WorldModelConfig
 
-__all__ = ["DATA_FIELDS", "REGISTRY", "check_dims", "parse_args", "registry"]
+__all__ = ["DATA_FIELDS", "REGISTRY", "check_dims", "cli", "parse_args", "registry"]
 
 T = TypeVar("T")
 
@@ -138,7 +141,7 @@ def parse_args(
         chosen = f" Defaults below: preset {known.preset}." if known.preset else ""
         description = f"{_description(cls) if description is None else description}\n\n"
         description += note + chosen
-    return tyro.cli(
+    return cli(
         cls,
         args=argv,
         default=default,
@@ -146,6 +149,49 @@ def parse_args(
         config=(tyro.conf.AvoidSubcommands,),
         registry=REGISTRY,
     )
+
+
+def cli(f: Any, **kwargs: Any) -> Any:
+    """``tyro.cli(f, **kwargs)``, with a parse error as one line on stderr and exit code 2:
+    tyro draws the error in a box of many lines, which buries it among a job's logs.
+    ``--help`` and anything else tyro writes are left as they are.
+
+    Example:
+        >>> from dataclasses import dataclass
+        >>> @dataclass
+        ... class Args:
+        ...     num_steps: int = 1
+        >>> cli(Args, args=["--num-step", "2"])  # doctest: +SKIP
+        error: Unrecognized options: --num-step Perhaps you meant: --num-steps INT (default: 1)
+    """
+    text, failed = io.StringIO(), False
+    try:
+        with contextlib.redirect_stderr(text):
+            return tyro.cli(f, **kwargs)
+    except SystemExit as e:
+        if e.code in (0, None):  # --help
+            raise
+        failed = True
+        print(f"error: {_one_line(text.getvalue())}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
+    finally:
+        if not failed:
+            sys.stderr.write(text.getvalue())  # what tyro said besides an error
+
+
+def _one_line(box: str) -> str:
+    """tyro's error box as one line: its borders, rules, colours and help pointer dropped."""
+    lines = []
+    for line in re.sub(r"\x1b\[[0-9;]*m", "", box).splitlines():
+        line = line.strip().strip("\u2502|").strip()
+        if line.startswith("For full helptext"):
+            break  # the rest points at --help
+        if line and not line.startswith(("\u256d", "\u2570", "+-")) and line.strip("\u2500-=+"):
+            lines.append(line)
+    if len(lines) > 1 and lines[1].startswith(lines[0]):
+        lines = lines[1:]  # a title line (plain output) that the first line repeats
+    text = " ".join(" ".join(lines).split())
+    return text if len(text) <= 400 else text[:397] + "..."
 
 
 def _description(cls: type) -> str:

@@ -166,3 +166,17 @@ def test_a_constant_lr_preset_stays_constant_at_the_given_lr(lr):
     held = parse_args(_TwoSchedules, ["--cosine.min-lr", "None"])
     assert held.cosine.min_lr is None and lr_at(10**6, held.cosine) == held.cosine.lr
     assert parse_args(_TwoSchedules, []).constant == TrainConfig.mbrl_lib_pets("cartpole")
+
+
+def test_a_mistyped_flag_is_one_line_and_exit_code_2(capsys):
+    @dataclass
+    class Args:
+        num_steps: int = 1
+        """steps to take"""
+
+    with pytest.raises(SystemExit) as exit_info:
+        parse_args(Args, ["--num-step", "2"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2
+    assert err.startswith("error: Unrecognized options: --num-step") and err.count("\n") == 1
+    assert "--num-steps" in err  # tyro's suggestion is kept

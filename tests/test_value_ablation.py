@@ -174,3 +174,24 @@ def test_ablation_refuses_horizons_that_cannot_share_one_real_context(run_dir, a
         _main(ablation, [*argv, "--horizons", f"1,{context + 1}"])
     with pytest.raises(SystemExit, match="leaves the"):
         _main(ablation, [*argv, "--horizons", "1,2", "--real-context", str(context)])
+
+
+def test_k_step_returns_discount_the_rewards_and_bootstrap_the_value():
+    diagnosis = _load("benchmarks", "value_diagnosis")
+    reward = torch.tensor([[1.0, 2.0, 3.0, 4.0]])
+    value = torch.tensor([[10.0, 20.0, 30.0, 40.0]])
+    got = diagnosis.k_step_returns(reward, value, 2, 0.5)  # t = 0, 1
+    torch.testing.assert_close(got, torch.tensor([[1 + 0.5 * 2 + 0.25 * 30, 2 + 1.5 + 10.0]]))
+
+
+def test_value_diagnosis_records_model_error_and_value_per_policy(run_dir, tmp_path):
+    diagnosis = _load("benchmarks", "value_diagnosis")
+    argv = ["--preset", "quick", "--run-dir", str(run_dir), "--out-dir", str(tmp_path)]
+    out = _main(diagnosis, argv)
+    record = json.loads(Path(out["results"]).read_text())
+    assert list(record["policies"]) == ["planner", "actor"]
+    for p in record["policies"].values():
+        assert len(p["returns"]) == 2 and len(p["model"]["nmse_by_horizon"]) == 2
+        assert len(p["value_curve"]) == 10 - 3 and -1.0 <= p["value_corr"] <= 1.0
+    assert record["provenance"]["command"] and Path(out["figure"]).is_file()
+    assert record["tables"][0]["columns"][:4] == ["policy", "return", "nMSE@1", "nMSE@2"]
