@@ -132,10 +132,14 @@ SECTIONS: tuple[Section, ...] = (
     Section("results", "The agent loop's cost by part: HalfCheetah", ("loop_cost/*.json",),
             "The value-guided loop's time split by what it spends it on, from a short run with "
             "the HalfCheetah settings on a tuning seed, timed alone on one thread."),
-    Section("results", "What the value buys: Pendulum", ("value_ablation/*.json",),
+    Section("results", "What the value buys", ("value_ablation/*.json",),
             "One trained world model and SAC agent of the value-guided run, replanned at each "
             "horizon with and without the critics' terminal value and the actor's candidates; "
             "without the value the imagined rewards are still discounted."),
+    Section("results", "Where the value-guided planner loses", ("value_diagnosis/*.json",),
+            "One trained world model and SAC agent of the value-guided run, played by its own "
+            "planner and by its actor alone from held-out starts: the world model's error on "
+            "the states each visits, and the critics' value against the return collected."),
     Section("results", "Learning inside the model: Pendulum", ("mbpo/pendulum.json",),
             "An MBPO-style TorchRL SAC agent learning in a batched `ModelBasedEnv` over the "
             "transformer, refit on its real episodes; evaluations run the deterministic actor "
