@@ -35,8 +35,9 @@ from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics
 from tdm_mbrl.evaluate import paired_difference
 from tdm_mbrl.provenance import provenance
-from tdm_mbrl.records import write_json
+from tdm_mbrl.records import block, figure, write_record
 from tdm_mbrl.seeds import parse_seeds
+from tdm_mbrl.stats import ratio_claim, verdict
 
 ENV_ID = "Pendulum-v1"
 
@@ -158,6 +159,55 @@ def plot_returns(summary: dict, seeds: list[int], path: Path) -> None:
     plt.close(fig)
 
 
+FIGURES = {"episode.png": "seed 0: angle and torque", "returns_per_seed.png": "return per start",
+           "swing_up_learned.gif": "the learned model's swing-up"}  # fmt: skip
+COLUMNS = ["controller", "mean ± std", "median", "worst", "ms/step", "ms/env-step", "failures"]
+
+
+def tables(args: Args, summary: dict, paired: dict | None, ratio: float, params: int) -> list:
+    """The record's page: the returns table (the README's headline too), what ran, the
+    figures and the starts."""
+    rows = [
+        [name, f"{s['mean']:.1f} ± {s['std']:.1f}", f"{s['median']:.1f}", f"{s['min']:.1f}",
+         f"{s['ms_per_step']:.1f}", f"{s['ms_per_env_step']:.2f}", str(s["failures"])]
+        for name, s in summary.items()
+    ]  # fmt: skip
+    n, m, p = len(parse_seeds(args.seeds)), args.model, args.planner
+    notes = [f"- exact ÷ learned MPPI mean return: {ratio:.3f}, {ratio_claim(ratio, paired)}."]
+    if paired is not None:
+        notes.insert(0, f"- Learned − exact MPPI return, paired over the {n} starts: "
+                        f"{paired['mean']:+.1f} (95 % bootstrap CI {paired['low']:+.1f} to "
+                        f"{paired['high']:+.1f}): {verdict(paired['low'], paired['high'])}.")  # fmt: skip
+    headline = (
+        f"`make run` on {ENV_ID}, {n} real episodes per controller from the same seeded starts "
+        f"({args.seeds}), closed-loop return (higher is better):"
+    )
+    setup = (
+        f"Collects {args.num_trajectories} random-action {ENV_ID} trajectories, trains a "
+        f"{m.n_layer}-layer, {m.n_embd}-wide transformer ({params:,} parameters, "
+        f"{args.train.steps} steps, context {m.context_length}), then runs {n} real episodes "
+        f"per controller from identical seeded starts (seeds {args.seeds}), {args.num_envs} "
+        "envs in lockstep: each MPPI planner plans for all of them in one batched pass, the "
+        "CasADi NMPC one env at a time. MPPI uses the same settings (horizon "
+        f"{p.horizon}, {p.num_samples} samples, temperature {p.temperature}, noise "
+        f"{p.noise_sigma}, real context {args.real_context}) through the learned model and "
+        "through the exact dynamics."
+    )
+    shown = [f for f in FIGURES if args.gif or not f.endswith(".gif")]
+    return [
+        block(COLUMNS, rows, text=[headline], notes=notes, topics=["headline"]),
+        block(COLUMNS, rows, text=[setup], notes=notes),
+        block(
+            text=[
+                "`ms/step` is the latency of one control call for all the envs it planned "
+                "for; `ms/env-step` is that call's time per env."
+            ]
+        ),  # fmt: skip
+        block(figures=[figure(f"figures/{f}", FIGURES[f]) for f in shown]),
+        block(["seeds", "used for"], [[args.seeds, "reported: the main job"]], topics=["seeds"]),
+    ]
+
+
 def main(args: Args) -> dict:
     torch.set_num_threads(args.threads)
     out = Path(args.out_dir)
@@ -219,13 +269,8 @@ def main(args: Args) -> dict:
         paired = paired_difference(
             summary["mppi_learned"]["returns"], summary["mppi_exact"]["returns"]
         )
-        same = paired["low"] <= 0.0 <= paired["high"]
-        print(
-            f"learned - exact MPPI return, paired over the {len(seeds)} starts: "
-            f"{paired['mean']:+.1f} (95 % bootstrap CI {paired['low']:+.1f} to "
-            f"{paired['high']:+.1f}; {'includes 0: not distinguishable' if same else 'excludes 0'})"
-        )
-    print(f"exact / learned MPPI mean return: {ratio:.3f} (>= 0.98: learned within 2 % of exact)")
+    notes = tables(args, summary, paired, ratio, model.num_params())[0]["notes"]
+    print("\n".join(note.removeprefix("- ") for note in notes))  # the record's own words
 
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
@@ -244,14 +289,16 @@ def main(args: Args) -> dict:
         "model": {"params": model.num_params(), "reused": info["reused"]},
         "controllers": summary,
         "paired_learned_minus_exact": paired,
-        "provenance": provenance(
-            {"args": args, "model": model.config, "train": train_cfg, "planner": planner},
-            device=args.device,
-            quick=args.quick,
-        ),
     }
+    prov = provenance(
+        {"args": args, "model": model.config, "train": train_cfg, "planner": planner},
+        device=args.device,
+        quick=args.quick,
+    )
     path = out / "results.json"
-    write_json(path, report)
+    report = write_record(
+        path, report, prov, tables(args, summary, paired, ratio, model.num_params())
+    )
     print(f"results: {path.resolve()}\nfigures: {figures.resolve()}")
     return report
 
