@@ -9,7 +9,7 @@ TORCH_INDEX ?=
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: run test lint slow
+.PHONY: run test lint slow e2e
 
 $(BIN)/.installed: pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "tdm-mbrl needs Python 3.11 or newer (mujoco 4.0 does); this is " + sys.version.split()[0] + ": run make PYTHON=python3.11 ...")'
@@ -32,6 +32,13 @@ test: $(BIN)/.installed  ## the default test suite (slow tests excluded)
 
 slow: $(BIN)/.installed  ## the slow tests only
 	$(BIN)/python -m pytest -n 2 -m slow
+
+# The slow tests that show the product works end to end (CI runs them after make test):
+# learned MPPI swings the pendulum up like exact MPPI, plan_with_value runs, and its saved
+# world model and agent replay through the value ablation.
+E2E := tests/test_slow_closed_loop.py tests/test_value_planning.py tests/test_value_ablation.py
+e2e: $(BIN)/.installed  ## the slow end-to-end tests
+	$(BIN)/python -m pytest -n 2 -m slow $(E2E)
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .
