@@ -203,7 +203,8 @@ def tables(
     setup, done = result["setup"], result["configs"]
     horizons = sorted({c["horizon"] for c in done.values() if c["horizon"] is not None})
     seeds = setup["eval_seeds"]
-    gamma = setup["objective"]["gamma"] or run_config["sac"]["gamma"]  # None: the agent's
+    gamma = setup["objective"]["gamma"]
+    gamma = run_config["sac"]["gamma"] if gamma is None else gamma  # None: the agent's
     rows = []
     for value, prior in ((True, True), (True, False), (False, True), (False, False)):
         label = f"{'value' if value else 'no value'}, {'prior' if prior else 'no prior'}"

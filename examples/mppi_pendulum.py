@@ -202,7 +202,7 @@ def tables(args: Args, summary: dict, paired: dict | None, ratio: float, params:
                 "`ms/step` is the latency of one control call for all the envs it planned "
                 "for; `ms/env-step` is that call's time per env."
             ]
-        ),  # fmt: skip
+        ),
         block(figures=[figure(f"figures/{f}", FIGURES[f]) for f in shown]),
         block(["seeds", "used for"], [[args.seeds, "reported: the main job"]], topics=["seeds"]),
     ]
@@ -269,8 +269,8 @@ def main(args: Args) -> dict:
         paired = paired_difference(
             summary["mppi_learned"]["returns"], summary["mppi_exact"]["returns"]
         )
-    notes = tables(args, summary, paired, ratio, model.num_params())[0]["notes"]
-    print("\n".join(note.removeprefix("- ") for note in notes))  # the record's own words
+    blocks = tables(args, summary, paired, ratio, model.num_params())
+    print("\n".join(note.removeprefix("- ") for note in blocks[0]["notes"]))  # the record's words
 
     figures = out / "figures"
     figures.mkdir(exist_ok=True)
@@ -296,9 +296,7 @@ def main(args: Args) -> dict:
         quick=args.quick,
     )
     path = out / "results.json"
-    report = write_record(
-        path, report, prov, tables(args, summary, paired, ratio, model.num_params())
-    )
+    report = write_record(path, report, prov, blocks)
     print(f"results: {path.resolve()}\nfigures: {figures.resolve()}")
     return report
 

@@ -101,20 +101,29 @@ def _imagine_chunked(
         parts = [(slice(g, g + per), slice(0, n)) for g in range(0, b, per)]
     else:  # one history at a time, its candidates in slices
         parts = [(slice(g, g + 1), slice(c, c + rows)) for g in range(b) for c in range(0, n, rows)]
-    cfg, t, h = model.config, obs.shape[1], actions.shape[2]
-    slots = (t + h - 1) * cfg.tokens_per_step  # P + J, as in _imagine_cached
+    cfg = model.config
+    slots = sum(_slots(cfg.tokens_per_step, obs.shape[1], actions.shape[2]))  # P + J
     most = max(len(range(b)[g]) * len(range(n)[c]) for g, c in parts)
     shape = (most, cfg.n_head, slots, cfg.n_embd // cfg.n_head)  # (M, h, S, hd)
     store = [(obs.new_empty(shape), obs.new_empty(shape)) for _ in range(cfg.n_layer)]
     preds = [
         _imagine_cached(model, obs[g], action[g], actions[g, c], mask[g], store) for g, c in parts
     ]  # (B_g, N_c, H, O) each: histories in order, and a history's candidate slices in order
+    if len(preds) == 1:
+        return preds[0]
     if n <= rows:
         return torch.cat(preds)
     per_history = -(-n // rows)
     return torch.cat(
         [torch.cat(preds[g : g + per_history], dim=1) for g in range(0, len(preds), per_history)]
     )
+
+
+def _slots(tps: int, t: int, h: int) -> tuple[int, int]:
+    """Cache slots of a history of ``t`` steps and ``h`` imagined ones, ``tps`` tokens per
+    step: the ``P`` history tokens and the ``J`` imagined ones (see :func:`_imagine_cached`);
+    the last predicted x is never fed back."""
+    return (t - 1) * tps + (tps - 1), h * tps - (tps - 1)
 
 
 def _imagined_positions(last_pos: Tensor, h: int) -> Tensor:
@@ -143,8 +152,7 @@ def _imagine_cached(
     _, n, h, _ = actions.shape
     m, cfg = b * n, model.config  # rows of the decode: every candidate of every history
     tps = cfg.tokens_per_step
-    prefix = (t - 1) * tps + (tps - 1)  # P
-    tokens = h * tps - (tps - 1)  # J: the last predicted x is never fed back
+    prefix, tokens = _slots(tps, t, h)  # P, J
     step_pos = model._step_positions(mask)  # (B, T)
     if model.rotary is not None:
         # Rotary attention depends only on relative positions: shifting each history so
