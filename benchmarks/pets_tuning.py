@@ -18,8 +18,10 @@ The grid:
   (:meth:`ProbabilisticEnsemble.mbrl_lib`, 7 members) trained as its ``pets_cartpole.yaml``
   (lr 7.5e-4, weight decay 3e-5, batch 256) and ``pets_halfcheetah.yaml`` (lr 2.8e-4, 1e-4,
   batch 32) say (:meth:`TrainConfig.mbrl_lib_pets`: constant lr, Adam's betas, no clipping);
-- with ``--neighbours``: the best of those three with its lr times and divided by
-  ``--lr-factor`` (3).
+- with ``--neighbours``: the best of those three with its lr stepped by ``--lr-factor`` (3),
+  up and then down, for as long as each step gives the best point so far (at most
+  ``--max-lr-steps`` each way), so that the chosen lr has a measured, worse neighbour on both
+  sides. The record says whether it does (``lr_interior``).
 
 Every point is capped at ``--max-steps`` optimizer steps. The chosen setting has the lowest
 validation MSE@1; points within ``--tie-rtol`` (relative) of it tie, and the lowest MSE@10
@@ -37,7 +39,6 @@ stdout line.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,14 +48,15 @@ import torch
 import tyro
 from tqdm.auto import tqdm
 
-from tdm_mbrl.args import parse_args
 from tdm_mbrl.baselines import ProbabilisticEnsemble
 from tdm_mbrl.cache import train_key
 from tdm_mbrl.envs import collect
 from tdm_mbrl.evaluate import evaluate_models
+from tdm_mbrl.harness import run_benchmark
 from tdm_mbrl.normalizer import fit_normalizer
 from tdm_mbrl.provenance import provenance
-from tdm_mbrl.records import json_safe, read_result, write_json
+from tdm_mbrl.records import block, json_safe, read_result, write_record
+from tdm_mbrl.stats import g
 from tdm_mbrl.train import TrainConfig
 
 #: The metrics each point reports.
@@ -91,9 +93,11 @@ class Args:
     val_windows: int = 4096
     """held-out transitions of each validation"""
     neighbours: bool = True
-    """also run the best of the first three points with its lr times and divided by --lr-factor"""
+    """also step the lr of the best of the first three points by --lr-factor, up and down, while it improves"""
     lr_factor: float = 3.0
     """lr step of the neighbours"""
+    max_lr_steps: int = 3
+    """lr steps at most in each direction: the walk stops earlier at the first step that does not improve on the best"""
     tie_rtol: float = 0.02
     """points whose MSE@1 is within this fraction of the lowest tie; MSE@10 decides"""
     members: int = 7
@@ -167,14 +171,15 @@ def first_points(args: Args) -> dict[str, tuple[dict[str, int], TrainConfig]]:
 
 
 def neighbour_points(
-    args: Args, best: str, point: tuple[dict[str, int], TrainConfig]
+    args: Args, best: str, point: tuple[dict[str, int], TrainConfig], step: int = 1
 ) -> dict[str, tuple[dict[str, int], TrainConfig]]:
-    """``best``'s setting with its lr times and divided by ``args.lr_factor`` (a constant
-    schedule stays constant; a cosine keeps its floor)."""
+    """``best``'s setting with its lr times and divided by ``args.lr_factor ** step`` (a
+    constant schedule stays constant; a cosine keeps its floor)."""
     model, cfg = point
+    f = args.lr_factor**step
     return {
-        f"{best}_lr_{tag}{args.lr_factor:g}": (model, dataclasses.replace(cfg, lr=cfg.lr * f))
-        for tag, f in (("x", args.lr_factor), ("div", 1.0 / args.lr_factor))
+        f"{best}_lr_{tag}{f:g}": (model, dataclasses.replace(cfg, lr=cfg.lr * m))
+        for tag, m in (("x", f), ("div", 1.0 / f))
     }
 
 
@@ -201,6 +206,13 @@ def choose(results: dict[str, dict[str, Any]], tie_rtol: float) -> str:
     return min(tied, key=lambda n: (results[n]["scores"]["mse_10"], results[n]["scores"]["mse_1"]))
 
 
+def results_dir(args: Args) -> Path:
+    return Path(
+        args.results_dir
+        or (Path(args.out_dir) / "results" if args.quick else "benchmarks/results/pets_tuning")
+    )
+
+
 def run_point(
     args: Args,
     name: str,
@@ -209,7 +221,7 @@ def run_point(
     data: dict[str, Any],
     path: Path,
 ) -> dict[str, Any]:
-    """Train, score and write one grid point (or read it back when its key matches)."""
+    """Train, score and write one grid point's record (or read it back when its key matches)."""
     store = data["store"]
     dims = {"obs_dim": store.obs_dim, "action_dim": store.action_dim}
     torch.manual_seed(args.train_seed)  # the initial weights: part of the key
@@ -238,11 +250,10 @@ def run_point(
         "train_seconds": train_s,
         "eval_seconds": time.perf_counter() - t0,
         "params": model.num_params(),
-        "provenance": provenance({"args": args, "key": key}, quick=args.quick),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, point)
-    return point | {"reused": False}
+    prov = provenance({"args": args, "key": key}, quick=args.quick)
+    return write_record(path, point, prov) | {"reused": False}
 
 
 def load_data(args: Args) -> dict[str, Any]:
@@ -306,43 +317,52 @@ def _row(point: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def main(args: Args) -> dict[str, Any]:
-    torch.set_num_threads(args.threads)
-    t_start = time.perf_counter()
-    results_dir = Path(
-        args.results_dir
-        or (Path(args.out_dir) / "results" if args.quick else "benchmarks/results/pets_tuning")
-    )
-    point_dir = results_dir / env_name(args.env)
+def measure(args: Args) -> dict[str, Any]:
+    """The grid: the first three points, then the lr of the best of them stepped by
+    ``--lr-factor`` in each direction for as long as each step gives the best point so far
+    (at most ``--max-lr-steps``), so that the chosen lr lies inside the grid."""
+    out = results_dir(args)
+    point_dir = out / env_name(args.env)
     data = load_data(args)
-    first = first_points(args)
-    total = len(first) + 2 * args.neighbours
-    bar = tqdm(total=total, desc="grid", disable=not args.progress, dynamic_ncols=True)
+    bar = tqdm(desc="grid", disable=not args.progress, dynamic_ncols=True)
     results: dict[str, dict[str, Any]] = {}
     configs: dict[str, tuple[dict[str, int], TrainConfig]] = {}
 
-    def run(points: dict[str, tuple[dict[str, int], TrainConfig]]) -> None:
-        for name, (model_kwargs, cfg) in points.items():
-            bar.set_postfix_str(name)
-            cfg = with_budget(args, cfg)
-            configs[name] = (model_kwargs, cfg)
-            point = run_point(args, name, model_kwargs, cfg, data, point_dir / f"{name}.json")
-            results[name] = point
-            s = point["scores"]
-            verb = "from its JSON" if point["reused"] else f"{point['train_seconds']:.0f} s"
-            errors = " ".join(f"@{k} {_fmt(s[f'mse_{k}'])}" for k in (1, 10, 30))
-            bar.write(f"{name}: MSE{errors}, {point['steps']} steps ({verb})")
-            bar.update(1)
+    def run(name: str, model_kwargs: dict[str, int], cfg: TrainConfig) -> None:
+        bar.set_postfix_str(name)
+        cfg = with_budget(args, cfg)
+        configs[name] = (model_kwargs, cfg)
+        point = run_point(args, name, model_kwargs, cfg, data, point_dir / f"{name}.json")
+        results[name] = point
+        s = point["scores"]
+        verb = "from its JSON" if point["reused"] else f"{point['train_seconds']:.0f} s"
+        errors = " ".join(f"@{k} {_fmt(s[f'mse_{k}'])}" for k in (1, 10, 30))
+        bar.write(f"{name}: MSE{errors}, {point['steps']} steps ({verb})")
+        bar.update(1)
 
-    run(first)
+    for name, (model_kwargs, cfg) in first_points(args).items():
+        run(name, model_kwargs, cfg)
     best_first = choose(results, args.tie_rtol)
-    if args.neighbours:
-        run(neighbour_points(args, best_first, configs[best_first]))
+    # Walk each direction while the step wins: the chosen lr then has a worse (measured)
+    # neighbour on both sides, unless the walk ran out of steps (reported as not interior).
+    edge = {"x": False, "div": False}
+    for side in (0, 1) if args.neighbours else ():
+        for step in range(1, args.max_lr_steps + 1):
+            name, (model_kwargs, cfg) = list(
+                neighbour_points(args, best_first, configs[best_first], step).items()
+            )[side]
+            run(name, model_kwargs, cfg)
+            if choose(results, args.tie_rtol) != name:
+                break
+        else:
+            edge[("x", "div")[side]] = True
     bar.close()
     chosen = choose(results, args.tie_rtol)
-    table = [_row(p) for p in results.values()]
+    lrs = sorted({r["train"]["lr"] for n, r in results.items() if n.startswith(best_first)})
+    chosen_lr = results[chosen]["train"]["lr"]
+    interior = chosen.startswith(best_first) and lrs[0] < chosen_lr < lrs[-1]
     untuned = results["untuned"]["scores"]["mse_1"]
-    report = {
+    return {
         "env": args.env,
         "data_seed": args.data_seed,
         "train_seed": args.train_seed,
@@ -354,23 +374,69 @@ def main(args: Args) -> dict[str, Any]:
         "untuned_mse_1": untuned,
         "untuned_over_chosen_mse_1": untuned / results[chosen]["scores"]["mse_1"],
         "best_of_first_three": best_first,
-        "grid": table,
-        "points": {n: str(point_dir / f"{n}.json") for n in results},
+        "lr_interior": interior,
+        "walk_ran_out": edge,
+        "max_steps": args.max_steps,
+        "grid": [_row(p) for p in results.values()],
+        "points": {n: f"{env_name(args.env)}/{n}.json" for n in results},
         "data_path": data["path"],
-        "wall_s": time.perf_counter() - t_start,
-        "provenance": provenance({"args": args}, quick=args.quick),
     }
-    results_dir.mkdir(parents=True, exist_ok=True)
-    write_json(results_dir / f"{env_name(args.env)}.json", report)
-    summary = {k: report[k] for k in ("env", "chosen", "chosen_mse_1", "untuned_mse_1")}
-    summary["grid"] = {
+
+
+def tables(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """The grid with the chosen point in bold, the choice, and where the grid binds."""
+    cols = ["setting", "members", "lr", "weight decay", "batch", "MSE@1", "MSE@10", "MSE@30",
+            "valid horizon", "steps", "best step", "train s"]  # fmt: skip
+    rows = []
+    for r in result["grid"]:
+        name = f"**{r['name']}**" if r["name"] == result["chosen"] else r["name"]
+        rows.append([name, r["members"], g(r["lr"]), g(r["weight_decay"]), r["batch_size"],
+                     g(r["mse_1"]), g(r["mse_10"]), g(r["mse_30"]), g(r["valid_horizon"]),
+                     r["steps"], g(r["best_step"]), f"{r['train_seconds']:.0f}"])  # fmt: skip
+    lr = g(result["chosen_settings"]["train"]["lr"])
+    at_cap = sum(
+        r["best_step"] is not None and r["best_step"] >= r["steps"] for r in result["grid"]
+    )
+    notes = [
+        f"- Chosen: `{result['chosen']}` (lr {lr}), MSE@1 {g(result['chosen_mse_1'])}; the "
+        f"untuned setting scores {g(result['untuned_mse_1'])} on the same split (untuned ÷ "
+        f"chosen {g(result['untuned_over_chosen_mse_1'])}).",
+        "- The chosen lr lies inside the grid: a lower and a higher lr of its setting were "
+        "measured and scored worse."
+        if result["lr_interior"]
+        else "- The chosen lr is at the edge of the grid (the walk stopped before a worse "
+        "neighbour on one side): it is not bracketed.",
+        f"- {at_cap} of {len(result['grid'])} points had their best validation at their last "
+        f"step, so their validation loss was still falling when the budget of "
+        f"{result['max_steps']} steps ended."
+        if at_cap
+        else f"- Every point's best validation came before its last step (budget "
+        f"{result['max_steps']} steps).",
+    ]
+    text = (
+        f"{result['env']}, data seed {result['data_seed']}, training seed "
+        f"{result['train_seed']}, scored on {result['scored_on']}; the rule: {result['rule']}. "
+        "Each point trains with mbrl-lib's PETS settings or the untuned one, the lr of the best "
+        "of the first three then stepped in each direction while it improves:"
+    )
+    return [block(cols, rows, text=[text], notes=notes)]
+
+
+def summary(record: dict[str, Any]) -> dict[str, Any]:
+    out = {k: record[k] for k in ("env", "chosen", "chosen_mse_1", "untuned_mse_1", "lr_interior")}
+    out["grid"] = {
         r["name"]: {k: r[k] for k in ("mse_1", "mse_10", "mse_30", "steps", "train_seconds")}
-        for r in table
+        for r in record["grid"]
     }
-    summary["results"] = str(results_dir / f"{env_name(args.env)}.json")
-    print(json.dumps(json_safe(summary)))
-    return report
+    return out
+
+
+def main(argv: Args | list[str] | None = None) -> dict[str, Any]:
+    return run_benchmark(
+        measure, Args, argv, description=__doc__, presets=PRESETS, tables=tables,
+        summary=summary, results=lambda a: results_dir(a) / f"{env_name(a.env)}.json",
+    )  # fmt: skip
 
 
 if __name__ == "__main__":
-    main(parse_args(Args, description=__doc__, presets=PRESETS))
+    main()

@@ -72,3 +72,29 @@ def test_the_untuned_point_is_reproduce_papers_pets(load_script):
     budgeted = bench.with_budget(args, cfg)
     assert budgeted.patience == args.patience and budgeted.keep == "best"
     assert budgeted.steps == args.max_steps and budgeted.seed == args.train_seed == 1000
+
+
+def test_the_lr_walk_goes_on_only_while_each_step_wins(tmp_path, load_script):
+    bench = load_script("benchmarks", "pets_tuning")
+    args = dataclasses.replace(bench.tiny(), out_dir=str(tmp_path), max_lr_steps=2)
+    record = bench.main(args)
+    names = [r["name"] for r in record["grid"]]
+    best = record["best_of_first_three"]
+    assert names[:3] == ["untuned", "mbrl_cartpole", "mbrl_halfcheetah"]
+    walked = {"x": [], "div": []}
+    for n in names[3:]:
+        tag = n.removeprefix(f"{best}_lr_")
+        walked["x" if tag.startswith("x") else "div"].append(n)
+    scored = {r["name"]: {"scores": r} for r in record["grid"]}
+    for side, steps in walked.items():
+        assert 1 <= len(steps) <= 2
+        for i, name in enumerate(steps):
+            upto = names[: names.index(name) + 1]
+            won = bench.choose({n: scored[n] for n in upto}, args.tie_rtol) == name
+            # Every step but the last won; the last lost, unless the walk ran out of steps.
+            assert won == (i < len(steps) - 1 or record["walk_ran_out"][side])
+    chosen_lr = next(r["lr"] for r in record["grid"] if r["name"] == record["chosen"])
+    family = [r["lr"] for r in record["grid"] if r["name"].startswith(best)]
+    assert record["lr_interior"] == (min(family) < chosen_lr < max(family))
+    assert "benchmarks/pets_tuning.py" in record["provenance"]["measured"]
+    assert record["tables"][0]["rows"] and len(record["tables"][0]["rows"]) == len(names)
