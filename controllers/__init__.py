@@ -6,7 +6,6 @@ Installed as ``tdm_mbrl.controllers``. casadi is imported only when
 
 from __future__ import annotations
 
-import dataclasses
 from typing import TYPE_CHECKING, Any
 
 from tdm_mbrl.controllers.cem import CEM
@@ -62,10 +61,10 @@ def make_planner(
         >>> make_planner(MPPISettings(horizon=10), env, num_samples=32).settings()["horizon"]
         10
     """
-    if isinstance(kind, MPPISettings | CEMSettings):
-        settings = dataclasses.asdict(kind) | settings
-        kind = "mppi" if isinstance(kind, MPPISettings) else "cem"
     planners: dict[str, type[PlanningPolicy]] = {"mppi": MPPI, "cem": CEM}
+    if isinstance(kind, MPPISettings | CEMSettings):
+        cls = MPPI if isinstance(kind, MPPISettings) else CEM
+        return cls(env, kind, **settings)
     if kind not in planners:
         raise ValueError(f"unknown planner {kind!r}; use one of {sorted(planners)}")
     return planners[kind](env, **settings)

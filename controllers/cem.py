@@ -2,25 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import TYPE_CHECKING
-
-from torch import Tensor
-
 from tdm_mbrl.controllers.optim import CEMOptimizer, CEMSettings
-from tdm_mbrl.controllers.policy import (
-    ObjectiveSettings,
-    PlanningPolicy,
-    Prior,
-    Value,
-    settings_kwargs,
-)
-
-if TYPE_CHECKING:
-    from tdm_mbrl.envs.model_based import ModelBasedEnv
-
-_O = ObjectiveSettings  # the objective's defaults
-_D = CEMSettings  # the one place the defaults are written
+from tdm_mbrl.controllers.policy import PlanningPolicy
 
 
 class CEM(PlanningPolicy):
@@ -32,27 +15,11 @@ class CEM(PlanningPolicy):
     per env). The defaults are tuned on Pendulum-v1
     with exact dynamics.
 
-    Args:
-        env: the model-based env that imagines candidate rollouts.
-        horizon: planning horizon H.
-        num_samples: candidate sequences N per iteration.
-        num_elites: best samples that define the next distribution.
-        noise_sigma: initial std, scalar or ``(A,)``; None: a quarter of the action range.
-        iterations: optimization iterations per control step.
-        momentum: weight kept on the previous mean and std.
-        min_std: floor of the std.
-        return_best: act on the best sequence seen instead of the elite mean.
-        seed: seed of the planner's generators (:meth:`reset` restarts them).
-        gamma: discount of the imagined rewards and of the terminal value.
-        value: ``V((..., O)) -> (...)``: add ``gamma^H V(x_H)`` to every candidate's return
-            (e.g. :class:`~tdm_mbrl.controllers.value.SACValue`); None: rewards only.
-        prior: ``prior(observation, noise) -> action``: a policy whose own sequences join the
-            candidates (e.g. :class:`~tdm_mbrl.controllers.value.ActorPrior`).
-        prior_samples: how many of the ``num_samples`` candidates the prior proposes.
-
-    The defaults are :class:`~tdm_mbrl.controllers.optim.CEMSettings`' and, for the
-    objective, :class:`~tdm_mbrl.controllers.policy.ObjectiveSettings`' (declared there
-    only); ``make_planner(settings, env)`` plans with a ``CEMSettings`` instance.
+    Args are :class:`~tdm_mbrl.controllers.policy.PlanningPolicy`'s: ``env``, then a
+    :class:`~tdm_mbrl.controllers.optim.CEMSettings` (None: its defaults), ``value`` and ``prior``,
+    and keyword overrides of any field of ``CEMSettings`` or of
+    :class:`~tdm_mbrl.controllers.policy.ObjectiveSettings` (``horizon=10``, ``gamma=0.99``):
+    the defaults are declared there only.
 
     Example:
         >>> import numpy as np
@@ -65,30 +32,5 @@ class CEM(PlanningPolicy):
         (1,)
     """
 
-    def __init__(
-        self,
-        env: ModelBasedEnv,
-        *,
-        horizon: int = _D.horizon,
-        num_samples: int = _D.num_samples,
-        num_elites: int = _D.num_elites,
-        noise_sigma: float | Sequence[float] | Tensor | None = _D.noise_sigma,
-        iterations: int = _D.iterations,
-        momentum: float = _D.momentum,
-        min_std: float = _D.min_std,
-        return_best: bool = _D.return_best,
-        seed: int = _D.seed,
-        gamma: float = _O.gamma,
-        value: Value | None = None,
-        prior: Prior | None = None,
-        prior_samples: int = _O.prior_samples,
-    ) -> None:
-        settings = settings_kwargs(CEMSettings, locals())
-        super().__init__(
-            env,
-            CEMOptimizer.for_task(env.task, device=env.device, **settings),
-            gamma=gamma,
-            value=value,
-            prior=prior,
-            prior_samples=prior_samples,
-        )
+    Settings = CEMSettings
+    Optimizer = CEMOptimizer

@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -216,13 +216,15 @@ class PlanningPolicy(_ActionPolicy):
 
     Args:
         env: the model-based env (learned or exact dynamics) that scores candidates.
-        optimizer: an :class:`MPPIOptimizer` or :class:`CEMOptimizer` on ``env``'s device.
-        gamma: discount of the rewards and of the terminal value (:class:`ObjectiveSettings`).
+        settings: the optimizer's settings (:attr:`Settings`: ``MPPISettings`` for MPPI,
+            ``CEMSettings`` for CEM); None: their defaults.
         value: ``V((..., O)) -> (...)``, the value of the state the horizon ends in, or None.
-        prior: ``prior(observation, noise) -> action`` (see :data:`Prior`), or None.
-        prior_samples: how many candidates the prior proposes (where ``prior`` is given):
-            its deterministic sequence, then ``prior_samples - 1`` drawn with noise from the
-            env's own generator. At most ``num_samples - 1``.
+        prior: ``prior(observation, noise) -> action`` (see :data:`Prior`), or None: with a
+            prior, ``prior_samples`` candidates are its deterministic sequence and
+            ``prior_samples - 1`` drawn with noise from the env's own generator (at most
+            ``num_samples - 1``).
+        **overrides: fields of ``settings`` (``horizon=10``) or of :class:`ObjectiveSettings`
+            (``gamma``, ``prior_samples``) to replace; any other name is a ``TypeError``.
 
     Example:
         >>> from tdm_mbrl.envs.model_based import ModelBasedEnv
@@ -237,17 +239,23 @@ class PlanningPolicy(_ActionPolicy):
         (3, 1)
     """
 
+    #: The optimizer's settings dataclass and the optimizer it configures (MPPI's, CEM's).
+    Settings: ClassVar[type[SamplingSettings]]
+    Optimizer: ClassVar[type[MPPIOptimizer] | type[CEMOptimizer]]
+
     def __init__(
         self,
         env: ModelBasedEnv,
-        optimizer: MPPIOptimizer | CEMOptimizer,
+        settings: SamplingSettings | None = None,
         *,
-        gamma: float | None = ObjectiveSettings.gamma,
         value: Value | None = None,
         prior: Prior | None = None,
-        prior_samples: int = ObjectiveSettings.prior_samples,
+        **overrides: Any,
     ) -> None:
-        objective = ObjectiveSettings(gamma=gamma, prior_samples=prior_samples)
+        settings, objective = split_settings(self.Settings, settings, overrides)
+        optimizer = self.Optimizer.for_task(
+            env.task, device=env.device, **dataclasses.asdict(settings)
+        )
         if value is not None and not callable(value):
             raise ValueError(f"value must be a callable on observations, got {value!r}")
         if prior is not None and not callable(prior):
@@ -259,11 +267,6 @@ class PlanningPolicy(_ActionPolicy):
             )
         task = env.task
         super().__init__(task.obs_dim, task.action_dim, env.device)
-        if optimizer.action_dim != task.action_dim:
-            raise ValueError(
-                f"optimizer plans {optimizer.action_dim}-dim actions, the task has "
-                f"{task.action_dim}"
-            )
         self.env = env
         self.task = task
         self.optimizer = optimizer
@@ -572,14 +575,32 @@ def noise_seed(seed: int, stream: int = 1) -> int:
     return int(sequence.generate_state(1, np.uint64)[0])
 
 
-def settings_kwargs(cls: type[SamplingSettings], values: Mapping[str, Any]) -> dict[str, Any]:
-    """The planner keyword arguments in ``values`` (a planner's ``locals()``) that the
-    settings dataclass ``cls`` declares: a planner's signature lists every field of its
-    settings, with the dataclass's defaults, so an IDE shows them.
+def split_settings(
+    cls: type[SamplingSettings],
+    settings: SamplingSettings | None,
+    overrides: Mapping[str, Any],
+) -> tuple[SamplingSettings, ObjectiveSettings]:
+    """A planner's optimizer settings (``settings``, default ``cls()``) and objective with
+    ``overrides`` applied: each keyword names a field of ``cls`` or of
+    :class:`ObjectiveSettings`; any other is a ``TypeError`` that lists the fields.
 
     Example:
         >>> from tdm_mbrl.controllers.optim import MPPISettings
-        >>> settings_kwargs(MPPISettings, {"env": None, **vars(MPPISettings(horizon=5))})
-        {'horizon': 5, 'num_samples': 200, 'noise_sigma': None, 'iterations': 1, 'momentum': 0.0, 'seed': 0, 'temperature': 0.2}
+        >>> s, o = split_settings(MPPISettings, None, {"horizon": 5, "gamma": 0.9})
+        >>> s.horizon, s.temperature, o.gamma
+        (5, 0.2, 0.9)
     """
-    return {f.name: values[f.name] for f in dataclasses.fields(cls)}
+    settings = cls() if settings is None else settings
+    if not isinstance(settings, cls):
+        raise TypeError(f"settings must be a {cls.__name__}, got {type(settings).__name__}")
+    own = {f.name for f in dataclasses.fields(cls)}
+    goal = {f.name for f in dataclasses.fields(ObjectiveSettings)}
+    unknown = sorted(set(overrides) - own - goal)
+    if unknown:
+        raise TypeError(
+            f"unknown planner setting(s) {', '.join(unknown)}; the settings are "
+            f"{', '.join(sorted(own | goal))}"
+        )
+    settings = dataclasses.replace(settings, **{k: v for k, v in overrides.items() if k in own})
+    objective = ObjectiveSettings(**{k: v for k, v in overrides.items() if k in goal})
+    return settings, objective

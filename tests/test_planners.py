@@ -279,7 +279,7 @@ def test_make_planner_builds_the_named_planner(name):
     np.testing.assert_array_equal(policy.act(HANGING), direct.act(HANGING))
     with pytest.raises(ValueError, match="unknown planner 'ilqr'"):
         make_planner("ilqr", pendulum_env())
-    with pytest.raises(TypeError, match="unexpected keyword argument 'colour'"):
+    with pytest.raises(TypeError, match="unknown planner setting\(s\) colour; the settings are "):
         make_planner(name, pendulum_env(), colour="red")
 
 
