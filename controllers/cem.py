@@ -7,19 +7,12 @@ from tdm_mbrl.controllers.policy import PlanningPolicy
 
 
 class CEM(PlanningPolicy):
-    """Cross-entropy-method planning through a :class:`ModelBasedEnv`.
+    """Cross-entropy-method planning through a :class:`ModelBasedEnv`: each iteration refits
+    the sampling mean and std to the elites (:class:`~tdm_mbrl.controllers.optim.CEMOptimizer`).
 
-    A TensorDict policy (reads ``"observation"``, writes ``"action"``) with warm start, action
-    bounds from the env's task and a seeded generator, for one env or a batch of ``K`` envs
-    planned in one pass (``act`` on ``(K, O)`` observations; one warm start and one generator
-    per env). The defaults are tuned on Pendulum-v1
-    with exact dynamics.
-
-    Args are :class:`~tdm_mbrl.controllers.policy.PlanningPolicy`'s: ``env``, then a
-    :class:`~tdm_mbrl.controllers.optim.CEMSettings` (None: its defaults), ``value`` and ``prior``,
-    and keyword overrides of any field of ``CEMSettings`` or of
-    :class:`~tdm_mbrl.controllers.policy.ObjectiveSettings` (``horizon=10``, ``gamma=0.99``):
-    the defaults are declared there only.
+    Built as every :class:`~tdm_mbrl.controllers.policy.PlanningPolicy` is, from a
+    :class:`~tdm_mbrl.controllers.optim.CEMSettings` (None: defaults tuned on Pendulum-v1 with
+    exact dynamics) and keyword overrides of its fields or the objective's.
 
     Example:
         >>> import numpy as np

@@ -203,8 +203,18 @@ class AgentLoopSettings:
     """a Gymnasium id with Box action and observation spaces (a SAC agent needs them)"""
     seeds: str = "0-2"
     """training seeds (tune on >= 1000)"""
+    eval_seeds: str = "0-49"
+    """reset seeds of the evaluation episodes (never used in training)"""
+    real_steps: int = 5000
+    """real env steps per seed, random ones included"""
     init_random_steps: int = 400
     """random-action steps before the agent or its planner acts"""
+    eval_every: int = 1000
+    """real steps between evaluations"""
+    refit_every: int = 250
+    """real steps between refits"""
+    branches: int = 1000
+    """imagined rollouts per round of updates (a collector batch, or a real episode)"""
     checkpoint_every: int = 0
     """real steps between checkpoints of the whole loop (<out-dir>/state/seed<k>/loop.pt),
     besides the one after every evaluation; 0: after evaluations only. A checkpoint waits
@@ -237,6 +247,30 @@ class AgentLoopSettings:
         )
     )
     """each later refit, which keeps the normalizer (seed: the training seed)"""
+    sac: SACSettings = field(default_factory=SACSettings)
+    """the agent"""
+
+    def smoke(self, fit_steps: int, refit_steps: int, **changes: Any) -> Any:
+        """This loop's settings at a smoke run's sizes, the scripts' ``--preset quick``: two
+        seeds, a 1-layer 32-wide model of context 8, fits of ``fit_steps`` and
+        ``refit_steps`` steps, a 32-wide agent of batch 32 at one update per step; with
+        ``changes`` (the script's budgets) on top.
+
+        Example:
+            >>> quick = AgentLoopSettings().smoke(20, 5, real_steps=300)
+            >>> quick.model.n_layer, quick.first_fit.steps, quick.sac.utd, quick.real_steps
+            (1, 20, 1, 300)
+        """
+        return dataclasses.replace(
+            self,
+            seeds="0-1",
+            quick=True,
+            model=dataclasses.replace(self.model, context_length=8, n_layer=1, n_embd=32),
+            first_fit=dataclasses.replace(self.first_fit, **TrainConfig.schedule(fit_steps)),
+            refit=dataclasses.replace(self.refit, **TrainConfig.schedule(refit_steps)),
+            sac=dataclasses.replace(self.sac, hidden=32, batch_size=32, utd=1),
+            **changes,
+        )
 
 
 class SACAgent:

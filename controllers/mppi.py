@@ -7,20 +7,15 @@ from tdm_mbrl.controllers.policy import PlanningPolicy
 
 
 class MPPI(PlanningPolicy):
-    """Model Predictive Path Integral control through a :class:`ModelBasedEnv`.
+    """Model Predictive Path Integral control through a :class:`ModelBasedEnv`: the samples
+    are weighted by a softmax over imagined returns
+    (:class:`~tdm_mbrl.controllers.optim.MPPIOptimizer`), whose temperature is in the units of
+    the return, so a task with another reward scale needs its own.
 
-    A TensorDict policy (reads ``"observation"``, writes ``"action"``) with warm start, action
-    bounds from the env's task and a seeded generator, for one env or a batch of ``K`` envs
-    planned in one pass (``act`` on ``(K, O)`` observations; one warm start and one generator
-    per env). The defaults are tuned on Pendulum-v1
-    with exact dynamics (the temperature is in units of the imagined return, so tasks with a
-    different reward scale need their own).
-
-    Args are :class:`~tdm_mbrl.controllers.policy.PlanningPolicy`'s: ``env``, then a
-    :class:`~tdm_mbrl.controllers.optim.MPPISettings` (None: its defaults), ``value`` and ``prior``,
-    and keyword overrides of any field of ``MPPISettings`` or of
-    :class:`~tdm_mbrl.controllers.policy.ObjectiveSettings` (``horizon=10``, ``gamma=0.99``):
-    the defaults are declared there only.
+    ``MPPI(env, settings, value=..., prior=..., **overrides)`` as
+    :class:`~tdm_mbrl.controllers.policy.PlanningPolicy` says: ``settings`` an
+    :class:`~tdm_mbrl.controllers.optim.MPPISettings`, or None for the defaults (tuned on
+    Pendulum-v1, exact dynamics).
 
     Example:
         >>> import numpy as np

@@ -31,7 +31,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -43,14 +43,13 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
-from tdm_mbrl import TrainConfig, TransformerWorldModel, train_world_model
+from tdm_mbrl import TransformerWorldModel, train_world_model
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers.agent_tables import mbpo_tables
 from tdm_mbrl.controllers.mbpo import (
     AgentLoopSettings,
     EpisodeAssembler,
     SACAgent,
-    SACSettings,
     action_timer,
     agent_env,
     agent_model_config,
@@ -75,44 +74,19 @@ class Args(AgentLoopSettings):
 
     out_dir: str = "outputs/mbpo"
     """where results.json and learning_curve.png go"""
-    eval_seeds: str = "0-49"
-    """reset seeds of the evaluation episodes (never used in training)"""
-    real_steps: int = 5000
-    """real env steps per seed, random ones included"""
     frames_per_batch: int = 50
     """real steps per collector batch (an update round)"""
-    eval_every: int = 1000
-    """real steps between evaluations"""
-    refit_every: int = 250
-    """real steps between refits"""
-    branches: int = 1000
-    """imagined rollouts per collector batch"""
     logger: str = "csv"
     """a TorchRL logger per training seed under <out-dir>/logs: csv, tensorboard, wandb,
     mlflow or '' for none; it gets the model fits' losses, the SAC losses and the returns"""
-    sac: SACSettings = field(default_factory=SACSettings)
-    """the agent"""
 
 
 def quick() -> Args:
     """The smoke run: tiny budgets."""
-    base = Args()
-    return dataclasses.replace(
-        base,
-        seeds="0-1",
-        eval_seeds="0",
-        real_steps=300,
-        init_random_steps=100,
-        eval_every=100,
-        refit_every=100,
-        branches=32,
-        rollout_horizon=3,
-        quick=True,
-        model=dataclasses.replace(base.model, context_length=8, n_layer=1, n_embd=32),
-        first_fit=dataclasses.replace(base.first_fit, **TrainConfig.schedule(20)),
-        refit=dataclasses.replace(base.refit, **TrainConfig.schedule(5)),
-        sac=dataclasses.replace(base.sac, hidden=32, batch_size=32, utd=1),
-    )
+    return Args().smoke(
+        20, 5, eval_seeds="0", real_steps=300, init_random_steps=100, eval_every=100,
+        refit_every=100, branches=32, rollout_horizon=3,
+    )  # fmt: skip
 
 
 PRESETS = {"quick": quick}

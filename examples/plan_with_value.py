@@ -51,7 +51,7 @@ import torch
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from tqdm.auto import tqdm
 
-from tdm_mbrl import TrainConfig, TransformerWorldModel, train_world_model
+from tdm_mbrl import TransformerWorldModel, train_world_model
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers.agent_tables import like_for_like_mbpo, value_planner_tables
 from tdm_mbrl.controllers.mbpo import (
@@ -87,18 +87,14 @@ class Args(AgentLoopSettings):
 
     out_dir: str = "outputs/plan_with_value"
     """where results/ and learning_curve.png go"""
-    eval_seeds: str = "0-9"
-    """reset seeds of the evaluation episodes (never used in training)"""
-    real_steps: int = 2000
-    """real env steps per seed, random ones included"""
     episode_steps: int = 200
     """steps per real episode, training and evaluation (at most the env's time limit)"""
+    # Budgets of its own (the flags' help is AgentLoopSettings'): an update round per episode.
+    eval_seeds: str = "0-9"
+    real_steps: int = 2000
     eval_every: int = 400
-    """real steps between evaluations"""
     refit_every: int = 400
-    """real steps between refits"""
     branches: int = 400
-    """imagined rollouts after each real episode"""
     value_reduce: str = "min"
     """the critics' reduction in the value: min or mean"""
     planner: MPPISettings = field(
@@ -108,31 +104,17 @@ class Args(AgentLoopSettings):
     objective: ObjectiveSettings = field(default_factory=lambda: ObjectiveSettings(prior_samples=8))
     """the planner's discount (default: the agent's) and policy-prior candidates"""
     sac: SACSettings = field(default_factory=lambda: SACSettings(utd=2))
-    """the agent"""
 
 
 def quick() -> Args:
     """The smoke run: tiny budgets."""
     base = Args()
-    return dataclasses.replace(
-        base,
-        seeds="0-1",
-        eval_seeds="0-1",
-        real_steps=60,
-        init_random_steps=20,
-        episode_steps=20,
-        eval_every=40,
-        refit_every=40,
-        branches=16,
-        rollout_horizon=2,
-        quick=True,
+    return base.smoke(
+        10, 3, eval_seeds="0-1", real_steps=60, init_random_steps=20, episode_steps=20,
+        eval_every=40, refit_every=40, branches=16, rollout_horizon=2,
         planner=dataclasses.replace(base.planner, horizon=3, num_samples=16),
         objective=dataclasses.replace(base.objective, prior_samples=2),
-        model=dataclasses.replace(base.model, context_length=8, n_layer=1, n_embd=32),
-        first_fit=dataclasses.replace(base.first_fit, **TrainConfig.schedule(10)),
-        refit=dataclasses.replace(base.refit, **TrainConfig.schedule(3)),
-        sac=dataclasses.replace(base.sac, hidden=32, batch_size=32, utd=1),
-    )
+    )  # fmt: skip
 
 
 PRESETS = {"quick": quick}
