@@ -30,7 +30,7 @@ import tyro
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.data import Bounded, ReplayBuffer
+from torchrl.data import Bounded, LazyTensorStorage, ReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
@@ -45,7 +45,7 @@ from tdm_mbrl.dynamics import atomic_torch_save
 from tdm_mbrl.envs.model_based import ModelBasedEnv
 from tdm_mbrl.envs.tasks import Task, get_task
 from tdm_mbrl.train import TrainConfig
-from tdm_mbrl.world_model import WorldModelConfig
+from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
 if TYPE_CHECKING:
     from tdm_mbrl.controllers.policy import PlanningPolicy
@@ -187,6 +187,32 @@ class SACSettings:
             raise ValueError(f"utd must be >= 0 and batch_size >= 1, got {self}")
 
 
+class LoopParts(NamedTuple):
+    """What an agent loop builds for a training seed (:meth:`AgentLoopSettings.parts`)."""
+
+    agent: SACAgent
+    model: TransformerWorldModel
+    first_fit: TrainConfig
+    refit: TrainConfig
+    store: EpisodeStore
+    real_rb: ReplayBuffer
+    model_rb: ReplayBuffer
+    generator: torch.Generator
+
+    def state(self) -> dict[str, Any]:
+        """Everything of these the loop changes as it goes, by the names a
+        :class:`~tdm_mbrl.resume.LoopCheckpoint` saves them under."""
+        return {
+            "world_model": self.model,
+            "sac_loss": self.agent.loss,
+            "sac_optimizer": self.agent.optimizer,
+            "real_buffer": self.real_rb,
+            "model_buffer": self.model_rb,
+            "store": self.store,
+            "branch_generator": self.generator,
+        }
+
+
 @dataclass
 class AgentLoopSettings:
     """What every agent loop of the project is set by (``examples/mbpo.py`` and
@@ -249,6 +275,24 @@ class AgentLoopSettings:
     """each later refit, which keeps the normalizer (seed: the training seed)"""
     sac: SACSettings = field(default_factory=SACSettings)
     """the agent"""
+
+    def parts(self, task: Task, seed: int) -> LoopParts:
+        """A training seed's fresh agent, world model, fits, store, buffers and branch
+        generator, seeded by ``seed`` (the agent's weights drawn first, then the model's)."""
+        torch.manual_seed(seed)
+        gen = torch.Generator().manual_seed(seed)
+        agent = SACAgent(task, self.sac)
+        model = TransformerWorldModel(agent_model_config(self.model, task))
+        return LoopParts(
+            agent=agent,
+            model=model,
+            first_fit=dataclasses.replace(self.first_fit, seed=seed),
+            refit=dataclasses.replace(self.refit, seed=seed),
+            store=EpisodeStore.in_memory(task.obs_dim, task.action_dim, {"env_id": task.env_id}),
+            real_rb=ReplayBuffer(storage=LazyTensorStorage(self.real_buffer)),
+            model_rb=ReplayBuffer(storage=LazyTensorStorage(self.model_buffer)),
+            generator=gen,
+        )
 
     def smoke(self, fit_steps: int, refit_steps: int, **changes: Any) -> Any:
         """This loop's settings at a smoke run's sizes, the scripts' ``--preset quick``: two

@@ -37,19 +37,17 @@ from pathlib import Path
 import numpy as np
 import torch
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import DoubleToFloat, GymEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
-from tdm_mbrl import TransformerWorldModel, train_world_model
+from tdm_mbrl import train_world_model
 from tdm_mbrl.args import parse_args
 from tdm_mbrl.controllers.agent_tables import mbpo_tables
 from tdm_mbrl.controllers.mbpo import (
     AgentLoopSettings,
     EpisodeAssembler,
-    SACAgent,
     action_timer,
     agent_env,
     agent_model_config,
@@ -58,7 +56,6 @@ from tdm_mbrl.controllers.mbpo import (
     published_anchors,
     transitions,
 )
-from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import get_task
 from tdm_mbrl.plots import plot_learning_curve
 from tdm_mbrl.provenance import measured_files, provenance
@@ -121,22 +118,19 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
     if args.logger:
         log_dir = str(Path(args.out_dir) / "logs")
         logger = get_logger(args.logger, logger_name=log_dir, experiment_name=f"seed{seed}")
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
-    agent = SACAgent(task, args.sac)
-    actor = agent.actor
-    model_config = agent_model_config(args.model, task)
-    first_fit, refit = (dataclasses.replace(c, seed=seed) for c in (args.first_fit, args.refit))
-    model = TransformerWorldModel(model_config)
+    p = args.parts(task, seed)
+    agent, actor, model, gen = p.agent, p.agent.actor, p.model, p.generator
+    first_fit, refit, store, real_rb, model_rb = (
+        p.first_fit,
+        p.refit,
+        p.store,
+        p.real_rb,
+        p.model_rb,
+    )
     # A non-finite prediction cuts its branch (nothing is stored).
     model_env = agent_env(model, task, batch_size=[args.branches], nonfinite="truncate")
-    store = EpisodeStore.in_memory(task.obs_dim, task.action_dim, {"env_id": task.env_id})
-    real_rb = ReplayBuffer(storage=LazyTensorStorage(args.real_buffer))
-    model_rb = ReplayBuffer(storage=LazyTensorStorage(args.model_buffer))
     assembler = EpisodeAssembler()
-    parts = {"world_model": model, "sac_loss": agent.loss, "sac_optimizer": agent.optimizer,
-             "real_buffer": real_rb, "model_buffer": model_rb, "store": store,
-             "branch_generator": gen}  # fmt: skip
+    parts = p.state()
     loop = {"steps": 0, "fitted": False, "last_refit": 0, "curve": [], "cut_branches": 0,
             "next_checkpoint": args.checkpoint_every, "checkpoints": [], "resumed_at": []}  # fmt: skip
     ckpt = LoopCheckpoint.for_seed(args.out_dir, seed, args, RESUME_IGNORES)

@@ -48,7 +48,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torchrl.data import LazyTensorStorage, ReplayBuffer
 from tqdm.auto import tqdm
 
 from tdm_mbrl import TransformerWorldModel, train_world_model
@@ -59,7 +58,6 @@ from tdm_mbrl.controllers.mbpo import (
     SACAgent,
     SACSettings,
     agent_env,
-    agent_model_config,
     branch_rollouts,
     evaluate_returns,
     published_anchors,
@@ -67,7 +65,6 @@ from tdm_mbrl.controllers.mbpo import (
 )
 from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.controllers.policy import ObjectiveSettings
-from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import get_task
 from tdm_mbrl.envs.real import rollout
 from tdm_mbrl.envs.tasks import Task
@@ -131,13 +128,15 @@ RESUME_IGNORES = {"seeds": "", "threads": 0, "out_dir": "", "checkpoint_every": 
 
 
 def train_seed(args: Args, task: Task, seed: int, eval_seeds: list[int]) -> dict:
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
-    agent = SACAgent(task, args.sac)
-    actor = agent.actor
-    model_config = agent_model_config(args.model, task)
-    first_fit, refit = (dataclasses.replace(c, seed=seed) for c in (args.first_fit, args.refit))
-    model = TransformerWorldModel(model_config)
+    p = args.parts(task, seed)
+    agent, actor, model, gen = p.agent, p.agent.actor, p.model, p.generator
+    first_fit, refit, store, real_rb, model_rb = (
+        p.first_fit,
+        p.refit,
+        p.store,
+        p.real_rb,
+        p.model_rb,
+    )
     # Branches for the agent: a non-finite prediction cuts its branch (nothing is stored).
     branch_env = agent_env(model, task, batch_size=[args.branches], nonfinite="truncate")
     planner = agent.planner(  # MPPI + the critics' value + the actor's sequences
@@ -146,13 +145,8 @@ def train_seed(args: Args, task: Task, seed: int, eval_seeds: list[int]) -> dict
         args.objective,
         value=args.value_reduce,
     )
-    store = EpisodeStore.in_memory(task.obs_dim, task.action_dim, {"env_id": task.env_id})
-    real_rb = ReplayBuffer(storage=LazyTensorStorage(args.real_buffer))
-    model_rb = ReplayBuffer(storage=LazyTensorStorage(args.model_buffer))
     # Everything the loop changes as it goes: a checkpoint holds it all.
-    parts = {"world_model": model, "sac_loss": agent.loss, "sac_optimizer": agent.optimizer,
-             "real_buffer": real_rb, "model_buffer": model_rb, "store": store,
-             "branch_generator": gen, "planner": planner}  # fmt: skip
+    parts = p.state() | {"planner": planner}
     loop = {
         "steps": 0,
         "last_refit": 0,
