@@ -119,14 +119,8 @@ def train_seed(args: Args, task, seed: int, eval_seeds: list[int]) -> dict:
         log_dir = str(Path(args.out_dir) / "logs")
         logger = get_logger(args.logger, logger_name=log_dir, experiment_name=f"seed{seed}")
     p = args.parts(task, seed)
-    agent, actor, model, gen = p.agent, p.agent.actor, p.model, p.generator
-    first_fit, refit, store, real_rb, model_rb = (
-        p.first_fit,
-        p.refit,
-        p.store,
-        p.real_rb,
-        p.model_rb,
-    )
+    agent, model, first_fit, refit, store, real_rb, model_rb, gen = p
+    actor = agent.actor
     # A non-finite prediction cuts its branch (nothing is stored).
     model_env = agent_env(model, task, batch_size=[args.branches], nonfinite="truncate")
     assembler = EpisodeAssembler()

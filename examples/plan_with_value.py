@@ -129,14 +129,8 @@ RESUME_IGNORES = {"seeds": "", "threads": 0, "out_dir": "", "checkpoint_every": 
 
 def train_seed(args: Args, task: Task, seed: int, eval_seeds: list[int]) -> dict:
     p = args.parts(task, seed)
-    agent, actor, model, gen = p.agent, p.agent.actor, p.model, p.generator
-    first_fit, refit, store, real_rb, model_rb = (
-        p.first_fit,
-        p.refit,
-        p.store,
-        p.real_rb,
-        p.model_rb,
-    )
+    agent, model, first_fit, refit, store, real_rb, model_rb, gen = p
+    actor = agent.actor
     # Branches for the agent: a non-finite prediction cuts its branch (nothing is stored).
     branch_env = agent_env(model, task, batch_size=[args.branches], nonfinite="truncate")
     planner = agent.planner(  # MPPI + the critics' value + the actor's sequences
