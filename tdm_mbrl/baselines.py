@@ -426,22 +426,10 @@ class MLPEnsemble(DynamicsModel):
         }
 
     # ------------------------------------------------------------------ training
-    def configure_optimizers(
-        self,
-        weight_decay: float,
-        learning_rate: float,
-        betas: tuple[float, float],
-        device_type: str,
-    ) -> torch.optim.AdamW:
-        """AdamW with decay on the members' weight matrices only, as for a single member (the
-        stacked biases and log-variance bounds are 2-d but are not matrices)."""
-        params = [p for p in self.parameters() if p.requires_grad]
-        matrices = {id(m.weight) for m in self.net if isinstance(m, EnsembleLinear)}
-        groups = [
-            {"params": [p for p in params if id(p) in matrices], "weight_decay": weight_decay},
-            {"params": [p for p in params if id(p) not in matrices], "weight_decay": 0.0},
-        ]
-        return torch.optim.AdamW(groups, lr=learning_rate, betas=betas)
+    def decayed_parameters(self) -> set[int]:
+        """The members' weight matrices only, as for a single member: the stacked biases and
+        log-variance bounds are 2-d but are not matrices."""
+        return {id(m.weight) for m in self.net if isinstance(m, EnsembleLinear)}
 
     @torch.no_grad()
     def clip_grad_norm_(self, max_norm: float) -> Tensor:

@@ -277,6 +277,11 @@ class DynamicsModel(nn.Module):
                 f"history batch {obs.shape[0]} must be 1 or match the {actions.shape[0]} candidates"
             )
 
+    def decayed_parameters(self) -> set[int]:
+        """The ``id`` of every parameter weight decay applies to: the weight matrices, not
+        the biases or norms (nanoGPT's split)."""
+        return {id(p) for p in self.parameters() if p.dim() >= 2}
+
     def configure_optimizers(
         self,
         weight_decay: float,
@@ -284,11 +289,12 @@ class DynamicsModel(nn.Module):
         betas: tuple[float, float],
         device_type: str,
     ) -> torch.optim.AdamW:
-        """AdamW with decay on weight matrices only, not on biases or norms (nanoGPT's split)."""
+        """AdamW with decay on :meth:`decayed_parameters` only."""
         params = [p for p in self.parameters() if p.requires_grad]
+        decayed = self.decayed_parameters()
         groups = [
-            {"params": [p for p in params if p.dim() >= 2], "weight_decay": weight_decay},
-            {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0},
+            {"params": [p for p in params if id(p) in decayed], "weight_decay": weight_decay},
+            {"params": [p for p in params if id(p) not in decayed], "weight_decay": 0.0},
         ]
         fused = device_type == "cuda" and "fused" in inspect.signature(torch.optim.AdamW).parameters
         extra = {"fused": True} if fused else {}
@@ -319,13 +325,20 @@ class DynamicsModel(nn.Module):
             the predicted observations x_{t+1}..x_{t+H}, ``(N, H, O)`` or ``(B, N, H, O)``
             like ``actions``.
 
-        Subclasses implement the grouped form :meth:`_imagine`; this method only settles the
-        shapes, so every model takes the same inputs.
+        Subclasses implement the grouped form :meth:`_imagine`; this method (with
+        :meth:`_rollout`) only settles the shapes, so every model takes the same inputs.
         """
         self.check_history(obs, action, actions)
-        b, t, _ = obs.shape
         if mask is None:
-            mask = torch.ones(b, t, dtype=torch.bool, device=obs.device)
+            mask = torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device)
+        return self._rollout(obs, action, actions, mask, reference)
+
+    def _rollout(
+        self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor, reference: bool
+    ) -> Tensor:
+        """:meth:`imagine` on checked inputs with a mask: candidates of either layout as the
+        grouped ``(B, N, H, A)`` form of :meth:`_imagine` (or of this class's reference)."""
+        b = obs.shape[0]
         rollout = (lambda *x: DynamicsModel._imagine(self, *x)) if reference else self._imagine
         if actions.dim() == 4:
             return rollout(obs, action, actions, mask)  # (B, N, H, O)

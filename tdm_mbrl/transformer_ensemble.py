@@ -158,23 +158,13 @@ class TransformerEnsemble(DynamicsModel):
         scores their mean over members."""
         return torch.stack([m.imagine(obs, action, actions, mask) for m in self.members])
 
-    @torch.no_grad()
-    def imagine(
-        self,
-        obs: Tensor,
-        action: Tensor,
-        actions: Tensor,
-        mask: Tensor | None = None,
-        *,
-        reference: bool = False,
+    def _rollout(
+        self, obs: Tensor, action: Tensor, actions: Tensor, mask: Tensor, reference: bool
     ) -> Tensor:
         """Trajectory sampling: the protocol's :meth:`DynamicsModel.imagine` with candidate ``c``
         (``(B, N, H, A)``: index ``c`` of ``N``, in every env alike; ``(N, H, A)``: row ``c``)
         rolled out by member ``c % E`` alone, on that member's KV cache. With ``reference``
-        every member takes its generic re-encoding rollout. Shapes as in the protocol."""
-        self.check_history(obs, action, actions)
-        if mask is None:
-            mask = torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device)
+        every member takes its generic re-encoding rollout."""
         if actions.dim() == 3 and obs.shape[0] > 1:
             # One history per row (B == N): row n and its history go to member n % E.
             return self._route(obs, action, actions, mask, reference, per_row=True)
