@@ -58,12 +58,27 @@ def _obs_labels(obs_names: Sequence[str] | None, o: int) -> list[str]:
     return list(obs_names)
 
 
-def _check_traj(true: np.ndarray, preds: dict) -> None:
+def _panels(
+    true: ArrayLike,
+    preds: ArrayLike | Mapping[str, ArrayLike],
+    obs_names: Sequence[str] | None,
+    dt: float | None,
+) -> tuple[np.ndarray, dict, list[str], np.ndarray, Any, np.ndarray]:
+    """A trajectory plot's checked inputs, labels, time axis and one gridded panel per
+    observation dim, the bottom one labelled: ``(true, preds, names, time, fig, axes)``."""
+    true, preds = _np(true), _as_dict(preds)
     if true.ndim != 2:
         raise ValueError(f"true trajectory must be (T, O), got shape {true.shape}")
     for k, v in preds.items():
         if v.shape != true.shape:
             raise ValueError(f"prediction {k!r} has shape {v.shape}, true is {true.shape}")
+    t, o = true.shape
+    time, xlabel = _time_axis(t, dt)
+    fig, axes = plt.subplots(o, 1, figsize=(8, 1.9 * o + 0.6), sharex=True, squeeze=False)
+    for ax in axes[:, 0]:
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel(xlabel)
+    return true, preds, _obs_labels(obs_names, o), time, fig, axes
 
 
 def plot_trajectory(
@@ -81,20 +96,13 @@ def plot_trajectory(
         preds: ``(T, O)`` prediction, or ``{model name: (T, O)}`` to overlay several models.
         obs_names: ``O`` axis labels, e.g. ``task.obs_names``; ``x[i]`` when None.
     """
-    true, preds = _np(true), _as_dict(preds)
-    _check_traj(true, preds)
-    t, o = true.shape
-    names = _obs_labels(obs_names, o)
-    time, xlabel = _time_axis(t, dt)
-    fig, axes = plt.subplots(o, 1, figsize=(8, 1.9 * o + 0.6), sharex=True, squeeze=False)
+    true, preds, names, time, fig, axes = _panels(true, preds, obs_names, dt)
     for i, ax in enumerate(axes[:, 0]):
         ax.plot(time, true[:, i], color="black", lw=2, label="true")
         for name, p in preds.items():
             ax.plot(time, p[:, i], lw=1.3, ls="--", label=name)
         ax.set_ylabel(names[i])
-        ax.grid(alpha=0.3)
     axes[0, 0].legend(loc="upper right", fontsize=8, ncol=len(preds) + 1)
-    axes[-1, 0].set_xlabel(xlabel)
     axes[0, 0].set_title(title or "open-loop prediction vs truth")
     return _save(fig, path)
 
@@ -108,20 +116,13 @@ def plot_trajectory_difference(
     title: str | None = None,
 ) -> Path:
     """Prediction minus truth per observation dim over the rollout (paper Fig. 6a)."""
-    true, preds = _np(true), _as_dict(preds)
-    _check_traj(true, preds)
-    t, o = true.shape
-    names = _obs_labels(obs_names, o)
-    time, xlabel = _time_axis(t, dt)
-    fig, axes = plt.subplots(o, 1, figsize=(8, 1.9 * o + 0.6), sharex=True, squeeze=False)
+    true, preds, names, time, fig, axes = _panels(true, preds, obs_names, dt)
     for i, ax in enumerate(axes[:, 0]):
         ax.axhline(0.0, color="black", lw=0.8)
         for name, p in preds.items():
             ax.plot(time, p[:, i] - true[:, i], lw=1.3, label=name)
         ax.set_ylabel(f"Δ {names[i]}")
-        ax.grid(alpha=0.3)
     axes[0, 0].legend(loc="upper right", fontsize=8, ncol=len(preds))
-    axes[-1, 0].set_xlabel(xlabel)
     axes[0, 0].set_title(title or "prediction − truth")
     return _save(fig, path)
 

@@ -24,6 +24,15 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
+def one_thread():
+    """torch at one thread for the test, the caller's count restored after it."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
 def load_script():
     """``load_script("examples", "mppi_pendulum")``: a flat script imported as a module."""
 

@@ -26,13 +26,8 @@ WINDOW = 6
 OBS, ACT = 3, 2
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Tiny tensors: threads only add overhead.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+# Tiny tensors: threads only add overhead and scheduling noise.
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def windows(b: int = 4, t: int = WINDOW, pad: list[int] | None = None, seed: int = 0) -> TensorDict:

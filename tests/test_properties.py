@@ -43,13 +43,8 @@ COMMON = dict(
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Tiny tensors: threading only adds overhead and nondeterministic scheduling noise.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+# Tiny tensors: threads only add overhead and scheduling noise.
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def finite(lo: float, hi: float) -> st.SearchStrategy[float]:
