@@ -70,187 +70,76 @@ TINY = ["--train.steps", "1", "--model.n-layer", "1", "--model.n-embd", "16"]
 TINY += ["--model.context-length", "8"]
 COLLECT = ["collect", "--num-trajectories", "3", "--horizon", "5", "--workers", "1"]
 
+
+def train_argv(data: str, out: str, *flags: str) -> list[str]:
+    return ["train", "--data", data, "--out", out, *TINY, *flags]
+
+
+def evaluate_argv(checkpoint: str, data: str, *flags: str) -> list[str]:
+    return ["evaluate", "--checkpoint", checkpoint, "--data", data, *flags]
+
+
+def collect_argv(out: str, *flags: str) -> list[str]:
+    return [*COLLECT, *flags, "--out", out]
+
+
 # (argv with {name} for a path of the fixture, {new} for a path that must stay absent,
 #  a piece of the message)
+# fmt: off
 CASES = {
-    "collect unknown env": (
-        ["collect", "--env", "Nope-v0", "--out", "{new}"],
-        "unknown env id 'Nope-v0'",
-    ),
-    "collect zero trajectories": (
-        [*COLLECT, "--num-trajectories", "0", "--out", "{new}"],
-        "num_trajectories must be an integer >= 1, got 0",
-    ),
-    "collect negative trajectories": (
-        [*COLLECT, "--num-trajectories", "-4", "--out", "{new}"],
-        "num_trajectories must be an integer >= 1, got -4",
-    ),
-    "collect zero horizon": ([*COLLECT, "--horizon", "0", "--out", "{new}"], "horizon must be"),
-    "collect negative horizon": (
-        [*COLLECT, "--horizon", "-7", "--out", "{new}"],
-        "horizon must be an integer >= 1, got -7",
-    ),
-    "collect absurd horizon": (
-        [*COLLECT, "--horizon", "100000000000", "--out", "{new}"],
-        "horizon 100000000000 is too long",
-    ),
-    "collect zero workers": ([*COLLECT, "--workers", "0", "--out", "{new}"], "num_workers must"),
-    "collect zero chunk": ([*COLLECT, "--chunk-size", "0", "--out", "{new}"], "chunk_size must"),
-    "collect negative seed": ([*COLLECT, "--seed", "-1", "--out", "{new}"], "seed must be"),
-    "collect unknown policy": (
-        [*COLLECT, "--policy", "greedy", "--out", "{new}"],
-        "unknown policy 'greedy'",
-    ),
-    "collect into a folder that is not a store": (
-        [*COLLECT, "--out", "{other}"],
-        "is not a tdm_mbrl dataset",
-    ),
-    "collect into a file": ([*COLLECT, "--out", "{afile}"], "is not a tdm_mbrl dataset"),
-    "collect under a file": ([*COLLECT, "--out", "{afile}/x"], "File exists|Not a directory"),
-    "collect resumes with other arguments": (
-        [*COLLECT, "--out", "{store}"],
-        "different arguments .*num_trajectories: 12 on disk vs 3 requested",
-    ),
-    "collect fewer trajectories into a store": (
-        [*COLLECT, "--num-trajectories", "5", "--horizon", "30", "--out", "{store}"],
-        "already holds a collection of 12 trajectories: collect can only grow it",
-    ),
-    "collect resumes a corrupt store": (
-        ["collect", "--num-trajectories", "12", "--horizon", "30", "--out", "{corrupt}"],
-        "observation.npy cannot be read",
-    ),
-    "train missing data": (
-        ["train", "--data", "{new}", "--out", "{new}", *TINY],
-        "no episode store at .*the folder does not exist",
-    ),
-    "train data is a file": (
-        ["train", "--data", "{afile}", "--out", "{new}", *TINY],
-        "no episode store at",
-    ),
-    "train data is an empty folder": (
-        ["train", "--data", "{empty}", "--out", "{new}", *TINY],
-        "not an episode store: meta.json is missing",
-    ),
-    "train data is not a store": (
-        ["train", "--data", "{other}", "--out", "{new}", *TINY],
-        "not an episode store: meta.json is missing",
-    ),
-    "train corrupt store": (
-        ["train", "--data", "{corrupt}", "--out", "{new}", *TINY],
-        "observation.npy cannot be read",
-    ),
-    "train incomplete store": (
-        ["train", "--data", "{incomplete}", "--out", "{new}", *TINY],
-        "incomplete: 12 of 20 trajectories",
-    ),
-    "train zero steps": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.steps", "0"],
-        "--train.steps must be >= 1, got 0",
-    ),
-    "train zero batch": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.batch-size", "0"],
-        "--train.batch-size must be >= 1",
-    ),
-    "train zero val-every": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.val-every", "0"],
-        "--train.val-every must be >= 1",
-    ),
-    "train zero context": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--model.context-length", "0"],
-        "--model.context-length must be >= 1",
-    ),
-    "train zero heads": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--model.n-head", "0"],
-        "--model.n-head must be >= 1, got 0",
-    ),
-    "train negative kstep": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.kstep", "-2"],
-        "--train.kstep must be >= 0",
-    ),
-    "train negative lr": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.lr", "-0.1"],
-        "--train.lr must be a positive number",
-    ),
-    "train nan lr": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.lr", "nan"],
-        "--train.lr must be a positive number",
-    ),
-    "train floor above the lr": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.lr", "1e-6"],
-        "min_lr=1e-05 is above lr=1e-06",
-    ),
-    "train heads do not divide": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--model.n-head", "3"],
-        "n_embd=16 is not divisible by n_head=3",
-    ),
-    "train unknown device": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.device", "gpu0"],
-        "--train.device 'gpu0' is not a torch device",
-    ),
-    "train resumes another model": (
-        ["train", "--data", "{store}", "--out", "{stale}", *TINY, "--train.resume"],
-        "cannot resume from .*another model \\(n_embd 32 there, 16 now\\)",
-    ),
-    "train resumes a broken last.pt": (
-        ["train", "--data", "{store}", "--out", "{broken}", *TINY, "--train.resume"],
-        "last.pt is not a readable checkpoint",
-    ),
-    "train zero threads": (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--threads", "0"],
-        "--threads must be >= 1, got 0",
-    ),
-    "collect negative threads": (
-        [*COLLECT, "--threads", "-1", "--out", "{new}"],
-        "--threads must be >= 1, got -1",
-    ),
-    "train out is a file": (
-        ["train", "--data", "{store}", "--out", "{afile}", *TINY],
-        "Not a directory|File exists",
-    ),
-    "evaluate missing checkpoint": (
-        ["evaluate", "--checkpoint", "{new}", "--data", "{store}"],
-        "no checkpoint at",
-    ),
-    "evaluate text checkpoint": (
-        ["evaluate", "--checkpoint", "{text}", "--data", "{store}"],
-        "text.pt is not a readable checkpoint",
-    ),
-    "evaluate a JSON file as checkpoint": (
-        ["evaluate", "--checkpoint", "{results}", "--data", "{store}"],
-        "results.json is not a readable checkpoint: it is a JSON file .*not a torch file",
-    ),
-    "evaluate a pickled object": (
-        ["evaluate", "--checkpoint", "{pickled}", "--data", "{store}"],
-        "pickled.pt is not a readable checkpoint .*holds pickled Python objects",
-    ),
-    "evaluate folder checkpoint": (
-        ["evaluate", "--checkpoint", "{empty}", "--data", "{store}"],
-        "is a folder, not a checkpoint",
-    ),
-    "evaluate another kind": (
-        ["evaluate", "--checkpoint", "{mlp}", "--data", "{store}"],
-        "kind MLPDynamics, not TransformerWorldModel",
-    ),
-    "evaluate missing data": (
-        ["evaluate", "--checkpoint", "{model}", "--data", "{new}"],
-        "no episode store at",
-    ),
-    "evaluate corrupt data": (
-        ["evaluate", "--checkpoint", "{model}", "--data", "{corrupt}"],
-        "observation.npy cannot be read",
-    ),
-    "evaluate data of other dims": (
-        ["evaluate", "--checkpoint", "{model}", "--data", "{dims}"],
-        "models obs_dim=3, action_dim=1 but .* holds obs_dim=2",
-    ),
-    "evaluate unknown device": (
-        ["evaluate", "--checkpoint", "{model}", "--data", "{store}", "--device", "tpu"],
-        "--device 'tpu' is not a torch device",
-    ),
+    "collect unknown env": (["collect", "--env", "Nope-v0", "--out", "{new}"], "unknown env id 'Nope-v0'"),
+    "collect zero trajectories": (collect_argv("{new}", "--num-trajectories", "0"), "num_trajectories must be an integer >= 1, got 0"),
+    "collect negative trajectories": (collect_argv("{new}", "--num-trajectories", "-4"), "num_trajectories must be an integer >= 1, got -4"),
+    "collect zero horizon": (collect_argv("{new}", "--horizon", "0"), "horizon must be"),
+    "collect negative horizon": (collect_argv("{new}", "--horizon", "-7"), "horizon must be an integer >= 1, got -7"),
+    "collect absurd horizon": (collect_argv("{new}", "--horizon", "100000000000"), "horizon 100000000000 is too long"),
+    "collect zero workers": (collect_argv("{new}", "--workers", "0"), "num_workers must"),
+    "collect zero chunk": (collect_argv("{new}", "--chunk-size", "0"), "chunk_size must"),
+    "collect negative seed": (collect_argv("{new}", "--seed", "-1"), "seed must be"),
+    "collect unknown policy": (collect_argv("{new}", "--policy", "greedy"), "unknown policy 'greedy'"),
+    "collect into a folder that is not a store": (collect_argv("{other}"), "is not a tdm_mbrl dataset"),
+    "collect into a file": (collect_argv("{afile}"), "is not a tdm_mbrl dataset"),
+    "collect under a file": (collect_argv("{afile}/x"), "File exists|Not a directory"),
+    "collect resumes with other arguments": (collect_argv("{store}"), "different arguments .*num_trajectories: 12 on disk vs 3 requested"),
+    "collect fewer trajectories into a store": (collect_argv("{store}", "--num-trajectories", "5", "--horizon", "30"), "already holds a collection of 12 trajectories: collect can only grow it"),
+    "collect resumes a corrupt store": (["collect", "--num-trajectories", "12", "--horizon", "30", "--out", "{corrupt}"], "observation.npy cannot be read"),
+    "train missing data": (train_argv("{new}", "{new}"), "no episode store at .*the folder does not exist"),
+    "train data is a file": (train_argv("{afile}", "{new}"), "no episode store at"),
+    "train data is an empty folder": (train_argv("{empty}", "{new}"), "not an episode store: meta.json is missing"),
+    "train data is not a store": (train_argv("{other}", "{new}"), "not an episode store: meta.json is missing"),
+    "train corrupt store": (train_argv("{corrupt}", "{new}"), "observation.npy cannot be read"),
+    "train incomplete store": (train_argv("{incomplete}", "{new}"), "incomplete: 12 of 20 trajectories"),
+    "train zero steps": (train_argv("{store}", "{new}", "--train.steps", "0"), "--train.steps must be >= 1, got 0"),
+    "train zero batch": (train_argv("{store}", "{new}", "--train.batch-size", "0"), "--train.batch-size must be >= 1"),
+    "train zero val-every": (train_argv("{store}", "{new}", "--train.val-every", "0"), "--train.val-every must be >= 1"),
+    "train zero context": (train_argv("{store}", "{new}", "--model.context-length", "0"), "--model.context-length must be >= 1"),
+    "train zero heads": (train_argv("{store}", "{new}", "--model.n-head", "0"), "--model.n-head must be >= 1, got 0"),
+    "train negative kstep": (train_argv("{store}", "{new}", "--train.kstep", "-2"), "--train.kstep must be >= 0"),
+    "train negative lr": (train_argv("{store}", "{new}", "--train.lr", "-0.1"), "--train.lr must be a positive number"),
+    "train nan lr": (train_argv("{store}", "{new}", "--train.lr", "nan"), "--train.lr must be a positive number"),
+    "train floor above the lr": (train_argv("{store}", "{new}", "--train.lr", "1e-6"), "min_lr=1e-05 is above lr=1e-06"),
+    "train heads do not divide": (train_argv("{store}", "{new}", "--model.n-head", "3"), "n_embd=16 is not divisible by n_head=3"),
+    "train unknown device": (train_argv("{store}", "{new}", "--train.device", "gpu0"), "--train.device 'gpu0' is not a torch device"),
+    "train resumes another model": (train_argv("{store}", "{stale}", "--train.resume"), "cannot resume from .*another model \\(n_embd 32 there, 16 now\\)"),
+    "train resumes a broken last.pt": (train_argv("{store}", "{broken}", "--train.resume"), "last.pt is not a readable checkpoint"),
+    "train zero threads": (train_argv("{store}", "{new}", "--threads", "0"), "--threads must be >= 1, got 0"),
+    "collect negative threads": (collect_argv("{new}", "--threads", "-1"), "--threads must be >= 1, got -1"),
+    "train out is a file": (train_argv("{store}", "{afile}"), "Not a directory|File exists"),
+    "evaluate missing checkpoint": (evaluate_argv("{new}", "{store}"), "no checkpoint at"),
+    "evaluate text checkpoint": (evaluate_argv("{text}", "{store}"), "text.pt is not a readable checkpoint"),
+    "evaluate a JSON file as checkpoint": (evaluate_argv("{results}", "{store}"), "results.json is not a readable checkpoint: it is a JSON file .*not a torch file"),
+    "evaluate a pickled object": (evaluate_argv("{pickled}", "{store}"), "pickled.pt is not a readable checkpoint .*holds pickled Python objects"),
+    "evaluate folder checkpoint": (evaluate_argv("{empty}", "{store}"), "is a folder, not a checkpoint"),
+    "evaluate another kind": (evaluate_argv("{mlp}", "{store}"), "kind MLPDynamics, not TransformerWorldModel"),
+    "evaluate missing data": (evaluate_argv("{model}", "{new}"), "no episode store at"),
+    "evaluate corrupt data": (evaluate_argv("{model}", "{corrupt}"), "observation.npy cannot be read"),
+    "evaluate data of other dims": (evaluate_argv("{model}", "{dims}"), "models obs_dim=3, action_dim=1 but .* holds obs_dim=2"),
+    "evaluate unknown device": (evaluate_argv("{model}", "{store}", "--device", "tpu"), "--device 'tpu' is not a torch device"),
 }
+# fmt: on
 if not torch.cuda.is_available():
     CASES["train on absent CUDA"] = (
-        ["train", "--data", "{store}", "--out", "{new}", *TINY, "--train.device", "cuda"],
+        train_argv("{store}", "{new}", "--train.device", "cuda"),
         "--train.device cuda: CUDA is not available",
     )
 
