@@ -466,16 +466,7 @@ def test_a_mistyped_flag_gets_the_commands_own_flags(capsys):
 
 def test_train_leaves_one_model_to_use_and_says_which(files, tmp_path, capsys):
     out = tmp_path / "out"
-    argv = [
-        "train",
-        "--data",
-        str(files["store"]),
-        "--out",
-        str(out),
-        *TINY,
-        "--train.batch-size",
-        "4",
-    ]
+    argv = train_argv(str(files["store"]), str(out), "--train.batch-size", "4")
     assert cli(argv) == 0
     captured = capsys.readouterr()
     result = json.loads(captured.out.splitlines()[-1])
@@ -567,16 +558,7 @@ def _stderr_lines(err: str) -> list[str]:
 def test_train_refuses_to_restart_over_a_run_without_resume(files, tmp_path, capsys):
     """The same --out again without --train.resume restarted from step 0 over last.pt, silently."""
     out, last = tmp_path / "out", tmp_path / "out" / "last.pt"
-    argv = [
-        "train",
-        "--data",
-        str(files["store"]),
-        "--out",
-        str(out),
-        *TINY,
-        "--train.batch-size",
-        "4",
-    ]
+    argv = train_argv(str(files["store"]), str(out), "--train.batch-size", "4")
     assert cli([*argv, "--train.steps", "2"]) == 0
     before = last.read_bytes()
     capsys.readouterr()
