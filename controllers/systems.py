@@ -80,6 +80,17 @@ def planner_kind(settings: MPPISettings | CEMSettings) -> str:
     return "cem" if isinstance(settings, CEMSettings) else "mppi"
 
 
+def _fits(batch_size: int) -> dict[str, TrainConfig]:
+    """Every system's training (4000 steps) and refit (1000 steps from lr 3e-4), validated
+    every 250 steps; only the windows per step differ (about 1024 transitions / context)."""
+    return {
+        "train": TrainConfig(steps=4000, batch_size=batch_size, val_every=250),
+        "refit": TrainConfig(
+            steps=1000, batch_size=batch_size, val_every=250, warmup_steps=50, lr=3e-4
+        ),
+    }
+
+
 @dataclass
 class System:
     """One system's data budget, transformer, training and closed loop.
@@ -121,16 +132,13 @@ class System:
     pets: TrainConfig = field(default_factory=lambda: tuned_pets())
     """PETS's training (seed: each training seed), stopped early on validation"""
 
-    # Per system: windows per step are 1024 transitions / context length; validation every
-    # 250 steps.
     @classmethod
     def pendulum(cls) -> System:
         """Pendulum-v1: MPPI, exact dynamics to compare with, and Fig. 5's smooth L1 run."""
         return cls(
             episode_steps=200, num_trajectories=2000,
             model=WorldModelConfig(**_dims("Pendulum-v1"), context_length=32),
-            train=TrainConfig(steps=4000, batch_size=32, val_every=250),
-            refit=TrainConfig(steps=1000, batch_size=32, val_every=250, warmup_steps=50, lr=3e-4),
+            **_fits(batch_size=32),
             planner=MPPISettings(horizon=20, num_samples=200, temperature=0.2, noise_sigma=2.0),
             real_context=8, seeds="0-9", loss_comparison=True,
         )  # fmt: skip
@@ -142,8 +150,7 @@ class System:
         return cls(
             episode_steps=500, num_trajectories=1000,
             model=WorldModelConfig(**_dims("Acrobot-v1"), context_length=32),
-            train=TrainConfig(steps=4000, batch_size=32, val_every=250),
-            refit=TrainConfig(steps=1000, batch_size=32, val_every=250, warmup_steps=50, lr=3e-4),
+            **_fits(batch_size=32),
             planner=CEMSettings(horizon=25, num_samples=100, iterations=2, num_elites=10),
             real_context=1, seeds="0-9", height_weight=1.0, transformer_ensemble=5,
             # pets_tuning's choice on Acrobot's held-out data (pets_tuning/acrobot.json):
@@ -157,8 +164,7 @@ class System:
         return cls(
             episode_steps=200, num_trajectories=1000,
             model=WorldModelConfig(**_dims("HalfCheetah-v5"), context_length=16),
-            train=TrainConfig(steps=4000, batch_size=64, val_every=250),
-            refit=TrainConfig(steps=1000, batch_size=64, val_every=250, warmup_steps=50, lr=3e-4),
+            **_fits(batch_size=64),
             planner=MPPISettings(horizon=10, num_samples=200, temperature=0.3, noise_sigma=0.3),
             real_context=1, seeds="0-2", max_steps=1000, refit_rounds=6,
             # mbrl-lib's own HalfCheetah setting (not tuned here). Its batch is 32 transitions,
