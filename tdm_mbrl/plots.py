@@ -88,42 +88,30 @@ def plot_trajectory(
     obs_names: Sequence[str] | None = None,
     dt: float | None = None,
     title: str | None = None,
+    difference: bool = False,
 ) -> Path:
-    """Predicted vs true open-loop trajectory, one panel per observation dim (paper Fig. 1).
+    """Predicted vs true open-loop trajectory, one panel per observation dim (paper Fig. 1),
+    or with ``difference`` the prediction minus the truth (paper Fig. 6a).
 
     Args:
         true: ``(T, O)`` true x_1..x_T.
         preds: ``(T, O)`` prediction, or ``{model name: (T, O)}`` to overlay several models.
         obs_names: ``O`` axis labels, e.g. ``task.obs_names``; ``x[i]`` when None.
+        difference: draw ``pred - true`` about a zero line instead of both.
     """
     true, preds, names, time, fig, axes = _panels(true, preds, obs_names, dt)
     for i, ax in enumerate(axes[:, 0]):
-        ax.plot(time, true[:, i], color="black", lw=2, label="true")
+        if difference:
+            ax.axhline(0.0, color="black", lw=0.8)
+        else:
+            ax.plot(time, true[:, i], color="black", lw=2, label="true")
         for name, p in preds.items():
-            ax.plot(time, p[:, i], lw=1.3, ls="--", label=name)
-        ax.set_ylabel(names[i])
-    axes[0, 0].legend(loc="upper right", fontsize=8, ncol=len(preds) + 1)
-    axes[0, 0].set_title(title or "open-loop prediction vs truth")
-    return _save(fig, path)
-
-
-def plot_trajectory_difference(
-    true: ArrayLike,
-    preds: ArrayLike | Mapping[str, ArrayLike],
-    path: str | Path,
-    obs_names: Sequence[str] | None = None,
-    dt: float | None = None,
-    title: str | None = None,
-) -> Path:
-    """Prediction minus truth per observation dim over the rollout (paper Fig. 6a)."""
-    true, preds, names, time, fig, axes = _panels(true, preds, obs_names, dt)
-    for i, ax in enumerate(axes[:, 0]):
-        ax.axhline(0.0, color="black", lw=0.8)
-        for name, p in preds.items():
-            ax.plot(time, p[:, i] - true[:, i], lw=1.3, label=name)
-        ax.set_ylabel(f"Δ {names[i]}")
-    axes[0, 0].legend(loc="upper right", fontsize=8, ncol=len(preds))
-    axes[0, 0].set_title(title or "prediction − truth")
+            y = p[:, i] - true[:, i] if difference else p[:, i]
+            ax.plot(time, y, lw=1.3, ls="-" if difference else "--", label=name)
+        ax.set_ylabel(f"Δ {names[i]}" if difference else names[i])
+    axes[0, 0].legend(loc="upper right", fontsize=8, ncol=len(preds) + (not difference))
+    default = "prediction − truth" if difference else "open-loop prediction vs truth"
+    axes[0, 0].set_title(title or default)
     return _save(fig, path)
 
 
@@ -463,7 +451,7 @@ def plot_open_loop_figures(
         plot_trajectory(
             true, preds, fig_dir / "trajectory.png", obs_names, dt, title=trajectory_title
         ),
-        plot_trajectory_difference(true, preds, fig_dir / "difference.png", obs_names, dt),
+        plot_trajectory(true, preds, fig_dir / "difference.png", obs_names, dt, difference=True),
         plot_accumulated_loss(
             {k: r["paper"]["step_mse"] for k, r in results.items()},
             fig_dir / "accumulated_loss.png",

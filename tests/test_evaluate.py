@@ -191,7 +191,7 @@ def test_plots_write_png(tmp_path):
     }
     paths = [
         plots.plot_trajectory(true, preds, tmp_path / "traj.png", obs_names=names, dt=0.05),
-        plots.plot_trajectory_difference(true, preds, tmp_path / "diff.png", obs_names=names),
+        plots.plot_trajectory(true, preds, tmp_path / "diff.png", obs_names=names, difference=True),
         plots.plot_accumulated_loss(
             {k: p["step_mse"] for k, p in papers.items()}, tmp_path / "acc.png"
         ),

@@ -61,8 +61,8 @@ def test_plot_trajectory_writes_a_png_labelled_with_the_task_obs_names(tmp_path,
     monkeypatch.setattr(plots.plt, "close", record_labels_then_close)
     paths = [
         plots.plot_trajectory(true, preds, tmp_path / "traj.png", task.obs_names, dt=task.dt),
-        plots.plot_trajectory_difference(
-            true, preds, tmp_path / "sub" / "diff.png", obs_names=task.obs_names
+        plots.plot_trajectory(
+            true, preds, tmp_path / "sub" / "diff.png", obs_names=task.obs_names, difference=True
         ),
         plots.plot_trajectory(true, true + 0.1, tmp_path / "default.png"),
     ]
