@@ -23,6 +23,15 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def load_module(folder: str, name: str):
+    """The flat script ``<folder>/<name>.py`` imported as a module (for module fixtures too)."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / folder / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses resolve their module's annotations through it
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.fixture
 def one_thread():
     """torch at one thread for the test, the caller's count restored after it."""
@@ -35,15 +44,7 @@ def one_thread():
 @pytest.fixture
 def load_script():
     """``load_script("examples", "mppi_pendulum")``: a flat script imported as a module."""
-
-    def load(folder: str, name: str):
-        spec = importlib.util.spec_from_file_location(name, ROOT / folder / f"{name}.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module  # dataclasses resolve their module's annotations through it
-        spec.loader.exec_module(module)
-        return module
-
-    return load
+    return load_module
 
 
 @pytest.fixture

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from conftest import load_module
 
 from tdm_mbrl import TransformerWorldModel
 from tdm_mbrl.args import parse_args
@@ -27,15 +26,6 @@ RUN_ARGV = ["--preset", "quick", "--seeds", "0", "--threads", "1", "--real-steps
             "--eval-seeds", "0-1"]  # fmt: skip
 
 
-def _load(folder: str, name: str):
-    """A flat script as a module (conftest's ``load_script``, usable by a module fixture)."""
-    spec = importlib.util.spec_from_file_location(name, ROOT / folder / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses resolve their module's annotations through it
-    spec.loader.exec_module(module)
-    return module
-
-
 def _main(module, argv: list[str]) -> dict:
     threads = torch.get_num_threads()
     try:
@@ -48,13 +38,13 @@ def _main(module, argv: list[str]) -> dict:
 def run_dir(tmp_path_factory) -> Path:
     """A trained seed 0 of plan_with_value (world model, agent, seed JSON)."""
     out = tmp_path_factory.mktemp("pwv")
-    _main(_load("examples", "plan_with_value"), [*RUN_ARGV, "--out-dir", str(out)])
+    _main(load_module("examples", "plan_with_value"), [*RUN_ARGV, "--out-dir", str(out)])
     return out
 
 
 @pytest.fixture(scope="module")
 def ablation():
-    return _load("benchmarks", "value_ablation")
+    return load_module("benchmarks", "value_ablation")
 
 
 def test_plan_with_value_saves_the_seeds_world_model_and_agent(run_dir):
@@ -70,7 +60,7 @@ def test_plan_with_value_saves_the_seeds_world_model_and_agent(run_dir):
 
 
 def test_plan_with_value_reuses_a_seed_only_with_its_saved_models(run_dir, tmp_path, capsys):
-    example = _load("examples", "plan_with_value")
+    example = load_module("examples", "plan_with_value")
     copy = tmp_path / "pwv"
     shutil.copytree(run_dir, copy)
 
@@ -177,7 +167,7 @@ def test_ablation_refuses_horizons_that_cannot_share_one_real_context(run_dir, a
 
 
 def test_k_step_returns_discount_the_rewards_and_bootstrap_the_value():
-    diagnosis = _load("benchmarks", "value_diagnosis")
+    diagnosis = load_module("benchmarks", "value_diagnosis")
     reward = torch.tensor([[1.0, 2.0, 3.0, 4.0]])
     value = torch.tensor([[10.0, 20.0, 30.0, 40.0]])
     got = diagnosis.k_step_returns(reward, value, 2, 0.5)  # t = 0, 1
@@ -185,7 +175,7 @@ def test_k_step_returns_discount_the_rewards_and_bootstrap_the_value():
 
 
 def test_value_diagnosis_records_model_error_and_value_per_policy(run_dir, tmp_path):
-    diagnosis = _load("benchmarks", "value_diagnosis")
+    diagnosis = load_module("benchmarks", "value_diagnosis")
     argv = ["--preset", "quick", "--run-dir", str(run_dir), "--out-dir", str(tmp_path)]
     out = _main(diagnosis, argv)
     record = json.loads(Path(out["results"]).read_text())
