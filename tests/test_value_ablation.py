@@ -18,7 +18,6 @@ from tdm_mbrl.controllers.mbpo import SACAgent
 # the value-guided planner itself is tested in the default suite (test_value_planning.py).
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[1]
 # plan_with_value's --preset quick, cut to one seed of two 10-step episodes (a random one,
 # then the planner's), evaluated from two starts after each.
 RUN_ARGV = ["--preset", "quick", "--seeds", "0", "--threads", "1", "--real-steps", "20",
