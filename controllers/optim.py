@@ -49,9 +49,9 @@ class SamplingSettings:
     """Settings shared by the sampling optimizers, declared once; defaults tuned on Pendulum-v1.
 
     The planners (:class:`~tdm_mbrl.controllers.MPPI`, :class:`~tdm_mbrl.controllers.CEM`)
-    and the optimizers take these as keyword arguments (the planners' signatures list them,
-    with these defaults); scripts nest the dataclasses in their arguments. Values are checked
-    and converted to plain Python types on construction.
+    take an instance, or keyword overrides of its fields; the optimizers take them as keyword
+    arguments; scripts nest the dataclasses in their arguments. Values are checked and
+    converted to plain Python types on construction.
     """
 
     horizon: int = 20  # planning horizon H
