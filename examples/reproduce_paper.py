@@ -31,6 +31,7 @@ import copy
 import dataclasses
 import functools
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -55,7 +56,7 @@ from tdm_mbrl.envs import collect, get_task
 from tdm_mbrl.evaluate import METRIC_KEYS
 from tdm_mbrl.normalizer import fit_normalizer
 from tdm_mbrl.provenance import provenance
-from tdm_mbrl.records import code_version, json_safe, read_result, write_json
+from tdm_mbrl.records import json_safe, read_result, write_record
 from tdm_mbrl.runs import (
     ModelRun,
     closed_loop_key,
@@ -63,8 +64,10 @@ from tdm_mbrl.runs import (
     keep_closed_loop,
     loops_across_seeds,
     models_across_seeds,
+    report_blocks,
     reuse_or_run,
     run_key,
+    run_version,
     tables,
     train_and_score,
 )
@@ -168,7 +171,14 @@ def seed_sets(args: Args) -> tuple[list[int], list[int], list[int]]:
     train = parse_seeds(args.train_seeds)
     ensembles = train if args.ensemble_seeds is None else parse_seeds(args.ensemble_seeds)
     te = args.transformer_ensemble_seeds
-    return train, ensembles, ensembles if te is None else parse_seeds(te)
+    te_seeds = ensembles if te is None else parse_seeds(te)
+    if not set(ensembles) <= set(train):
+        raise ValueError(f"--ensemble-seeds {args.ensemble_seeds!r} must be a subset of "
+                         f"--train-seeds {args.train_seeds!r}")  # fmt: skip
+    if not set(te_seeds) <= set(ensembles):
+        raise ValueError(f"--transformer-ensemble-seeds {te!r} must be a subset of the "
+                         f"ensemble seeds {sorted(ensembles)}")  # fmt: skip
+    return train, ensembles, te_seeds
 
 
 def configs(args: Args, env_id: str, train_seed: int) -> dict[str, Any]:
@@ -248,9 +258,13 @@ def load_data(args: Args, env_id: str, out: Path, seconds: dict[str, float]) -> 
     return {
         "store": store, "train": train, "val": val, "test_td": test.episodes(),
         "num_test": test.num_episodes, "model_dir": out / env_id / "models",
-        "runs_dir": (Path(args.results_dir) if args.results_dir else out / "runs") / env_id,
+        "runs_dir": runs_dir(args, out) / env_id,
         "eval_kw": evaluation(args, s) | {"obs_var": obs_var, "details": True},
     }  # fmt: skip
+
+
+def runs_dir(args: Args, out: Path) -> Path:
+    return Path(args.results_dir) if args.results_dir else out / "runs"
 
 
 def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
@@ -294,6 +308,7 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
                 seconds[f"closed_loop_s{train_seed}"] = time.perf_counter() - t0
         per_seed.append({
             "train_seed": train_seed,
+            "code_versions": {r.name: run_version(r.path) for r in runs},
             "models": {name: {k: r[k] for k in METRIC_KEYS} | {"params": r["params"]}
                        for name, r in seed["results"].items()},
             "checkpoints": seed["checkpoints"],
@@ -348,17 +363,7 @@ def main(args: Args) -> dict[str, Any]:
     for env_id in env_ids or [args.envs]:
         if env_id not in ENV_IDS:
             raise ValueError(f"--envs: unknown env id {env_id!r}; known: {', '.join(ENV_IDS)}")
-    train_seeds, ensemble_seeds, te_seeds = seed_sets(args)
-    if not set(ensemble_seeds) <= set(train_seeds):
-        raise ValueError(
-            f"--ensemble-seeds {args.ensemble_seeds!r} must be a subset of --train-seeds "
-            f"{args.train_seeds!r}"
-        )
-    if not set(te_seeds) <= set(ensemble_seeds):
-        raise ValueError(
-            f"--transformer-ensemble-seeds {args.transformer_ensemble_seeds!r} must be a "
-            f"subset of the ensemble seeds {sorted(ensemble_seeds)}"
-        )
+    seed_sets(args)  # checks that the seed sets nest
     for env_id in env_ids:  # before anything trains: a transformer ensemble's limits
         s = args.system(env_id)
         if s.transformer_ensemble and s.train.kstep:
@@ -382,13 +387,16 @@ def main(args: Args) -> dict[str, Any]:
         before = report["systems"].get(env_id) or {}
         system = json_safe(run_system(args, env_id, out))
         if not args.closed_loop:  # the open loop alone was rerun
-            system = keep_closed_loop(system, before, report.get("code_version"))
+            version = (report.get("provenance") or report).get("code_version")
+            system = keep_closed_loop(system, before, version)
         report["systems"][env_id] = system
-        report.update(
-            threads=args.threads, device=args.device, torch=torch.__version__,
-            code_version=code_version(),
-        )  # fmt: skip
-        write_json(results_path, report)
+        # The record: its own provenance and blocks, and the result files it was merged from.
+        parts = [os.path.relpath(p, out) for env in report["systems"]
+                 for p in sorted((runs_dir(args, out) / env).glob("*.json"))]  # fmt: skip
+        old = ("provenance", "tables", "parts", "threads", "device", "torch", "code_version")
+        result = {k: v for k, v in report.items() if k not in old}  # the provenance has these
+        prov = provenance({"args": args}, device=args.device, quick=args.quick)
+        report = write_record(results_path, result, prov, report_blocks(report, out), parts)
     print(tables(report))
     print(f"results: {results_path}")
     return report

@@ -23,6 +23,8 @@ Example:
 
 from __future__ import annotations
 
+import json
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -37,7 +39,8 @@ from tdm_mbrl.cache import train_key, train_or_load
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.evaluate import METRIC_KEYS, across_seeds, evaluate_models, paired_difference
 from tdm_mbrl.provenance import provenance
-from tdm_mbrl.records import json_safe, read_result, write_json
+from tdm_mbrl.records import block, figure, json_safe, read_result, write_json
+from tdm_mbrl.stats import f1, f2, g, in_interval, pm, ratio_claim, seed_ranges, signed, verdict
 from tdm_mbrl.train import TrainConfig
 
 __all__ = [
@@ -338,6 +341,146 @@ def _fmt(x: Any) -> str:
 
 def _row(*cells: Any) -> str:
     return "| " + " | ".join(map(str, cells)) + " |"
+
+
+def run_version(path: str | Path) -> str | None:
+    """The code version a result file records (None where it names none)."""
+    try:
+        return (json.loads(Path(path).read_text()).get("provenance") or {}).get("code_version")
+    except (OSError, ValueError):
+        return None
+
+
+def _closed_loop_block(env_id: str, cl: Mapping[str, Any]) -> dict[str, Any]:
+    settings = cl.get("settings") or {}
+    rows, notes = [], []
+
+    def row(name: str, c: Mapping[str, Any]) -> list[str]:
+        return [name, f1(c.get("mean")), f1(c.get("median")), f1(c.get("min")),
+                f2(c.get("success_rate")), f1(c.get("ms_per_step")),
+                str(len(c.get("returns", [])))]  # fmt: skip
+
+    for p in cl.get("per_seed", []):
+        rows.append(row(f"learned, training seed {p['train_seed']}", p["learned"]))
+    across = cl.get("across_seeds")
+    if across and len(cl["per_seed"]) > 1:
+        seeds = seed_ranges(cl["train_seeds"])
+        rows.append([f"learned, mean over training seeds {seeds}",
+                     pm(across["mean"]["mean"], across["mean"]["ci95"], f1), "", "",
+                     pm(across["success_rate"]["mean"], across["success_rate"]["ci95"], f2),
+                     "", ""])  # fmt: skip
+    for name, label in (("exact", "exact dynamics, same planner"), ("random", "random actions")):
+        if cl.get(name):
+            rows.append(row(label, cl[name]))
+    paired = cl.get("paired_learned_minus_exact") or {}
+    for seed, d in paired.get("per_seed", {}).items():
+        notes.append(f"- Learned (training seed {seed}) − exact, paired by reset seed: "
+                     f"{signed(d['mean'])} ({signed(d['low'])} to {signed(d['high'])}): "
+                     f"{verdict(d['low'], d['high'])}.")  # fmt: skip
+    if "seed_mean" in paired:
+        d, ratio = paired["seed_mean"], paired["exact_over_learned"]
+        notes.append(f"- The mean over training seeds − exact, paired by reset seed: "
+                     f"{signed(d['mean'])} ({signed(d['low'])} to {signed(d['high'])}): "
+                     f"{verdict(d['low'], d['high'])}; exact ÷ learned {ratio:.3f}, "
+                     f"{ratio_claim(ratio, d)}.")  # fmt: skip
+    plan = [str(settings.get("planner", "")).upper()] + [
+        f"{k.replace('_', ' ')} {settings[k]}"
+        for k in ("horizon", "num_samples", "refit_rounds") if k in settings
+    ]  # fmt: skip
+    text = (f"{env_id} closed loop on the real env from reset seeds {settings.get('seeds', '–')} "
+            f"({', '.join(x for x in plan if x)}; success: {cl.get('success', '–')}); the ± is "
+            "the 95 % CI over training seeds:")  # fmt: skip
+    cols = ["controller", "mean return", "median", "worst", "success rate", "ms/step", "episodes"]
+    return block(cols, rows, text=[text], notes=notes)
+
+
+def _against(env_id: str, r: Mapping[str, Any]) -> list[list[str]]:
+    """Each model's metrics against the transformer's: a model of one training seed is set
+    against the prediction interval of one more transformer seed, others by their intervals."""
+    base = r["models"].get("transformer")
+    out = []
+    for name, m in r["models"].items() if base else ():
+        if name == "transformer":
+            continue
+        for key, label in (("paper_median", "paper median"), ("mse_1", "MSE@1"),
+                           ("mse_10", "MSE@10"), ("mse_30", "MSE@30")):  # fmt: skip
+            a, ha, b, hb = base[key], base.get(f"{key}_ci95"), m[key], m.get(f"{key}_ci95")
+            if a is None or b is None:
+                continue
+            if m.get("seeds", 1) == 1:
+                where = in_interval(b, a, ha, "the transformer's", seeds=base.get("seeds"))
+            elif ha is None or hb is None:
+                where = "no interval (one seed)"
+            elif a - ha <= b + hb and b - hb <= a + ha:
+                where = "intervals overlap: not distinguishable"
+            else:
+                where = f"{'above' if b > a else 'below'}, intervals apart"
+            out.append([env_id, name, label, pm(a, ha), pm(b, hb), g(b / a) if a else "–", where])
+    return out
+
+
+def report_blocks(report: Mapping[str, Any], folder: str | Path) -> list[dict[str, Any]]:
+    """The blocks of a report of systems (``{"systems": {env_id: system}}``) for its record
+    in ``folder``: the open-loop table (cells: the mean ± the 95 % half-width over training
+    seeds, and the code versions of each row's runs), then per system its closed loop with
+    learned − exact paired by reset seed, each model's error on the first planning seed's
+    episodes next to that on random data (also as sentences, topic ``on_policy``), and its
+    figures."""
+    keys = ("paper_median", "mse_1", "mse_10", "mse_30", "valid_horizon")
+    rows, out, on_policy = [], [], []
+    for env_id, r in report["systems"].items():
+        for name, m in r["models"].items():
+            versions = sorted({v for p in r["per_seed"]
+                               for v in [(p.get("code_versions") or {}).get(name)] if v})  # fmt: skip
+            reported = g(r["paper_reported_median"]) if name == "transformer" else ""
+            cells = [pm(m[k], m.get(f"{k}_ci95") if m.get("seeds", 1) > 1 else None) for k in keys]
+            rows.append([env_id, name, m.get("seeds", 1), reported, *cells,
+                         ", ".join(v[:7] for v in versions) or "unknown"])  # fmt: skip
+    cols = ["system", "model", "seeds", "paper median (reported)", "paper median", "MSE@1",
+            "MSE@10", "MSE@30", "valid horizon", "code versions of its runs"]  # fmt: skip
+    out.append(block(cols, rows))
+    comparisons = [row for env_id, r in report["systems"].items() for row in _against(env_id, r)]
+    if comparisons:
+        cols = ["system", "model", "metric", "transformer", "model", "model ÷ transformer (means)",
+                "model against the transformer"]  # fmt: skip
+        text = "Each other model against the transformer (lower is better):"
+        out.append(block(cols, comparisons, text=[text]))
+    for env_id, r in report["systems"].items():
+        cl = r.get("closed_loop") or {}
+        if cl.get("carried_over_from"):
+            out.append(block(text=[f"> **{env_id}'s closed loop was not rerun** with its open "
+                                   f"loop: it is the run of code version "
+                                   f"`{cl['carried_over_from'][:12]}`."]))  # fmt: skip
+        loops = cl.get("per_seed") or []
+        scores = loops[0].get("on_policy") if loops else None
+        if scores:
+            seed = loops[0]["train_seed"]
+            metrics = ("mse_1", "mse_10", "mse_30", "valid_horizon")
+            table = [[name, *[f"{g(on[k])} / {g(scores['random_test'][name][k])}" for k in metrics]]
+                     for name, on in scores["planner_episodes"].items()]  # fmt: skip
+            out.append(block(
+                ["model", "MSE@1 planner / random", "MSE@10 planner / random",
+                 "MSE@30 planner / random", "valid horizon planner / random"], table,
+                text=[f"{env_id}, each model's error on the planner's closed-loop episodes "
+                      f"(training seed {seed}) next to that on the random-action test set:"],
+            ))  # fmt: skip
+            for name, on in scores["planner_episodes"].items():
+                off = scores["random_test"][name]
+                times = on["mse_1"] / off["mse_1"] if off["mse_1"] else None
+                on_policy.append(f"- {env_id}, {name} (training seed {seed}): MSE@1 "
+                                 f"{g(on['mse_1'])} on the planner's states against "
+                                 f"{g(off['mse_1'])} on random data ({g(times)}x); MSE@30 "
+                                 f"{g(on['mse_30'])} against {g(off['mse_30'])}; valid horizon "
+                                 f"{g(on['valid_horizon'])} against {g(off['valid_horizon'])}.")  # fmt: skip
+        if cl.get("per_seed") or cl.get("random"):
+            out.append(_closed_loop_block(env_id, cl))
+        figs = [figure(Path(os.path.relpath(f, folder)), Path(f).stem.replace("_", " "))
+                for f in r.get("figures", [])]  # fmt: skip
+        if figs:
+            out.append(block(figures=figs, text=[f"Figures, {env_id}:"]))
+    if on_policy:
+        out.append(block(text=on_policy, topics=["on_policy"]))
+    return out
 
 
 def tables(report: Mapping[str, Any]) -> str:

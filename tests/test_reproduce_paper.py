@@ -221,7 +221,11 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
     assert settings["world_model"]["layout"] == "step"
     assert settings["train"]["lr"] == args.pendulum.train.lr
     assert settings["world_model"]["n_embd"] == 32 and settings["ensembles"]["batch_size"] == 1024
-    assert settings["precision"] == "fp32" and on_disk["code_version"]
+    assert settings["precision"] == "fp32" and on_disk["provenance"]["code_version"]
+    # The merged file is a record: its own command, its tables and the files it merges.
+    assert on_disk["provenance"]["command"] and on_disk["tables"][0]["rows"]
+    assert {row[1] for row in on_disk["tables"][0]["rows"]} == set(system["models"])
+    assert all((tmp_path / part).is_file() for part in on_disk["parts"])
     # Each training seed's transformer plans; Pendulum has exact dynamics to pair them with.
     cl = system["closed_loop"]
     assert cl["train_seeds"] == [0, 1] and cl["per_seed"][0]["refit_rounds"] == []
