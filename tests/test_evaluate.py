@@ -245,8 +245,36 @@ def test_open_loop_benchmark_smoke(tmp_path, capsys, load_script):
     for name in ("paper_median", "paper_p90", "paper_frac_below_5", "mse_1", "mse_10", "mse_30"):
         assert all(isinstance(m[name], float) for m in report["models"].values())
     assert all(Path(p).exists() for p in report["figures"])
+    # The seed's file is a record: command, measured files and tables worded from its models.
+    from tdm_mbrl.stats import g, pm
+
+    assert saved["provenance"]["command"]
+    assert "benchmarks/open_loop.py" in saved["provenance"]["measured"]
+    table, *_, seeds = saved["tables"]
+    assert [r[0] for r in table["rows"]] == list(saved["models"])  # one row per model
+    mse_1 = table["columns"].index("MSE@1")
+    assert table["rows"][0][mse_1] == g(saved["models"]["transformer"]["mse_1"])
+    assert seeds["topics"] == ["seeds"] and seeds["rows"][0][0].startswith("training seed 0")
+    assert report["tables"] == saved["tables"]  # the printed record words the same
+    figures = [f for b in saved["tables"] for f in b.get("figures", [])]
+    assert len(figures) == len(report["figures"])  # relative to the record's folder
+    assert all((tmp_path / "results" / f["path"]).is_file() for f in figures)
     # A second run reuses the cached dataset and the checkpoints.
     bench.main([*args.split(), "--reuse-checkpoints", "--no-plots"])
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert again["models"]["transformer"]["mse_10"] == report["models"]["transformer"]["mse_10"]
     assert again["models"]["transformer"]["train_seconds"] == 0.0
+    # Over training seeds (seed 0 from the cache): the record across them, its cells the
+    # mean ± the 95 % half-width of the seeds' values, next to the seeds' own records.
+    many = tmp_path / "many"
+    bench.main([*args.split(), "--no-plots", "--train-seeds", "0-1", "--results-dir", str(many)])
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    summary = json.loads((many / "summary.json").read_text())
+    assert summary["tables"] == printed["tables"] and summary["provenance"]["command"]
+    assert summary["parts"] == ["seed0.json", "seed1.json"]
+    assert all((many / part).is_file() for part in summary["parts"])
+    table = summary["tables"][0]
+    assert [r[0] for r in table["rows"]] == list(summary["across_seeds"])
+    stats = summary["across_seeds"]["transformer"]["mse_1"]
+    assert len(stats["values"]) == 2 and table["rows"][0][mse_1] == pm(stats["mean"], stats["ci95"])
+    assert summary["tables"][-1]["rows"][0][0].startswith("training seeds 0-1 on data seed 0")
