@@ -470,9 +470,7 @@ def out_of_date(pages: Mapping[str, str], root: Path = ROOT) -> str | None:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="exit 1 if a page is out of date")
-    parser.add_argument(
-        "--stale", action="store_true", help="list the figures the working tree has outdated"
-    )
+    parser.add_argument("--stale", action="store_true", help="list the outdated figures")
     args = parser.parse_args(argv)
     if args.stale:
         lines = stale_lines()
@@ -485,9 +483,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for line in invalid:
             print(f"not a valid record: {line}")
         if stale:
-            print(
-                f"{stale} is out of date with benchmarks/results: run python benchmarks/report.py"
-            )
+            print(f"{stale} is out of date with benchmarks/results: run benchmarks/report.py")
         return 1 if invalid or stale else 0
     for rel, text in pages.items():
         path = ROOT / rel
