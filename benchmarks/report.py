@@ -1,5 +1,4 @@
-"""Render the results pages from the records under ``benchmarks/results/``: the one source of
-figures.
+"""Render the results pages from the records under ``benchmarks/results/``, the one source.
 
 Writes ``docs/results.md``, ``docs/seeds.md``, ``docs/investigations.md`` and the headline block
 of ``README.md`` (between ``<!-- report:headline -->`` and ``<!-- /report:headline -->``). Each
@@ -163,13 +162,16 @@ SECTIONS: tuple[Section, ...] = (
             "What `results.json` above was merged from: each (system, model, training seed) "
             "result and each closed loop, written when it was scored; a rerun with the same "
             "settings takes them from there."),
+    Section("results", "Acrobot at current code, training seed 0", ("reproduce_paper_acrobot_seed0/**/*.json",),
+            "Acrobot-v1 rerun for one training seed with no ensembles, PETS at its own tuned lr: "
+            "the on-policy rows above scored a PETS trained at Pendulum's lr."),
     Section("results", "Speed", ("train.json", "imagine.json", "imagine_k512.json", "collect.json")),
     Section("results", "Scale", ("scale.json",)),
     Section("results", "Fast decode", ("fast_decode/*.json",)),
     Section("investigations", "Why the transformer trailed the ensembles on Acrobot",
             ("acrobot_investigation/context8_results.json",),
 ),
-    Section("investigations", "On the planner's states", ("reproduce_paper/results.json",),
+    Section("investigations", "On the planner's states", ("reproduce_paper*/results.json",),
             "Each model's error on the planner's own closed-loop episodes against its error on "
             "the random-action test set, both normalized by the variance of the random training "
             "data. Raw MSE at step k need not grow with k on HalfCheetah: it is dominated by the "
