@@ -56,7 +56,7 @@ from tdm_mbrl.envs import collect, get_task
 from tdm_mbrl.evaluate import METRIC_KEYS
 from tdm_mbrl.normalizer import fit_normalizer
 from tdm_mbrl.provenance import provenance
-from tdm_mbrl.records import json_safe, read_result, write_record
+from tdm_mbrl.records import code_version, json_safe, read_result, write_record
 from tdm_mbrl.runs import (
     ModelRun,
     closed_loop_key,
@@ -308,7 +308,9 @@ def run_system(args: Args, env_id: str, out: Path) -> dict[str, Any]:
                 seconds[f"closed_loop_s{train_seed}"] = time.perf_counter() - t0
         per_seed.append({
             "train_seed": train_seed,
-            "code_versions": {r.name: run_version(r.path) for r in runs},
+            # each model's from its result file; the controls are fitted by this run
+            "code_versions": {r.name: run_version(r.path) for r in runs}
+            | dict.fromkeys(controls, code_version()),
             "models": {name: {k: r[k] for k in METRIC_KEYS} | {"params": r["params"]}
                        for name, r in seed["results"].items()},
             "checkpoints": seed["checkpoints"],

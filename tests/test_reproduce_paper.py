@@ -225,6 +225,7 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
     # The merged file is a record: its own command, its tables and the files it merges.
     assert on_disk["provenance"]["command"] and on_disk["tables"][0]["rows"]
     assert {row[1] for row in on_disk["tables"][0]["rows"]} == set(system["models"])
+    assert all(row[-1] != "unknown" for row in on_disk["tables"][0]["rows"])  # each row's code
     assert all((tmp_path / part).is_file() for part in on_disk["parts"])
     # Each training seed's transformer plans; Pendulum has exact dynamics to pair them with.
     cl = system["closed_loop"]
