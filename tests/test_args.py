@@ -4,7 +4,6 @@ planner signatures."""
 from __future__ import annotations
 
 import dataclasses
-import inspect
 from dataclasses import dataclass, field
 
 import pytest
@@ -110,18 +109,34 @@ def test_check_dims_names_both_sides():
 
 
 @pytest.mark.parametrize("planner, settings", [(MPPI, MPPISettings), (CEM, CEMSettings)])
-def test_planner_signatures_list_every_setting_with_its_dataclass_default(planner, settings):
-    params = dict(inspect.signature(planner).parameters)
-    assert list(params)[0] == "env"
-    named = {k: p for k, p in params.items() if k != "env"}
-    assert all(p.kind is inspect.Parameter.KEYWORD_ONLY for p in named.values())
-    # The optimizer's settings, then the objective's: its settings and its two callables.
-    assert {k: p.default for k, p in named.items()} == {
-        f.name: f.default for f in dataclasses.fields(settings)
-    } | {f.name: f.default for f in dataclasses.fields(ObjectiveSettings)} | {
-        "value": None,
-        "prior": None,
-    }
+def test_planners_take_their_settings_and_override_every_field(planner, settings):
+    from tdm_mbrl.envs.model_based import ModelBasedEnv
+    from tdm_mbrl.envs.pendulum import PendulumDynamics
+
+    env = ModelBasedEnv(PendulumDynamics(), "Pendulum-v1")
+    assert planner.Settings is settings
+    # The defaults are the dataclass's; an instance is taken as it is.
+    assert planner(env).optimizer.settings() == planner(env, settings()).optimizer.settings()
+    chosen = settings(horizon=7, num_samples=33, seed=5)
+    got = planner(env, chosen).optimizer.settings()
+    assert got.pop("noise_sigma") == [0.5 * 4.0 if planner is MPPI else 0.25 * 4.0]  # of the range
+    assert got == {k: v for k, v in dataclasses.asdict(chosen).items() if k != "noise_sigma"}
+    # Every field of the settings and of the objective is a keyword override.
+    for f in dataclasses.fields(settings):
+        if f.type in ("int", int):
+            value = f.default + 1
+            assert getattr(planner(env, **{f.name: value}).optimizer, f.name) == value, f.name
+        elif f.type in ("float", float):
+            value = f.default + 0.05
+            got = getattr(planner(env, **{f.name: value}).optimizer, f.name)
+            assert got == pytest.approx(value), f.name
+    objective = planner(env, gamma=0.9, prior_samples=2)
+    assert (objective.gamma, objective.prior_samples) == (0.9, 0)  # no prior: no prior samples
+    assert {f.name for f in dataclasses.fields(ObjectiveSettings)} == {"gamma", "prior_samples"}
+    with pytest.raises(TypeError, match="unknown planner setting\\(s\\) colour"):
+        planner(env, colour="red")
+    with pytest.raises(TypeError, match=f"settings must be a {settings.__name__}"):
+        planner(env, ObjectiveSettings())
 
 
 def test_seed_helpers_live_in_one_module_and_keep_their_old_names():
