@@ -33,7 +33,7 @@ test: $(BIN)/.installed  ## the default test suite (slow tests excluded)
 slow: $(BIN)/.installed  ## the slow tests only
 	$(BIN)/python -m pytest -n 2 -m slow
 
-# The slow tests that show the product works end to end (CI runs them after make test):
+# The slow tests that show the product works end to end (CI runs every slow test):
 # learned MPPI swings the pendulum up like exact MPPI, plan_with_value runs, and its saved
 # world model and agent replay through the value ablation.
 E2E := tests/test_slow_closed_loop.py tests/test_value_planning.py tests/test_value_ablation.py

@@ -364,7 +364,9 @@ def _kill_collect(
             kill = {"after": float(rng.uniform(0, 5.0 if real else duration))}
         else:
             kill = {"store": str(out), "episodes": int(rng.integers(0, N_TRAJ // CHUNK) * CHUNK)}
-            kill["after"] = float(rng.uniform(0, duration / 4))
+            # Within about a chunk's time of that commit (the duration holds the start-up
+            # too): a longer wait lets a late point's collect finish before the kill.
+            kill["after"] = float(rng.uniform(0, duration / (4 * N_TRAJ // CHUNK)))
         r = driver.run([*COLLECT, "--out", out], log, kill=kill, real=real, grace=1.0)
         n["tried"] += 1
         n["killed"] += r["killed"]

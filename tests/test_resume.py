@@ -217,6 +217,7 @@ def _kill_and_resume(
 
 
 @linux_only
+@pytest.mark.slow  # three processes (about 30 s): CI's slow suite; the in-process tests above stay
 def test_a_killed_plan_with_value_seed_resumes_to_the_same_curve(tmp_path, pwv_reference):
     fraction = float(np.random.default_rng(34).uniform(0.0, 0.6))
     _kill_and_resume(tmp_path, PWV, [fraction], pwv_reference)
@@ -246,7 +247,7 @@ def test_mbpo_killed_at_random_points_resumes_to_the_same_curve(tmp_path):
 
 
 @linux_only
-@pytest.mark.slow  # the default suite's budget; the kill test above stays in it
+@pytest.mark.slow  # the default suite's budget
 def test_a_changed_setting_refuses_to_resume_in_one_line(tmp_path, pwv_reference):
     out = tmp_path / "run"
     shutil.copytree(pwv_reference["out"], out)  # a finished seed and its last checkpoint
