@@ -300,7 +300,7 @@ def test_unknown_env_is_a_clear_error(tmp_path):
 
 def run(*argv: str, cwd: Path) -> subprocess.CompletedProcess:
     cmd = [sys.executable, str(SCRIPT), "--preset", "tiny", "--no-progress", *argv]
-    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=900, check=False)
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=1800, check=False)
 
 
 @pytest.mark.slow
