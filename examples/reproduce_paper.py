@@ -153,8 +153,9 @@ def _presets(change: Callable[[System], System]) -> Args:
 
 
 def tiny() -> Args:
-    """The smoke run: every system's :meth:`System.tiny`, with PETS ensembles of 2 members."""
-    return dataclasses.replace(_presets(System.tiny), pets_members=2, quick=True)
+    """The smoke run: every system's :meth:`System.tiny`, with PETS ensembles of 2 members and
+    32 start points (each re-encodes once the window slides: 512 made it minutes long)."""
+    return dataclasses.replace(_presets(System.tiny), pets_members=2, num_starts=32, quick=True)
 
 
 def paper_scale() -> Args:
