@@ -20,18 +20,21 @@ Last stdout line: JSON ``{"env", "seeds", "models": {name: {"mse_1": {"mean", "c
 from __future__ import annotations
 
 import json
+import math
 import os
 import shlex
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from tdm_mbrl.harness import run_benchmark
+from tdm_mbrl.records import block
 from tdm_mbrl.seeds import parse_seeds
-from tdm_mbrl.stats import mean_ci95
+from tdm_mbrl.stats import g, mean_ci95, overlap, seed_ranges
 
 
 @dataclass
@@ -96,7 +99,7 @@ def measure(args: Args) -> dict:
         name: {m: _mean_ci([r["models"][name][m] for r in runs]) for m in metrics}
         for name in runs[0]["models"]
     }
-    heads = {k: _mean_ci([r["heads"][k] for r in runs]) for k in runs[0]["heads"]}
+    heads = {k: _mean_ci([r["heads"][k] for r in runs]) for k in runs[0].get("heads", {})}
     result = {
         "env": args.env,
         "seeds": parse_seeds(args.seeds),
@@ -112,9 +115,92 @@ def measure(args: Args) -> dict:
     return result
 
 
+#: The open-loop figures of the table, with their column names.
+METRICS = {
+    "mse_1": "MSE@1",
+    "mse_10": "MSE@10",
+    "mse_30": "MSE@30",
+    "valid_horizon": "valid horizon",
+}
+
+
+def _cell(stat: Mapping[str, Any], percent: bool = False) -> str:
+    """A figure's mean ± its 95 % CI over the training seeds; the mean alone where there is no
+    interval (one seed) or the figure was the same on every seed (a half-width of 0)."""
+    fmt = (lambda x: f"{g(100.0 * x)} %") if percent else g  # noqa: E731
+    mean, ci = stat["mean"], stat["ci95"]
+    if mean is None or not math.isfinite(mean):
+        return g(None)
+    return fmt(mean) if not ci or not math.isfinite(ci) else f"{fmt(mean)} ± {fmt(ci)}"
+
+
+def _heads_note(heads: Mapping[str, Mapping[str, Any]], seeds: int) -> list[str]:
+    """The learned reward's and termination's errors on the test steps, as one item."""
+    parts = []
+    if "reward_mse" in heads:
+        parts.append(
+            f"reward MSE {_cell(heads['reward_mse'])} against the reward's variance "
+            f"{_cell(heads['reward_var'])} (the MSE of predicting the mean reward)"
+        )
+    if "termination_accuracy" in heads:
+        recall = heads["termination_recall"]
+        found = (
+            "no terminal step to find"
+            if recall["mean"] is None
+            else f"{_cell(recall, percent=True)} of the terminal steps found"
+            + ("" if recall["seeds"] == seeds else f" (on {g(recall['seeds'])} seeds)")
+        )
+        parts.append(
+            f"termination right on {_cell(heads['termination_accuracy'], percent=True)} of "
+            f"the test steps, {found} ({_cell(heads['terminal_fraction'], percent=True)} of "
+            "the steps are terminal)"
+        )
+    return [f"- Learned heads on the test steps: {'; '.join(parts)}."] if parts else []
+
+
+def tables(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """One block: what ran, each model's open-loop errors (mean ± the 95 % CI over the
+    training seeds), the transformer's MSE@10 against the constant predictor's (their ratio
+    and whether their intervals overlap) and the learned heads' errors."""
+    seeds, data, models = result["seeds"], result["data"], result["models"]
+    test = result["runs"][0]  # every training seed's evaluation uses the same split
+    reused = data["episodes"] - data["added"]
+    text = [
+        f"{result['env']}: `collect` ({g(data['episodes'])} episodes, {g(data['steps'])} steps"
+        + (f", {g(reused)} of them already on disk" if reused else "")
+        + f"), then `train` and `evaluate` for training seed{'s' if len(seeds) > 1 else ''} "
+        f"{seed_ranges(seeds)}, each command its own process; errors on the "
+        f"{g(test['test_episodes'])} test episode{'s' if test['test_episodes'] != 1 else ''} "
+        f"({g(test['test_steps'])} steps); "
+        f"{g(result['wall_s'])} s."
+    ]
+    rows = [[name, *(_cell(m[k]) for k in METRICS)] for name, m in models.items()]
+    if len(seeds) > 1:
+        same = [n for n, m in models.items() if all(" ± " not in _cell(m[k]) for k in METRICS)]
+        notes = [
+            f"- Mean ± the 95 % CI over the {g(len(seeds))} training seeds; a figure without "
+            "± was the same on every seed"
+            + (f" (every figure of {', '.join(same)})." if same else ".")
+        ]
+    else:
+        notes = ["- One training seed: no interval."]
+    if any(g(None) in r for r in rows):
+        notes.append("- A dash: not measured (no test episode that long).")
+    ours, const = models["transformer"]["mse_10"], models["constant"]["mse_10"]
+    ratio = result["transformer_over_constant_mse_10"]
+    if ratio is not None and math.isfinite(ratio) and g(None) not in (_cell(ours), _cell(const)):
+        notes.append(
+            f"- Transformer ÷ constant MSE@10, means over the training seeds: {g(ratio)}"
+            + (f" (1/{g(1 / ratio)})" if 0 < ratio < 1 else "")
+            + overlap(ours["mean"], ours["ci95"], const["mean"], const["ci95"])
+        )
+    notes += _heads_note(result.get("heads", {}), len(seeds))
+    return [block(["model", *METRICS.values()], rows, text=text, notes=notes)]
+
+
 def main(argv: Sequence[str] | Args | None = None) -> dict:
     """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
-    return run_benchmark(measure, Args, argv, description=__doc__)
+    return run_benchmark(measure, Args, argv, description=__doc__, tables=tables)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,8 @@ most 1.5x ``member``'s time.
     python benchmarks/ensemble_cost.py --preset quick   # smoke run (seconds), to --out-dir
 
 Last stdout line: the JSON written to ``--results``
-(``benchmarks/results/ensemble_cost/<env>.json``).
+(``benchmarks/results/ensemble_cost/<env>.json``), with the run's ``settings`` and its
+``tables`` (:func:`tables`): each model's time, its ratio to one member and its memory.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,8 +45,15 @@ import tyro
 
 from tdm_mbrl.data import MASK_KEY
 from tdm_mbrl.harness import run_benchmark
+from tdm_mbrl.records import block
+from tdm_mbrl.stats import f1, f2, g
 
 KINDS = ("pets", "mlp")
+#: What each kind trains, as the tables word it.
+KIND_WORDS = {
+    "pets": "Gaussian MLP members (PETS: ProbabilisticEnsemble, Gaussian NLL)",
+    "mlp": "MLP members (MLPEnsemble, MSE)",
+}
 
 
 @dataclass
@@ -218,6 +226,7 @@ def measure(args: Args) -> dict[str, Any]:
     models = {label: _in_subprocess(args, what) for what, label in names.items()}
     member = models["member"]["s_per_step"]
     report: dict[str, Any] = {
+        "settings": dataclasses.asdict(args),
         "env": args.env,
         "kind": args.kind,
         "members": e,
@@ -232,11 +241,58 @@ def measure(args: Args) -> dict[str, Any]:
     return report
 
 
+def tables(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The run's table, worded from its result: per model its parameters, median and fastest
+    ms per step, its median's ratio to one member's and its process's peak memory; then the
+    ensemble of E against one member and against E members one after another, the target,
+    and what the memory columns measure. (A record without ``settings``, from before they
+    were recorded, is worded without the model's and the batch's sizes.)"""
+    models, e = result["models"], result["members"]
+    s = result.get("settings")
+    ensemble, sequential = models[f"ensemble_{e}"], models[f"sequential_{e}"]
+    ratios = result["ratios_to_member"]
+    threads = sorted({m["threads"] for m in models.values()})
+    steps = sorted({m["steps"] for m in models.values()})
+    sizes = (
+        f", each {s['layers']} hidden layer(s) of {s['hidden']} units; one training step on "
+        f"{s['batch_size']} windows of {s['window']} step(s), median of {s['steps']} timed "
+        f"steps after {s['warmup']} untimed"
+        if s
+        else f"; median of {', '.join(map(str, steps))} timed training steps"
+    )
+    text = (
+        f"{result['env']}, E={e} {KIND_WORDS.get(result['kind'], result['kind'])}{sizes}; "
+        f"{', '.join(map(str, threads))} thread(s), each model in its own process, on the "
+        f"same batch:"
+    )
+    columns = ["model", "params", "ms per step (median)", "ms per step (fastest)",
+               "÷ member: median ms per step, same batch", "peak memory, MiB",
+               "peak memory over the process's baseline, MiB"]  # fmt: skip
+    rows = [
+        [name, f"{m['params']:,}", f1(1e3 * m["s_per_step"]), f1(1e3 * m["s_per_step_min"]),
+         f2(ratios[name]), g(m["peak_rss_mib"]), g(m["peak_rss_over_baseline_mib"])]
+        for name, m in models.items()
+    ]  # fmt: skip
+    met = "met" if result["meets_target"] else "not met"
+    notes = [
+        f"- {e} members vectorized (`ensemble_{e}`) ÷ one member: {f2(ratios[f'ensemble_{e}'])}×;"
+        f" {e} standalone members one after another (`sequential_{e}`) ÷ one member: "
+        f"{f2(ratios[f'sequential_{e}'])}×; vectorized ÷ one after another: "
+        f"{f2(ensemble['s_per_step'] / sequential['s_per_step'])}× (median ms per step, same "
+        f"batch, same run).",
+        f"- The vectorized ensemble of one member ÷ one member: {f2(ratios['ensemble_1'])}× "
+        f"(the vectorized layout's own overhead).",
+        f"- Target ({result['target']}): {met}.",
+        f"- Memory: the {result['memory']}.",
+    ]
+    return [block(columns, rows, text=[text], notes=notes)]
+
+
 def main(argv: Sequence[str] | Args | None = None) -> dict[str, Any]:
     """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
     return run_benchmark(
         measure, Args, argv, description=__doc__, presets=PRESETS, check=check,
-        results=results_path,
+        results=results_path, tables=tables,
     )  # fmt: skip
 
 

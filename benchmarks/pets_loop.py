@@ -33,8 +33,9 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -46,8 +47,9 @@ from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect, get_task
 from tdm_mbrl.evaluate import paired_difference
 from tdm_mbrl.harness import run_benchmark
+from tdm_mbrl.records import block
 from tdm_mbrl.seeds import PLAN_SEED_OFFSET, parse_seeds, refit_round_seeds, train_seed_start
-from tdm_mbrl.stats import mean_ci95
+from tdm_mbrl.stats import f1, g, mean_ci95, pm, ratio_claim, seed_ranges, signed, verdict
 
 ENV_ID = "Pendulum-v1"
 
@@ -124,10 +126,10 @@ def measure(args: Args) -> dict:
     runs = []
     for seed in parse_seeds(args.seeds):
         torch.manual_seed(seed)
+        data_seed = train_seed_start(seed)
         store = collect(
-            ENV_ID, args.random_episodes, horizon, seed=train_seed_start(seed), num_workers=1,
-            progress=False,
-        )  # fmt: skip
+            ENV_ID, args.random_episodes, horizon, seed=data_seed, num_workers=1, progress=False
+        )
         model = TransformerWorldModel(check_dims(args.model, store.obs_dim, store.action_dim))
         cfg = dataclasses.replace(args.train, seed=seed)
         train_world_model(model, store, cfg, val_data=store)
@@ -148,6 +150,7 @@ def measure(args: Args) -> dict:
         runs.append(
             {
                 "seed": seed,
+                "data_seed": data_seed,
                 "real_steps": int(store.num_steps),
                 "mean": float(np.mean(learned.returns)),
                 "returns": [float(r) for r in learned.returns],
@@ -182,9 +185,99 @@ def measure(args: Args) -> dict:
     return result
 
 
+def _num(x: Any) -> str:
+    """A setting as written in a sentence: a number, a per-dimension list, or None."""
+    return "/".join(g(v) for v in x) if isinstance(x, list) else g(x)
+
+
+def _loop_block(result: Mapping[str, Any]) -> dict[str, Any]:
+    st, runs, learned = result["settings"], result["runs"], result["learned"]
+    model, plan, eval_seeds = st["model"], st["planner"], parse_seeds(result["eval_seeds"])
+    seeds = [r["seed"] for r in runs]
+    noise = (
+        "noise a fraction of the action range"
+        if plan["noise_sigma"] is None
+        else f"noise {_num(plan['noise_sigma'])}"
+    )
+    text = [
+        f"Per training seed: {g(st['random_episodes'])} random-action episodes train the "
+        f"{g(model['n_layer'])}x{g(model['n_embd'])} transformer ({g(st['train']['steps'])} "
+        f"steps), then {g(st['rounds'])} round(s) of `plan_collect_refit` run batched MPPI "
+        f"through the model on {g(st['round_envs'])} real env(s) and refit on the new whole "
+        f"episodes ({g(st['refit']['steps'])} steps, a share of {g(st['share'])} of the windows "
+        f"on-policy): {g(result['real_steps'])} real steps in all (budget "
+        f"{g(result['budget'])}). MPPI through the model ({g(plan['num_samples'])} candidates, "
+        f"horizon {g(plan['horizon'])}, temperature {g(plan['temperature'])}, {noise}, "
+        f"{g(st['real_context'])} real steps of context) is then scored on reset seeds "
+        f"{seed_ranges(eval_seeds)} against MPPI on the exact dynamics with the same "
+        f"settings; {g(result['wall_s'])} s."
+    ]
+    column = f"mean return, seeds {seed_ranges(eval_seeds)}"
+    per_seed = result["exact_over_learned_per_seed"]
+    rows = [
+        ["MPPI, exact dynamics", f1(result["exact"]["mean"]), "–"],
+        [f"MPPI, learned, training seed {' / '.join(g(s) for s in seeds)}",
+         " / ".join(f1(m) for m in learned["per_seed"]), " / ".join(g(r, 4) for r in per_seed)],
+    ]  # fmt: skip
+    ratio, paired = result["exact_over_learned"], result["paired_learned_minus_exact"]
+    if len(runs) > 1:
+        rows.append([f"MPPI, learned, mean ± 95 % CI over the {g(len(runs))} seeds",
+                     pm(learned["mean"], learned["ci95"], f1), g(ratio, 4)])  # fmt: skip
+        over = f"the mean over the {g(len(runs))} training seeds"
+    else:
+        over = "one training seed"
+    within = sum(r >= 0.98 for r in per_seed)
+    notes = [
+        f"- Exact ÷ learned mean return ≥ 0.98 (learned within 2 % of exact, or above it) on "
+        f"{g(within)} of {g(len(runs))} training seeds."
+    ] if len(runs) > 1 else []  # fmt: skip
+    notes += [
+        f"- Exact ÷ learned mean return, {over}: {g(ratio, 4)}, {ratio_claim(ratio, paired)}.",
+        f"- Learned − exact, paired over the {g(paired['n'])} (seed, start) pairs: "
+        f"{signed(paired['mean'])} (95 % bootstrap CI {signed(paired['low'])} to "
+        f"{signed(paired['high'])}): {verdict(paired['low'], paired['high'])}.",
+    ]
+    return block(["", column, "exact ÷ learned"], rows, text=text, notes=notes)
+
+
+def _seeds_block(result: Mapping[str, Any]) -> dict[str, Any]:
+    """The evaluation starts (reported from 0, tuning from 1000), the planner rounds' starts
+    and the random data's seeds."""
+    eval_seeds, runs = parse_seeds(result["eval_seeds"]), result["runs"]
+    which = (
+        "plan-collect-refit tuning"
+        if min(eval_seeds) >= 1000
+        else "reported: plan-collect-refit evaluation"
+    )
+    trained = f"training seed{'s' if len(runs) > 1 else ''} {seed_ranges(r['seed'] for r in runs)}"
+    rounds = [s for r in runs for rnd in r["rounds"] for s in rnd["collect_seeds"]]
+    rows = [[seed_ranges(eval_seeds), which]]
+    if rounds:
+        rows.append(
+            [seed_ranges(rounds), f"the plan-collect-refit rounds' real episodes ({trained})"]
+        )
+    rows.append([f"data seed{'s' if len(runs) > 1 else ''} "
+                 f"{seed_ranges(r['data_seed'] for r in runs)}",
+                 f"the random-action episodes before planning ({trained})"])  # fmt: skip
+    return block(["seeds", "used for"], rows, topics=["seeds"])
+
+
+def tables(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The record's blocks, worded from ``result`` (what :func:`measure` returns):
+
+    - what ran; the mean return of MPPI through the exact dynamics and through each training
+      seed's model, with exact ÷ learned read by :func:`~tdm_mbrl.stats.ratio_claim` against
+      the paired interval of learned − exact (read by :func:`~tdm_mbrl.stats.verdict`);
+    - the reset seeds it used, for the page of seeds.
+    """
+    return [_loop_block(result), _seeds_block(result)]
+
+
 def main(argv: Sequence[str] | Args | None = None) -> dict:
     """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
-    return run_benchmark(measure, Args, argv, description=__doc__, check=episode_steps)
+    return run_benchmark(
+        measure, Args, argv, description=__doc__, check=episode_steps, tables=tables
+    )
 
 
 if __name__ == "__main__":

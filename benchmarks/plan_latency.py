@@ -27,6 +27,7 @@ call's ``gflop``, its achieved GFLOP/s and their fraction of ``peak_matmul_gflop
     python benchmarks/plan_latency.py --steps 3 --models 2x64 --num-envs 2 \
         --imagine-envs 1,2 --imagine-horizons 2,3  # smoke run
     python benchmarks/plan_latency.py --sweep 1,2,5,10,25,50 --figure plan_cost.png
+    python benchmarks/plan_latency.py --results benchmarks/results/plan_latency.json
 
 The planner's settings are MPPISettings, nested (``--planner.num-samples``, ``--planner.horizon``);
 the two models are :data:`MODELS`.
@@ -39,17 +40,23 @@ attention's batched matmuls over each candidate's cache, softmax, GELU, layer no
 writes and zeroing) and the GEMM groups' own GFLOP/s against the peak.
 
 Last stdout line: JSON ``{"threads", "device", "settings", "models": {name: {...}},
-"peak_matmul_gflops", "imagine": {name: {"<envs>x<H>": {...}}}, "provenance"}``.
+"peak_matmul_gflops", "imagine": {name: {"<envs>x<H>": {...}}}, "profile", "provenance",
+"tables"}``, also written to ``--results`` where given. The record's ``tables`` (:func:`tables`)
+show what the run measured: the control step's table, the batched step by horizon,
+``imagine`` alone and its profile, the sweep (with its figure where both ``--figure`` and
+``--results`` are given) and the compiled step, each where its metrics are in the result.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import statistics
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -60,6 +67,8 @@ from tdm_mbrl.controllers.optim import MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv
 from tdm_mbrl.harness import run_benchmark
 from tdm_mbrl.provenance import MATMUL_SIZE, machine_speed
+from tdm_mbrl.records import block, figure
+from tdm_mbrl.stats import f1, f2, g
 
 ENV_ID = "Pendulum-v1"
 MODELS = {
@@ -105,6 +114,8 @@ class Args:
     """models whose ``imagine`` at --num-envs envs and each --imagine-horizons horizon is profiled ('': none)"""
     quick: bool = False
     """a smoke run: the machine's fingerprint is the quick one (a 512 matmul), not comparable"""
+    results: str = ""
+    """where the record is written ('': printed only)"""
 
 
 def model_flops(cfg: WorldModelConfig, n: int, h: int, real: int) -> float:
@@ -359,7 +370,9 @@ def measure(args: Args) -> dict[str, Any]:
             result["imagine"][name] = time_imagine(name, args, device, peak)
             print(name, "imagine", json.dumps(result["imagine"][name]), flush=True)
     if profiled and args.num_envs > 0 and args.imagine_horizons:
-        peak = result.get("peak_matmul_gflops") or peak_matmul_gflops(device, args.quick)
+        if "peak_matmul_gflops" not in result:  # the profile's fractions are of it: recorded
+            result["peak_matmul_gflops"] = peak_matmul_gflops(device, args.quick)
+        peak = result["peak_matmul_gflops"]
         result["profile"] = {}
         for name in profiled:
             result["profile"][name] = profile_imagine(name, args, device, peak)
@@ -374,9 +387,169 @@ def measure(args: Args) -> dict[str, Any]:
     return result
 
 
+def _by_int(d: Mapping[Any, Any]) -> list[tuple[int, Any]]:
+    """``d``'s items by integer key (ints in the run, strings once read back from JSON)."""
+    return sorted((int(k), v) for k, v in d.items())
+
+
+def _share(group: Mapping[str, Any]) -> str:
+    """An op group's share of the profiled time, with its GEMMs' fraction of the peak."""
+    share = f"{100 * group['share']:.0f}%"
+    pf = group.get("peak_fraction")
+    return share if pf is None else f"{share} ({g(pf, 2)} of peak)"
+
+
+def tables(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The blocks of a run, worded from its own result, each where its metrics are present:
+
+    - the control step (one env; and ``--num-envs`` at once where measured): FLOPs, ms,
+      achieved GFLOP/s and their ratio to the same run's matmul of the planner's own largest
+      layer shape. Shown where the run measured more than a sweep's or a compile's base step
+      (a batched step, ``imagine`` or a profile), or measured no sweep and no compile;
+    - ms per env-step of the batched step at each horizon;
+    - ``imagine`` alone and its profile, against the same run's peak matmul;
+    - the sweep over env counts, with its arithmetic bound and, where the record's path and
+      the figure's are both known, the figure (by path relative to the record's folder);
+    - the compiled decode against eager, in the same run.
+    """
+    s, models = result["settings"], result["models"]
+    n, h = s["planner"]["num_samples"], s["planner"]["horizon"]
+    peak = result.get("peak_matmul_gflops")
+    peak_words = (
+        f"the same run's peak fp32 matmul (a square matmul on the device; on a CPU the "
+        f"machine's fingerprint of the provenance), {g(peak)} GFLOP/s"
+    )
+    on = f"{result['threads']} thread(s), {result['device']}"
+    out: list[dict[str, Any]] = []
+
+    batched = any("ms_per_env_step_batched" in m for m in models.values())
+    swept = any("sweep_ms_per_env_step" in m for m in models.values())
+    compiled = any("compile_s" in m for m in models.values())
+    main_run = batched or "imagine" in result or "profile" in result or not (swept or compiled)
+    if models and main_run:
+        b = s["num_envs"]
+        columns = ["model", "params", "GFLOP/step", "ms/step, 1 env", "achieved GFLOP/s",
+                   "matmul GFLOP/s, same run", "ratio: achieved ÷ matmul"]  # fmt: skip
+        if batched:
+            columns += [f"ms per call, {b} envs", f"ms per env-step, {b} envs",
+                        f"ratio, {b} envs: achieved per env-step ÷ matmul",
+                        f"ms per env-step, 1 env ÷ {b} envs, same run"]  # fmt: skip
+        rows = []
+        for name, m in models.items():
+            row = [name, f"{m['params']:,}", g(m["gflop_per_step"]), f1(m["ms_per_step"]),
+                   g(m["achieved_flops"]), g(m["matmul_flops"]), g(m["ratio"], 2)]  # fmt: skip
+            if batched:
+                per_env = m.get("ms_per_env_step_batched")
+                row += [f1(m.get("ms_per_call_batched")), f1(per_env), g(m.get("ratio_batched"), 2),
+                        f2(m["ms_per_step"] / per_env if per_env else None)]  # fmt: skip
+            rows.append(row)
+        text = (
+            f"One MPPI control step (N={n} candidates, horizon {h}, real context "
+            f"{s['real_context']}) on a real {ENV_ID} closed loop, median of {s['steps']} timed "
+            f"steps, {on}. Achieved GFLOP/s is the model's FLOPs per step over the median step "
+            f"time; the ratio divides it by a matmul of the planner's own largest linear-layer "
+            f"shape, timed in the same run:"
+        )
+        out.append(block(columns, rows, text=[text]))
+
+    by_h = {k: m["ms_per_env_step_batched_by_horizon"] for k, m in models.items()
+            if "ms_per_env_step_batched_by_horizon" in m}  # fmt: skip
+    if by_h:
+        hs = sorted({hh for d in by_h.values() for hh, _ in _by_int(d)})
+        others = [hh for hh in hs if hh != h]
+        columns = ["model", *(f"H={hh}" for hh in hs), *(f"H={hh} ÷ H={h}" for hh in others)]
+        rows = []
+        for name, d in by_h.items():
+            ms = dict(_by_int(d))
+            ratios = [f2(ms[hh] / ms[h] if hh in ms and ms.get(h) else None) for hh in others]
+            rows.append([name, *(f1(ms.get(hh)) for hh in hs), *ratios])
+        text = (
+            f"ms per env-step of the batched step ({s['num_envs']} envs) at each horizon, the "
+            f"same N={n} candidates, in one run; the ratios divide a horizon's ms by the "
+            f"planner's H={h}:"
+        )
+        out.append(block(columns, rows, text=[text]))
+
+    if result.get("imagine"):
+        columns = ["model", "envs", "H", "N", "GFLOP/call", "ms/call", "achieved GFLOP/s",
+                   "peak fraction: achieved ÷ peak matmul"]  # fmt: skip
+        rows = [
+            [name, e["envs"], e["horizon"], e["num_samples"], g(e["gflop"]), f1(e["ms"]),
+             g(e["gflops"]), g(e["peak_fraction"], 2)]
+            for name, cells in result["imagine"].items() for e in cells.values()
+        ]  # fmt: skip
+        text = (
+            f"`imagine` alone, N candidates per env from {s['real_context']} real steps, median "
+            f"of {s['steps']} calls after one untimed, {on}; the peak fraction divides the "
+            f"achieved GFLOP/s by {peak_words}:"
+        )
+        out.append(block(columns, rows, text=[text]))
+
+    if result.get("profile"):
+        groups = list(next(iter(next(iter(result["profile"].values())).values()))["groups"])
+        columns = ["model", "envs", "H", "N", "calls", "ms/call (profiled)", *groups]
+        rows = [
+            [name, e["envs"], e["horizon"], e["num_samples"], e["calls"],
+             f1(e["ms_per_call_profiled"]), *(_share(e["groups"][k]) for k in groups)]
+            for name, cells in result["profile"].items() for e in cells.values()
+        ]  # fmt: skip
+        text = (
+            f"Where `imagine`'s time goes (`torch.profiler`, each op group's share of the self "
+            f"time; in brackets, the GEMM groups' own GFLOP/s ÷ {peak_words}):"
+        )
+        out.append(block(columns, rows, text=[text]))
+
+    if swept:
+        sweeps = {k: dict(_by_int(m["sweep_ms_per_env_step"])) for k, m in models.items()
+                  if "sweep_ms_per_env_step" in m}  # fmt: skip
+        envs = sorted({e for d in sweeps.values() for e in d})
+        lo, hi = envs[0], envs[-1]
+        columns = ["model", *(f"{e} env{'s' * (e != 1)}" for e in envs),
+                   "bound: FLOPs at matmul speed, ms"]  # fmt: skip
+        columns += [f"ms per env-step, {lo} ÷ {hi} envs, same run"] if hi != lo else []
+        rows = []
+        for name, d in sweeps.items():
+            bound = models[name]["gflop_per_step"] / models[name]["matmul_flops"] * 1e3
+            row = [name, *(f1(d.get(e)) for e in envs), g(bound)]
+            if hi != lo:
+                row.append(f2(d[lo] / d[hi] if lo in d and d.get(hi) else None))
+            rows.append(row)
+        text = (
+            f"ms per env-step against the number of envs planned in one call (N={n}, H={h}, "
+            f"{on}); the bound is each model's FLOPs per step at the same run's matmul speed "
+            f"of its largest layer shape:"
+        )
+        figs = []
+        if s.get("figure") and s.get("results"):
+            rel = os.path.relpath(Path(s["figure"]).resolve(), Path(s["results"]).resolve().parent)
+            figs.append(figure(rel, "ms per env-step against the number of envs planned at once; "
+                               "dashed: each model at matmul speed", embed=True))  # fmt: skip
+        out.append(block(columns, rows, text=[text], figures=figs))
+
+    if compiled:
+        columns = ["model", "compile s", "ms/step eager", "ms/step compiled",
+                   "eager ÷ compiled ms/step, same run"]  # fmt: skip
+        rows = [
+            [name, g(m["compile_s"]), f1(m["ms_per_step"]), f1(m["ms_per_step_compiled"]),
+             f2(m["ms_per_step"] / m["ms_per_step_compiled"])]
+            for name, m in models.items() if "compile_s" in m
+        ]  # fmt: skip
+        text = (
+            f"`torch.compile` (inductor) of the folded decode, `--compile`: one env, median of "
+            f"{s['steps']} steps eager and then compiled in the same run, {on}; the compile "
+            f"time counts one variant per cache size (the episode's first {s['real_context']} "
+            f"steps):"
+        )
+        out.append(block(columns, rows, text=[text]))
+    return out
+
+
 def main(argv: Sequence[str] | Args | None = None) -> dict[str, Any]:
     """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
-    return run_benchmark(measure, Args, argv, check=model_names)
+    return run_benchmark(
+        measure, Args, argv, check=model_names, results=lambda a: a.results or None,
+        tables=tables,
+    )  # fmt: skip
 
 
 if __name__ == "__main__":

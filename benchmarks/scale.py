@@ -29,9 +29,10 @@ import os
 import resource
 import socket
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.multiprocessing as mp
@@ -39,7 +40,8 @@ import torch.multiprocessing as mp
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.envs import collect
 from tdm_mbrl.harness import run_benchmark
-from tdm_mbrl.records import write_json
+from tdm_mbrl.records import block, write_json
+from tdm_mbrl.stats import f1, g
 from tdm_mbrl.train import TrainConfig, train_world_model
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
 
@@ -214,9 +216,49 @@ def measure(args: Args) -> dict:
     }
 
 
+def tables(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """One block of items: the collection, the training speed from the on-disk store, its
+    peak memory on the large set against the small one and DDP's tokens/s against one
+    process's. Each figure is one run's, so no interval."""
+    a, large, rss = result["args"], result["train"]["large"], result["peak_rss_mb"]
+    n, made = result["num_trajectories"], result["collected_trajectories"]
+    ddp = result["ddp_tokens_per_s"]
+    kind = f"random-action {result['env']} trajectories of {g(result['horizon'])} steps"
+    where = (
+        f"({g(result['store_gb'])} GB on disk) in {g(result['collect_s'])} s with "
+        f"{g(a['collect_workers'])} process(es)"
+    )
+    if made == n:
+        collected = f"- `collect` wrote {g(n)} {kind} {where}."
+    else:  # resumed or reused: the time is not that of the whole set
+        collected = (
+            f"- `collect` found {g(n - made)} of {g(n)} {kind} on disk and wrote {g(made)} {where}."
+        )
+    model = a["model"]
+    return [
+        block(
+            text=[
+                collected,
+                f"- The {g(model['n_layer'])}x{g(model['n_embd'])} transformer trained from that "
+                f"on-disk store at {f1(large['steps_per_s'])} steps/s over "
+                f"{g(a['train']['steps'])} steps ({g(a['train']['batch_size'])} windows of "
+                f"{g(a['train']['window'] or model['context_length'])}); "
+                f"reading one batch takes {g(large['sample_ms_per_batch'])} ms of a "
+                f"{g(large['step_ms'])} ms step.",
+                f"- Peak RSS (VmHWM), {rss['compares']}: {g(rss['large'])} MB against "
+                f"{g(rss['small'])} MB (large ÷ small: {g(rss['ratio'])}×).",
+                f"- Data-parallel training, {result['ddp_compares']}: {g(ddp['2'] / 1e3)}k against "
+                f"{g(ddp['1'] / 1e3)}k tokens/s (2 ranks ÷ 1 process: "
+                f"{g(result['ddp_speedup'])}×).",
+                f"- One run of each at {g(result['threads'])} thread(s), so no interval.",
+            ]
+        )
+    ]
+
+
 def main(argv: Sequence[str] | Args | None = None) -> dict:
     """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
-    return run_benchmark(measure, Args, argv, description=__doc__.splitlines()[0])
+    return run_benchmark(measure, Args, argv, description=__doc__.splitlines()[0], tables=tables)
 
 
 if __name__ == "__main__":

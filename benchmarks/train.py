@@ -4,7 +4,8 @@ Both the training steps and a torch matmul of the size of the model's MLP layer 
 the same run, so the ratio does not depend on how fast this machine happens to be. Each step
 draws its windows from an in-memory ``EpisodeStore`` and runs ``WorldModelLoss``, as
 ``train_world_model`` does. Last stdout line: JSON ``{"tokens_per_s": .., "achieved_flops": ..,
-"matmul_flops": .., "ratio": .., ...}``.
+"matmul_flops": .., "ratio": .., ..., "tables": [...]}``; the tables (:func:`tables`) word this
+run's own figures: the throughput per precision, what the ratio compares, threads and device.
 
     python benchmarks/train.py --train.batch-size 4 --model.context-length 8 \
         --model.n-layer 1 --model.n-embd 16 --train.steps 2 --quick   # smoke run
@@ -17,8 +18,9 @@ Settings are the library's, nested: ``--model.*`` (WorldModelConfig) and ``--tra
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import torch
 from tensordict import TensorDict
@@ -26,8 +28,13 @@ from tensordict import TensorDict
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.harness import run_benchmark
 from tdm_mbrl.loss import WorldModelLoss
+from tdm_mbrl.records import block
+from tdm_mbrl.stats import g
 from tdm_mbrl.train import TrainConfig
 from tdm_mbrl.world_model import TransformerWorldModel, WorldModelConfig
+
+WARMUP_STEPS = 5  # untimed optimizer steps before the timed ones
+MATMUL_REPEATS = 50  # timed matmuls (after 5 untimed ones) of the machine's FLOP/s
 
 
 @dataclass
@@ -77,7 +84,7 @@ def time_training(
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
 
-    for _ in range(5):
+    for _ in range(WARMUP_STEPS):
         step()
     sync(device)
     t0 = time.perf_counter()
@@ -94,7 +101,7 @@ def sync(device: torch.device) -> None:
 
 
 def matmul_flops(
-    m: int, k: int, n: int, device: torch.device, dtype: torch.dtype, repeats: int = 50
+    m: int, k: int, n: int, device: torch.device, dtype: torch.dtype, repeats: int = MATMUL_REPEATS
 ) -> float:
     a = torch.randn(m, k, device=device, dtype=dtype)
     b = torch.randn(k, n, device=device, dtype=dtype)
@@ -127,11 +134,16 @@ def measure(args: Args) -> dict:
     )
     per_token = flops_per_token(cfg, model.num_params())
     rows = args.train.batch_size * cfg.block_size
+    shape = [rows, cfg.n_embd, 4 * cfg.n_embd]  # the MLP layer's (m, k, n) on a batch
     result: dict = {
         "threads": args.threads,
-        "device": args.device,
+        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
         "params": model.num_params(),
         "tokens_per_step": cfg.tokens_per_step,
+        "window": args.train.window or cfg.context_length,
+        "warmup_steps": WARMUP_STEPS,
+        "matmul_shape": shape,
+        "matmul_repeats": MATMUL_REPEATS,
         "args": asdict(args),
     }
     variants = [("fp32", False, torch.float32)] + (
@@ -141,7 +153,7 @@ def measure(args: Args) -> dict:
         steps_per_s = time_training(model, data, args, bf16)
         tokens_per_s = steps_per_s * cfg.tokens_per_step
         achieved = per_token * tokens_per_s
-        peak = matmul_flops(rows, cfg.n_embd, 4 * cfg.n_embd, device, dtype)
+        peak = matmul_flops(*shape, device, dtype)
         result[name] = {
             "tokens_per_s": tokens_per_s,
             "transitions_per_s": steps_per_s,
@@ -153,9 +165,57 @@ def measure(args: Args) -> dict:
     return result
 
 
+def _count(n: int, what: str) -> str:
+    return f"{g(n)} {what}" + ("" if n == 1 else "s")
+
+
+def _rate(x: float) -> str:
+    """A rate: whole numbers from 100 up (no exponent), else 3 significant figures."""
+    return f"{x:.0f}" if abs(x) >= 100 else g(x)
+
+
+def tables(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The record's block, worded from ``result`` (what :func:`measure` returns) alone: one
+    row per precision timed (fp32, and bf16 autocast where ``--train.bf16``) with its
+    throughput, achieved and matmul FLOP/s and their ratio; the text says what ran, at how
+    many threads on which device; the notes say what the ratio compares and that each figure
+    is one timing."""
+    model, train = result["args"]["model"], result["args"]["train"]
+    m, k, n = result["matmul_shape"]
+    names = {"fp32": "fp32", "bf16": "bf16 autocast"}
+    rows = [
+        [names[key], _rate(v["transitions_per_s"]), _rate(v["tokens_per_s"]),
+         _rate(v["achieved_flops"] / 1e9), _rate(v["matmul_flops"] / 1e9), g(v["ratio"], 2)]
+        for key, v in ((key, result[key]) for key in names if key in result)
+    ]  # fmt: skip
+    columns = ["precision", "transitions/s", "tokens/s", "achieved GFLOP/s",
+               "same-size matmul GFLOP/s", "ratio"]  # fmt: skip
+    text = [
+        f"`benchmarks/train.py`: training throughput of the {model['n_layer']}x{model['n_embd']} "
+        f"world model ({g(result['params'])} parameters, {model['layout']} layout: "
+        f"{_count(result['tokens_per_step'], 'token')} per env step), "
+        f"{_count(train['batch_size'], 'window')} of {g(result['window'])} env steps per "
+        "optimizer step (AdamW, WorldModelLoss), drawn from random data in an in-memory "
+        f"EpisodeStore: {_count(train['steps'], 'timed optimizer step')} after "
+        f"{g(result['warmup_steps'])} untimed ones, at {_count(result['threads'], 'thread')} "
+        f"on {result['device']}:"
+    ]
+    notes = [
+        "- ratio: the training's achieved FLOP/s (6 per weight and token plus attention, "
+        "nanoGPT's count, forward and backward) ÷ the FLOP/s of a "
+        f"{g(m)}x{g(k)} @ {g(k)}x{g(n)} matmul (the MLP layer's shape on one optimizer "
+        "step's tokens) in the row's dtype (fp32; bf16 for bf16 autocast), "
+        f"{g(result['matmul_repeats'])} of them timed together; both in this process on the "
+        "same machine.",
+        "- Each row is one timing of the optimizer steps and one of the matmuls (no repeats), "
+        "so no spread is measured.",
+    ]
+    return [block(columns, rows, text=text, notes=notes)]
+
+
 def main(argv: Sequence[str] | Args | None = None) -> dict:
     """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
-    return run_benchmark(measure, Args, argv)
+    return run_benchmark(measure, Args, argv, tables=tables)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,7 +31,9 @@ import closed_loop  # noqa: E402  (the benchmark next to this one)
 
 from tdm_mbrl.evaluate import paired_difference  # noqa: E402
 from tdm_mbrl.harness import run_benchmark  # noqa: E402
-from tdm_mbrl.stats import mean_ci95  # noqa: E402
+from tdm_mbrl.records import block  # noqa: E402
+from tdm_mbrl.seeds import parse_seeds  # noqa: E402
+from tdm_mbrl.stats import f1, g, mean_ci95, pm, seed_ranges, signed, verdict  # noqa: E402
 
 
 @dataclass
@@ -110,9 +112,79 @@ def measure(args: Args) -> dict[str, Any]:
     return report
 
 
+#: The planners' names on the page.
+NAMES = {"mppi": "MPPI", "cem": "CEM"}
+
+
+def _difference(d: Mapping[str, float] | None) -> str:
+    """A paired difference against the best, with its 95 % bootstrap CI (none: one seed)."""
+    if d is None:
+        return "–"
+    return f"{signed(d['mean'], 2)} ({signed(d['low'], 2)} to {signed(d['high'], 2)})"
+
+
+def _reading(d: Mapping[str, float]) -> str:
+    """What the paired interval of the default − the best supports (two-sided)."""
+    if d["low"] <= 0.0 <= d["high"]:
+        return verdict(d["low"], d["high"])
+    return (
+        "the interval excludes 0: the default "
+        + ("above" if d["low"] > 0 else "below")
+        + " the best"
+    )
+
+
+def _planner_block(result: Mapping[str, Any], name: str, explain: bool) -> dict[str, Any]:
+    runs, default = result[name], result["defaults"][name]
+    keys = list(default)
+    is_default = [all(r[k] == v for k, v in default.items()) for r in runs]
+    rows = [[*(g(r[k]) for k in keys), pm(r["mean_return"], r["ci95"], f1),
+             _difference(r.get("minus_best")), "default" if d else ""]
+            for r, d in zip(runs, is_default, strict=True)]  # fmt: skip
+    seeds = parse_seeds(result["seeds"])
+    text = [
+        f"{NAMES[name]} on reset seeds {seed_ranges(seeds)} through the exact dynamics, "
+        f"{g(result['threads'])} thread(s), best mean return first:"
+    ]
+    setting = ", ".join(g(v) for v in default.values())
+    if len(seeds) < 2:
+        notes = ["- One reset seed: no interval, and no paired difference against the best."]
+    elif is_default[0]:
+        notes = [f"- The {NAMES[name]} default ({setting}) is the best of the grid."]
+    elif any(is_default):
+        d = runs[is_default.index(True)]["minus_best"]
+        notes = [
+            f"- The {NAMES[name]} default ({setting}) against the best, paired over the "
+            f"{g(d['n'])} seeds: {signed(d['mean'], 2)} (95 % bootstrap CI "
+            f"{signed(d['low'], 2)} to {signed(d['high'], 2)}): {_reading(d)}."
+        ]
+    else:
+        notes = [f"- The {NAMES[name]} default ({setting}) is not in the grid."]
+    if explain and len(seeds) > 1:
+        notes.append(
+            "- Minus best: a setting's return minus the best setting's, paired seed by seed, "
+            "with its 95 % bootstrap CI; the mean return's CI is Student's t over the seeds."
+        )
+    columns = [*keys, "mean return ± 95 % CI", "minus best (95 % CI)", ""]
+    return block(columns, rows, text=text, notes=notes)
+
+
+def tables(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The MPPI and the CEM grids, best first, each setting against the best and the default
+    read against it; then the tuning seeds, for the page of seeds."""
+    seeds = parse_seeds(result["seeds"])
+    used = "planner tuning (exact dynamics)"
+    if min(seeds) < 1000:  # the project's rule: tuning starts from 1000, reported ones below
+        used += ", on seeds below 1000: not held out from the reported ones"
+    return [
+        *(_planner_block(result, name, i == 0) for i, name in enumerate(NAMES)),
+        block(["seeds", "used for"], [[seed_ranges(seeds), used]], topics=["seeds"]),
+    ]
+
+
 def main(argv: Sequence[str] | Args | None = None) -> dict[str, Any]:
     """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
-    return run_benchmark(measure, Args, argv, description=__doc__.splitlines()[0])
+    return run_benchmark(measure, Args, argv, description=__doc__.splitlines()[0], tables=tables)
 
 
 if __name__ == "__main__":

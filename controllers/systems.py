@@ -174,14 +174,16 @@ class System:
         )  # fmt: skip
 
     def tiny(self) -> System:
-        """The smoke run's copy: a few trajectories, steps and closed-loop steps, and a
-        transformer ensemble of 2 members (so that the smoke run covers it)."""
+        """The smoke run's copy: a few trajectories of at most 100 steps (the paper's protocol
+        rolls each whole test trajectory out, re-encoding every step once the window slides),
+        a few training and closed-loop steps, and a transformer ensemble of 2 members (so that
+        the smoke run covers it)."""
         planner = dataclasses.replace(
             self.planner, horizon=min(self.planner.horizon, 5), num_samples=16, iterations=1,
             **({"num_elites": 4} if isinstance(self.planner, CEMSettings) else {}),
         )  # fmt: skip
         return dataclasses.replace(
-            self, num_trajectories=12,
+            self, num_trajectories=12, episode_steps=min(self.episode_steps, 100),
             train=dataclasses.replace(self.train, steps=10, val_every=10),
             refit=dataclasses.replace(self.refit, steps=5, warmup_steps=5, val_every=10),
             planner=planner, seeds="0", max_steps=15, refit_rounds=min(self.refit_rounds, 1),
@@ -233,6 +235,16 @@ class System:
             if self.transformer_ensemble and transformer_ensemble:
                 names.append("transformer_ensemble")
         return names
+
+    def check(self, name: str) -> None:
+        """Raise ``ValueError`` before anything trains where the settings (``--<name>.*``)
+        cannot run: a transformer ensemble trains on one-step losses only."""
+        if self.transformer_ensemble and self.train.kstep:
+            raise ValueError(
+                f"--{name}.transformer-ensemble {self.transformer_ensemble} trains on one-step "
+                f"losses: it cannot take --{name}.train.kstep {self.train.kstep} (set one of "
+                "them to 0)"
+            )
 
     def closed_loop_settings(self) -> dict[str, Any]:
         """What the closed loop runs, flat: the planner by name and its settings, the real

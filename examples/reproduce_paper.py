@@ -17,12 +17,11 @@ made them changed. Writes ``<out>/results.json``.
     python examples/reproduce_paper.py --preset paper-scale --device cuda   # 100k trajectories each
     python examples/reproduce_paper.py --preset tiny            # smoke run
 
-Each system's settings are the library's dataclasses, nested under its name (``pendulum``,
-``acrobot``, ``halfcheetah``): ``--acrobot.model.*`` (WorldModelConfig), ``--acrobot.train.*``
-(TrainConfig of the transformer; the deterministic ensemble trains on the same schedule with
-``train.batch_size * model.context_length`` transitions per step), ``--acrobot.refit.*``
-(TrainConfig of the refit rounds), ``--acrobot.pets.*`` (TrainConfig of PETS's ensemble),
-``--acrobot.planner.*`` (CEMSettings on Acrobot, MPPISettings elsewhere), next to its budget (``--acrobot.num-trajectories``, ``--acrobot.seeds``, ...).
+Each system's settings are the library's dataclasses nested under its name (``pendulum``,
+``acrobot``, ``halfcheetah``): ``--acrobot.model.*`` (WorldModelConfig), ``--acrobot.train.*``,
+``--acrobot.refit.*`` and ``--acrobot.pets.*`` (TrainConfig of the transformer, the refit
+rounds and PETS), ``--acrobot.planner.*`` (CEMSettings on Acrobot, MPPISettings elsewhere), and
+its budget (``--acrobot.num-trajectories``, ``--acrobot.seeds``, ...): see ``--help``.
 """
 
 from __future__ import annotations
@@ -56,7 +55,7 @@ from tdm_mbrl.envs import collect, get_task
 from tdm_mbrl.evaluate import METRIC_KEYS
 from tdm_mbrl.normalizer import fit_normalizer
 from tdm_mbrl.provenance import provenance
-from tdm_mbrl.records import code_version, json_safe, read_result, write_record
+from tdm_mbrl.records import code_version, json_safe, markdown, read_result, write_record
 from tdm_mbrl.runs import (
     ModelRun,
     closed_loop_key,
@@ -68,7 +67,6 @@ from tdm_mbrl.runs import (
     reuse_or_run,
     run_key,
     run_version,
-    tables,
     train_and_score,
 )
 from tdm_mbrl.seeds import parse_seeds
@@ -214,8 +212,7 @@ def build_runs(args: Args, env_id: str, i: int, train_seed: int, runs_dir: Path)
     dims = {"obs_dim": s.model.obs_dim, "action_dim": s.model.action_dim}
     runs = []
     _, ensemble_seeds, te_seeds = seed_sets(args)
-    ensembles = train_seed in ensemble_seeds
-    te = ensembles and train_seed in te_seeds
+    ensembles, te = train_seed in ensemble_seeds, train_seed in te_seeds  # nested sets
     for name in s.run_names(i == 0, ensembles, te, args.deterministic_ensemble):
         torch.manual_seed(train_seed)
         model, fit = build_model(name, s, c, s.model, dims, train_seed)
@@ -367,14 +364,8 @@ def main(args: Args) -> dict[str, Any]:
         if env_id not in ENV_IDS:
             raise ValueError(f"--envs: unknown env id {env_id!r}; known: {', '.join(ENV_IDS)}")
     seed_sets(args)  # checks that the seed sets nest
-    for env_id in env_ids:  # before anything trains: a transformer ensemble's limits
-        s = args.system(env_id)
-        if s.transformer_ensemble and s.train.kstep:
-            raise ValueError(
-                f"--{ENV_IDS[env_id]}.transformer-ensemble {s.transformer_ensemble} trains on "
-                f"one-step losses: it cannot take --{ENV_IDS[env_id]}.train.kstep "
-                f"{s.train.kstep} (set one of them to 0)"
-            )
+    for env_id in env_ids:  # before anything trains
+        args.system(env_id).check(ENV_IDS[env_id])
     torch.set_num_threads(args.threads)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -400,7 +391,7 @@ def main(args: Args) -> dict[str, Any]:
         result = {k: v for k, v in report.items() if k not in old}  # the provenance has these
         prov = provenance({"args": args}, device=args.device, quick=args.quick)
         report = write_record(results_path, result, prov, report_blocks(report, out), parts)
-    print(tables(report))
+    print(markdown(report["tables"]))
     print(f"results: {results_path}")
     return report
 

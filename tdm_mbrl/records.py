@@ -41,17 +41,17 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, BinaryIO
 
-import numpy as np
-import torch
-
 __all__ = [
     "atomic_write",
     "block",
     "code_version",
     "figure",
     "json_safe",
+    "markdown",
+    "paragraphs",
     "read_result",
     "remove_orphans",
+    "table_lines",
     "write_json",
     "write_record",
 ]
@@ -102,9 +102,10 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> None:
 
 
 def json_safe(x: Any) -> Any:
-    """``x`` with every non-finite float replaced by ``None`` and arrays and tensors as lists,
-    so it is strict JSON."""
-    if isinstance(x, (np.ndarray, np.generic, torch.Tensor)):
+    """``x`` with every non-finite float replaced by ``None`` and arrays, tensors and their
+    scalars as lists and numbers, so it is strict JSON. (Anything with ``tolist``: this
+    module imports neither, so that ``benchmarks/report.py`` reads blocks without torch.)"""
+    if hasattr(x, "tolist") and not isinstance(x, (str, bytes)):
         return json_safe(x.tolist())
     if isinstance(x, Mapping):
         return {k: json_safe(v) for k, v in x.items()}
@@ -190,6 +191,48 @@ def figure(path: str | Path, caption: str, embed: bool = False) -> dict[str, Any
     """A file a run drew or saved, for a block's ``figures``: ``path`` relative to the
     record's folder (so a result folder can move), shown inline where ``embed``, else linked."""
     return {"path": Path(path).as_posix(), "caption": caption, "embed": embed}
+
+
+def table_lines(columns: Sequence[Any], rows: Sequence[Sequence[Any]]) -> list[str]:
+    """A Markdown table, then a blank line (a ``|`` in a cell is escaped)."""
+    line = lambda cells: "| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |"  # noqa: E731
+    return [line(columns), "|" + "---|" * len(columns), *(line(r) for r in rows), ""]
+
+
+def paragraphs(items: Sequence[str]) -> list[str]:
+    """Text items as Markdown: consecutive ``- `` items form one list, any other item is a
+    paragraph of its own."""
+    out: list[str] = []
+    for i, item in enumerate(items):
+        out.append(item)
+        bullet = item.lstrip().startswith("- ")
+        if not (bullet and i + 1 < len(items) and items[i + 1].lstrip().startswith("- ")):
+            out.append("")
+    return out
+
+
+def markdown(blocks: Sequence[Mapping[str, Any]]) -> str:
+    """Blocks as plain Markdown, for a terminal: each one's title, text, table and notes, and
+    its figures by path (``benchmarks/report.py`` renders them with links and provenance).
+
+    Example:
+        >>> print(markdown([block(["seeds"], [["0-9"]], text=["Where:"], notes=["- ok"])]))
+        Where:
+        <BLANKLINE>
+        | seeds |
+        |---|
+        | 0-9 |
+        <BLANKLINE>
+        - ok
+    """
+    lines: list[str] = []
+    for b in blocks:
+        lines += [f"### {b['title']}", ""] if b.get("title") else []
+        lines += paragraphs(b.get("text", []))
+        lines += table_lines(b["columns"], b.get("rows", [])) if b.get("columns") else []
+        lines += paragraphs(b.get("notes", []))
+        lines += paragraphs([f"- {f['caption']}: {f['path']}" for f in b.get("figures", [])])
+    return "\n".join(lines).rstrip()
 
 
 def write_record(

@@ -40,7 +40,18 @@ from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.evaluate import METRIC_KEYS, across_seeds, evaluate_models, paired_difference
 from tdm_mbrl.provenance import provenance
 from tdm_mbrl.records import block, figure, json_safe, read_result, write_json
-from tdm_mbrl.stats import f1, f2, g, in_interval, pm, ratio_claim, seed_ranges, signed, verdict
+from tdm_mbrl.stats import (
+    f1,
+    f2,
+    g,
+    in_interval,
+    overlapping,
+    pm,
+    ratio_claim,
+    seed_ranges,
+    signed,
+    verdict,
+)
 from tdm_mbrl.train import TrainConfig
 
 __all__ = [
@@ -50,11 +61,12 @@ __all__ = [
     "keep_closed_loop",
     "loops_across_seeds",
     "models_across_seeds",
+    "report_blocks",
     "reuse_or_run",
     "run_key",
+    "run_version",
     "save_run",
     "scores_on_file",
-    "tables",
     "train_and_score",
 ]
 
@@ -335,14 +347,6 @@ def keep_closed_loop(
     }
 
 
-def _fmt(x: Any) -> str:
-    return "–" if x is None else str(x) if isinstance(x, int) else f"{x:.3g}"
-
-
-def _row(*cells: Any) -> str:
-    return "| " + " | ".join(map(str, cells)) + " |"
-
-
 def run_version(path: str | Path) -> str | None:
     """The code version a result file records (None where it names none)."""
     try:
@@ -411,7 +415,7 @@ def _against(env_id: str, r: Mapping[str, Any]) -> list[list[str]]:
                 where = in_interval(b, a, ha, "the transformer's", seeds=base.get("seeds"))
             elif ha is None or hb is None:
                 where = "no interval (one seed)"
-            elif a - ha <= b + hb and b - hb <= a + ha:
+            elif overlapping(a, ha, b, hb):
                 where = "intervals overlap: not distinguishable"
             else:
                 where = f"{'above' if b > a else 'below'}, intervals apart"
@@ -481,62 +485,3 @@ def report_blocks(report: Mapping[str, Any], folder: str | Path) -> list[dict[st
     if on_policy:
         out.append(block(text=on_policy, topics=["on_policy"]))
     return out
-
-
-def tables(report: Mapping[str, Any]) -> str:
-    """The open-loop, closed-loop and on-policy tables of a report of systems (``{"systems":
-    {env_id: system}}``, each system with :func:`models_across_seeds`' ``models``, its
-    ``paper_reported_median`` and, where it ran one, :func:`loops_across_seeds`'
-    ``closed_loop``) in Markdown: open-loop cells are the mean over training seeds ± the
-    95 % CI half-width."""
-
-    def cell(m: Mapping[str, Any], key: str) -> str:
-        half = m.get(f"{key}_ci95")
-        return _fmt(m[key]) + (
-            "" if half is None or not m.get("seeds", 1) > 1 else f" ± {half:.2g}"
-        )
-
-    head = ("system", "model", "seeds", "paper median (reported)", "paper median", "MSE@1",
-            "MSE@10", "MSE@30", "valid horizon")  # fmt: skip
-    lines = [_row(*head), _row(*["---"] * 9)]
-    for env_id, r in report["systems"].items():
-        for name, m in r["models"].items():
-            reported = _fmt(r["paper_reported_median"]) if name == "transformer" else ""
-            keys = ("paper_median", "mse_1", "mse_10", "mse_30", "valid_horizon")
-            lines.append(
-                _row(env_id, name, m.get("seeds", 1), reported, *[cell(m, k) for k in keys])
-            )
-    if not any("closed_loop" in r for r in report["systems"].values()):
-        return "\n".join(lines)
-    head = ("system", "controller", "mean return", "success rate", "ms/step", "episodes")
-    lines += ["", _row(*head), _row(*["---"] * 6)]
-    rate = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
-    paired_lines = []
-    for env_id, r in report["systems"].items():
-        cl = r.get("closed_loop") or {}
-        controllers = [(f"learned (training seed {p['train_seed']})", p["learned"])
-                       for p in cl.get("per_seed", [])]  # fmt: skip
-        if "per_seed" not in cl and cl.get("learned"):  # one seed's loop, before per-seed loops
-            controllers.append(("learned", cl["learned"]))
-        controllers += [(name, cl[name]) for name in ("exact", "random") if cl.get(name)]
-        for name, c in controllers:
-            cells = f"{c['mean']:.1f}", rate(c["success_rate"]), _fmt(c["ms_per_step"])
-            lines.append(_row(env_id, name, *cells, len(c["returns"])))
-        for seed, p in (cl.get("paired_learned_minus_exact") or {}).get("per_seed", {}).items():
-            paired_lines.append(f"{env_id}: learned (training seed {seed}) - exact, paired by "
-                                f"reset seed: {p['mean']:+.1f} (95 % CI {p['low']:+.1f} to "
-                                f"{p['high']:+.1f})")  # fmt: skip
-    lines += ["", *paired_lines] if paired_lines else []
-    # On-policy: the same metric on the planner's closed-loop episodes, then on random data
-    # (the first planning seed's).
-    head = ("system", "model", "MSE@1 planner / random", "MSE@10 planner / random",
-            "MSE@30 planner / random", "valid horizon planner / random")  # fmt: skip
-    lines += ["", _row(*head), _row(*["---"] * 6)]
-    for env_id, r in report["systems"].items():
-        loops = (r.get("closed_loop") or {}).get("per_seed") or [{}]
-        scores = loops[0].get("on_policy")
-        for name in scores["planner_episodes"] if scores else ():
-            on, off = scores["planner_episodes"][name], scores["random_test"][name]
-            keys = ("mse_1", "mse_10", "mse_30", "valid_horizon")
-            lines.append(_row(env_id, name, *[f"{_fmt(on[k])} / {_fmt(off[k])}" for k in keys]))
-    return "\n".join(lines)

@@ -25,6 +25,7 @@ __all__ = [
     "in_interval",
     "mean_ci95",
     "overlap",
+    "overlapping",
     "pm",
     "ratio_claim",
     "seed_ranges",
@@ -172,11 +173,17 @@ def in_interval(
     return f"{'above' if value > mean + ci else 'below'} {whose} {kind}"
 
 
+def overlapping(a: float, ha: float, b: float, hb: float) -> bool:
+    """Whether the intervals ``a ± ha`` and ``b ± hb`` overlap (then, for independent 95 %
+    intervals, the two are not distinguishable at these seeds)."""
+    return a - ha <= b + hb and b - hb <= a + ha
+
+
 def overlap(a: float, ha: float | None, b: float, hb: float | None) -> str:
-    """How two independent 95 % intervals lie, as the end of a sentence: overlapping ones
-    are not distinguishable at these seeds."""
+    """How two independent 95 % intervals lie (:func:`overlapping`), as the end of a sentence:
+    overlapping ones are not distinguishable at these seeds."""
     if ha is None or hb is None:
         return " (one of them is a single seed: no interval)."
-    if a - ha <= b + hb and b - hb <= a + ha:
+    if overlapping(a, ha, b, hb):
         return "; the two 95 % intervals overlap: not distinguishable at these seeds."
     return "; the two 95 % intervals do not overlap."

@@ -275,7 +275,7 @@ def test_tiny_pendulum_in_process(tmp_path, capsys):
     assert "| Pendulum-v1 | transformer |" in out and f"results: {tmp_path / 'results.json'}" in out
     # The on-policy table puts both errors in one cell: planner episodes / random test set.
     on, off = on_policy["planner_episodes"]["transformer"], on_policy["random_test"]["transformer"]
-    assert f"| Pendulum-v1 | transformer | {on['mse_1']:.3g} / {off['mse_1']:.3g} |" in out
+    assert f"| transformer | {on['mse_1']:.3g} / {off['mse_1']:.3g} |" in out  # the record's blocks
 
 
 def test_ensemble_seeds_outside_the_training_seeds_are_a_clear_error(tmp_path):
@@ -299,8 +299,10 @@ def test_unknown_env_is_a_clear_error(tmp_path):
 
 
 def run(*argv: str, cwd: Path) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, str(SCRIPT), "--preset", "tiny", "--no-progress", *argv]
-    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=1800, check=False)
+    # One thread: two torch processes on two cores with two threads each ran ~5x slower.
+    cmd = [sys.executable, str(SCRIPT), "--preset", "tiny", "--no-progress", "--threads", "1",
+           *argv]  # fmt: skip
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=900, check=False)
 
 
 @pytest.mark.slow
