@@ -55,9 +55,9 @@ class TransformerEnsemble(DynamicsModel):
       it scores :class:`~tdm_mbrl.baselines.MLPEnsemble`'s averaged rollouts.
 
     Vectorized where it pays: the members run and train one after another. On this project's
-    CPUs stacking them does not pay (measured for the MLP members,
-    ``benchmarks/results/ensemble_cost/pendulum.json``: 5 vectorized members cost 4.79x one
-    member at a large batch), and a transformer's matmuls are already large. On a
+    CPUs stacking them does not pay (measured for the MLP members:
+    ``benchmarks/results/ensemble_cost/pendulum.json`` times 5 vectorized members against one
+    at a large batch), and a transformer's matmuls are already large. On a
     GPU, where one member leaves the device idle, the members' forward (and training) would
     want ``torch.func.stack_module_state`` with ``functional_call`` under ``vmap``; the
     routing of :meth:`imagine` stays as it is.
