@@ -95,8 +95,8 @@ SECTIONS: tuple[Section, ...] = (
             "Multiple-shooting NMPC on the exact Pendulum-v1 dynamics (IPOPT); `naive` keeps "
             "only the shifted warm start."),
     Section("results", "Open-loop accuracy",
-            ("open_loop_pendulum_seeds.json", "open_loop_pendulum.json", "open_loop_3000steps_*.json",
-             "open_loop_pendulum_kstep10/seed*.json"),
+            ("open_loop_seed0/seed0.json", "open_loop_3000steps_*.json",
+             "open_loop_pendulum_seeds.json", "open_loop_pendulum_kstep10/seed*.json"),
             "The rollouts feed the true actions. \"paper\" is TransDynaMo's per-trajectory MSE "
             "over the whole open-loop rollout; MSE@k is averaged over start points with real "
             "history; the valid horizon is the first step at which the variance-normalized "
@@ -107,7 +107,8 @@ SECTIONS: tuple[Section, ...] = (
             "schedule, on the open-loop benchmark's data."),
     Section("results", "Closed loop", ("closed_loop_pendulum.json", "closed_loop_pendulum_serial.json")),
     Section("results", "Planning speed",
-            ("plan_latency.json", "plan_latency_sweep.json", "plan_latency_compile_*.json"),
+            ("plan_latency.json", "plan_latency_sweep.json", "plan_latency_compile_*.json",
+             "plan_latency_shared_history.json"),
             "Weights are random: the time does not depend on them."),
     Section("results", "Ensemble training cost", ("ensemble_cost/*.json",),
             "One training step (loss, backward, clipping, AdamW) on a fixed batch of random "
