@@ -105,7 +105,7 @@ def json_safe(x: Any) -> Any:
     """``x`` with every non-finite float replaced by ``None`` and arrays, tensors and their
     scalars as lists and numbers, so it is strict JSON. (Anything with ``tolist``: this
     module imports neither, so that ``benchmarks/report.py`` reads blocks without torch.)"""
-    if hasattr(x, "tolist") and not isinstance(x, (str, bytes)):
+    if hasattr(x, "tolist"):
         return json_safe(x.tolist())
     if isinstance(x, Mapping):
         return {k: json_safe(v) for k, v in x.items()}
