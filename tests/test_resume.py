@@ -136,11 +136,13 @@ def _result(argv: list[str], out: Path) -> Path:
     return out / name
 
 
-def _run(argv: list[str], out: Path, kill_after: float | None = None) -> dict:
-    """Run the example; with ``kill_after``, SIGKILL it that many seconds after its first
-    checkpoint appears. Returns its exit code and the seconds from that checkpoint to the
-    seed's result (or the kill)."""
-    first, result = out / "state" / "seed0" / "loop.pt", _result(argv, out)
+def _run(argv: list[str], out: Path, kill_at: tuple[int, float] | None = None) -> dict:
+    """Run the example. With ``kill_at=(k, delay)``, SIGKILL it ``delay`` seconds after its
+    k-th checkpoint appears, or the moment the next one does, whichever comes first: the kill
+    then lands between checkpoints k and k+1 however fast this run goes (a kill timed from a
+    reference run landed after the result once the reference had run beside another test).
+    Returns its exit code and the seconds from its first checkpoint to each checkpoint."""
+    loop_pt, result = out / "state" / "seed0" / "loop.pt", _result(argv, out)
     env = os.environ | {"PYTHONUNBUFFERED": "1"}
     with open(out.with_suffix(".log"), "ab") as log:
         proc = subprocess.Popen(
@@ -151,20 +153,26 @@ def _run(argv: list[str], out: Path, kill_after: float | None = None) -> dict:
             env=env,
             start_new_session=True,  # its own group: a kill reaches every process it made
         )
-        t_first = t_result = None
+        seen, times = None, []  # each save replaces the file, so a new inode is a new checkpoint
         while proc.poll() is None:
-            if t_first is None and first.exists():
-                t_first = time.monotonic()
-            if t_result is None and result.exists():
-                t_result = time.monotonic()
-            if t_first is not None and kill_after is not None:
-                if time.monotonic() - t_first >= kill_after:
+            try:
+                inode = loop_pt.stat().st_ino
+            except FileNotFoundError:
+                inode = seen
+            if inode != seen:
+                seen = inode
+                times.append(time.monotonic())
+            if kill_at is not None and len(times) >= kill_at[0]:
+                k, delay = kill_at
+                if len(times) > k or time.monotonic() - times[k - 1] >= delay:
+                    os.killpg(proc.pid, signal.SIGSTOP)  # frozen: it cannot write while we look
+                    late = result.exists()
                     os.killpg(proc.pid, signal.SIGKILL)
+                    assert not late, f"killed after the seed's result was written: {kill_at}"
                     break
             time.sleep(0.005)
         code = proc.wait(timeout=600)
-    end = t_result or time.monotonic()
-    return {"code": code, "after_first_checkpoint": None if t_first is None else end - t_first}
+    return {"code": code, "checkpoints": [t - times[0] for t in times]}
 
 
 def _curve(argv: list[str], out: Path) -> tuple[dict, list]:
@@ -193,13 +201,19 @@ def pwv_reference(tmp_path_factory) -> dict:
 def _kill_and_resume(
     tmp_path: Path, argv: list[str], fractions: list[float], ref: dict | None = None
 ) -> list[int]:
+    """Kill a run at each fraction of the reference's span from its first checkpoint to its
+    last, placed as that many seconds past the checkpoint before it, then run it again."""
     ref = ref or _reference(argv, tmp_path / "ref")
     ref_run, ref_curve = _curve(argv, ref["out"])
     assert ref_run["resumed_at"] == [] and len(ref_curve) >= 2
+    marks = ref["checkpoints"]
+    assert len(marks) >= 2, f"the reference saved {len(marks)} checkpoint(s): nothing between"
     killed_at = []
     for i, fraction in enumerate(fractions):
         out = tmp_path / f"k{i}"
-        r = _run(argv, out, kill_after=fraction * ref["after_first_checkpoint"])
+        target = fraction * marks[-1]
+        k = max(j for j, t in enumerate(marks, 1) if t <= target)
+        r = _run(argv, out, kill_at=(k, target - marks[k - 1]))
         assert r["code"] == -signal.SIGKILL, f"ended before the kill: {r}"
         assert not _result(argv, out).exists()
         state = torch.load(out / "state" / "seed0" / "loop.pt", weights_only=True)  # whole
