@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,7 +50,9 @@ from tdm_mbrl.controllers.optim import CEMSettings, MPPISettings
 from tdm_mbrl.envs import ModelBasedEnv, PendulumDynamics, collect, get_task
 from tdm_mbrl.evaluate import paired_difference
 from tdm_mbrl.harness import run_benchmark
+from tdm_mbrl.records import block
 from tdm_mbrl.seeds import parse_seeds
+from tdm_mbrl.stats import f1, f2, g, ratio_claim, seed_ranges, signed, verdict
 
 CONTROLLERS = ("mppi_exact", "mppi_learned", "cem_exact", "cem_learned", "random")
 
@@ -216,9 +218,70 @@ def run_controller(
     return out
 
 
+def tables(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The record's blocks, worded from ``result`` (what :func:`measure` returns): every
+    controller's returns and cost, the same run's batched-against-serial check, learned
+    against exact dynamics per planner (:func:`~tdm_mbrl.stats.ratio_claim` on the means, read
+    with the paired interval by :func:`~tdm_mbrl.stats.verdict`), and the reset seeds."""
+    st, ctl, seeds = result["settings"], result["controllers"], result["seeds"]
+    n = st["num_envs"]
+    serial = n > 1 and any("speedup" in c for c in ctl.values())
+    if result.get("train_s") is not None:
+        model = st["model"]
+        what = (f"the default {g(model['n_layer'])}x{g(model['n_embd'])} transformer, trained "
+                f"in this run on {g(st['train_trajectories'])} random-action episodes "
+                f"({g(st['train']['steps'])} steps, {g(result['train_s'])} s)")  # fmt: skip
+    else:
+        what = f"the checkpoint `{result.get('checkpoint')}`"
+    learned = any(name.endswith("_learned") for name in ctl)
+    text = [
+        f"Reset seeds {seed_ranges(seeds)} of {result['env']}, every controller on the same "
+        + (f"starts; the learned planners plan through {what} with {g(st['real_context'])} "
+           "real steps of context, and share every planner setting with the exact ones. "
+           if learned else "starts. ")
+        + (f"{g(n)} real envs in lockstep, each planner planning for all of them in one pass"
+           if n > 1 else "One env at a time")
+        + f"; {g(result['threads'])} thread(s)."
+    ]  # fmt: skip
+    columns = ["controller", "mean", "median", "std", "worst"]
+    columns += [f"ms/env-step, {g(n)} envs", f"episodes/s, {g(n)} envs"] if n > 1 else [
+        "ms/step", "episodes/s"]  # fmt: skip
+    if serial:
+        k = len(next(c["serial_seeds"] for c in ctl.values() if "serial_seeds" in c))
+        text.append(f"The serial columns are this run's one-env-at-a-time episodes of the "
+                    f"first {g(k)} seeds.")  # fmt: skip
+        columns += ["episodes/s, 1 env", f"{g(n)} envs ÷ 1 env, episodes/s",
+                    "max |Δ return|, batched vs serial"]  # fmt: skip
+    rows = []
+    for name, c in ctl.items():
+        row = [name, f1(c["mean"]), f1(c["median"]), f1(c["std"]), f1(c["min"])]
+        row += [f2(c["ms_per_env_step"] if n > 1 else c["ms_per_step"]), g(c["episodes_per_s"])]
+        if serial:
+            row += [g(c.get("serial_episodes_per_s", "–")), g(c.get("speedup", "–")) + "x"
+                    if "speedup" in c else "–", g(c.get("serial_max_abs_diff", "–"), 2)]  # fmt: skip
+        rows.append(row)
+    batched = sum(c["wall_s"] for c in ctl.values())
+    notes = [f"- The {g(len(ctl))} controllers took {batched:.0f} s"
+             + (f" batched ({result['wall_s']:.0f} s with the serial checks)." if serial else ".")]  # fmt: skip
+    for planner, paired in result.get("paired_learned_minus_exact", {}).items():
+        exact, ours = ctl[f"{planner}_exact"]["mean"], ctl[f"{planner}_learned"]["mean"]
+        ratio = exact / ours
+        notes.append(
+            f"- {planner.upper()} learned − exact, paired by seed over {g(paired['n'])} "
+            f"starts: {signed(paired['mean'], 2)} ({signed(paired['low'], 2)} to "
+            f"{signed(paired['high'], 2)}): {verdict(paired['low'], paired['high'])}. "
+            f"Exact ÷ learned mean return {ratio:.3f}: {ratio_claim(ratio, paired)}."
+        )
+    which = "planner tuning" if min(seeds) >= 1000 else "reported: the closed-loop benchmark"
+    return [
+        block(columns, rows, text=text, notes=notes),
+        block(["seeds", "used for"], [[seed_ranges(seeds), which]], topics=["seeds"]),
+    ]
+
+
 def main(argv: Sequence[str] | Args | None = None) -> dict[str, Any]:
     """Run the benchmark on ``argv`` (default: the command line) or an ``Args``."""
-    return run_benchmark(measure, Args, argv, check=controller_names)
+    return run_benchmark(measure, Args, argv, check=controller_names, tables=tables)
 
 
 if __name__ == "__main__":

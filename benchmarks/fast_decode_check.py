@@ -12,13 +12,16 @@ A shift of an invariant dim must change neither path's prediction of the other d
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
 from tdm_mbrl.data import EpisodeStore
 from tdm_mbrl.harness import run_benchmark
+from tdm_mbrl.records import block
+from tdm_mbrl.stats import g
 from tdm_mbrl.world_model import TransformerWorldModel
 
 
@@ -86,11 +89,45 @@ def measure(args: Args) -> dict:
     return result
 
 
+def tables(result: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The record's block, worded from ``result`` (what :func:`measure` returns): per shift,
+    the fast decode's error against the reference, step by step, and how far each path's
+    prediction of the other dims lies from the unshifted reference's (the reference's is 0
+    for an exactly invariant model)."""
+    h, inv = result["horizon"], result["invariant_obs"]
+    text = [
+        f"The {result['layout']}/{result['pos']} checkpoint `{result['checkpoint']}`: "
+        f"{g(result['histories'])} test histories of {g(result['context'])} real steps, each "
+        f"rolled {g(h)} steps ahead on its true next actions by the fast decode and by the "
+        f"re-encoding reference, with the invariant observation dim(s) {inv} shifted by each "
+        f"amount; {g(result['threads'])} thread(s)."
+    ]
+    columns = ["shift", *(f"MSE, fast vs reference, step {k + 1}" for k in range(h))]
+    columns += ["max |fast − reference|", "reference − unshifted reference, other dims, max",
+                "fast − unshifted reference, other dims, max"]  # fmt: skip
+    rows = [
+        [
+            g(float(shift)),
+            *(g(m) for m in r["fast_vs_reference_mse_per_step"]),
+            g(r["fast_vs_reference_max_abs"]),
+            g(r["reference_moved_by_shift_max_abs"]),
+            g(r["fast_moved_by_shift_max_abs"]),
+        ]  # fmt: skip
+        for shift, r in result["shifts"].items()
+    ]
+    return [block(columns, rows, text=text)]
+
+
 def main(argv: Sequence[str] | Args | None = None) -> dict:
     """Run the check on ``argv`` (default: the command line) or an ``Args``; the record goes
     to ``--out`` (none for '')."""
     return run_benchmark(
-        measure, Args, argv, description=__doc__.splitlines()[0], results=lambda a: a.out
+        measure,
+        Args,
+        argv,
+        description=__doc__.splitlines()[0],
+        results=lambda a: a.out,
+        tables=tables,
     )
 
 

@@ -237,3 +237,48 @@ def test_scale_tables_say_what_each_ratio_compares(scripts):
     # A resumed collection says so: its time is not that of the whole set.
     resumed = text_of(consistent(bench, scale_result(400)))
     assert "found 99600 of 100000" in resumed and "wrote 400" in resumed
+
+
+# -- closed_loop ---------------------------------------------------------------------------
+
+
+def closed_loop_result(paired: tuple[float, float, float], num_envs: int = 50) -> dict[str, Any]:
+    def ctl(mean: float, serial: bool) -> dict[str, Any]:
+        out = {"mean": mean, "median": mean + 20, "std": 80.0, "min": mean - 230,
+               "ms_per_step": 25.0, "ms_per_env_step": 0.5, "episodes_per_s": 8.7, "wall_s": 11.5}  # fmt: skip
+        if serial:
+            out |= {"serial_seeds": [0, 1, 2, 3], "serial_episodes_per_s": 0.83,
+                    "speedup": 8.7 / 0.83, "serial_max_abs_diff": 0.0}  # fmt: skip
+        return out
+
+    serial = num_envs > 1
+    mean, low, high = paired
+    return {
+        "env": "Pendulum-v1", "seeds": list(range(100)), "threads": 2, "train_s": 196.0,
+        "checkpoint": "m.pt", "num_envs": num_envs, "wall_s": 2035.0,
+        "settings": {"num_envs": num_envs, "real_context": 8, "train_trajectories": 1000,
+                     "model": {"n_layer": 2, "n_embd": 64}, "train": {"steps": 3000}},
+        "controllers": {"mppi_exact": ctl(-143.1, serial), "mppi_learned": ctl(-143.1 + mean, serial),
+                        "random": ctl(-1187.2, serial)},
+        "paired_learned_minus_exact": {"mppi": {"mean": mean, "low": low, "high": high, "n": 100}},
+    }  # fmt: skip
+
+
+def test_closed_loop_tables_word_the_paired_difference_and_the_serial_check():
+    bench = load_module("benchmarks", "closed_loop")
+    blocks = consistent(bench, closed_loop_result((1.28, -0.13, 3.92)))
+    text = text_of(blocks)
+    assert "the default 2x64 transformer, trained in this run on 1000 random-action" in text
+    assert "50 real envs in lockstep" in text and "first 4 seeds" in text
+    assert "took 34 s batched (2035 s with the serial checks)" in text
+    assert "the interval includes 0: not distinguishable" in text
+    assert blocks[0]["columns"][-3:] == [
+        "episodes/s, 1 env", "50 envs ÷ 1 env, episodes/s", "max |Δ return|, batched vs serial"]  # fmt: skip
+    assert blocks[0]["rows"][0][-2] == "10.5x"
+    above = text_of(consistent(bench, closed_loop_result((3.0, 1.0, 5.0))))
+    assert "the interval excludes 0: learned above exact" in above
+    one = consistent(bench, closed_loop_result((1.28, -0.13, 3.92), num_envs=1))
+    assert one[0]["columns"][-2:] == ["ms/step", "episodes/s"] and "One env at a time" in text_of(
+        one
+    )
+    assert seeds_rows(blocks) == [["0-99", "reported: the closed-loop benchmark"]]

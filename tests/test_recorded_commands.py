@@ -65,6 +65,17 @@ def test_plan_with_value_writes_the_committed_summary_tables(rel):
     assert tables == summary["tables"]
 
 
+@pytest.mark.parametrize(
+    ("script", "rel"),
+    [("closed_loop", "closed_loop_pendulum.json"), ("closed_loop", "closed_loop_pendulum_serial.json"),
+     ("fast_decode_check", "fast_decode/halfcheetah.json"),
+     ("fast_decode_check", "fast_decode/halfcheetah_before_fix.json")],
+)  # fmt: skip
+def test_closed_loop_and_fast_decode_word_their_committed_records(script, rel):
+    record = _records()[rel]
+    assert _script(f"benchmarks/{script}.py").tables(record) == record["tables"]
+
+
 def test_casadi_mpc_writes_the_committed_tables():
     record = _records()["casadi.json"]
     assert _script("benchmarks/casadi_mpc.py").tables(record) == record["tables"]
