@@ -142,11 +142,11 @@ SECTIONS: tuple[Section, ...] = (
             "One trained world model and SAC agent of the value-guided run, played by its own "
             "planner and by its actor alone from held-out starts: the world model's error on "
             "the states each visits, and the critics' value against the return collected."),
-    Section("results", "Learning inside the model: Pendulum", ("mbpo/pendulum.json",),
+    Section("results", "Learning inside the model: Pendulum", ("mbpo/pendulum.json", "mbpo/pendulum/results.json"),
             "An MBPO-style TorchRL SAC agent learning in a batched `ModelBasedEnv` over the "
             "transformer, refit on its real episodes; evaluations run the deterministic actor "
             "on the real env from reset seeds training never uses."),
-    Section("results", "Learning inside the model: InvertedPendulum", ("mbpo/inverted_pendulum*.json",),
+    Section("results", "Learning inside the model: InvertedPendulum", ("mbpo/inverted_pendulum*.json", "mbpo/inverted_pendulum*/results.json"),
             "An env with no built-in task, default settings (not tuned)."),
     Section("results", "Learning inside the model: HalfCheetah", ("mbpo/half_cheetah*.json",),
             "HalfCheetah-v4 is the anchors' version; it steps exactly like HalfCheetah-v5 "

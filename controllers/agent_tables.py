@@ -73,13 +73,14 @@ def mbpo_tables(result: dict, learned_reward: bool) -> list[dict]:
 
 
 def like_for_like_mbpo(out_dir: str | Path, run: dict) -> tuple[str, dict] | None:
-    """The MBPO-style record (``examples/mbpo.py``) beside ``out_dir`` (in ``../mbpo/``) made
-    like for like with ``run``, a seed's record: the same env, evaluation seeds, random steps
-    and evaluation interval. Returns its path relative to ``out_dir``'s parent and the record,
+    """The MBPO-style record (``examples/mbpo.py``) beside ``out_dir`` (``../mbpo/*.json`` or
+    ``../mbpo/<run>/results.json``) made like for like with ``run``, a seed's record: the
+    same env, evaluation seeds, random steps and evaluation interval. Returns its path relative to ``out_dir``'s parent and the record,
     or None."""
     folder = Path(out_dir).parent / "mbpo"
     config = run["provenance"]["config"]
-    for path in sorted(folder.glob("*.json")):
+    # A record beside the others, or a run's own out-dir (its results.json and figure).
+    for path in sorted([*folder.glob("*.json"), *folder.glob("*/results.json")]):
         other = json.loads(path.read_text())
         a = other.get("args") or {}
         same = (other.get("env"), other.get("eval_seeds"), a.get("init_random_steps"),
@@ -88,6 +89,57 @@ def like_for_like_mbpo(out_dir: str | Path, run: dict) -> tuple[str, dict] | Non
         if same and other.get("eval_returns"):
             return path.relative_to(folder.parent).as_posix(), other
     return None
+
+
+#: What each part of a value-guided seed's ``cost_s`` is, in the loop's order.
+COST_LABELS = {
+    "random": "random-action steps",
+    "planner": "planner steps (training episodes)",
+    "refit": "world-model fits (the first fit and the refits)",
+    "branches": "imagined branches",
+    "sac": "SAC updates",
+    "checkpoint": "checkpoints",
+    "eval_planner": "evaluation: planner",
+    "eval_actor": "evaluation: actor",
+}
+
+
+def seed_cost_tables(run: dict) -> list[dict]:
+    """The block of one value-guided seed's record (``examples/plan_with_value.py``): the
+    loop's time by part (``cost_s``, summed over every process that ran it), each part's
+    share, per 1000 of its real steps or per evaluation, and its last checkpoint's size."""
+    config, cost = run["provenance"]["config"], run["cost_s"]
+    random_steps = min(config["init_random_steps"], run["real_steps"])
+    per = {"random": random_steps, "planner": run["real_steps"] - random_steps}
+    evaluations, total = len(run["curve"]), sum(cost.values())
+    seed = run["seed"]
+    text = [
+        f"{run['env']}, training seed {seed}{' (a tuning seed)' if seed >= 1000 else ''}: "
+        f"{g(run['real_steps'])} real steps of which {g(random_steps)} random, "
+        f"{g(evaluations)} evaluation(s) on reset seeds {run['eval_seeds']}, "
+        f"{g(run['provenance'].get('threads'))} thread(s); the loop's own time {total:.0f} s."
+    ]
+    rows = []
+    for part, label in COST_LABELS.items():
+        if part not in cost:
+            continue
+        if part in per:
+            unit = f"{1000 * cost[part] / per[part]:.1f} per 1000 steps" if per[part] else "–"
+        elif part.startswith("eval_") and evaluations:
+            unit = f"{cost[part] / evaluations:.1f} per evaluation"
+        else:
+            unit = "–"
+        rows.append([label, f"{cost[part]:.1f}", f"{100 * cost[part] / total:.1f} %", unit])
+    notes = []
+    if run.get("checkpoints"):
+        last = run["checkpoints"][-1]
+        notes.append(f"- The loop's checkpoint at {last['steps']} real steps: "
+                     f"{last['bytes'] / 2**20:.1f} MiB, written in {last['seconds']:.2f} s.")  # fmt: skip
+    if run.get("resumed_at"):
+        notes.append(f"- Resumed at real steps {run['resumed_at']}: the time of every process "
+                     "is summed, the killed ones' unsaved work excluded.")  # fmt: skip
+    return [block(["part", "seconds", "share of the loop", "seconds per unit"], rows,
+                  text=text, notes=notes)]  # fmt: skip
 
 
 def value_planner_tables(

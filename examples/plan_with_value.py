@@ -52,7 +52,11 @@ from tqdm.auto import tqdm
 
 from tdm_mbrl import TransformerWorldModel, train_world_model
 from tdm_mbrl.args import parse_args
-from tdm_mbrl.controllers.agent_tables import like_for_like_mbpo, value_planner_tables
+from tdm_mbrl.controllers.agent_tables import (
+    like_for_like_mbpo,
+    seed_cost_tables,
+    value_planner_tables,
+)
 from tdm_mbrl.controllers.mbpo import (
     AgentLoopSettings,
     SACAgent,
@@ -285,7 +289,8 @@ def main(args: Args) -> dict:
             "provenance": prov | {"measured": measured_files()},  # what it imported, all
             "key": key,
         }
-        write_record(path, {k: v for k, v in run.items() if k != "provenance"}, run["provenance"])
+        metrics = {k: v for k, v in run.items() if k != "provenance"}
+        write_record(path, metrics, run["provenance"], seed_cost_tables(run))
         runs.append(run)
     # Evaluation points are the same for every seed: episodes have fixed lengths here unless
     # an env terminates, so points are matched by index.

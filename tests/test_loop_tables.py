@@ -282,3 +282,29 @@ def test_closed_loop_tables_word_the_paired_difference_and_the_serial_check():
         one
     )
     assert seeds_rows(blocks) == [["0-99", "reported: the closed-loop benchmark"]]
+
+
+# -- plan_with_value's per-seed record -------------------------------------------------------
+
+
+def test_a_value_guided_seed_words_its_cost_by_part():
+    from tdm_mbrl.controllers.agent_tables import COST_LABELS, seed_cost_tables
+
+    run = {
+        "env": "HalfCheetah-v4", "seed": 1000, "real_steps": 7000, "eval_seeds": "0-9",
+        "curve": [{}, {}], "resumed_at": [],
+        "cost_s": {"random": 0.4, "planner": 58.0, "refit": 64.5, "branches": 16.8,
+                   "sac": 181.6, "eval_planner": 236.0, "eval_actor": 3.2, "checkpoint": 0.2},
+        "checkpoints": [{"steps": 7000, "bytes": 36 * 2**20, "seconds": 0.1}],
+        "provenance": {"config": {"init_random_steps": 5000}, "threads": 1},
+    }  # fmt: skip
+    (b,) = seed_cost_tables(json.loads(json.dumps(run)))
+    assert [r[0] for r in b["rows"]] == list(COST_LABELS.values())
+    rows = {r[0]: r[1:] for r in b["rows"]}
+    assert rows["planner steps (training episodes)"] == ["58.0", "10.3 %", "29.0 per 1000 steps"]
+    assert rows["evaluation: planner"][2] == "118.0 per evaluation"
+    assert sum(float(r[2].rstrip(" %")) for r in b["rows"]) == pytest.approx(100, abs=0.1)
+    assert "(a tuning seed): 7000 real steps of which 5000 random" in b["text"][0]
+    assert b["notes"] == [
+        "- The loop's checkpoint at 7000 real steps: 36.0 MiB, written in 0.10 s."
+    ]
