@@ -56,9 +56,10 @@ def mbpo_tables(result: dict, learned_reward: bool) -> list[dict]:
             f"{utd * frames} SAC updates ({utd} per real step on the {frames}-step batch that "
             f"reached {first['steps']})."
         )
+    threads = f"{result['threads']} thread{'s' if result['threads'] != 1 else ''}"
     notes.append(
         f"- The learned policy acts in {f2(result['ms_per_action'])} ms per step (median, one "
-        f"observation, {result['threads']} threads); the run took {result['wall_s']:.0f} s."
+        f"observation, {threads}); the run took {result['wall_s']:.0f} s."
     )
     steps = ["real env steps", *(str(r["steps"]) for r in ev)]
     curve = figure("learning_curve.png", f"{result['env']} learning curve", embed=True)
