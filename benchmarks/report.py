@@ -172,8 +172,16 @@ SECTIONS: tuple[Section, ...] = (
     Section("results", "Scale", ("scale.json",)),
     Section("results", "Fast decode", ("fast_decode/*.json",)),
     Section("investigations", "Why the transformer trailed the ensembles on Acrobot",
-            ("acrobot_investigation/context8_results.json",),
-),
+            ("acrobot_context8/results.json", "acrobot_context8/runs/*/*.json"),
+            "An earlier table put the bootstrap ensemble of MSE-trained MLPs ahead of the "
+            "transformer on Acrobot. The investigation ran on the tuning data (data and training "
+            "seed 1000), so that nothing reported was tuned on. Its context-8 run is shown as "
+            "rerun at current code, with Acrobot's tuned PETS: the original PETS trained on the "
+            "transformer's schedule, which no setting repeats now. Its context-32 run with the "
+            "deterministic ensemble and the scores of each ensemble member alone were kept as "
+            "Markdown and text (`acrobot_investigation/*.md`, `members.txt`), not as JSON, so "
+            "their figures are not reported. Not measured: the one-hot action input, angle "
+            "features, the k-step loss, a per-dimension loss scale and dropout."),
     Section("investigations", "On the planner's states", ("reproduce_paper*/results.json",),
             "Each model's error on the planner's own closed-loop episodes against its error on "
             "the random-action test set, both normalized by the variance of the random training "

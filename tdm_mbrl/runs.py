@@ -484,4 +484,22 @@ def report_blocks(report: Mapping[str, Any], folder: str | Path) -> list[dict[st
             out.append(block(figures=figs, text=[f"Figures, {env_id}:"]))
     if on_policy:
         out.append(block(text=on_policy, topics=["on_policy"]))
-    return out
+    return [*out, _seeds_block(report)]
+
+
+def _seeds_block(report: Mapping[str, Any]) -> dict[str, Any]:
+    """Per system, the data and training seeds of its models and its closed loops' reset
+    seeds, for the page of seeds: a data seed >= 1000 is tuning data, never reported."""
+    rows = []
+    for env_id, r in report["systems"].items():
+        data_seed = r["settings"]["data_seed"]
+        what = ("a `reproduce_paper.py` run on tuning data, never reported" if data_seed >= 1000
+                else "the models of the reported `reproduce_paper.py` tables")  # fmt: skip
+        seeds = r["train_seeds"]
+        rows.append([f"{env_id}: training seed{'s' if len(seeds) > 1 else ''} "
+                     f"{seed_ranges(seeds)} on data seed {data_seed}", what])  # fmt: skip
+        cl = r.get("closed_loop") or {}
+        if cl.get("per_seed") or cl.get("random"):
+            rows.append([f"{env_id}: reset seeds {cl['settings']['seeds']}",
+                         "reported: `reproduce_paper.py` closed loops"])  # fmt: skip
+    return block(["seeds", "used for"], rows, topics=["seeds"])
