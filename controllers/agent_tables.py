@@ -163,6 +163,46 @@ def value_planner_tables(
     }
     rel, ref = reference or ("", {})
     ref_at = {e["steps"]: e for e in ref.get("eval_returns", [])}
+    rows = _value_rows(runs, steps, per, (rel, ref_at), anchors)
+    st = runs[0]["planner_settings"]
+    over = (f"mean ± 95 % CI over training seeds {seed_ranges([r['seed'] for r in runs])}"
+            if len(runs) > 1 else f"training seed {runs[0]['seed']} alone (no interval yet)")  # fmt: skip
+    text = (
+        f"Mean return over eval seeds {runs[0]['eval_seeds']} (never used in training), {over}, "
+        f"each {len(runs[0]['curve'][0]['planner']['returns'])} episodes; the planner: MPPI, "
+        f"H={st['horizon']}, N={st['num_samples']}, gamma {st.get('gamma', 1.0)}, "
+        f"{st.get('prior_samples', 0)} prior candidates:"
+    )
+    notes = _value_notes(runs, steps, per, ref_at)
+    folder = Path(folder)
+    saved = [figure(path, f"seed {r['seed']} {what.replace('_', ' ')}")
+             for r in runs for what, path in r.get("models", {}).items()
+             if (folder / path).is_file()]  # fmt: skip
+    out = [block(["real env steps", *(str(x) for x in steps)], rows, text=[text], notes=notes)]
+    if saved:
+        out.append(block(figures=saved, label="Saved, to replay the planner"))
+    if (folder / "learning_curve.png").is_file():
+        curve = figure("learning_curve.png", "planner and actor learning curves", embed=True)
+        out.append(block(figures=[curve]))
+    seed_rows = []
+    for r in runs:
+        seed_rows += [
+            [r["eval_seeds"], f"reported: the {env} value-guided planner's and actor's evaluations"],
+            [r["train_reset_seeds"], f"the {env} value-guided run's training resets (its seed {r['seed']})"],
+        ]  # fmt: skip
+    return [*out, block(["seeds", "used for"], seed_rows, topics=["seeds"])]
+
+
+def _value_rows(
+    runs: list[dict],
+    steps: list[int],
+    per: dict[str, list[list[float]]],
+    reference: tuple[str, dict],
+    anchors: list[dict],
+) -> list[list[str]]:
+    """The rows of :func:`value_planner_tables`: planner and actor (with each seed's mean),
+    the reference run at the same real steps and the published returns."""
+    rel, ref_at = reference
     seeds = " / ".join(str(r["seed"]) for r in runs)
     rows = []
     for name, label in (("planner", "MPPI + value + prior"), ("actor", "SAC actor alone")):
@@ -177,15 +217,14 @@ def value_planner_tables(
     for label in sorted({a["label"] for a in anchors if a["steps"] in steps}):
         at = {a["steps"]: a["return"] for a in anchors if a["label"] == label}
         rows.append([f"{label} (published)", *(g(at[s], 4) if s in at else "" for s in steps)])
-    st = runs[0]["planner_settings"]
-    over = (f"mean ± 95 % CI over training seeds {seed_ranges([r['seed'] for r in runs])}"
-            if len(runs) > 1 else f"training seed {runs[0]['seed']} alone (no interval yet)")  # fmt: skip
-    text = (
-        f"Mean return over eval seeds {runs[0]['eval_seeds']} (never used in training), {over}, "
-        f"each {len(runs[0]['curve'][0]['planner']['returns'])} episodes; the planner: MPPI, "
-        f"H={st['horizon']}, N={st['num_samples']}, gamma {st.get('gamma', 1.0)}, "
-        f"{st.get('prior_samples', 0)} prior candidates:"
-    )
+    return rows
+
+
+def _value_notes(
+    runs: list[dict], steps: list[int], per: dict[str, list[list[float]]], ref_at: dict
+) -> list[str]:
+    """The sentences under :func:`value_planner_tables`'s table: planner against its actor
+    and against the reference run at the last point, cut branches, checkpoints and time."""
     ahead = [s for s, p, a in zip(steps, per["planner"], per["actor"], strict=True)
              if mean_ci95(p)[0] > mean_ci95(a)[0]]  # fmt: skip
     notes = [
@@ -229,20 +268,4 @@ def value_planner_tables(
             else ""
         )
         notes.append(f"- One training seed took {min(walls_):.0f}–{max(walls_):.0f} s{each}.")
-    folder = Path(folder)
-    saved = [figure(path, f"seed {r['seed']} {what.replace('_', ' ')}")
-             for r in runs for what, path in r.get("models", {}).items()
-             if (folder / path).is_file()]  # fmt: skip
-    out = [block(["real env steps", *(str(x) for x in steps)], rows, text=[text], notes=notes)]
-    if saved:
-        out.append(block(figures=saved, label="Saved, to replay the planner"))
-    if (folder / "learning_curve.png").is_file():
-        curve = figure("learning_curve.png", "planner and actor learning curves", embed=True)
-        out.append(block(figures=[curve]))
-    seed_rows = []
-    for r in runs:
-        seed_rows += [
-            [r["eval_seeds"], f"reported: the {env} value-guided planner's and actor's evaluations"],
-            [r["train_reset_seeds"], f"the {env} value-guided run's training resets (its seed {r['seed']})"],
-        ]  # fmt: skip
-    return [*out, block(["seeds", "used for"], seed_rows, topics=["seeds"])]
+    return notes

@@ -593,11 +593,27 @@ def collect(
             "seeds one data seed has"
         )
     _check_fits_in_memory(horizon, task, min(num_workers, num_trajectories))
-    builtin = isinstance(policy, str)
-    if builtin and policy not in _BUILTIN_POLICIES:
+    if isinstance(policy, str) and policy not in _BUILTIN_POLICIES:
         raise ValueError(f"unknown policy {policy!r}; use one of {_BUILTIN_POLICIES} or a callable")
-    if not builtin and not callable(policy):
+    if not isinstance(policy, str) and not callable(policy):
         raise ValueError(f"policy must be a name or a callable, got {type(policy).__name__}")
+    identity = _identity(task, num_trajectories, horizon, policy, seed)
+    store = _open_or_create(path, task, identity, num_trajectories * horizon, num_trajectories)
+    completed = store.num_episodes
+    if completed < num_trajectories:
+        plan = _Plan(task, horizon, policy, seed, num_workers, chunk_size)
+        bar = tqdm(total=num_trajectories, initial=completed, disable=not progress,
+                   desc=f"collect {task.env_id}", unit="traj")  # fmt: skip
+        try:
+            _store_in_order(store, plan, completed, num_trajectories, chunk_size, bar)
+        finally:
+            bar.close()
+            plan.close()
+    return EpisodeStore.open(path) if path is not None else store
+
+
+def _identity(task: Task, num_trajectories: int, horizon: int, policy: Any, seed: int) -> dict:
+    """What a resumed store must have been collected with (``meta.json``'s ``identity``)."""
     identity = {
         "env_id": task.env_id,
         "env_kwargs": dict(task.env_kwargs),
@@ -611,74 +627,78 @@ def collect(
     }
     if task.invariant_obs:  # read by fit_normalizer: models never see these dims' values
         identity["invariant_obs"] = list(task.invariant_obs)
-    store = _open_or_create(path, task, identity, num_trajectories * horizon, num_trajectories)
-    completed = store.num_episodes
-    remaining = num_trajectories - completed
-    if not remaining:
-        return EpisodeStore.open(path) if path is not None else store
-    info = (task.discrete, *_bounds(task))
-    env = task.make_unwrapped_env()
-    if builtin:
-        # Small tasks balance the processes; a trajectory is independent of its task.
-        size = max(1, min(_MAX_TASK, math.ceil(remaining / (16 * num_workers))))
-        num_procs = num_workers - 1
-        envs = [env]
+    return identity
 
-        def run_local(task_range):
-            return _run_task(
-                task.env_id, task.env_kwargs, info, horizon, policy, seed, *task_range, env=env
-            )
-    else:
-        size, num_procs = min(64, chunk_size, remaining), 0
-        envs = [env] + [task.make_unwrapped_env() for _ in range(size - 1)]
-        act = _policy_act(policy, task)
 
-        def run_local(task_range):
-            if callable(getattr(policy, "reset", None)):
-                policy.reset()
-            start, stop = task_range
-            return _loop(
-                envs[: stop - start],
-                [data_reset_seed(seed, i) for i in range(start, stop)],
-                horizon,
-                task.discrete,
-                act,
-            )
+class _Plan:
+    """How :func:`collect` runs its trajectories: the size of a task (a range of trajectory
+    indices), the worker processes besides this one, and :meth:`run_local`, a task run here.
+    A built-in policy runs one env per process, over small tasks that balance the processes
+    (a trajectory is independent of its task); a callable policy runs here only, up to 64 envs
+    in lockstep."""
 
-    bounds = list(range(completed, num_trajectories, size)) + [num_trajectories]
+    def __init__(self, task: Task, horizon: int, policy: Any, seed: int, workers: int,
+                 chunk_size: int) -> None:  # fmt: skip
+        self.task, self.horizon, self.policy, self.seed = task, horizon, policy, seed
+        self.info = (task.discrete, *_bounds(task))
+        self.builtin = isinstance(policy, str)
+        self.workers, self.chunk_size = workers, chunk_size
+        self.envs = [task.make_unwrapped_env()]
+        self.act = None if self.builtin else _policy_act(policy, task)
+
+    def size(self, remaining: int) -> int:
+        """Trajectories per task, for ``remaining`` to collect."""
+        if self.builtin:
+            return max(1, min(_MAX_TASK, math.ceil(remaining / (16 * self.workers))))
+        size = min(64, self.chunk_size, remaining)
+        self.envs += [self.task.make_unwrapped_env() for _ in range(size - len(self.envs))]
+        return size
+
+    def processes(self, tasks: int) -> int:
+        """Worker processes besides this one, for ``tasks`` tasks."""
+        return min(self.workers - 1, tasks - 1) if self.builtin else 0
+
+    def worker_args(self) -> tuple:
+        t = self.task
+        return (t.env_id, t.env_kwargs, self.info, self.horizon, self.policy, self.seed)
+
+    def run_local(self, task_range: tuple[int, int]) -> dict:
+        if self.builtin:
+            return _run_task(*self.worker_args(), *task_range, env=self.envs[0])
+        if callable(getattr(self.policy, "reset", None)):
+            self.policy.reset()
+        start, stop = task_range
+        seeds = [data_reset_seed(self.seed, i) for i in range(start, stop)]
+        return _loop(self.envs[: stop - start], seeds, self.horizon, self.task.discrete, self.act)
+
+    def close(self) -> None:
+        for e in self.envs:
+            e.close()
+
+
+def _store_in_order(store: EpisodeStore, plan: _Plan, completed: int, total: int,
+                    chunk_size: int, bar: Any) -> None:  # fmt: skip
+    """Run trajectories ``completed..total`` by ``plan`` and append them to ``store`` in
+    trajectory order (so a resumed store is the same store), committing every
+    ``chunk_size`` trajectories and at the end."""
+    size = plan.size(total - completed)
+    bounds = list(range(completed, total, size)) + [total]
     tasks = list(zip(bounds[:-1], bounds[1:], strict=True))
-    num_procs = min(num_procs, len(tasks) - 1)
     pending: dict[int, dict] = {}
     nxt, recorded = 0, completed  # next task to append, trajectories committed
-    bar = tqdm(
-        total=num_trajectories,
-        initial=completed,
-        disable=not progress,
-        desc=f"collect {task.env_id}",
-        unit="traj",
-    )
-    worker_args = (task.env_id, task.env_kwargs, info, horizon, policy, seed)
-    results = _execute(tasks, run_local, num_procs, worker_args)
+    results = _execute(tasks, plan.run_local, plan.processes(len(tasks)), plan.worker_args())
     try:
         for k, res in results:
             pending[k] = res
             bar.update(tasks[k][1] - tasks[k][0])
-            # Episodes are stored in trajectory order, so a resumed store is the same store.
             while nxt in pending:
                 store.extend(_to_tensordict([pending.pop(nxt)]), commit=False)
                 nxt += 1
-                if (
-                    store.num_episodes >= recorded + chunk_size
-                    or store.num_episodes == num_trajectories
-                ):
+                if store.num_episodes >= recorded + chunk_size or store.num_episodes == total:
                     store.commit()
                     recorded = store.num_episodes
     finally:
         results.close()  # stops the workers now, also when this loop raised
-        bar.close()
-        for e in envs:
-            e.close()
-    return EpisodeStore.open(path) if path is not None else store
 
 
 def _open_or_create(path, task: Task, identity: dict, capacity: int, episodes: int) -> EpisodeStore:
