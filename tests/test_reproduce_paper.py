@@ -164,7 +164,7 @@ def test_each_result_is_a_file_and_a_rerun_resumes_from_them(tmp_path, capsys):
     # loop alone keeps it, named as the earlier run's.
     merged = json.loads((tmp_path / "results.json").read_text())
     loop = {"mean": -1.0, "success_rate": 0.0, "ms_per_step": 1.0, "returns": [-1.0]}
-    earlier = {"settings": {}, "learned": loop, "random": loop, "on_policy": None}
+    earlier = {"settings": {"seeds": "0-9"}, "learned": loop, "random": loop, "on_policy": None}
     merged["systems"]["Pendulum-v1"]["closed_loop"] = earlier
     merged["systems"]["Pendulum-v1"]["provenance"]["code_version"] = "abc123"
     merged["systems"]["Pendulum-v1"]["figures"] = ["f/closed_loop_returns.png", "f/trajectory.png"]
@@ -177,6 +177,10 @@ def test_each_result_is_a_file_and_a_rerun_resumes_from_them(tmp_path, capsys):
     kept = rerun["systems"]["Pendulum-v1"]
     assert kept["closed_loop"] == earlier | {"carried_over_from": "abc123"}
     assert kept["figures"] == ["f/closed_loop_returns.png"]  # --no-plots: the loop's figure only
+    # The page of seeds names the carried loop's reset seeds.
+    record = json.loads((tmp_path / "results.json").read_text())
+    seeds = next(t for t in record["tables"] if "seeds" in t.get("topics", []))
+    assert ["Pendulum-v1: reset seeds 0-9", "reported: `reproduce_paper.py` closed loops"] in seeds["rows"]
     # A changed setting (here the training steps) is run again, not read back.
     # (Without the transformer ensemble and the smooth-L1 run: they resume by the same files.)
     only = ["--pendulum.transformer-ensemble", "0", "--pendulum.no-loss-comparison"]
