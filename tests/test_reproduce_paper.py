@@ -180,7 +180,8 @@ def test_each_result_is_a_file_and_a_rerun_resumes_from_them(tmp_path, capsys):
     # The page of seeds names the carried loop's reset seeds.
     record = json.loads((tmp_path / "results.json").read_text())
     seeds = next(t for t in record["tables"] if "seeds" in t.get("topics", []))
-    assert ["Pendulum-v1: reset seeds 0-9", "reported: `reproduce_paper.py` closed loops"] in seeds["rows"]
+    row = ["Pendulum-v1: reset seeds 0-9", "reported: `reproduce_paper.py` closed loops"]
+    assert row in seeds["rows"]
     # A changed setting (here the training steps) is run again, not read back.
     # (Without the transformer ensemble and the smooth-L1 run: they resume by the same files.)
     only = ["--pendulum.transformer-ensemble", "0", "--pendulum.no-loss-comparison"]
