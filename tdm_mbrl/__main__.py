@@ -486,6 +486,10 @@ def _train_model(args: Train) -> dict:
     if cfg.resume and last.exists():
         _check_resumable(last, model)
     env_id = store.meta["identity"].get("env_id")
+    heads = [h for h in ("reward", "termination") if getattr(args.model, h)]
+    if heads and distributed.is_main():  # on by default for an env without a known reward
+        _say(f"the model also learns {' and '.join(heads)} (learned heads); "
+             f"{' '.join(f'--model.no-{h}' for h in heads)} to train without")  # fmt: skip
     entry = {"val_data": val, "split_seed": args.split_seed, "env_id": env_id}
     # Only a run that trains (not one the cache holds) writes last.pt: over a run it would
     # restart from step 0 without --train.resume, and with it may have nothing to resume.

@@ -384,11 +384,17 @@ def built(monkeypatch) -> list:
     ],
     ids=["paper", "paper with flags", "paper, learned reward", "no preset, learned reward"],
 )
-def test_train_command_builds_the_preset(env, argv, expected, files, pendulum_v5, built, tmp_path):
+def test_train_command_builds_the_preset(
+    env, argv, expected, files, pendulum_v5, built, tmp_path, capsys
+):
     data = files["store"] if env == "Pendulum-v1" else pendulum_v5
     out = tmp_path / "out"
     code = cli(["train", "--data", str(data), "--out", str(out), *argv])
     assert code == 0
+    # The heads a run learns are said, with the flags that turn them off.
+    heads = [h for h in ("reward", "termination") if expected[h]]
+    said = f"the model also learns {' and '.join(heads)} (learned heads); "
+    assert (said in capsys.readouterr().err) == bool(heads)
     ((model, train),) = built
     assert {k: getattr(model, k) for k in expected} == expected
     assert (model.obs_dim, model.action_dim) == (3 if env == "Pendulum-v1" else 4, 1)
