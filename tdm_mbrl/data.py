@@ -47,6 +47,7 @@ import json
 import os
 import shutil
 import tempfile
+import weakref
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -724,11 +725,9 @@ class _RowFile:
         self.dtype, self.trailing = arr.dtype, arr.shape[1:]
         self.row_bytes = self.dtype.itemsize * int(np.prod(self.trailing, dtype=np.int64))
         self.fd = os.open(self.filename, os.O_RDONLY)
-
-    def __del__(self) -> None:
-        fd = getattr(self, "fd", None)
-        if fd is not None:
-            os.close(fd)
+        # Closed when the reader goes, or at interpreter exit before modules are torn down
+        # (a __del__ run then finds ``os`` gone and prints an ignored exception).
+        weakref.finalize(self, os.close, self.fd)
 
     def gather(self, rows: np.ndarray) -> np.ndarray:
         """``rows`` (any shape) of the file. Runs of rows that each step by 0 or 1 (windows,

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -251,3 +253,24 @@ def test_a_collection_grows_and_trajectory_i_keeps_its_seed(tmp_path):
     assert grown.num_episodes == 4 and grown.meta["identity"]["num_trajectories"] == 4
     for key in fresh.steps.keys(include_nested=True, leaves_only=True):
         assert torch.equal(grown.steps[key], fresh.steps[key]), key
+
+
+def test_a_script_that_trains_on_a_store_exits_silently(tmp_path):
+    # The pread readers close their files at exit without an ignored exception on stderr,
+    # which a __del__ run during interpreter shutdown (with ``os`` torn down) printed.
+    script = (
+        "import sys\n"
+        "from tdm_mbrl import TrainConfig, TransformerWorldModel, WorldModelConfig\n"
+        "from tdm_mbrl import train_world_model\n"
+        "from tdm_mbrl.data import EpisodeStore\n"
+        "train, val = EpisodeStore.open(sys.argv[1]).split((0.5, 0.5), seed=0)\n"
+        "cfg = WorldModelConfig(obs_dim=2, action_dim=1, context_length=4, n_layer=1, n_embd=8)\n"
+        "train_world_model(TransformerWorldModel(cfg), train, TrainConfig(steps=1, "
+        "batch_size=2, progress=False), val_data=val)\n"
+    )
+    disk = EpisodeStore.create(tmp_path / "s", 2, 1)
+    disk.extend(steps([5, 7, 6, 8]))
+    run = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path / "s")], capture_output=True, text=True
+    )
+    assert run.returncode == 0 and run.stderr == "", run.stderr
