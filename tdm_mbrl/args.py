@@ -172,7 +172,10 @@ def cli(f: Any, **kwargs: Any) -> Any:
         if e.code in (0, None):  # --help
             raise
         failed = True
-        print(f"error: {_one_line(text.getvalue())}", file=sys.stderr, flush=True)
+        line = _one_line(text.getvalue())
+        if re.match(r"Unrecognized options: [^-\s]", line):  # a bare value: an env id, say
+            line += " (every argument is a flag with its value, --name VALUE: see --help)"
+        print(f"error: {line}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None
     finally:
         if not failed:

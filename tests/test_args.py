@@ -195,3 +195,9 @@ def test_a_mistyped_flag_is_one_line_and_exit_code_2(capsys):
     assert exit_info.value.code == 2
     assert err.startswith("error: Unrecognized options: --num-step") and err.count("\n") == 1
     assert "--num-steps" in err  # tyro's suggestion is kept
+    # A bare value (an env id typed as a positional argument) is told that arguments are flags.
+    with pytest.raises(SystemExit):
+        parse_args(Args, ["Pendulum-v1"])
+    err = capsys.readouterr().err
+    assert err.startswith("error: Unrecognized options: Pendulum-v1 (every argument is a flag")
+    assert err.count("\n") == 1
