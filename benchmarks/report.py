@@ -96,12 +96,16 @@ SECTIONS: tuple[Section, ...] = (
             "only the shifted warm start."),
     Section("results", "Open-loop accuracy",
             ("open_loop_seed0/seed0.json", "open_loop_3000steps_*.json",
+             "open_loop_pendulum_seeds/summary.json", "open_loop_pendulum_seeds/seed*.json",
              "open_loop_pendulum_seeds.json", "open_loop_pendulum_kstep10/seed*.json"),
             "The rollouts feed the true actions. \"paper\" is TransDynaMo's per-trajectory MSE "
             "over the whole open-loop rollout; MSE@k is averaged over start points with real "
             "history; the valid horizon is the first step at which the variance-normalized "
             "error exceeds the threshold (its maximum means never). The open-loop figures score "
-            "held-out test trajectories, which the earlier reset rule did not touch."),
+            "held-out test trajectories, which the earlier reset rule did not touch. "
+            "`open_loop_pendulum_seeds/` is the three-seed run at current code; "
+            "`open_loop_pendulum_seeds.json`, its earlier run on data under the earlier reset "
+            "rule, stays as the baseline of the k-step run made on that data."),
     Section("results", "The paper's training setting", ("paper_preset.json",),
             "The paper-size model on whole trajectories, the paper's lr against this project's "
             "schedule, on the open-loop benchmark's data."),

@@ -82,16 +82,12 @@ def test_casadi_mpc_writes_the_committed_tables():
 
 
 def test_open_loop_writes_the_committed_model_table():
-    """open_loop's tables, worded from the committed record across training seeds, give the
-    rows the page shows (the table a migration froze), and every committed open_loop record
-    can be worded."""
+    """open_loop's tables, worded from the committed record across training seeds, are the
+    ones it wrote, and every committed open_loop record can be worded."""
     bench = _script("benchmarks/open_loop.py")
-    record = _records()["open_loop_pendulum_seeds.json"]
-    ours = bench.tables(record)
-    committed = [b for b in record["tables"] if b.get("columns", [""])[0] == "model"][0]
-    assert (ours[0]["columns"], ours[0]["rows"]) == (committed["columns"], committed["rows"])
-    assert ours[1] in record["tables"]  # the transformer's paper p90 per seed
-    assert ours[-1] == record["tables"][-1]  # the seeds
+    rel = "open_loop_pendulum_seeds/summary.json"
+    record = _records()[rel]
+    assert bench.tables(record, (RESULTS / rel).parent) == record["tables"]
     for rel, other in _records().items():
         if rel.startswith("open_loop_"):
             assert len(bench.tables(other)[0]["rows"]) == len(other["models"]), rel
