@@ -152,7 +152,7 @@ SECTIONS: tuple[Section, ...] = (
             "on the real env from reset seeds training never uses."),
     Section("results", "Learning inside the model: InvertedPendulum", ("mbpo/inverted_pendulum*.json", "mbpo/inverted_pendulum*/results.json"),
             "An env with no built-in task, default settings (not tuned)."),
-    Section("results", "Learning inside the model: HalfCheetah", ("mbpo/half_cheetah*.json",),
+    Section("results", "Learning inside the model: HalfCheetah", ("mbpo/half_cheetah*.json", "mbpo/half_cheetah*/results.json"),
             "HalfCheetah-v4 is the anchors' version; it steps exactly like HalfCheetah-v5 "
             "without its x position (`tests/test_gym_task.py`), and has no built-in task here. "
             "Nothing was tuned."),
