@@ -257,7 +257,7 @@ def tables(result: Mapping[str, Any]) -> list[dict[str, Any]]:
         row = [name, f1(c["mean"]), f1(c["median"]), f1(c["std"]), f1(c["min"])]
         row += [f2(c["ms_per_env_step"] if n > 1 else c["ms_per_step"]), g(c["episodes_per_s"])]
         if serial:
-            row += [g(c.get("serial_episodes_per_s", "–")), g(c.get("speedup", "–")) + "x"
+            row += [g(c.get("serial_episodes_per_s", "–")), g(c["speedup"]) + "x"
                     if "speedup" in c else "–", g(c.get("serial_max_abs_diff", "–"), 2)]  # fmt: skip
         rows.append(row)
     batched = sum(c["wall_s"] for c in ctl.values())

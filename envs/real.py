@@ -600,8 +600,8 @@ def collect(
     identity = _identity(task, num_trajectories, horizon, policy, seed)
     store = _open_or_create(path, task, identity, num_trajectories * horizon, num_trajectories)
     completed = store.num_episodes
-    if completed < num_trajectories:
-        plan = _Plan(task, horizon, policy, seed, num_workers, chunk_size)
+    if (remaining := num_trajectories - completed) > 0:
+        plan = _Plan(task, horizon, policy, seed, num_workers, chunk_size, remaining)
         bar = tqdm(total=num_trajectories, initial=completed, disable=not progress,
                    desc=f"collect {task.env_id}", unit="traj")  # fmt: skip
         try:
@@ -631,28 +631,24 @@ def _identity(task: Task, num_trajectories: int, horizon: int, policy: Any, seed
 
 
 class _Plan:
-    """How :func:`collect` runs its trajectories: the size of a task (a range of trajectory
-    indices), the worker processes besides this one, and :meth:`run_local`, a task run here.
-    A built-in policy runs one env per process, over small tasks that balance the processes
-    (a trajectory is independent of its task); a callable policy runs here only, up to 64 envs
-    in lockstep."""
+    """How :func:`collect` runs its ``remaining`` trajectories: :attr:`size`, the trajectories
+    of a task (a range of trajectory indices), the worker processes besides this one, and
+    :meth:`run_local`, a task run here. A built-in policy runs one env per process, over small
+    tasks that balance the processes (a trajectory is independent of its task); a callable
+    policy runs here only, up to 64 envs in lockstep."""
 
     def __init__(self, task: Task, horizon: int, policy: Any, seed: int, workers: int,
-                 chunk_size: int) -> None:  # fmt: skip
+                 chunk_size: int, remaining: int) -> None:  # fmt: skip
         self.task, self.horizon, self.policy, self.seed = task, horizon, policy, seed
         self.info = (task.discrete, *_bounds(task))
         self.builtin = isinstance(policy, str)
-        self.workers, self.chunk_size = workers, chunk_size
-        self.envs = [task.make_unwrapped_env()]
-        self.act = None if self.builtin else _policy_act(policy, task)
-
-    def size(self, remaining: int) -> int:
-        """Trajectories per task, for ``remaining`` to collect."""
+        self.workers = workers
         if self.builtin:
-            return max(1, min(_MAX_TASK, math.ceil(remaining / (16 * self.workers))))
-        size = min(64, self.chunk_size, remaining)
-        self.envs += [self.task.make_unwrapped_env() for _ in range(size - len(self.envs))]
-        return size
+            self.size = max(1, min(_MAX_TASK, math.ceil(remaining / (16 * workers))))
+        else:
+            self.size = min(64, chunk_size, remaining)
+        self.envs = [task.make_unwrapped_env() for _ in range(1 if self.builtin else self.size)]
+        self.act = None if self.builtin else _policy_act(policy, task)
 
     def processes(self, tasks: int) -> int:
         """Worker processes besides this one, for ``tasks`` tasks."""
@@ -681,8 +677,7 @@ def _store_in_order(store: EpisodeStore, plan: _Plan, completed: int, total: int
     """Run trajectories ``completed..total`` by ``plan`` and append them to ``store`` in
     trajectory order (so a resumed store is the same store), committing every
     ``chunk_size`` trajectories and at the end."""
-    size = plan.size(total - completed)
-    bounds = list(range(completed, total, size)) + [total]
+    bounds = list(range(completed, total, plan.size)) + [total]
     tasks = list(zip(bounds[:-1], bounds[1:], strict=True))
     pending: dict[int, dict] = {}
     nxt, recorded = 0, completed  # next task to append, trajectories committed
